@@ -1,0 +1,15 @@
+//! Skyhook's bus: a Zenoh session opened from a config file in `deploy/`, typed publishers and
+//! subscribers over the wire contract in `skyhook-msgs`, a liveliness token per node, and the
+//! [`Clock`] that follows wall or simulation time.
+//!
+//! A payload that fails to decode — garbage, truncated, another schema version, a NaN where a
+//! number must be finite — is counted, logged at a rate-limited warning and dropped. A
+//! subscriber never panics or stops on bad input.
+
+pub mod clock;
+pub mod node;
+mod typed;
+
+pub use clock::{unix_time_ns, Clock, ClockMode};
+pub use node::{init_tracing, shutdown_signal, Bus, BusArgs, BusError, ClockRole};
+pub use typed::{Delivery, Publisher, Received, SubscriberStats, TypedSubscriber};

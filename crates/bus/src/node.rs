@@ -1,0 +1,265 @@
+//! Opening a node's session on the bus.
+
+use std::path::PathBuf;
+
+use skyhook_msgs::keys::CLOCK;
+use skyhook_msgs::{DroneId, Message, Topic};
+
+use crate::clock::{Clock, ClockMode};
+use crate::typed::{Delivery, Publisher, TypedSubscriber};
+
+/// The session config every node uses unless told otherwise: `deploy/zenoh/peer.json5`,
+/// built into the binary so a node runs from any directory.
+pub const DEFAULT_PEER_CONFIG: &str = include_str!("../../../deploy/zenoh/peer.json5");
+
+#[derive(Debug, thiserror::Error)]
+pub enum BusError {
+    #[error("cannot read Zenoh config {path}: {source}")]
+    ReadConfig {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("invalid Zenoh config {origin}: {source}")]
+    Config {
+        origin: String,
+        #[source]
+        source: zenoh::Error,
+    },
+    #[error("cannot open the Zenoh session: {0}")]
+    Open(#[source] zenoh::Error),
+    #[error("cannot declare on `{key}`: {source}")]
+    Declare {
+        key: String,
+        #[source]
+        source: zenoh::Error,
+    },
+    #[error("cannot publish on `{key}`: {source}")]
+    Put {
+        key: String,
+        #[source]
+        source: zenoh::Error,
+    },
+    #[error("cannot encode {message}: {source}")]
+    Encode {
+        message: &'static str,
+        #[source]
+        source: postcard::Error,
+    },
+}
+
+/// Command-line options every node shares (each also readable from the environment, which is
+/// how the launcher and the tests configure the nodes they start).
+#[derive(clap::Args, Debug, Clone)]
+pub struct BusArgs {
+    /// Drone this node serves: its keys are `skyhook/<drone>/...`.
+    #[arg(long, env = "SKYHOOK_DRONE", default_value = "sim0")]
+    pub drone: DroneId,
+    /// Zenoh session config (JSON5). Default: deploy/zenoh/peer.json5, built in.
+    #[arg(long, env = "SKYHOOK_ZENOH_CONFIG")]
+    pub zenoh_config: Option<PathBuf>,
+    /// Endpoints to connect to, replacing the config's (e.g. tcp/127.0.0.1:7447).
+    #[arg(long = "connect", env = "SKYHOOK_CONNECT", value_delimiter = ',')]
+    pub connect: Vec<String>,
+    /// Endpoints to listen on, replacing the config's (e.g. tcp/0.0.0.0:0).
+    #[arg(long = "listen", env = "SKYHOOK_LISTEN", value_delimiter = ',')]
+    pub listen: Vec<String>,
+    /// Which time the deployment runs on.
+    #[arg(long, env = "SKYHOOK_CLOCK", value_enum, default_value_t = ClockMode::Wall)]
+    pub clock: ClockMode,
+}
+
+impl BusArgs {
+    /// Options for a node joining the hub at `endpoint` (tests, tools).
+    pub fn connecting_to(drone: DroneId, endpoint: &str, clock: ClockMode) -> Self {
+        Self {
+            drone,
+            zenoh_config: None,
+            connect: vec![endpoint.to_owned()],
+            listen: vec![],
+            clock,
+        }
+    }
+
+    /// The Zenoh config these options describe.
+    pub fn zenoh_config(&self) -> Result<zenoh::Config, BusError> {
+        let (origin, text) = match &self.zenoh_config {
+            Some(path) => {
+                let text = std::fs::read_to_string(path).map_err(|source| BusError::ReadConfig {
+                    path: path.clone(),
+                    source,
+                })?;
+                (path.display().to_string(), text)
+            }
+            None => ("(built-in peer.json5)".to_owned(), DEFAULT_PEER_CONFIG.to_owned()),
+        };
+        let config_error = |source| BusError::Config {
+            origin: origin.clone(),
+            source,
+        };
+        let mut config = zenoh::Config::from_json5(&text).map_err(config_error)?;
+        if !self.connect.is_empty() {
+            let endpoints = serde_json::to_string(&self.connect).expect("strings serialise");
+            config
+                .insert_json5("connect/endpoints", &endpoints)
+                .map_err(config_error)?;
+        }
+        if !self.listen.is_empty() {
+            let endpoints = serde_json::to_string(&self.listen).expect("strings serialise");
+            config
+                .insert_json5("listen/endpoints", &endpoints)
+                .map_err(config_error)?;
+        }
+        Ok(config)
+    }
+}
+
+/// Whether this node owns the simulation clock or follows it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ClockRole {
+    /// The simulator: advances its own clock and publishes it.
+    Owner,
+    /// Everyone else: in simulation-time mode the clock follows `skyhook/<drone>/clock`.
+    Follower,
+}
+
+/// One node's presence on the bus.
+pub struct Bus {
+    session: zenoh::Session,
+    drone: DroneId,
+    node: String,
+    clock: Clock,
+    _alive: zenoh::liveliness::LivelinessToken,
+    clock_task: Option<tokio::task::JoinHandle<()>>,
+}
+
+impl Bus {
+    /// Opens the session, declares the node's liveliness token and sets up its clock.
+    pub async fn open(args: &BusArgs, node: &str, role: ClockRole) -> Result<Self, BusError> {
+        let config = args.zenoh_config()?;
+        let session = zenoh::open(config).await.map_err(BusError::Open)?;
+        let drone = args.drone.clone();
+        let alive_key = drone.alive_key(node);
+        let alive = session
+            .liveliness()
+            .declare_token(alive_key.clone())
+            .await
+            .map_err(|source| BusError::Declare {
+                key: alive_key,
+                source,
+            })?;
+        let clock = Clock::new(args.clock);
+        let clock_task = if args.clock == ClockMode::Sim && role == ClockRole::Follower
+        {
+            let mut sub = TypedSubscriber::<skyhook_msgs::Clock>::declare(
+                &session,
+                CLOCK.key(&drone),
+                Delivery::Latest,
+            )
+            .await?;
+            let following = clock.clone();
+            // The subscriber (and so its Zenoh declaration) lives as long as the task.
+            let task = tokio::spawn(async move {
+                while let Some(r) = sub.recv().await {
+                    following.advance_to_ns(r.message.header.stamp.sim_time_ns);
+                }
+            });
+            Some(task)
+        } else {
+            None
+        };
+        tracing::info!(node, drone = %drone, clock = ?args.clock, zid = %session.zid(), "joined the bus");
+        Ok(Self {
+            session,
+            drone,
+            node: node.to_owned(),
+            clock,
+            _alive: alive,
+            clock_task,
+        })
+    }
+
+    pub fn drone(&self) -> &DroneId {
+        &self.drone
+    }
+
+    pub fn node(&self) -> &str {
+        &self.node
+    }
+
+    pub fn clock(&self) -> &Clock {
+        &self.clock
+    }
+
+    /// The underlying Zenoh session, for generic tools (monitor, recorder).
+    pub fn session(&self) -> &zenoh::Session {
+        &self.session
+    }
+
+    /// A lossless publisher: a congested link makes it wait rather than drop.
+    pub async fn publisher<T: Message>(&self, topic: Topic<T>) -> Result<Publisher<T>, BusError> {
+        Publisher::declare(&self.session, topic.key(&self.drone), self.clock.clone(), true).await
+    }
+
+    /// A publisher that drops messages on a congested link (high-rate data in wall-clock mode).
+    pub async fn lossy_publisher<T: Message>(
+        &self,
+        topic: Topic<T>,
+    ) -> Result<Publisher<T>, BusError> {
+        Publisher::declare(&self.session, topic.key(&self.drone), self.clock.clone(), false).await
+    }
+
+    pub async fn subscriber<T: Message>(
+        &self,
+        topic: Topic<T>,
+        delivery: Delivery,
+    ) -> Result<TypedSubscriber<T>, BusError> {
+        TypedSubscriber::declare(&self.session, topic.key(&self.drone), delivery).await
+    }
+
+    /// Leaves the bus: the liveliness token goes, then the session closes.
+    pub async fn close(self) {
+        if let Some(task) = &self.clock_task {
+            task.abort();
+        }
+        drop(self._alive);
+        if let Err(e) = self.session.close().await {
+            tracing::debug!("closing the session: {e}");
+        }
+    }
+}
+
+/// Resolves on Ctrl-C or SIGTERM.
+pub async fn shutdown_signal() {
+    #[cfg(unix)]
+    {
+        use tokio::signal::unix::{signal, SignalKind};
+        let mut term = match signal(SignalKind::terminate()) {
+            Ok(s) => s,
+            Err(e) => {
+                tracing::warn!("cannot watch SIGTERM: {e}");
+                let _ = tokio::signal::ctrl_c().await;
+                return;
+            }
+        };
+        tokio::select! {
+            _ = tokio::signal::ctrl_c() => {}
+            _ = term.recv() => {}
+        }
+    }
+    #[cfg(not(unix))]
+    {
+        let _ = tokio::signal::ctrl_c().await;
+    }
+}
+
+/// Logs to stderr, filtered by `RUST_LOG` (default: info for Skyhook, warnings for Zenoh).
+pub fn init_tracing() {
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info,zenoh=warn,zenoh_transport=warn"));
+    let _ = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .with_target(false)
+        .try_init();
+}

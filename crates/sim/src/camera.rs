@@ -1,0 +1,457 @@
+//! The fixed external camera: OpenCV's pinhole model with radial-tangential distortion, and a
+//! renderer that draws the scene into BGR frames.
+//!
+//! Projection (camera z forward, x right, y down; `R`, `C` the camera's rotation and centre):
+//!   p_c = R (p − C) = (X, Y, Z),  x = X/Z,  y = Y/Z,  r² = x² + y²
+//!   x' = x(1 + k1 r² + k2 r⁴ + k3 r⁶) + 2 p1 x y + p2 (r² + 2x²)
+//!   y' = y(1 + k1 r² + k2 r⁴ + k3 r⁶) + p1 (r² + 2y²) + 2 p2 x y
+//!   u = fx x' + cx,  v = fy y' + cy
+//! A sphere is drawn as the projection of its silhouette (the circle where the tangent cone from
+//! the camera touches it), so its drawn area is the area ground truth reports.
+
+use nalgebra::Matrix3;
+use opencv::core::{self, Mat, Point, Scalar, Vector, CV_8UC3};
+use opencv::prelude::*;
+use rand::Rng;
+use rand_distr::StandardNormal;
+
+use crate::scenario::CameraConfig;
+use crate::Vec3;
+
+/// Points on a sphere's silhouette used to draw and measure it.
+const SILHOUETTE_POINTS: usize = 48;
+/// Fractional bits of the sub-pixel coordinates given to OpenCV's drawing calls.
+const SUBPIXEL_SHIFT: i32 = 4;
+const SUBPIXEL_SCALE: f64 = (1 << SUBPIXEL_SHIFT) as f64;
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct PinholeCamera {
+    pub width_px: u32,
+    pub height_px: u32,
+    pub fx_px: f64,
+    pub fy_px: f64,
+    pub cx_px: f64,
+    pub cy_px: f64,
+    /// k1, k2, p1, p2, k3.
+    pub distortion: [f64; 5],
+    /// World → camera rotation.
+    pub rotation: Matrix3<f64>,
+    pub position_m: Vec3,
+    /// Normalised radius beyond which the distortion polynomial folds back; points beyond it
+    /// are treated as outside the lens's field.
+    max_undistorted_radius: f64,
+}
+
+/// Where a sphere lands in the image.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SphereImage {
+    /// Projection of the sphere's centre.
+    pub centre_px: (f64, f64),
+    /// The projected silhouette, in order around it.
+    pub outline_px: Vec<(f64, f64)>,
+    pub area_px2: f64,
+    /// Distance along the optical axis.
+    pub depth_m: f64,
+}
+
+impl PinholeCamera {
+    pub fn from_config(c: &CameraConfig) -> Self {
+        let position = Vec3::from(c.position_m);
+        let forward = (Vec3::from(c.look_at_m) - position).normalize();
+        let world_up = Vec3::new(0.0, 0.0, 1.0);
+        let right = forward.cross(&world_up).normalize();
+        let down = forward.cross(&right);
+        let rotation = Matrix3::from_rows(&[right.transpose(), down.transpose(), forward.transpose()]);
+        let mut camera = Self {
+            width_px: c.width_px,
+            height_px: c.height_px,
+            fx_px: c.fx_px,
+            fy_px: c.fy_px,
+            cx_px: c.cx_px,
+            cy_px: c.cy_px,
+            distortion: c.distortion,
+            rotation,
+            position_m: position,
+            max_undistorted_radius: f64::INFINITY,
+        };
+        camera.max_undistorted_radius = camera.monotonic_radius_limit();
+        camera
+    }
+
+    /// Largest r (up to 3) over which the radial distortion r·(1 + k1 r² + k2 r⁴ + k3 r⁶)
+    /// still grows with r.
+    fn monotonic_radius_limit(&self) -> f64 {
+        let [k1, k2, _, _, k3] = self.distortion;
+        let mut r = 0.0;
+        while r < 3.0 {
+            let r2 = r * r;
+            let slope = 1.0 + 3.0 * k1 * r2 + 5.0 * k2 * r2 * r2 + 7.0 * k3 * r2 * r2 * r2;
+            if slope <= 0.0 {
+                return r;
+            }
+            r += 0.001;
+        }
+        f64::INFINITY
+    }
+
+    pub fn to_camera_frame(&self, world_m: Vec3) -> Vec3 {
+        self.rotation * (world_m - self.position_m)
+    }
+
+    /// Pixel coordinates of a point given in the camera frame; `None` behind the camera or
+    /// beyond the lens's usable field.
+    pub fn project_camera_point(&self, p: Vec3) -> Option<(f64, f64)> {
+        if p.z <= 1e-9 {
+            return None;
+        }
+        let (x, y) = (p.x / p.z, p.y / p.z);
+        let r2 = x * x + y * y;
+        if r2.sqrt() > self.max_undistorted_radius {
+            return None;
+        }
+        let [k1, k2, p1, p2, k3] = self.distortion;
+        let radial = 1.0 + k1 * r2 + k2 * r2 * r2 + k3 * r2 * r2 * r2;
+        let xd = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x);
+        let yd = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y;
+        Some((self.fx_px * xd + self.cx_px, self.fy_px * yd + self.cy_px))
+    }
+
+    pub fn project(&self, world_m: Vec3) -> Option<(f64, f64)> {
+        self.project_camera_point(self.to_camera_frame(world_m))
+    }
+
+    pub fn contains(&self, (u, v): (f64, f64)) -> bool {
+        u >= 0.0 && v >= 0.0 && u < f64::from(self.width_px) && v < f64::from(self.height_px)
+    }
+
+    /// The image of a sphere of `radius_m` centred at `centre_m`.
+    pub fn project_sphere(&self, centre_m: Vec3, radius_m: f64) -> Option<SphereImage> {
+        let c = self.to_camera_frame(centre_m);
+        let d = c.norm();
+        if d <= radius_m * 1.001 || c.z <= radius_m {
+            return None;
+        }
+        let centre_px = self.project_camera_point(c)?;
+        // Silhouette circle: centre c (1 − R²/d²), radius R √(1 − R²/d²), normal to c.
+        let axis = c / d;
+        let shrink = 1.0 - (radius_m / d).powi(2);
+        let circle_centre = c * shrink;
+        let circle_radius = radius_m * shrink.sqrt();
+        let helper = if axis.x.abs() < 0.9 {
+            Vec3::new(1.0, 0.0, 0.0)
+        } else {
+            Vec3::new(0.0, 1.0, 0.0)
+        };
+        let e1 = axis.cross(&helper).normalize();
+        let e2 = axis.cross(&e1);
+        let mut outline_px = Vec::with_capacity(SILHOUETTE_POINTS);
+        for i in 0..SILHOUETTE_POINTS {
+            let phi = std::f64::consts::TAU * i as f64 / SILHOUETTE_POINTS as f64;
+            let p = circle_centre + (e1 * phi.cos() + e2 * phi.sin()) * circle_radius;
+            outline_px.push(self.project_camera_point(p)?);
+        }
+        let area_px2 = polygon_area(&outline_px);
+        Some(SphereImage {
+            centre_px,
+            outline_px,
+            area_px2,
+            depth_m: c.z,
+        })
+    }
+}
+
+/// Shoelace area of a simple polygon.
+pub fn polygon_area(points: &[(f64, f64)]) -> f64 {
+    let n = points.len();
+    let mut twice = 0.0;
+    for i in 0..n {
+        let (x0, y0) = points[i];
+        let (x1, y1) = points[(i + 1) % n];
+        twice += x0 * y1 - x1 * y0;
+    }
+    twice.abs() / 2.0
+}
+
+fn scalar(bgr: [u8; 3]) -> Scalar {
+    Scalar::new(f64::from(bgr[0]), f64::from(bgr[1]), f64::from(bgr[2]), 0.0)
+}
+
+fn subpixel(points: &[(f64, f64)]) -> Vector<Point> {
+    points
+        .iter()
+        .map(|&(u, v)| Point::new((u * SUBPIXEL_SCALE).round() as i32, (v * SUBPIXEL_SCALE).round() as i32))
+        .collect()
+}
+
+/// A sphere to draw this frame.
+#[derive(Debug, Clone)]
+pub struct SphereSprite {
+    pub centre_m: Vec3,
+    pub radius_m: f64,
+    pub colour_bgr: [u8; 3],
+    /// World velocity, for motion blur.
+    pub velocity_mps: Vec3,
+}
+
+/// Everything drawn in one frame.
+#[derive(Debug, Clone)]
+pub struct Scene {
+    pub drone_position_m: Vec3,
+    /// Tether from the drone's belly to its end, when there is a drone.
+    pub tether_end_m: Option<Vec3>,
+    pub spheres: Vec<SphereSprite>,
+}
+
+/// Colours of the scene's fixed parts.
+const DRONE_BODY_BGR: [u8; 3] = [45, 45, 50];
+const DRONE_ROTOR_BGR: [u8; 3] = [110, 110, 110];
+const TETHER_BGR: [u8; 3] = [35, 35, 35];
+/// Half-size of the Tello's body, metres (it is about 98 × 93 × 41 mm).
+const DRONE_HALF_WIDTH_M: f64 = 0.049;
+const DRONE_HALF_HEIGHT_M: f64 = 0.02;
+/// Rows of extra noise so each frame can take its noise from a random offset.
+const NOISE_MARGIN_ROWS: i32 = 64;
+/// Noise fields are stored with this offset so they fit in unsigned bytes.
+const NOISE_OFFSET: f64 = 64.0;
+const NOISE_BANK_SIZE: usize = 4;
+
+/// Renders BGR frames of a scene; reuses its buffers from frame to frame.
+pub struct Renderer {
+    camera: PinholeCamera,
+    background: Mat,
+    noise_bank: Vec<Mat>,
+    noise_std: f64,
+    exposure_time_s: f64,
+    frame: Mat,
+}
+
+impl Renderer {
+    pub fn new(camera: PinholeCamera, noise_std: f64, exposure_time_s: f64, rng: &mut impl Rng) -> opencv::Result<Self> {
+        let background = textured_background(camera.width_px as i32, camera.height_px as i32, rng)?;
+        let mut noise_bank = Vec::new();
+        if noise_std > 0.0 {
+            for _ in 0..NOISE_BANK_SIZE {
+                let mut noise = Mat::new_rows_cols_with_default(
+                    camera.height_px as i32 + NOISE_MARGIN_ROWS,
+                    camera.width_px as i32,
+                    CV_8UC3,
+                    Scalar::all(0.0),
+                )?;
+                core::randn(&mut noise, &Scalar::all(NOISE_OFFSET), &Scalar::all(noise_std))?;
+                noise_bank.push(noise);
+            }
+        }
+        Ok(Self {
+            frame: background.try_clone()?,
+            camera,
+            background,
+            noise_bank,
+            noise_std,
+            exposure_time_s,
+        })
+    }
+
+    pub fn camera(&self) -> &PinholeCamera {
+        &self.camera
+    }
+
+    /// Draws `scene` with exposure `gain` and returns the frame (valid until the next call).
+    pub fn render(&mut self, scene: &Scene, gain: f64, rng: &mut impl Rng) -> opencv::Result<&Mat> {
+        self.background.copy_to(&mut self.frame)?;
+
+        // Painter's order: farthest first.
+        let mut spheres: Vec<(f64, &SphereSprite, SphereImage)> = scene
+            .spheres
+            .iter()
+            .filter_map(|s| {
+                self.camera
+                    .project_sphere(s.centre_m, s.radius_m)
+                    .map(|img| (img.depth_m, s, img))
+            })
+            .collect();
+        spheres.sort_by(|a, b| b.0.total_cmp(&a.0));
+        let drone_depth = self.camera.to_camera_frame(scene.drone_position_m).z;
+
+        let mut drone_drawn = false;
+        for (depth, sprite, image) in &spheres {
+            if !drone_drawn && *depth < drone_depth {
+                self.draw_drone(scene)?;
+                drone_drawn = true;
+            }
+            self.draw_sphere(sprite, image)?;
+        }
+        if !drone_drawn {
+            self.draw_drone(scene)?;
+        }
+
+        if (gain - 1.0).abs() > 1e-6 {
+            let mut scaled = Mat::default();
+            self.frame.convert_to(&mut scaled, -1, gain, 0.0)?;
+            self.frame = scaled;
+        }
+        if self.noise_std > 0.0 && !self.noise_bank.is_empty() {
+            let pick = rng.random_range(0..self.noise_bank.len());
+            let offset = rng.random_range(0..NOISE_MARGIN_ROWS);
+            let rows = self.camera.height_px as i32;
+            let noise = self.noise_bank[pick].row_range(&core::Range::new(offset, offset + rows)?)?;
+            let mut noisy = Mat::default();
+            core::add(&self.frame, &noise, &mut noisy, &core::no_array(), -1)?;
+            core::subtract(&noisy, &Scalar::all(NOISE_OFFSET), &mut self.frame, &core::no_array(), -1)?;
+        }
+        Ok(&self.frame)
+    }
+
+    fn draw_sphere(&mut self, sprite: &SphereSprite, image: &SphereImage) -> opencv::Result<()> {
+        let colour = scalar(sprite.colour_bgr);
+        let polygon: Vector<Vector<Point>> = std::iter::once(subpixel(&image.outline_px)).collect();
+        let blur_px = self.motion_blur_px(sprite);
+        if blur_px.0.hypot(blur_px.1) < 1.0 {
+            return opencv::imgproc::fill_poly(
+                &mut self.frame,
+                &polygon,
+                colour,
+                opencv::imgproc::LINE_AA,
+                SUBPIXEL_SHIFT,
+                Point::new(0, 0),
+            );
+        }
+        // Motion blur: average the sphere drawn at several instants of the exposure.
+        const SAMPLES: usize = 6;
+        let mut accumulated = Mat::default();
+        self.frame.convert_to(&mut accumulated, core::CV_32FC3, 0.0, 0.0)?;
+        for i in 0..SAMPLES {
+            let f = i as f64 / (SAMPLES - 1) as f64 - 0.5;
+            let shifted: Vec<(f64, f64)> = image
+                .outline_px
+                .iter()
+                .map(|&(u, v)| (u + blur_px.0 * f, v + blur_px.1 * f))
+                .collect();
+            let mut layer = self.frame.try_clone()?;
+            let poly: Vector<Vector<Point>> = std::iter::once(subpixel(&shifted)).collect();
+            opencv::imgproc::fill_poly(&mut layer, &poly, colour, opencv::imgproc::LINE_AA, SUBPIXEL_SHIFT, Point::new(0, 0))?;
+            let mut layer_f = Mat::default();
+            layer.convert_to(&mut layer_f, core::CV_32FC3, 1.0 / SAMPLES as f64, 0.0)?;
+            let mut sum = Mat::default();
+            core::add(&accumulated, &layer_f, &mut sum, &core::no_array(), -1)?;
+            accumulated = sum;
+        }
+        accumulated.convert_to(&mut self.frame, CV_8UC3, 1.0, 0.0)
+    }
+
+    /// Image-space displacement of a sprite over the exposure.
+    fn motion_blur_px(&self, sprite: &SphereSprite) -> (f64, f64) {
+        if self.exposure_time_s <= 0.0 {
+            return (0.0, 0.0);
+        }
+        let half = sprite.velocity_mps * (self.exposure_time_s / 2.0);
+        match (
+            self.camera.project(sprite.centre_m - half),
+            self.camera.project(sprite.centre_m + half),
+        ) {
+            (Some(a), Some(b)) => (b.0 - a.0, b.1 - a.1),
+            _ => (0.0, 0.0),
+        }
+    }
+
+    fn draw_drone(&mut self, scene: &Scene) -> opencv::Result<()> {
+        let p = scene.drone_position_m;
+        if let Some(end) = scene.tether_end_m {
+            let belly = p - Vec3::new(0.0, 0.0, DRONE_HALF_HEIGHT_M);
+            if let (Some(a), Some(b)) = (self.camera.project(belly), self.camera.project(end)) {
+                if a.0.abs().max(a.1.abs()).max(b.0.abs()).max(b.1.abs()) < 1e5 {
+                    opencv::imgproc::line(
+                        &mut self.frame,
+                        Point::new((a.0 * SUBPIXEL_SCALE) as i32, (a.1 * SUBPIXEL_SCALE) as i32),
+                        Point::new((b.0 * SUBPIXEL_SCALE) as i32, (b.1 * SUBPIXEL_SCALE) as i32),
+                        scalar(TETHER_BGR),
+                        1,
+                        opencv::imgproc::LINE_AA,
+                        SUBPIXEL_SHIFT,
+                    )?;
+                }
+            }
+        }
+        // Front face of the body, as the camera sees it.
+        let corners = [
+            Vec3::new(-DRONE_HALF_WIDTH_M, 0.0, -DRONE_HALF_HEIGHT_M),
+            Vec3::new(DRONE_HALF_WIDTH_M, 0.0, -DRONE_HALF_HEIGHT_M),
+            Vec3::new(DRONE_HALF_WIDTH_M, 0.0, DRONE_HALF_HEIGHT_M),
+            Vec3::new(-DRONE_HALF_WIDTH_M, 0.0, DRONE_HALF_HEIGHT_M),
+        ];
+        let projected: Option<Vec<(f64, f64)>> = corners.iter().map(|c| self.camera.project(p + c)).collect();
+        let Some(face) = projected else {
+            return Ok(());
+        };
+        if face.iter().any(|(u, v)| u.abs() > 1e5 || v.abs() > 1e5) {
+            return Ok(());
+        }
+        let polygon: Vector<Vector<Point>> = std::iter::once(subpixel(&face)).collect();
+        opencv::imgproc::fill_poly(&mut self.frame, &polygon, scalar(DRONE_BODY_BGR), opencv::imgproc::LINE_AA, SUBPIXEL_SHIFT, Point::new(0, 0))?;
+        // Rotor guards at the four corners of the top.
+        for dx in [-DRONE_HALF_WIDTH_M, DRONE_HALF_WIDTH_M] {
+            let hub = p + Vec3::new(dx, 0.0, DRONE_HALF_HEIGHT_M);
+            let rim = hub + Vec3::new(0.03, 0.0, 0.0);
+            if let (Some(h), Some(r)) = (self.camera.project(hub), self.camera.project(rim)) {
+                let half_width = (r.0 - h.0).abs();
+                if half_width < 1e4 && self.camera.contains(h) {
+                    opencv::imgproc::ellipse(
+                        &mut self.frame,
+                        Point::new(h.0 as i32, h.1 as i32),
+                        core::Size::new(half_width.max(1.0) as i32, (half_width / 5.0).max(1.0) as i32),
+                        0.0,
+                        0.0,
+                        360.0,
+                        scalar(DRONE_ROTOR_BGR),
+                        -1,
+                        opencv::imgproc::LINE_AA,
+                        0,
+                    )?;
+                }
+            }
+        }
+        Ok(())
+    }
+}
+
+/// A lab wall: a soft vertical gradient, a tile grid, and low-contrast blotches, in blue-grey
+/// tones far from the payload's orange.
+fn textured_background(width: i32, height: i32, rng: &mut impl Rng) -> opencv::Result<Mat> {
+    let mut bg = Mat::new_rows_cols_with_default(height, width, CV_8UC3, Scalar::all(0.0))?;
+    for row in 0..height {
+        let shade = 175.0 - 35.0 * f64::from(row) / f64::from(height);
+        opencv::imgproc::line(
+            &mut bg,
+            Point::new(0, row),
+            Point::new(width - 1, row),
+            Scalar::new(shade + 12.0, shade + 4.0, shade - 6.0, 0.0),
+            1,
+            opencv::imgproc::LINE_8,
+            0,
+        )?;
+    }
+    for _ in 0..40 {
+        let centre = Point::new(rng.random_range(0..width), rng.random_range(0..height));
+        let radius = rng.random_range(10..60);
+        let delta: f64 = rng.sample::<f64, _>(StandardNormal) * 8.0;
+        let base = 150.0 + delta;
+        opencv::imgproc::circle(
+            &mut bg,
+            centre,
+            radius,
+            Scalar::new(base + 10.0, base + 3.0, base - 5.0, 0.0),
+            -1,
+            opencv::imgproc::LINE_AA,
+            0,
+        )?;
+    }
+    let mut blurred = Mat::default();
+    opencv::imgproc::gaussian_blur_def(&bg, &mut blurred, core::Size::new(31, 31), 0.0)?;
+    let grid = Scalar::new(120.0, 115.0, 108.0, 0.0);
+    for x in (0..width).step_by(80) {
+        opencv::imgproc::line(&mut blurred, Point::new(x, 0), Point::new(x, height - 1), grid, 1, opencv::imgproc::LINE_8, 0)?;
+    }
+    for y in (0..height).step_by(80) {
+        opencv::imgproc::line(&mut blurred, Point::new(0, y), Point::new(width - 1, y), grid, 1, opencv::imgproc::LINE_8, 0)?;
+    }
+    Ok(blurred)
+}

@@ -1,0 +1,462 @@
+//! Scenario files: everything that defines a simulated flight, in TOML.
+//!
+//! Every section has Tello-like defaults (see `deploy/scenarios/default.toml` for the full list
+//! with comments), unknown keys are refused, and [`Scenario::validate`] checks every value once,
+//! before anything starts, naming the offending field. Any scalar can be given as a range
+//! `{ min = .., max = .. }` to be drawn uniformly per episode from the scenario's seed.
+
+use std::path::Path;
+
+use rand::Rng;
+use serde::Deserialize;
+
+/// A number fixed in the file, or drawn per episode from a range.
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[serde(untagged)]
+pub enum Param {
+    Fixed(f64),
+    Range { min: f64, max: f64 },
+}
+
+impl Param {
+    pub fn draw(&self, rng: &mut impl Rng) -> f64 {
+        match *self {
+            Param::Fixed(v) => v,
+            Param::Range { min, max } if min == max => min,
+            Param::Range { min, max } => rng.random_range(min..=max),
+        }
+    }
+
+    fn bounds(&self) -> (f64, f64) {
+        match *self {
+            Param::Fixed(v) => (v, v),
+            Param::Range { min, max } => (min, max),
+        }
+    }
+}
+
+impl From<f64> for Param {
+    fn from(v: f64) -> Self {
+        Param::Fixed(v)
+    }
+}
+
+/// A scenario that cannot be flown, and why.
+#[derive(Debug, thiserror::Error)]
+pub enum ScenarioError {
+    #[error("cannot read scenario {path}: {source}")]
+    Read {
+        path: String,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("scenario {path}: {message}")]
+    Parse { path: String, message: String },
+    #[error("scenario field `{field}`: {reason}")]
+    Invalid { field: String, reason: String },
+}
+
+fn invalid(field: &str, reason: impl Into<String>) -> ScenarioError {
+    ScenarioError::Invalid {
+        field: field.to_owned(),
+        reason: reason.into(),
+    }
+}
+
+/// Checks that every value `param` can take is finite and within `lo..=hi`.
+fn check(field: &str, param: &Param, lo: f64, hi: f64) -> Result<(), ScenarioError> {
+    let (min, max) = param.bounds();
+    if !min.is_finite() || !max.is_finite() {
+        return Err(invalid(field, "must be a finite number"));
+    }
+    if min > max {
+        return Err(invalid(field, format!("range min {min} > max {max}")));
+    }
+    if min < lo || max > hi {
+        return Err(invalid(
+            field,
+            format!("{} outside the allowed {lo}..={hi}", describe(param)),
+        ));
+    }
+    Ok(())
+}
+
+fn describe(param: &Param) -> String {
+    match param {
+        Param::Fixed(v) => format!("{v}"),
+        Param::Range { min, max } => format!("range {min}..={max}"),
+    }
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Scenario {
+    /// Seed of everything random in the episode (parameter draws, noise, wind).
+    pub seed: u64,
+    #[serde(default)]
+    pub physics: PhysicsConfig,
+    #[serde(default)]
+    pub drone: DroneConfig,
+    #[serde(default)]
+    pub cable: CableConfig,
+    #[serde(default = "default_payloads")]
+    pub payloads: Vec<PayloadConfig>,
+    #[serde(default)]
+    pub wind: WindConfig,
+    #[serde(default)]
+    pub camera: CameraConfig,
+    #[serde(default)]
+    pub distractors: Vec<DistractorConfig>,
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PhysicsConfig {
+    /// Integration rate of the physics.
+    pub rate_hz: f64,
+    /// Control rate the planner runs at (one tick per period).
+    pub control_rate_hz: f64,
+    pub gravity_mps2: f64,
+}
+
+impl Default for PhysicsConfig {
+    fn default() -> Self {
+        Self {
+            rate_hz: 1000.0,
+            control_rate_hz: 4.0,
+            gravity_mps2: 9.81,
+        }
+    }
+}
+
+/// The drone and its onboard velocity loop.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct DroneConfig {
+    pub mass_kg: Param,
+    /// Time constant of the horizontal and vertical velocity loops.
+    pub velocity_time_constant_s: Param,
+    /// Delay between a command arriving and the loop acting on it.
+    pub transport_delay_s: Param,
+    pub max_horizontal_accel_mps2: Param,
+    pub max_vertical_accel_mps2: Param,
+    /// Integral gain of the vertical loop, which holds altitude against the payload's weight.
+    pub vertical_integral_gain_per_s2: Param,
+    /// Speed reached per rc unit (the Tello SDK's -100..100 stick value).
+    pub speed_per_rc_unit_mps: Param,
+    /// Standard deviation of the slow horizontal velocity drift (optical-flow hold).
+    pub drift_std_mps: Param,
+    /// Correlation time of that drift.
+    pub drift_correlation_s: Param,
+    /// Standard deviation of white noise on the velocity the loop tracks.
+    pub velocity_noise_std_mps: Param,
+    /// Linear aerodynamic drag of the body relative to the air.
+    pub drag_n_per_mps: Param,
+    /// Where the drone starts, metres in the world frame.
+    pub start_position_m: [f64; 3],
+    /// Whether the drone starts flying (true) or sitting on the floor.
+    pub start_flying: bool,
+}
+
+impl Default for DroneConfig {
+    fn default() -> Self {
+        Self {
+            mass_kg: 0.080.into(),
+            velocity_time_constant_s: 0.2.into(),
+            transport_delay_s: 0.1.into(),
+            max_horizontal_accel_mps2: 3.5.into(),
+            max_vertical_accel_mps2: 2.5.into(),
+            vertical_integral_gain_per_s2: 6.0.into(),
+            speed_per_rc_unit_mps: 0.01.into(),
+            drift_std_mps: 0.02.into(),
+            drift_correlation_s: 2.0.into(),
+            velocity_noise_std_mps: 0.01.into(),
+            drag_n_per_mps: 0.0.into(),
+            start_position_m: [0.0, 0.9, 1.35],
+            start_flying: true,
+        }
+    }
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct CableConfig {
+    pub length_m: Param,
+    /// Mass of the magnet at the tether's end, carried even without a payload.
+    pub magnet_mass_kg: Param,
+    /// Linear damping of the swing relative to the drone (air, string friction).
+    pub swing_damping_n_per_mps: Param,
+    /// Distance from the magnet within which a resting payload is picked up.
+    pub capture_radius_m: f64,
+}
+
+impl Default for CableConfig {
+    fn default() -> Self {
+        Self {
+            length_m: 0.24.into(),
+            magnet_mass_kg: 0.002.into(),
+            swing_damping_n_per_mps: 0.002.into(),
+            capture_radius_m: 0.03,
+        }
+    }
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PayloadConfig {
+    pub mass_kg: Param,
+    /// Radius of the payload, drawn as a sphere.
+    pub radius_m: f64,
+    /// Hanging from the magnet at the start (true), or resting at `position_m`.
+    pub attached: bool,
+    /// Resting position (its centre), used when not attached.
+    #[serde(default)]
+    pub position_m: [f64; 3],
+    /// Colour as blue, green, red.
+    pub colour_bgr: [u8; 3],
+}
+
+fn default_payloads() -> Vec<PayloadConfig> {
+    vec![PayloadConfig::default()]
+}
+
+impl Default for PayloadConfig {
+    fn default() -> Self {
+        Self {
+            mass_kg: 0.015.into(),
+            radius_m: 0.0125,
+            attached: true,
+            position_m: [0.0, 0.0, 0.0],
+            colour_bgr: [30, 70, 220],
+        }
+    }
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct WindConfig {
+    /// Steady wind, m/s in the world frame.
+    pub mean_mps: [f64; 3],
+    /// Standard deviation of the gust velocity per axis.
+    pub gust_std_mps: Param,
+    pub gust_correlation_s: f64,
+    /// Drag of the payload relative to the air (per m/s).
+    pub payload_drag_n_per_mps: Param,
+}
+
+impl Default for WindConfig {
+    fn default() -> Self {
+        Self {
+            mean_mps: [0.0; 3],
+            gust_std_mps: 0.0.into(),
+            gust_correlation_s: 1.0,
+            payload_drag_n_per_mps: 0.0.into(),
+        }
+    }
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct CameraConfig {
+    pub width_px: u32,
+    pub height_px: u32,
+    pub frame_rate_hz: f64,
+    pub fx_px: f64,
+    pub fy_px: f64,
+    pub cx_px: f64,
+    pub cy_px: f64,
+    /// OpenCV distortion coefficients k1, k2, p1, p2, k3.
+    pub distortion: [f64; 5],
+    /// Camera centre in the world frame.
+    pub position_m: [f64; 3],
+    /// A world point the optical axis passes through.
+    pub look_at_m: [f64; 3],
+    /// Standard deviation of per-pixel sensor noise, grey levels.
+    pub noise_std: f64,
+    /// Exposure gain drawn per frame from this range (1 = nominal).
+    pub exposure_gain: Param,
+    /// Exposure time over which moving objects blur; 0 disables motion blur.
+    pub exposure_time_s: f64,
+}
+
+impl Default for CameraConfig {
+    fn default() -> Self {
+        Self {
+            width_px: 640,
+            height_px: 480,
+            frame_rate_hz: 30.0,
+            fx_px: 580.5,
+            fy_px: 576.6,
+            cx_px: 315.3,
+            cy_px: 247.5,
+            distortion: [0.134, -0.312, 0.0, 0.0, 0.0],
+            position_m: [0.0, 0.0, 1.0],
+            look_at_m: [0.0, 1.0, 1.0],
+            noise_std: 2.0,
+            exposure_gain: 1.0.into(),
+            exposure_time_s: 0.0,
+        }
+    }
+}
+
+/// A coloured object in the scene that is not the payload (for vision tests).
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DistractorConfig {
+    pub position_m: [f64; 3],
+    pub radius_m: f64,
+    pub colour_bgr: [u8; 3],
+}
+
+impl Scenario {
+    /// Reads, parses and validates a scenario file.
+    pub fn load(path: &Path) -> Result<Self, ScenarioError> {
+        let text = std::fs::read_to_string(path).map_err(|source| ScenarioError::Read {
+            path: path.display().to_string(),
+            source,
+        })?;
+        Self::parse(&text, &path.display().to_string())
+    }
+
+    /// Parses and validates scenario TOML; `origin` names it in errors.
+    pub fn parse(text: &str, origin: &str) -> Result<Self, ScenarioError> {
+        let scenario: Scenario = toml::from_str(text).map_err(|e| ScenarioError::Parse {
+            path: origin.to_owned(),
+            message: e.to_string(),
+        })?;
+        scenario.validate()?;
+        Ok(scenario)
+    }
+
+    /// The built-in scenario: `deploy/scenarios/default.toml`.
+    pub fn default_scenario() -> Self {
+        Self::parse(
+            include_str!("../../../deploy/scenarios/default.toml"),
+            "deploy/scenarios/default.toml",
+        )
+        .expect("the built-in scenario is valid")
+    }
+
+    pub fn validate(&self) -> Result<(), ScenarioError> {
+        let p = &self.physics;
+        check("physics.rate_hz", &p.rate_hz.into(), 200.0, 100_000.0)?;
+        check("physics.control_rate_hz", &p.control_rate_hz.into(), 0.5, 100.0)?;
+        check("physics.gravity_mps2", &p.gravity_mps2.into(), 0.0, 100.0)?;
+        let d = &self.drone;
+        check("drone.mass_kg", &d.mass_kg, 0.01, 10.0)?;
+        check("drone.velocity_time_constant_s", &d.velocity_time_constant_s, 0.01, 5.0)?;
+        check("drone.transport_delay_s", &d.transport_delay_s, 0.0, 1.0)?;
+        check("drone.max_horizontal_accel_mps2", &d.max_horizontal_accel_mps2, 0.1, 100.0)?;
+        check("drone.max_vertical_accel_mps2", &d.max_vertical_accel_mps2, 0.1, 100.0)?;
+        check("drone.vertical_integral_gain_per_s2", &d.vertical_integral_gain_per_s2, 0.0, 1000.0)?;
+        check("drone.speed_per_rc_unit_mps", &d.speed_per_rc_unit_mps, 0.0001, 1.0)?;
+        check("drone.drift_std_mps", &d.drift_std_mps, 0.0, 1.0)?;
+        check("drone.drift_correlation_s", &d.drift_correlation_s, 0.01, 1000.0)?;
+        check("drone.velocity_noise_std_mps", &d.velocity_noise_std_mps, 0.0, 1.0)?;
+        check("drone.drag_n_per_mps", &d.drag_n_per_mps, 0.0, 10.0)?;
+        for (i, v) in d.start_position_m.iter().enumerate() {
+            check(&format!("drone.start_position_m[{i}]"), &(*v).into(), -100.0, 100.0)?;
+        }
+        if d.start_position_m[2] < 0.0 {
+            return Err(invalid("drone.start_position_m[2]", "the drone cannot start below the floor"));
+        }
+        let c = &self.cable;
+        check("cable.length_m", &c.length_m, 0.01, 5.0)?;
+        check("cable.magnet_mass_kg", &c.magnet_mass_kg, 0.0001, 1.0)?;
+        check("cable.swing_damping_n_per_mps", &c.swing_damping_n_per_mps, 0.0, 10.0)?;
+        check("cable.capture_radius_m", &c.capture_radius_m.into(), 0.0, 1.0)?;
+        if self.payloads.len() > 8 {
+            return Err(invalid("payloads", format!("{} payloads, at most 8", self.payloads.len())));
+        }
+        if self.payloads.iter().filter(|p| p.attached).count() > 1 {
+            return Err(invalid("payloads", "at most one payload can start attached"));
+        }
+        for (i, pl) in self.payloads.iter().enumerate() {
+            check(&format!("payloads[{i}].mass_kg"), &pl.mass_kg, 0.0001, 5.0)?;
+            check(&format!("payloads[{i}].radius_m"), &pl.radius_m.into(), 0.001, 0.5)?;
+            for (j, v) in pl.position_m.iter().enumerate() {
+                check(&format!("payloads[{i}].position_m[{j}]"), &(*v).into(), -100.0, 100.0)?;
+            }
+        }
+        let w = &self.wind;
+        for (i, v) in w.mean_mps.iter().enumerate() {
+            check(&format!("wind.mean_mps[{i}]"), &(*v).into(), -20.0, 20.0)?;
+        }
+        check("wind.gust_std_mps", &w.gust_std_mps, 0.0, 20.0)?;
+        check("wind.gust_correlation_s", &w.gust_correlation_s.into(), 0.01, 1000.0)?;
+        check("wind.payload_drag_n_per_mps", &w.payload_drag_n_per_mps, 0.0, 10.0)?;
+        let cam = &self.camera;
+        check("camera.width_px", &f64::from(cam.width_px).into(), 16.0, 4096.0)?;
+        check("camera.height_px", &f64::from(cam.height_px).into(), 16.0, 4096.0)?;
+        check("camera.frame_rate_hz", &cam.frame_rate_hz.into(), 1.0, 1000.0)?;
+        check("camera.fx_px", &cam.fx_px.into(), 1.0, 100_000.0)?;
+        check("camera.fy_px", &cam.fy_px.into(), 1.0, 100_000.0)?;
+        check("camera.cx_px", &cam.cx_px.into(), 0.0, f64::from(cam.width_px))?;
+        check("camera.cy_px", &cam.cy_px.into(), 0.0, f64::from(cam.height_px))?;
+        for (i, k) in cam.distortion.iter().enumerate() {
+            check(&format!("camera.distortion[{i}]"), &(*k).into(), -10.0, 10.0)?;
+        }
+        let axis: Vec<f64> = (0..3).map(|i| cam.look_at_m[i] - cam.position_m[i]).collect();
+        if axis.iter().map(|a| a * a).sum::<f64>().sqrt() < 1e-6 {
+            return Err(invalid("camera.look_at_m", "must differ from camera.position_m"));
+        }
+        if axis[0].hypot(axis[1]) < 1e-6 {
+            return Err(invalid("camera.look_at_m", "a camera looking straight up or down is not supported"));
+        }
+        check("camera.noise_std", &cam.noise_std.into(), 0.0, 100.0)?;
+        check("camera.exposure_gain", &cam.exposure_gain, 0.05, 20.0)?;
+        check("camera.exposure_time_s", &cam.exposure_time_s.into(), 0.0, 0.5)?;
+        for (i, dist) in self.distractors.iter().enumerate() {
+            check(&format!("distractors[{i}].radius_m"), &dist.radius_m.into(), 0.001, 1.0)?;
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn built_in_scenario_is_valid() {
+        let s = Scenario::default_scenario();
+        assert_eq!(s.payloads.len(), 1);
+    }
+
+    #[test]
+    fn missing_seed_is_refused_by_name() {
+        let err = Scenario::parse("[cable]\nlength_m = 0.3\n", "t.toml").unwrap_err();
+        assert!(err.to_string().contains("seed"), "{err}");
+    }
+
+    #[test]
+    fn negative_cable_length_is_refused_by_name() {
+        let err = Scenario::parse("seed = 1\n[cable]\nlength_m = -0.3\n", "t.toml").unwrap_err();
+        assert!(err.to_string().contains("cable.length_m"), "{err}");
+    }
+
+    #[test]
+    fn unknown_key_is_refused_by_name() {
+        let err = Scenario::parse("seed = 1\ncable_lenght = 0.3\n", "t.toml").unwrap_err();
+        assert!(err.to_string().contains("cable_lenght"), "{err}");
+    }
+
+    #[test]
+    fn inverted_range_is_refused() {
+        let text = "seed = 1\n[cable]\nlength_m = { min = 0.3, max = 0.18 }\n";
+        let err = Scenario::parse(text, "t.toml").unwrap_err();
+        assert!(err.to_string().contains("cable.length_m"), "{err}");
+    }
+
+    #[test]
+    fn ranges_are_drawn_within_bounds() {
+        let mut rng = rand::rngs::StdRng::seed_from_u64(3);
+        let p = Param::Range { min: 0.18, max: 0.3 };
+        for _ in 0..100 {
+            let v = p.draw(&mut rng);
+            assert!((0.18..=0.3).contains(&v));
+        }
+    }
+
+    use rand::SeedableRng;
+}

@@ -1,0 +1,408 @@
+//! One simulated episode: the drone and its tether, the payloads in the room, the flight state
+//! machine (take-off, landing, emergency stop), the magnet and the release mechanism.
+
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use skyhook_msgs::{FlightAction, PayloadProjection, PayloadState};
+
+use crate::camera::{PinholeCamera, Scene, SphereSprite};
+use crate::dynamics::{BodyParams, CableSystem, DroneDrive, Wind};
+use crate::inner_loop::{InnerLoop, InnerLoopParams};
+use crate::scenario::Scenario;
+use crate::Vec3;
+
+/// Height the drone climbs to on `takeoff`, metres above the floor (the Tello's is about 0.8–1 m).
+pub const TAKEOFF_HEIGHT_M: f64 = 0.9;
+const TAKEOFF_SPEED_MPS: f64 = 0.6;
+const LANDING_SPEED_MPS: f64 = 0.4;
+/// Radius of the magnet at the tether's end.
+pub const MAGNET_RADIUS_M: f64 = 0.005;
+const MAGNET_BGR: [u8; 3] = [70, 70, 75];
+
+/// Where a payload is.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum PayloadPlace {
+    /// Hanging from the magnet.
+    Attached,
+    /// Lying on the floor.
+    Resting,
+    /// Dropped, not yet on the floor.
+    Falling,
+}
+
+#[derive(Debug, Clone)]
+pub struct PayloadBody {
+    pub mass_kg: f64,
+    pub radius_m: f64,
+    pub colour_bgr: [u8; 3],
+    pub position_m: Vec3,
+    pub velocity_mps: Vec3,
+    pub place: PayloadPlace,
+}
+
+/// The drone's flight state.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum FlightState {
+    Landed,
+    TakingOff,
+    Flying,
+    Landing,
+    /// After an emergency stop: motors off wherever the drone was.
+    MotorsOff,
+}
+
+/// Something the world did on its own that others must hear about.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum WorldEvent {
+    PayloadAttached(usize),
+    PayloadDetached(usize),
+}
+
+/// The episode's parameters after drawing every range in the scenario.
+#[derive(Debug, Clone, PartialEq)]
+pub struct EpisodeParams {
+    pub bodies: BodyParams,
+    pub inner_loop: InnerLoopParams,
+    pub payload_masses_kg: Vec<f64>,
+    pub exposure_gain_range: (f64, f64),
+}
+
+pub struct World {
+    pub params: EpisodeParams,
+    pub camera: PinholeCamera,
+    system: CableSystem,
+    payloads: Vec<PayloadBody>,
+    distractors: Vec<SphereSprite>,
+    flight: FlightState,
+    time_s: f64,
+    dt_s: f64,
+    capture_radius_m: f64,
+    rng: ChaCha8Rng,
+}
+
+impl World {
+    pub fn new(scenario: &Scenario) -> Self {
+        // Parameter draws and noise come from separate streams of the one seed, so adding a
+        // noise source does not change the drawn parameters.
+        let mut draws = ChaCha8Rng::seed_from_u64(scenario.seed);
+        let mut rng = ChaCha8Rng::seed_from_u64(scenario.seed);
+        rng.set_stream(1);
+
+        let d = &scenario.drone;
+        let inner_loop = InnerLoopParams {
+            time_constant_s: d.velocity_time_constant_s.draw(&mut draws),
+            transport_delay_s: d.transport_delay_s.draw(&mut draws),
+            max_horizontal_accel_mps2: d.max_horizontal_accel_mps2.draw(&mut draws),
+            max_vertical_accel_mps2: d.max_vertical_accel_mps2.draw(&mut draws),
+            vertical_integral_gain_per_s2: d.vertical_integral_gain_per_s2.draw(&mut draws),
+            speed_per_rc_unit_mps: d.speed_per_rc_unit_mps.draw(&mut draws),
+            drift_std_mps: d.drift_std_mps.draw(&mut draws),
+            drift_correlation_s: d.drift_correlation_s.draw(&mut draws),
+            velocity_noise_std_mps: d.velocity_noise_std_mps.draw(&mut draws),
+        };
+        let bodies = BodyParams {
+            gravity_mps2: scenario.physics.gravity_mps2,
+            drone_mass_kg: d.mass_kg.draw(&mut draws),
+            drone_drag_n_per_mps: d.drag_n_per_mps.draw(&mut draws),
+            cable_length_m: scenario.cable.length_m.draw(&mut draws),
+            magnet_mass_kg: scenario.cable.magnet_mass_kg.draw(&mut draws),
+            swing_damping_n_per_mps: scenario.cable.swing_damping_n_per_mps.draw(&mut draws),
+            bob_drag_n_per_mps: scenario.wind.payload_drag_n_per_mps.draw(&mut draws),
+            bob_radius_m: MAGNET_RADIUS_M,
+        };
+        let payload_masses_kg: Vec<f64> =
+            scenario.payloads.iter().map(|p| p.mass_kg.draw(&mut draws)).collect();
+        let wind = Wind::new(
+            Vec3::from(scenario.wind.mean_mps),
+            scenario.wind.gust_std_mps.draw(&mut draws),
+            scenario.wind.gust_correlation_s,
+        );
+        let exposure_gain_range = match scenario.camera.exposure_gain {
+            crate::scenario::Param::Fixed(g) => (g, g),
+            crate::scenario::Param::Range { min, max } => (min, max),
+        };
+
+        let start = Vec3::from(d.start_position_m);
+        let flight = if d.start_flying && start.z > 0.0 {
+            FlightState::Flying
+        } else {
+            FlightState::Landed
+        };
+        let mut system = CableSystem::hanging(
+            bodies.clone(),
+            DroneDrive::Off,
+            InnerLoop::new(inner_loop.clone()),
+            start,
+        );
+        system.wind = wind;
+        let mut payloads = Vec::new();
+        for (cfg, mass_kg) in scenario.payloads.iter().zip(&payload_masses_kg) {
+            let place = if cfg.attached {
+                PayloadPlace::Attached
+            } else {
+                PayloadPlace::Resting
+            };
+            payloads.push(PayloadBody {
+                mass_kg: *mass_kg,
+                radius_m: cfg.radius_m,
+                colour_bgr: cfg.colour_bgr,
+                position_m: Vec3::from(cfg.position_m),
+                velocity_mps: Vec3::zeros(),
+                place,
+            });
+        }
+        if let Some(p) = payloads.iter().find(|p| p.place == PayloadPlace::Attached) {
+            system.attach_mass(p.mass_kg);
+            system.set_bob_radius(p.radius_m);
+        }
+        if flight == FlightState::Landed {
+            // Sitting on the floor with the tether lying slack beside it.
+            let bob = Vec3::new(start.x + bodies.cable_length_m * 0.5, start.y, system.params.bob_radius_m);
+            system.set_state(Vec3::new(start.x, start.y, 0.0), Vec3::zeros(), bob, Vec3::zeros());
+        }
+        let carried = system.bob_mass_kg();
+        system
+            .inner_loop
+            .trim_for_load(bodies.drone_mass_kg, carried, bodies.gravity_mps2);
+
+        let distractors = scenario
+            .distractors
+            .iter()
+            .map(|d| SphereSprite {
+                centre_m: Vec3::from(d.position_m),
+                radius_m: d.radius_m,
+                colour_bgr: d.colour_bgr,
+                velocity_mps: Vec3::zeros(),
+            })
+            .collect();
+
+        let mut world = Self {
+            params: EpisodeParams {
+                bodies,
+                inner_loop,
+                payload_masses_kg,
+                exposure_gain_range,
+            },
+            camera: PinholeCamera::from_config(&scenario.camera),
+            system,
+            payloads,
+            distractors,
+            flight,
+            time_s: 0.0,
+            dt_s: 1.0 / scenario.physics.rate_hz,
+            capture_radius_m: scenario.cable.capture_radius_m,
+            rng,
+        };
+        world.sync_drive();
+        world
+    }
+
+    pub fn time_s(&self) -> f64 {
+        self.time_s
+    }
+    pub fn dt_s(&self) -> f64 {
+        self.dt_s
+    }
+    pub fn flight_state(&self) -> FlightState {
+        self.flight
+    }
+    pub fn system(&self) -> &CableSystem {
+        &self.system
+    }
+    pub fn payloads(&self) -> &[PayloadBody] {
+        &self.payloads
+    }
+    pub fn rng(&mut self) -> &mut ChaCha8Rng {
+        &mut self.rng
+    }
+    pub fn attached_payload(&self) -> Option<usize> {
+        self.payloads.iter().position(|p| p.place == PayloadPlace::Attached)
+    }
+    pub fn is_flying(&self) -> bool {
+        matches!(self.flight, FlightState::Flying | FlightState::TakingOff | FlightState::Landing)
+    }
+
+    /// A velocity command from the bus (m/s, rc = 100 v). Ignored unless flying.
+    pub fn command_velocity(&mut self, velocity_mps: Vec3) {
+        if self.flight == FlightState::Flying {
+            self.system.inner_loop.command(self.time_s, velocity_mps);
+        }
+    }
+
+    /// An SDK `rc a b c` stick command. Ignored unless flying.
+    pub fn command_rc(&mut self, rc: [i32; 3]) {
+        if self.flight == FlightState::Flying {
+            self.system.inner_loop.command_rc(self.time_s, rc);
+        }
+    }
+
+    /// Stop at once: the set-point becomes zero without waiting for the transport delay.
+    pub fn hover(&mut self) {
+        self.system.inner_loop.clear();
+    }
+
+    /// A flight action. Returns an event when the payload is released.
+    pub fn flight_action(&mut self, action: FlightAction) -> Option<WorldEvent> {
+        match action {
+            FlightAction::Takeoff if self.flight == FlightState::Landed => {
+                self.flight = FlightState::TakingOff;
+                self.system.inner_loop.clear();
+            }
+            FlightAction::Land if self.is_flying() => {
+                self.flight = FlightState::Landing;
+                self.system.inner_loop.clear();
+            }
+            FlightAction::Emergency => {
+                self.flight = FlightState::MotorsOff;
+            }
+            FlightAction::ReleasePayload => return self.release_payload(),
+            _ => {}
+        }
+        self.sync_drive();
+        None
+    }
+
+    fn release_payload(&mut self) -> Option<WorldEvent> {
+        let index = self.attached_payload()?;
+        let p = &mut self.payloads[index];
+        p.place = PayloadPlace::Falling;
+        p.position_m = self.system.bob_position_m();
+        p.velocity_mps = self.system.bob_velocity_mps();
+        self.system.detach_all();
+        self.system.set_bob_radius(MAGNET_RADIUS_M);
+        Some(WorldEvent::PayloadDetached(index))
+    }
+
+    /// Puts the drive in line with the flight state.
+    fn sync_drive(&mut self) {
+        let drive = match self.flight {
+            FlightState::Landed | FlightState::MotorsOff => DroneDrive::Off,
+            _ => DroneDrive::VelocityLoop,
+        };
+        self.system.drive = drive;
+    }
+
+    /// One physics step. Returns what happened to payloads.
+    pub fn step(&mut self) -> Option<WorldEvent> {
+        let dt = self.dt_s;
+        self.time_s += dt;
+        // The flight state machine sets the vertical set-point during take-off and landing.
+        match self.flight {
+            FlightState::TakingOff => {
+                if self.system.drone_position_m().z >= TAKEOFF_HEIGHT_M {
+                    self.flight = FlightState::Flying;
+                    self.system.inner_loop.clear();
+                } else {
+                    self.system
+                        .inner_loop
+                        .hold(Vec3::new(0.0, 0.0, TAKEOFF_SPEED_MPS));
+                }
+            }
+            FlightState::Landing => {
+                if self.system.drone_position_m().z <= 0.005 {
+                    self.flight = FlightState::Landed;
+                } else {
+                    self.system
+                        .inner_loop
+                        .hold(Vec3::new(0.0, 0.0, -LANDING_SPEED_MPS));
+                }
+            }
+            _ => {}
+        }
+        self.sync_drive();
+        self.system.step(self.time_s, dt, &mut self.rng);
+
+        let mut event = None;
+        let bob = self.system.bob_position_m();
+        let magnet_free = self.attached_payload().is_none();
+        for (i, p) in self.payloads.iter_mut().enumerate() {
+            match p.place {
+                PayloadPlace::Falling => {
+                    p.velocity_mps.z -= self.params.bodies.gravity_mps2 * dt;
+                    p.position_m += p.velocity_mps * dt;
+                    if p.position_m.z <= p.radius_m {
+                        p.position_m.z = p.radius_m;
+                        p.velocity_mps = Vec3::zeros();
+                        p.place = PayloadPlace::Resting;
+                    }
+                }
+                PayloadPlace::Resting if magnet_free && event.is_none() => {
+                    if (bob - p.position_m).norm() <= p.radius_m + self.capture_radius_m {
+                        p.place = PayloadPlace::Attached;
+                        event = Some(WorldEvent::PayloadAttached(i));
+                    }
+                }
+                PayloadPlace::Attached => {
+                    p.position_m = bob;
+                    p.velocity_mps = self.system.bob_velocity_mps();
+                }
+                PayloadPlace::Resting => {}
+            }
+        }
+        if let Some(WorldEvent::PayloadAttached(i)) = event {
+            self.system.attach_mass(self.payloads[i].mass_kg);
+            self.system.set_bob_radius(self.payloads[i].radius_m);
+        }
+        event
+    }
+
+    /// Steps until the clock reaches `t_s`; returns the events on the way.
+    pub fn advance_to(&mut self, t_s: f64) -> Vec<WorldEvent> {
+        let mut events = Vec::new();
+        while self.time_s + self.dt_s * 0.5 <= t_s {
+            events.extend(self.step());
+        }
+        events
+    }
+
+    /// The tracked payload (the first in the scenario) as the camera sees it.
+    pub fn payload_projection(&self) -> PayloadProjection {
+        let Some(p) = self.payloads.first() else {
+            return PayloadProjection::default();
+        };
+        let w = f64::from(self.camera.width_px);
+        let h = f64::from(self.camera.height_px);
+        match self.camera.project_sphere(p.position_m, p.radius_m) {
+            Some(img) if self.camera.contains(img.centre_px) => PayloadProjection {
+                in_view: true,
+                u_px: img.centre_px.0,
+                v_px: img.centre_px.1,
+                area_px2: img.area_px2,
+                state: PayloadState {
+                    u_frac: img.centre_px.0 / w,
+                    v_frac: img.centre_px.1 / h,
+                    area_frac: img.area_px2 / (w * h),
+                },
+            },
+            _ => PayloadProjection::default(),
+        }
+    }
+
+    /// What the camera should draw now.
+    pub fn scene(&self) -> Scene {
+        let mut spheres: Vec<SphereSprite> = self
+            .payloads
+            .iter()
+            .map(|p| SphereSprite {
+                centre_m: p.position_m,
+                radius_m: p.radius_m,
+                colour_bgr: p.colour_bgr,
+                velocity_mps: p.velocity_mps,
+            })
+            .collect();
+        if self.attached_payload().is_none() {
+            spheres.push(SphereSprite {
+                centre_m: self.system.bob_position_m(),
+                radius_m: MAGNET_RADIUS_M,
+                colour_bgr: MAGNET_BGR,
+                velocity_mps: self.system.bob_velocity_mps(),
+            });
+        }
+        spheres.extend(self.distractors.iter().cloned());
+        Scene {
+            drone_position_m: self.system.drone_position_m(),
+            tether_end_m: Some(self.system.bob_position_m()),
+            spheres,
+        }
+    }
+}

@@ -1,0 +1,296 @@
+//! The simulator against the physics it claims: pendulum periods, energy, the velocity loop's
+//! time constant, slack/taut switching, pick-up and release, determinism.
+
+use std::f64::consts::PI;
+
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use skyhook_msgs::FlightAction;
+use skyhook_sim::dynamics::{BodyParams, CableSystem, DroneDrive};
+use skyhook_sim::inner_loop::{InnerLoop, InnerLoopParams};
+use skyhook_sim::scenario::Scenario;
+use skyhook_sim::world::{World, WorldEvent};
+use skyhook_sim::Vec3;
+
+const G: f64 = 9.81;
+const DT: f64 = 1e-3;
+const DRONE_KG: f64 = 0.080;
+const BOB_KG: f64 = 0.017;
+
+fn bodies(cable_length_m: f64, bob_kg: f64) -> BodyParams {
+    BodyParams {
+        gravity_mps2: G,
+        drone_mass_kg: DRONE_KG,
+        drone_drag_n_per_mps: 0.0,
+        cable_length_m,
+        magnet_mass_kg: bob_kg,
+        swing_damping_n_per_mps: 0.0,
+        bob_drag_n_per_mps: 0.0,
+        bob_radius_m: 0.005,
+    }
+}
+
+fn quiet_loop() -> InnerLoop {
+    InnerLoop::new(InnerLoopParams {
+        time_constant_s: 0.2,
+        transport_delay_s: 0.1,
+        max_horizontal_accel_mps2: 3.5,
+        max_vertical_accel_mps2: 2.5,
+        vertical_integral_gain_per_s2: 6.0,
+        speed_per_rc_unit_mps: 0.01,
+        drift_std_mps: 0.0,
+        drift_correlation_s: 1.0,
+        velocity_noise_std_mps: 0.0,
+    })
+}
+
+fn system(cable_length_m: f64, drive: DroneDrive) -> CableSystem {
+    CableSystem::hanging(
+        bodies(cable_length_m, BOB_KG),
+        drive,
+        quiet_loop(),
+        Vec3::new(0.0, 1.0, 1.5),
+    )
+}
+
+/// Runs `seconds` and returns the mean period of the swing (bob x relative to the drone),
+/// from linearly interpolated upward zero crossings.
+fn swing_period_s(sys: &mut CableSystem, seconds: f64) -> f64 {
+    let mut rng = ChaCha8Rng::seed_from_u64(0);
+    let steps = (seconds / DT) as usize;
+    let mut crossings = Vec::new();
+    let mut previous = sys.bob_position_m().x - sys.drone_position_m().x;
+    for i in 1..=steps {
+        sys.step(i as f64 * DT, DT, &mut rng);
+        let x = sys.bob_position_m().x - sys.drone_position_m().x;
+        if previous < 0.0 && x >= 0.0 {
+            let fraction = previous / (previous - x);
+            crossings.push((i as f64 - 1.0 + fraction) * DT);
+        }
+        previous = x;
+    }
+    assert!(crossings.len() >= 5, "only {} swings", crossings.len());
+    (crossings[crossings.len() - 1] - crossings[0]) / (crossings.len() - 1) as f64
+}
+
+fn assert_within(measured: f64, expected: f64, tolerance: f64, what: &str) {
+    let error = (measured - expected).abs() / expected;
+    eprintln!("{what}: measured {measured:.6} expected {expected:.6}");
+    assert!(
+        error < tolerance,
+        "{what}: measured {measured:.5}, expected {expected:.5} (error {:.3}%, allowed {:.1}%)",
+        error * 100.0,
+        tolerance * 100.0
+    );
+}
+
+#[test]
+fn pinned_drone_swings_with_the_simple_pendulum_period() {
+    for l in [0.18, 0.30] {
+        let mut sys = system(l, DroneDrive::Kinematic { acceleration_mps2: Vec3::zeros() });
+        sys.set_swing_angle(2f64.to_radians());
+        let period = swing_period_s(&mut sys, 20.0);
+        assert_within(period, 2.0 * PI * (l / G).sqrt(), 0.01, &format!("l = {l}"));
+    }
+}
+
+fn free_thrust() -> DroneDrive {
+    DroneDrive::Thrust {
+        force_n: Vec3::new(0.0, 0.0, (DRONE_KG + BOB_KG) * G),
+    }
+}
+
+#[test]
+fn free_drone_swings_with_the_two_body_period() {
+    for l in [0.18, 0.30] {
+        let mut sys = system(l, free_thrust());
+        sys.set_swing_angle(2f64.to_radians());
+        let period = swing_period_s(&mut sys, 20.0);
+        let expected = 2.0 * PI * (DRONE_KG * l / (G * (DRONE_KG + BOB_KG))).sqrt();
+        assert_within(period, expected, 0.02, &format!("l = {l}"));
+    }
+}
+
+#[test]
+fn velocity_loop_period_lies_between_pinned_and_free() {
+    for l in [0.18, 0.30] {
+        let mut sys = system(l, DroneDrive::VelocityLoop);
+        sys.inner_loop.trim_for_load(DRONE_KG, BOB_KG, G);
+        sys.set_swing_angle(2f64.to_radians());
+        let period = swing_period_s(&mut sys, 20.0);
+        let pinned = 2.0 * PI * (l / G).sqrt();
+        let free = 2.0 * PI * (DRONE_KG * l / (G * (DRONE_KG + BOB_KG))).sqrt();
+        assert!(
+            free < period && period < pinned,
+            "l = {l}: {free:.4} < {period:.4} < {pinned:.4} does not hold"
+        );
+    }
+}
+
+fn energy_drift_fraction(mut sys: CableSystem, angle_rad: f64, seconds: f64) -> f64 {
+    sys.set_swing_angle(angle_rad);
+    let l = sys.params.cable_length_m;
+    let swing_energy = sys.bob_mass_kg() * G * l * (1.0 - angle_rad.cos());
+    let e0 = sys.mechanical_energy_j();
+    let mut rng = ChaCha8Rng::seed_from_u64(0);
+    let mut worst: f64 = 0.0;
+    for i in 1..=(seconds / DT) as usize {
+        sys.step(i as f64 * DT, DT, &mut rng);
+        worst = worst.max((sys.mechanical_energy_j() - e0).abs());
+    }
+    worst / swing_energy
+}
+
+#[test]
+fn undamped_swing_keeps_its_energy_for_a_minute() {
+    let pinned = system(0.24, DroneDrive::Kinematic { acceleration_mps2: Vec3::zeros() });
+    let drift = energy_drift_fraction(pinned, 10f64.to_radians(), 60.0);
+    assert!(drift < 0.01, "pinned: energy drifted {:.4}% of the swing energy", drift * 100.0);
+    let free = system(0.24, free_thrust());
+    let drift = energy_drift_fraction(free, 10f64.to_radians(), 60.0);
+    assert!(drift < 0.01, "free: energy drifted {:.4}% of the swing energy", drift * 100.0);
+}
+
+#[test]
+fn velocity_step_is_tracked_with_the_configured_time_constant() {
+    // A near-massless tether end, so the swing does not push back on the drone.
+    let mut sys = CableSystem::hanging(
+        bodies(0.24, 1e-4),
+        DroneDrive::VelocityLoop,
+        quiet_loop(),
+        Vec3::new(0.0, 1.0, 1.5),
+    );
+    let tau = sys.inner_loop.params.time_constant_s;
+    let delay = sys.inner_loop.params.transport_delay_s;
+    let step_mps = 0.5;
+    sys.inner_loop.command(0.0, Vec3::new(step_mps, 0.0, 0.0));
+    let mut rng = ChaCha8Rng::seed_from_u64(0);
+    let mut reached_at = None;
+    let mut previous = 0.0;
+    for i in 1..=3000 {
+        let t = i as f64 * DT;
+        sys.step(t, DT, &mut rng);
+        let v = sys.drone_velocity_mps().x;
+        if t < delay - DT {
+            assert!(v.abs() < 1e-9, "moved at {t} s, before the {delay} s delay");
+        }
+        let target = step_mps * (1.0 - (-1.0f64).exp());
+        if reached_at.is_none() && v >= target {
+            let fraction = (target - previous) / (v - previous);
+            reached_at = Some(t - DT + fraction * DT);
+        }
+        previous = v;
+    }
+    let measured_tau = reached_at.expect("reached 63 %") - delay;
+    assert_within(measured_tau, tau, 0.05, "time constant");
+    assert!((sys.drone_velocity_mps().x - step_mps).abs() < 1e-3, "settles on the command");
+}
+
+#[test]
+fn cable_goes_slack_only_when_the_drone_falls_faster_than_gravity() {
+    let mut rng = ChaCha8Rng::seed_from_u64(0);
+    let mut slower = system(0.24, DroneDrive::Kinematic { acceleration_mps2: Vec3::new(0.0, 0.0, -0.9 * G) });
+    for i in 1..=200 {
+        slower.step(i as f64 * DT, DT, &mut rng);
+        assert!(slower.is_taut(), "slack at step {i} while accelerating down at 0.9 g");
+    }
+    let expected_tension = BOB_KG * (G - 0.9 * G);
+    assert!((slower.tension_n() - expected_tension).abs() < 1e-6 * G, "tension {}", slower.tension_n());
+
+    let mut faster = system(0.24, DroneDrive::Kinematic { acceleration_mps2: Vec3::new(0.0, 0.0, -1.1 * G) });
+    faster.step(DT, DT, &mut rng);
+    assert!(!faster.is_taut(), "taut while accelerating down at 1.1 g");
+    for i in 2..=100 {
+        faster.step(i as f64 * DT, DT, &mut rng);
+    }
+    let gap = 0.24 - (faster.bob_position_m() - faster.drone_position_m()).norm();
+    assert!(gap > 0.0, "the drone falls toward the bob, the cable shortens");
+
+    // Stop the drone: the bob keeps falling at g until the cable snaps taut, inelastically.
+    faster.drive = DroneDrive::Kinematic { acceleration_mps2: Vec3::zeros() };
+    let drone_v = faster.drone_velocity_mps();
+    let mut snapped = false;
+    for i in 101..=2000 {
+        faster.step(i as f64 * DT, DT, &mut rng);
+        if faster.is_taut() {
+            snapped = true;
+            break;
+        }
+    }
+    assert!(snapped, "the cable never went taut again");
+    let relative = faster.bob_velocity_mps() - drone_v;
+    let along = (faster.bob_position_m() - faster.drone_position_m()).normalize();
+    assert!(relative.dot(&along).abs() < 1e-9, "separating speed left after the snap: {}", relative.dot(&along));
+}
+
+fn scenario(text: &str) -> Scenario {
+    Scenario::parse(text, "test").unwrap()
+}
+
+#[test]
+fn magnet_picks_up_a_resting_payload_and_release_drops_it() {
+    let mut world = World::new(&scenario(
+        "seed = 4
+         [drone]
+         start_position_m = [0.0, 0.9, 0.40]
+         drift_std_mps = 0.0
+         velocity_noise_std_mps = 0.0
+         [[payloads]]
+         attached = false
+         position_m = [0.0, 0.9, 0.0125]",
+    ));
+    assert_eq!(world.attached_payload(), None);
+    // Descend until the magnet touches the payload.
+    world.command_velocity(Vec3::new(0.0, 0.0, -0.3));
+    let mut attached = false;
+    for _ in 0..3000 {
+        if world.step() == Some(WorldEvent::PayloadAttached(0)) {
+            attached = true;
+            break;
+        }
+    }
+    assert!(attached, "never picked up; bob at {:?}", world.system().bob_position_m());
+    world.command_velocity(Vec3::new(0.0, 0.0, 0.3));
+    world.advance_to(world.time_s() + 2.0);
+    assert!(world.payloads()[0].position_m.z > 0.1, "carried up");
+    assert_eq!(world.flight_action(FlightAction::ReleasePayload), Some(WorldEvent::PayloadDetached(0)));
+    world.advance_to(world.time_s() + 2.0);
+    let p = &world.payloads()[0];
+    assert!((p.position_m.z - p.radius_m).abs() < 1e-9, "rests on the floor: {:?}", p.position_m);
+}
+
+#[test]
+fn same_seed_same_flight_other_seed_other_flight() {
+    let run = |seed: u64| {
+        let mut world = World::new(&scenario(&format!(
+            "seed = {seed}\n[drone]\ntransport_delay_s = {{ min = 0.05, max = 0.15 }}\n"
+        )));
+        let mut trace = Vec::new();
+        for k in 0..20 {
+            let t = k as f64 * 0.25;
+            world.command_velocity(Vec3::new(0.3 * (t * 1.3).sin(), 0.0, 0.2 * (t * 0.7).cos()));
+            world.advance_to(t + 0.25);
+            trace.push((world.system().drone_position_m(), world.system().bob_position_m()));
+        }
+        trace
+    };
+    assert_eq!(run(7), run(7));
+    assert_ne!(run(7), run(8));
+}
+
+#[test]
+fn takeoff_and_land() {
+    let mut world = World::new(&scenario("seed = 2\n[drone]\nstart_flying = false\nstart_position_m = [0.0, 0.9, 0.0]\n"));
+    assert!(!world.is_flying());
+    world.command_velocity(Vec3::new(0.5, 0.0, 0.0));
+    world.advance_to(1.0);
+    assert!(world.system().drone_position_m().z < 1e-6, "rc ignored while landed");
+    world.flight_action(FlightAction::Takeoff);
+    world.advance_to(6.0);
+    let z = world.system().drone_position_m().z;
+    assert!(z > 0.8 && z < 1.1, "took off to {z}");
+    world.flight_action(FlightAction::Land);
+    world.advance_to(12.0);
+    assert!(world.system().drone_position_m().z < 0.01);
+    assert!(!world.is_flying());
+}
