@@ -123,6 +123,11 @@ impl<T: Message> Publisher<T> {
         &self.key
     }
 
+    /// Sequence number the next published message will carry.
+    pub fn next_seq(&self) -> u64 {
+        self.seq.load(Ordering::Relaxed)
+    }
+
     /// Numbers the message, stamps it with the clock's current time and publishes it.
     pub async fn publish(&self, message: T) -> Result<(), BusError> {
         let stamp = self.clock.stamp();

@@ -1,1 +1,11 @@
+//! The `planner` node: a velocity command every control tick, from the freshest observation
+//! and the reference path.
+//!
+//! - [`reference`]: the authors' circle, square and figure-8, and the time-indexed follower.
+//! - [`pid`]: the PID baseline controller (the only controller so far; the model-predictive
+//!   controllers arrive with the learned model).
+//! - [`node`]: the bus loop in wall-clock and simulation time, with the hover safety rules.
 
+pub mod node;
+pub mod pid;
+pub mod reference;

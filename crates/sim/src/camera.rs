@@ -183,6 +183,28 @@ fn subpixel(points: &[(f64, f64)]) -> Vector<Point> {
         .collect()
 }
 
+/// Supersampling factor per axis of the coverage masks.
+const SUPERSAMPLING: i32 = 4;
+const MOTION_BLUR_SAMPLES: usize = 6;
+
+/// Fraction (0–255) of each pixel of `roi` that `outline` covers, by rendering it at
+/// [`SUPERSAMPLING`]× and averaging down, so edges are anti-aliased without growing the shape.
+fn coverage_mask(outline: &[(f64, f64)], roi: core::Rect) -> opencv::Result<Mat> {
+    let s = f64::from(SUPERSAMPLING);
+    let mut big = Mat::new_rows_cols_with_default(roi.height * SUPERSAMPLING, roi.width * SUPERSAMPLING, core::CV_8UC1, Scalar::all(0.0))?;
+    // Pixel j of the frame spans [j − ½, j + ½]; its sub-pixels' centres sit at integer
+    // coordinates of the big mask.
+    let scaled: Vec<(f64, f64)> = outline
+        .iter()
+        .map(|&(u, v)| ((u - f64::from(roi.x) + 0.5) * s - 0.5, (v - f64::from(roi.y) + 0.5) * s - 0.5))
+        .collect();
+    let polygon: Vector<Vector<Point>> = std::iter::once(subpixel(&scaled)).collect();
+    opencv::imgproc::fill_poly(&mut big, &polygon, Scalar::all(255.0), opencv::imgproc::LINE_8, SUBPIXEL_SHIFT, Point::new(0, 0))?;
+    let mut small = Mat::default();
+    opencv::imgproc::resize(&big, &mut small, core::Size::new(roi.width, roi.height), 0.0, 0.0, opencv::imgproc::INTER_AREA)?;
+    Ok(small)
+}
+
 /// A sphere to draw this frame.
 #[derive(Debug, Clone)]
 pub struct SphereSprite {
@@ -211,8 +233,6 @@ const DRONE_HALF_WIDTH_M: f64 = 0.049;
 const DRONE_HALF_HEIGHT_M: f64 = 0.02;
 /// Rows of extra noise so each frame can take its noise from a random offset.
 const NOISE_MARGIN_ROWS: i32 = 64;
-/// Noise fields are stored with this offset so they fit in unsigned bytes.
-const NOISE_OFFSET: f64 = 64.0;
 const NOISE_BANK_SIZE: usize = 4;
 
 /// Renders BGR frames of a scene; reuses its buffers from frame to frame.
@@ -234,10 +254,10 @@ impl Renderer {
                 let mut noise = Mat::new_rows_cols_with_default(
                     camera.height_px as i32 + NOISE_MARGIN_ROWS,
                     camera.width_px as i32,
-                    CV_8UC3,
+                    core::CV_16SC3,
                     Scalar::all(0.0),
                 )?;
-                core::randn(&mut noise, &Scalar::all(NOISE_OFFSET), &Scalar::all(noise_std))?;
+                core::randn(&mut noise, &Scalar::all(0.0), &Scalar::all(noise_std))?;
                 noise_bank.push(noise);
             }
         }
@@ -274,7 +294,7 @@ impl Renderer {
 
         let mut drone_drawn = false;
         for (depth, sprite, image) in &spheres {
-            if !drone_drawn && *depth < drone_depth {
+            if !drone_drawn && *depth <= drone_depth {
                 self.draw_drone(scene)?;
                 drone_drawn = true;
             }
@@ -295,47 +315,66 @@ impl Renderer {
             let rows = self.camera.height_px as i32;
             let noise = self.noise_bank[pick].row_range(&core::Range::new(offset, offset + rows)?)?;
             let mut noisy = Mat::default();
-            core::add(&self.frame, &noise, &mut noisy, &core::no_array(), -1)?;
-            core::subtract(&noisy, &Scalar::all(NOISE_OFFSET), &mut self.frame, &core::no_array(), -1)?;
+            // Signed noise added with saturation back into bytes.
+            core::add(&self.frame, &noise, &mut noisy, &core::no_array(), core::CV_8U)?;
+            self.frame = noisy;
         }
         Ok(&self.frame)
     }
 
     fn draw_sphere(&mut self, sprite: &SphereSprite, image: &SphereImage) -> opencv::Result<()> {
-        let colour = scalar(sprite.colour_bgr);
-        let polygon: Vector<Vector<Point>> = std::iter::once(subpixel(&image.outline_px)).collect();
         let blur_px = self.motion_blur_px(sprite);
-        if blur_px.0.hypot(blur_px.1) < 1.0 {
-            return opencv::imgproc::fill_poly(
-                &mut self.frame,
-                &polygon,
-                colour,
-                opencv::imgproc::LINE_AA,
-                SUBPIXEL_SHIFT,
-                Point::new(0, 0),
-            );
+        // Motion blur: the coverage is averaged over several instants of the exposure.
+        let samples = if blur_px.0.hypot(blur_px.1) < 0.5 { 1 } else { MOTION_BLUR_SAMPLES };
+        let outlines: Vec<Vec<(f64, f64)>> = (0..samples)
+            .map(|i| {
+                let f = if samples == 1 { 0.0 } else { i as f64 / (samples - 1) as f64 - 0.5 };
+                image
+                    .outline_px
+                    .iter()
+                    .map(|&(u, v)| (u + blur_px.0 * f, v + blur_px.1 * f))
+                    .collect()
+            })
+            .collect();
+        let (mut u0, mut v0, mut u1, mut v1) = (f64::MAX, f64::MAX, f64::MIN, f64::MIN);
+        for &(u, v) in outlines.iter().flatten() {
+            u0 = u0.min(u);
+            v0 = v0.min(v);
+            u1 = u1.max(u);
+            v1 = v1.max(v);
         }
-        // Motion blur: average the sphere drawn at several instants of the exposure.
-        const SAMPLES: usize = 6;
-        let mut accumulated = Mat::default();
-        self.frame.convert_to(&mut accumulated, core::CV_32FC3, 0.0, 0.0)?;
-        for i in 0..SAMPLES {
-            let f = i as f64 / (SAMPLES - 1) as f64 - 0.5;
-            let shifted: Vec<(f64, f64)> = image
-                .outline_px
-                .iter()
-                .map(|&(u, v)| (u + blur_px.0 * f, v + blur_px.1 * f))
-                .collect();
-            let mut layer = self.frame.try_clone()?;
-            let poly: Vector<Vector<Point>> = std::iter::once(subpixel(&shifted)).collect();
-            opencv::imgproc::fill_poly(&mut layer, &poly, colour, opencv::imgproc::LINE_AA, SUBPIXEL_SHIFT, Point::new(0, 0))?;
-            let mut layer_f = Mat::default();
-            layer.convert_to(&mut layer_f, core::CV_32FC3, 1.0 / SAMPLES as f64, 0.0)?;
-            let mut sum = Mat::default();
-            core::add(&accumulated, &layer_f, &mut sum, &core::no_array(), -1)?;
-            accumulated = sum;
+        let x0 = (u0.floor() as i32 - 1).max(0);
+        let y0 = (v0.floor() as i32 - 1).max(0);
+        let x1 = (u1.ceil() as i32 + 2).min(self.frame.cols());
+        let y1 = (v1.ceil() as i32 + 2).min(self.frame.rows());
+        if x1 <= x0 || y1 <= y0 {
+            return Ok(());
         }
-        accumulated.convert_to(&mut self.frame, CV_8UC3, 1.0, 0.0)
+        let roi = core::Rect::new(x0, y0, x1 - x0, y1 - y0);
+        let mut coverage = vec![0.0f32; (roi.width * roi.height) as usize];
+        for outline in &outlines {
+            let mask = coverage_mask(outline, roi)?;
+            for (row, chunk) in coverage.chunks_mut(roi.width as usize).enumerate() {
+                for (col, c) in chunk.iter_mut().enumerate() {
+                    *c += f32::from(*mask.at_2d::<u8>(row as i32, col as i32)?) / (255.0 * samples as f32);
+                }
+            }
+        }
+        let colour = sprite.colour_bgr.map(f32::from);
+        for row in 0..roi.height {
+            for col in 0..roi.width {
+                let a = coverage[(row * roi.width + col) as usize];
+                if a <= 0.0 {
+                    continue;
+                }
+                let px = self.frame.at_2d_mut::<core::Vec3b>(y0 + row, x0 + col)?;
+                for ch in 0..3 {
+                    let mixed = f32::from(px[ch]) * (1.0 - a) + colour[ch] * a;
+                    px[ch] = mixed.round().clamp(0.0, 255.0) as u8;
+                }
+            }
+        }
+        Ok(())
     }
 
     /// Image-space displacement of a sprite over the exposure.

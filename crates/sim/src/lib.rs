@@ -6,10 +6,12 @@
 //! - [`world`]: one episode: flight states, magnet pick-up, release, payloads.
 //! - [`camera`]: OpenCV's pinhole model and the frame renderer.
 //! - [`scenario`]: the TOML scenario files, validated before anything starts.
+//! - [`node`]: the `sim` node on the bus, in wall-clock or lockstep simulation time.
 
 pub mod camera;
 pub mod dynamics;
 pub mod inner_loop;
+pub mod node;
 pub mod scenario;
 pub mod world;
 

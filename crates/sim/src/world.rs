@@ -160,6 +160,9 @@ impl World {
             let bob = Vec3::new(start.x + bodies.cable_length_m * 0.5, start.y, system.params.bob_radius_m);
             system.set_state(Vec3::new(start.x, start.y, 0.0), Vec3::zeros(), bob, Vec3::zeros());
         }
+        for p in payloads.iter_mut().filter(|p| p.place == PayloadPlace::Attached) {
+            p.position_m = system.bob_position_m();
+        }
         let carried = system.bob_mass_kg();
         system
             .inner_loop

@@ -1,0 +1,178 @@
+//! `skyhook bench <part>`: the one entry point for performance figures. Each figure is one
+//! `name: value unit` line, so runs can be compared with a diff.
+
+use std::time::{Duration, Instant};
+
+use anyhow::Context;
+use skyhook_bus::{unix_time_ns, Bus, BusArgs, ClockMode, ClockRole, Delivery};
+use skyhook_msgs::keys::{CAMERA_FRAME, STATE};
+use skyhook_msgs::*;
+
+pub fn figure(name: &str, value: f64, unit: &str) {
+    println!("{name}: {value:.3} {unit}");
+}
+
+fn percentile(sorted: &[f64], p: f64) -> f64 {
+    if sorted.is_empty() {
+        return f64::NAN;
+    }
+    let rank = (p / 100.0 * (sorted.len() - 1) as f64).round() as usize;
+    sorted[rank.min(sorted.len() - 1)]
+}
+
+const BENCH_DRONE: &str = "bench";
+
+fn free_port() -> anyhow::Result<u16> {
+    Ok(std::net::TcpListener::bind("127.0.0.1:0")?.local_addr()?.port())
+}
+
+/// Publishes `count` state-sized and frame-sized messages from a child process to this one,
+/// and reports the publish-to-receive latency (both processes read the same system clock).
+pub async fn bus(state_count: usize, frame_count: usize) -> anyhow::Result<()> {
+    let port = free_port()?;
+    let endpoint = format!("tcp/127.0.0.1:{port}");
+    let drone = DroneId::new(BENCH_DRONE)?;
+    let args = BusArgs {
+        drone: drone.clone(),
+        zenoh_config: None,
+        connect: vec![],
+        listen: vec![endpoint.clone()],
+        clock: ClockMode::Wall,
+    };
+    let bus = Bus::open(&args, "bench-receiver", ClockRole::Owner).await?;
+    let mut states = bus.subscriber(STATE, Delivery::Fifo { capacity: state_count + 16 }).await?;
+    let mut frames = bus.subscriber(CAMERA_FRAME, Delivery::Fifo { capacity: frame_count + 16 }).await?;
+
+    let exe = std::env::current_exe()?;
+    let mut child = tokio::process::Command::new(exe)
+        .args(["bench", "bus-publisher", "--state-count", &state_count.to_string(), "--frame-count", &frame_count.to_string()])
+        .env("SKYHOOK_CONNECT", &endpoint)
+        .env("SKYHOOK_DRONE", BENCH_DRONE)
+        .env("SKYHOOK_LISTEN", "tcp/127.0.0.1:0")
+        .kill_on_drop(true)
+        .spawn()
+        .context("starting the publishing process")?;
+
+    let mut state_ms = Vec::with_capacity(state_count);
+    let mut frame_ms = Vec::with_capacity(frame_count);
+    let deadline = Duration::from_secs(60);
+    let started = Instant::now();
+    while (state_ms.len() < state_count || frame_ms.len() < frame_count) && started.elapsed() < deadline {
+        tokio::select! {
+            Some(r) = states.recv() => state_ms.push((unix_time_ns() as f64 - r.message.header.stamp.wall_time_ns as f64) / 1e6),
+            Some(r) = frames.recv() => frame_ms.push((unix_time_ns() as f64 - r.message.header.stamp.wall_time_ns as f64) / 1e6),
+            _ = tokio::time::sleep(Duration::from_secs(1)) => {}
+        }
+    }
+    let status = child.wait().await?;
+    anyhow::ensure!(status.success(), "the publishing process failed: {status}");
+    for (name, mut samples, total) in [("state", state_ms, state_count), ("frame", frame_ms, frame_count)] {
+        samples.sort_by(f64::total_cmp);
+        figure(&format!("bus.{name}.latency_p50"), percentile(&samples, 50.0), "ms");
+        figure(&format!("bus.{name}.latency_p99"), percentile(&samples, 99.0), "ms");
+        figure(&format!("bus.{name}.received"), samples.len() as f64 / total as f64 * 100.0, "%");
+    }
+    bus.close().await;
+    Ok(())
+}
+
+/// The other end of [`bus`]: a separate process publishing at a steady rate.
+pub async fn bus_publisher(state_count: usize, frame_count: usize) -> anyhow::Result<()> {
+    let args = BusArgs {
+        drone: DroneId::new(BENCH_DRONE)?,
+        zenoh_config: None,
+        connect: std::env::var("SKYHOOK_CONNECT").ok().into_iter().collect(),
+        listen: vec!["tcp/127.0.0.1:0".to_owned()],
+        clock: ClockMode::Wall,
+    };
+    let bus = Bus::open(&args, "bench-publisher", ClockRole::Owner).await?;
+    let states = bus.publisher(STATE).await?;
+    let frames = bus.publisher(CAMERA_FRAME).await?;
+    anyhow::ensure!(states.wait_for_subscribers(Duration::from_secs(10)).await, "no receiver for states");
+    anyhow::ensure!(frames.wait_for_subscribers(Duration::from_secs(10)).await, "no receiver for frames");
+    // A moment for the subscriber's declarations to settle on both paths.
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    let observation = PayloadObservation {
+        header: Header::default(),
+        tick: 0,
+        frame_seq: 0,
+        frame_stamp: Stamp::default(),
+        valid: true,
+        state: PayloadState { u_frac: 0.5, v_frac: 0.35, area_frac: 7.5e-4 },
+        u_px: 320.0,
+        v_px: 168.0,
+        area_px2: 229.0,
+        image_width: 640,
+        image_height: 480,
+    };
+    let frame = CameraFrame {
+        header: Header::default(),
+        tick: 0,
+        width: 640,
+        height: 480,
+        encoding: PixelEncoding::Bgr8,
+        stride_bytes: 640 * 3,
+        data: vec![128; 640 * 480 * 3],
+    };
+    // States at 100 Hz, frames at 30 Hz, interleaved as in a flight.
+    let mut sent_frames = 0;
+    for i in 0..state_count.max(frame_count * 10 / 3) {
+        if i < state_count {
+            states.publish(observation.clone()).await?;
+        }
+        if i % 10 < 3 && sent_frames < frame_count {
+            frames.publish(frame.clone()).await?;
+            sent_frames += 1;
+        }
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    bus.close().await;
+    Ok(())
+}
+
+/// Physics steps per second, real-time factor and frames rendered per second.
+pub fn sim(seconds: f64, frames: usize) -> anyhow::Result<()> {
+    use skyhook_sim::camera::Renderer;
+    use skyhook_sim::scenario::Scenario;
+    use skyhook_sim::world::World;
+    use skyhook_sim::Vec3;
+
+    let scenario = Scenario::default_scenario();
+    let mut world = World::new(&scenario);
+    let steps = (seconds / world.dt_s()).round() as usize;
+    let started = Instant::now();
+    for i in 0..steps {
+        if i % 250 == 0 {
+            let t = world.time_s();
+            world.command_velocity(Vec3::new(0.4 * (t * 0.9).sin(), 0.1 * (t * 0.5).cos(), 0.2 * (t * 1.7).sin()));
+        }
+        world.step();
+    }
+    let elapsed = started.elapsed().as_secs_f64();
+    let steps_per_s = steps as f64 / elapsed;
+    figure("sim.physics.steps_per_second", steps_per_s, "steps/s");
+    figure("sim.physics.real_time_factor", steps_per_s * world.dt_s(), "x");
+    figure("sim.physics.rate", 1.0 / world.dt_s(), "Hz");
+
+    let mut rng = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(1);
+    let mut renderer = Renderer::new(world.camera.clone(), scenario.camera.noise_std, 0.0, &mut rng)?;
+    let scene = world.scene();
+    let started = Instant::now();
+    for _ in 0..frames {
+        renderer.render(&scene, 1.0, &mut rng)?;
+    }
+    let per_s = frames as f64 / started.elapsed().as_secs_f64();
+    figure("sim.render.frames_per_second", per_s, "frames/s");
+    let mut blurred = Renderer::new(world.camera.clone(), scenario.camera.noise_std, 0.02, &mut rng)?;
+    let mut moving = scene.clone();
+    for s in &mut moving.spheres {
+        s.velocity_mps = Vec3::new(0.8, 0.0, 0.3);
+    }
+    let started = Instant::now();
+    for _ in 0..frames {
+        blurred.render(&moving, 1.0, &mut rng)?;
+    }
+    figure("sim.render.motion_blur_frames_per_second", frames as f64 / started.elapsed().as_secs_f64(), "frames/s");
+    Ok(())
+}

@@ -1,0 +1,332 @@
+//! `skyhook up`: starts every node of a deployment as its own process, prefixes their logs,
+//! restarts a node that dies, and shuts all down cleanly on Ctrl-C.
+//!
+//! The launcher also runs the deployment's Zenoh hub (a router session on the deployment's
+//! `hub` endpoint) that every node connects to; nodes find each other through it.
+
+use std::collections::BTreeMap;
+use std::io::IsTerminal;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use anyhow::{bail, Context};
+use serde::Deserialize;
+use skyhook_bus::ClockMode;
+use skyhook_msgs::DroneId;
+use tokio::io::{AsyncBufReadExt, BufReader};
+use tokio::process::{Child, Command};
+
+/// A deployment file (`deploy/*.toml`).
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Deployment {
+    /// Drone id of every node.
+    pub drone: String,
+    pub clock: ClockMode,
+    /// Endpoint of the hub the launcher runs and every node connects to.
+    pub hub: String,
+    /// Zenoh config of the hub, relative to the deployment file; default deploy/zenoh/hub.json5.
+    #[serde(default)]
+    pub hub_config: Option<PathBuf>,
+    pub nodes: Vec<NodeSpec>,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Default)]
+#[serde(rename_all = "kebab-case")]
+pub enum Restart {
+    /// Restart whenever the node exits.
+    #[default]
+    Always,
+    /// Restart only after a non-zero exit or a signal.
+    OnFailure,
+    Never,
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct NodeSpec {
+    pub name: String,
+    /// Executable: a name found beside the `skyhook` binary, or a path.
+    pub program: String,
+    #[serde(default)]
+    pub args: Vec<String>,
+    #[serde(default)]
+    pub env: BTreeMap<String, String>,
+    #[serde(default)]
+    pub restart: Restart,
+}
+
+impl Deployment {
+    pub fn load(path: &Path) -> anyhow::Result<Self> {
+        let text = std::fs::read_to_string(path).with_context(|| format!("reading deployment {}", path.display()))?;
+        let deployment: Deployment = toml::from_str(&text).with_context(|| format!("deployment {}", path.display()))?;
+        DroneId::new(deployment.drone.clone()).with_context(|| format!("deployment {}: field `drone`", path.display()))?;
+        if deployment.nodes.is_empty() {
+            bail!("deployment {}: no [[nodes]]", path.display());
+        }
+        let mut names: Vec<&str> = deployment.nodes.iter().map(|n| n.name.as_str()).collect();
+        names.sort_unstable();
+        if let Some(w) = names.windows(2).find(|w| w[0] == w[1]) {
+            bail!("deployment {}: node name `{}` appears twice", path.display(), w[0]);
+        }
+        Ok(deployment)
+    }
+}
+
+/// Where node programs are looked up: beside the running `skyhook` binary.
+fn resolve_program(program: &str) -> anyhow::Result<PathBuf> {
+    let candidate = PathBuf::from(program);
+    if candidate.components().count() > 1 {
+        anyhow::ensure!(candidate.exists(), "node program {} does not exist", candidate.display());
+        return Ok(candidate);
+    }
+    let dir = std::env::current_exe()
+        .context("locating the skyhook binary")?
+        .parent()
+        .map(Path::to_path_buf)
+        .context("the skyhook binary has no directory")?;
+    let beside = dir.join(program);
+    anyhow::ensure!(
+        beside.exists(),
+        "node program `{program}` not found beside {} (build it: cargo build --workspace --bins)",
+        dir.display()
+    );
+    Ok(beside)
+}
+
+const COLOURS: [&str; 6] = ["\x1b[36m", "\x1b[33m", "\x1b[35m", "\x1b[32m", "\x1b[34m", "\x1b[31m"];
+const RESET: &str = "\x1b[0m";
+/// Longest wait between restarts of a crashing node.
+const MAX_BACKOFF: Duration = Duration::from_secs(5);
+const FIRST_BACKOFF: Duration = Duration::from_millis(250);
+/// A node that ran this long before dying is restarted without back-off.
+const HEALTHY_RUN: Duration = Duration::from_secs(10);
+/// How long nodes get to exit after SIGTERM before SIGKILL.
+const STOP_GRACE: Duration = Duration::from_secs(5);
+
+fn say(line: &str) {
+    println!("[launcher] {line}");
+}
+
+struct Supervised {
+    spec: NodeSpec,
+    program: PathBuf,
+    prefix: String,
+}
+
+/// Runs the deployment until Ctrl-C/SIGTERM (or `stop_after`).
+pub async fn up(deployment_path: &Path, stop_after: Option<Duration>) -> anyhow::Result<()> {
+    let deployment = Deployment::load(deployment_path)?;
+    let colour = std::io::stdout().is_terminal();
+    let mut nodes = Vec::new();
+    for (i, spec) in deployment.nodes.iter().enumerate() {
+        let program = resolve_program(&spec.program)?;
+        let prefix = if colour {
+            format!("{}[{}]{RESET}", COLOURS[i % COLOURS.len()], spec.name)
+        } else {
+            format!("[{}]", spec.name)
+        };
+        nodes.push(Supervised { spec: spec.clone(), program, prefix });
+    }
+
+    let hub_config = match &deployment.hub_config {
+        Some(p) => deployment_path.parent().unwrap_or(Path::new(".")).join(p),
+        None => PathBuf::new(),
+    };
+    let hub = open_hub(&deployment.hub, &hub_config).await?;
+    say(&format!(
+        "hub listening on {} for drone `{}` ({:?} clock); {} nodes",
+        deployment.hub,
+        deployment.drone,
+        deployment.clock,
+        nodes.len()
+    ));
+
+    let stopping = Arc::new(AtomicBool::new(false));
+    let (children_tx, mut children_rx) = tokio::sync::mpsc::unbounded_channel::<(String, u32)>();
+    let mut tasks = Vec::new();
+    for node in nodes {
+        let stopping = stopping.clone();
+        let deployment = deployment.clone();
+        let children_tx = children_tx.clone();
+        tasks.push(tokio::spawn(async move { supervise(node, deployment, stopping, children_tx).await }));
+    }
+    drop(children_tx);
+
+    // Track live children so shutdown can signal them.
+    let live: Arc<std::sync::Mutex<BTreeMap<String, u32>>> = Default::default();
+    let live_writer = live.clone();
+    tokio::spawn(async move {
+        while let Some((name, pid)) = children_rx.recv().await {
+            let mut map = live_writer.lock().unwrap_or_else(|p| p.into_inner());
+            if pid == 0 {
+                map.remove(&name);
+            } else {
+                map.insert(name, pid);
+            }
+        }
+    });
+
+    match stop_after {
+        Some(d) => {
+            tokio::select! {
+                _ = skyhook_bus::shutdown_signal() => {}
+                _ = tokio::time::sleep(d) => say(&format!("stopping after {d:?}")),
+            }
+        }
+        None => skyhook_bus::shutdown_signal().await,
+    }
+    say("shutting down");
+    stopping.store(true, Ordering::SeqCst);
+    let pids: Vec<(String, u32)> = live.lock().unwrap_or_else(|p| p.into_inner()).iter().map(|(n, p)| (n.clone(), *p)).collect();
+    for (name, pid) in &pids {
+        signal(*pid, nix::sys::signal::Signal::SIGTERM, name);
+    }
+    let deadline = Instant::now() + STOP_GRACE;
+    for task in tasks {
+        let left = deadline.saturating_duration_since(Instant::now());
+        if tokio::time::timeout(left, task).await.is_err() {
+            break;
+        }
+    }
+    for (name, pid) in live.lock().unwrap_or_else(|p| p.into_inner()).iter() {
+        say(&format!("{name} did not stop within {STOP_GRACE:?}: killing it"));
+        signal(*pid, nix::sys::signal::Signal::SIGKILL, name);
+    }
+    let _ = hub.close().await;
+    say("all nodes stopped");
+    Ok(())
+}
+
+fn signal(pid: u32, sig: nix::sys::signal::Signal, name: &str) {
+    let pid = nix::unistd::Pid::from_raw(pid as i32);
+    if let Err(e) = nix::sys::signal::kill(pid, sig) {
+        tracing::debug!("signalling {name}: {e}");
+    }
+}
+
+async fn open_hub(endpoint: &str, config_path: &Path) -> anyhow::Result<zenoh::Session> {
+    let text = if config_path.as_os_str().is_empty() {
+        include_str!("../../../deploy/zenoh/hub.json5").to_owned()
+    } else {
+        std::fs::read_to_string(config_path).with_context(|| format!("reading hub config {}", config_path.display()))?
+    };
+    let mut config = zenoh::Config::from_json5(&text).map_err(|e| anyhow::anyhow!("hub config: {e}"))?;
+    config
+        .insert_json5("listen/endpoints", &serde_json::to_string(&[endpoint])?)
+        .map_err(|e| anyhow::anyhow!("hub endpoint {endpoint}: {e}"))?;
+    zenoh::open(config)
+        .await
+        .map_err(|e| anyhow::anyhow!("cannot open the hub on {endpoint} (is another deployment running?): {e}"))
+}
+
+async fn supervise(
+    node: Supervised,
+    deployment: Deployment,
+    stopping: Arc<AtomicBool>,
+    children: tokio::sync::mpsc::UnboundedSender<(String, u32)>,
+) {
+    let mut backoff = FIRST_BACKOFF;
+    let mut starts = 0u32;
+    while !stopping.load(Ordering::SeqCst) {
+        let started = Instant::now();
+        let mut child = match spawn(&node, &deployment) {
+            Ok(c) => c,
+            Err(e) => {
+                say(&format!("cannot start {}: {e:#}", node.spec.name));
+                tokio::time::sleep(backoff).await;
+                backoff = (backoff * 2).min(MAX_BACKOFF);
+                continue;
+            }
+        };
+        starts += 1;
+        let pid = child.id().unwrap_or(0);
+        let _ = children.send((node.spec.name.clone(), pid));
+        say(&format!(
+            "started {} (pid {pid}){}",
+            node.spec.name,
+            if starts > 1 { format!(", restart {}", starts - 1) } else { String::new() }
+        ));
+        forward_output(&mut child, &node.prefix);
+        let status = child.wait().await;
+        let _ = children.send((node.spec.name.clone(), 0));
+        let ran = started.elapsed();
+        let failed = !matches!(&status, Ok(s) if s.success());
+        let how = match &status {
+            Ok(s) => describe_exit(s),
+            Err(e) => format!("could not be waited on: {e}"),
+        };
+        if stopping.load(Ordering::SeqCst) {
+            say(&format!("{} stopped ({how})", node.spec.name));
+            break;
+        }
+        let restart = match node.spec.restart {
+            Restart::Always => true,
+            Restart::OnFailure => failed,
+            Restart::Never => false,
+        };
+        if !restart {
+            say(&format!("{} exited ({how}); not restarting", node.spec.name));
+            break;
+        }
+        if ran >= HEALTHY_RUN {
+            backoff = FIRST_BACKOFF;
+        }
+        say(&format!("{} exited ({how}) after {:.1} s; restarting in {backoff:?}", node.spec.name, ran.as_secs_f64()));
+        tokio::time::sleep(backoff).await;
+        backoff = (backoff * 2).min(MAX_BACKOFF);
+    }
+}
+
+fn describe_exit(status: &std::process::ExitStatus) -> String {
+    use std::os::unix::process::ExitStatusExt;
+    match (status.code(), status.signal()) {
+        (Some(code), _) => format!("exit code {code}"),
+        (None, Some(sig)) => format!("killed by signal {sig}"),
+        _ => "unknown status".to_owned(),
+    }
+}
+
+fn spawn(node: &Supervised, deployment: &Deployment) -> anyhow::Result<Child> {
+    let mut command = Command::new(&node.program);
+    command
+        .args(&node.spec.args)
+        .env("SKYHOOK_DRONE", &deployment.drone)
+        .env("SKYHOOK_CONNECT", &deployment.hub)
+        .env(
+            "SKYHOOK_CLOCK",
+            match deployment.clock {
+                ClockMode::Wall => "wall",
+                ClockMode::Sim => "sim",
+            },
+        )
+        .envs(&node.spec.env)
+        .stdin(std::process::Stdio::null())
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .kill_on_drop(true);
+    command.spawn().with_context(|| format!("spawning {}", node.program.display()))
+}
+
+fn forward_output(child: &mut Child, prefix: &str) {
+    if let Some(out) = child.stdout.take() {
+        let prefix = prefix.to_owned();
+        tokio::spawn(async move {
+            let mut lines = BufReader::new(out).lines();
+            while let Ok(Some(line)) = lines.next_line().await {
+                println!("{prefix} {line}");
+            }
+        });
+    }
+    if let Some(err) = child.stderr.take() {
+        let prefix = prefix.to_owned();
+        tokio::spawn(async move {
+            let mut lines = BufReader::new(err).lines();
+            while let Ok(Some(line)) = lines.next_line().await {
+                println!("{prefix} {line}");
+            }
+        });
+    }
+}

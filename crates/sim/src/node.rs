@@ -1,0 +1,445 @@
+//! The `sim` node: the simulated drone and camera on the bus, on the same keys as
+//! `tello-bridge` and a real camera.
+//!
+//! Wall-clock mode: physics follows real time, frames go out at the camera's rate, commands
+//! apply when they arrive.
+//!
+//! Simulation-time mode (lockstep): the sim owns time. At control tick k it renders the frame
+//! of instant t_k, publishes it and the clock, and waits for the velocity command stamped k;
+//! then it flies [t_k, t_k+1) with that command, publishing the frames in between. The camera is
+//! triggered on a grid aligned with the ticks, `round(rate × period)` frames per tick (8 at
+//! 30 Hz and 4 Hz, so 32 frames/s of simulated time), so the frame at t_k exists exactly. If no
+//! command comes within a second of wall time, the tick's frame and clock are published again
+//! (a node that joined late, or restarted, catches up); after `command_timeout` the episode
+//! fails loudly.
+
+use std::time::Duration;
+
+use anyhow::{bail, Context};
+use skyhook_bus::{Bus, CommandGate, Delivery, Publisher};
+use skyhook_msgs::keys::{CAMERA_FRAME, CLOCK, CMD_FLIGHT, CMD_VEL, PHASE, SIM_TRUTH, TELEMETRY};
+use skyhook_msgs::*;
+
+use crate::camera::Renderer;
+use crate::scenario::Scenario;
+use crate::world::{World, WorldEvent};
+use crate::Vec3;
+
+/// Options of the sim node beyond the scenario.
+#[derive(Debug, Clone)]
+pub struct SimNodeOptions {
+    /// Stop after this many control ticks (simulation-time mode); run forever if `None`.
+    pub ticks: Option<u64>,
+    /// Simulation-time mode: how long to wait for a tick's command before failing.
+    pub command_timeout: Duration,
+}
+
+impl Default for SimNodeOptions {
+    fn default() -> Self {
+        Self {
+            ticks: None,
+            command_timeout: Duration::from_secs(30),
+        }
+    }
+}
+
+/// Tello's advertised flight time, used to drain the simulated battery.
+const FLIGHT_TIME_S: f64 = 13.0 * 60.0;
+/// Telemetry rate, like the Tello's state stream.
+const TELEMETRY_PERIOD_S: f64 = 0.1;
+/// Time-to-live of the simulation clock's own lockstep resend.
+const RESEND_AFTER: Duration = Duration::from_secs(1);
+
+struct Outputs {
+    frame: Publisher<CameraFrame>,
+    truth: Publisher<SimGroundTruth>,
+    telemetry: Publisher<Telemetry>,
+    clock: Publisher<Clock>,
+    phase: Publisher<PhaseEvent>,
+}
+
+pub struct SimNode {
+    bus: Bus,
+    world: World,
+    renderer: Renderer,
+    outputs: Outputs,
+    commands: skyhook_bus::TypedSubscriber<VelocityCommand>,
+    flight: skyhook_bus::TypedSubscriber<FlightCommand>,
+    gate: CommandGate,
+    options: SimNodeOptions,
+    control_period_s: f64,
+    frame_period_s: f64,
+    noise_seed: u64,
+    frames_rendered: u64,
+    next_telemetry_s: f64,
+    flight_time_s: f64,
+}
+
+impl SimNode {
+    pub async fn new(bus: Bus, scenario: &Scenario, options: SimNodeOptions) -> anyhow::Result<Self> {
+        let mut world = World::new(scenario);
+        let renderer = Renderer::new(
+            world.camera.clone(),
+            scenario.camera.noise_std,
+            scenario.camera.exposure_time_s,
+            world.rng(),
+        )
+        .context("setting up the camera renderer")?;
+        let lockstep = bus.clock().mode() == skyhook_bus::ClockMode::Sim;
+        let frame = if lockstep {
+            bus.publisher(CAMERA_FRAME).await?
+        } else {
+            bus.lossy_publisher(CAMERA_FRAME).await?
+        };
+        let outputs = Outputs {
+            frame,
+            truth: bus.publisher(SIM_TRUTH).await?,
+            telemetry: bus.lossy_publisher(TELEMETRY).await?,
+            clock: bus.publisher(CLOCK).await?,
+            phase: bus.publisher(PHASE).await?,
+        };
+        let commands = bus.subscriber(CMD_VEL, Delivery::FIFO).await?;
+        let flight = bus.subscriber(CMD_FLIGHT, Delivery::FIFO).await?;
+        let control_period_s = 1.0 / scenario.physics.control_rate_hz;
+        let frame_period_s = if lockstep {
+            let per_tick = (scenario.camera.frame_rate_hz * control_period_s).round().max(1.0);
+            control_period_s / per_tick
+        } else {
+            1.0 / scenario.camera.frame_rate_hz
+        };
+        let p = &world.params;
+        tracing::info!(
+            cable_length_m = p.bodies.cable_length_m,
+            drone_mass_kg = p.bodies.drone_mass_kg,
+            payload_masses_kg = ?p.payload_masses_kg,
+            time_constant_s = p.inner_loop.time_constant_s,
+            transport_delay_s = p.inner_loop.transport_delay_s,
+            seed = scenario.seed,
+            "episode parameters"
+        );
+        Ok(Self {
+            bus,
+            world,
+            renderer,
+            outputs,
+            commands,
+            flight,
+            gate: CommandGate::new(),
+            options,
+            control_period_s,
+            frame_period_s,
+            noise_seed: scenario.seed,
+            frames_rendered: 0,
+            next_telemetry_s: 0.0,
+            flight_time_s: 0.0,
+        })
+    }
+
+    pub fn world(&self) -> &World {
+        &self.world
+    }
+
+    fn tick_of(&self, t_s: f64) -> u64 {
+        (t_s / self.control_period_s + 1e-9).floor() as u64
+    }
+
+    /// Runs until `shutdown` resolves (or the tick budget is spent), then leaves the bus.
+    pub async fn run(mut self, shutdown: impl std::future::Future<Output = ()>) -> anyhow::Result<()> {
+        let result = match self.bus.clock().mode() {
+            skyhook_bus::ClockMode::Wall => {
+                tokio::select! {
+                    r = self.run_wall_clock() => r,
+                    _ = shutdown => Ok(()),
+                }
+            }
+            skyhook_bus::ClockMode::Sim => {
+                tokio::select! {
+                    r = self.run_lockstep() => r,
+                    _ = shutdown => Ok(()),
+                }
+            }
+        };
+        self.bus.close().await;
+        result
+    }
+
+    async fn run_wall_clock(&mut self) -> anyhow::Result<()> {
+        let clock = self.bus.clock().clone();
+        let mut next_frame_s = 0.0;
+        loop {
+            clock.sleep_until_ns((next_frame_s * 1e9) as u64).await;
+            let now_s = clock.now_s();
+            self.take_flight_commands().await?;
+            while let Some(r) = self.commands.try_recv() {
+                if let Err(e) = self.gate.offer(r.message, &clock) {
+                    tracing::warn!("ignored a velocity command: {e}");
+                }
+            }
+            // Physics runs to now in steps; the gate is re-read at every frame, so a command
+            // stops acting within one frame period of its expiry.
+            let velocity = self.gate.velocity(&clock);
+            self.apply_velocity(velocity);
+            let events = self.world.advance_to(now_s);
+            self.publish_events(&events, self.tick_of(now_s)).await?;
+            self.publish_frame(self.tick_of(now_s)).await?;
+            self.publish_telemetry_if_due().await?;
+            next_frame_s += self.frame_period_s;
+            if next_frame_s < now_s - 1.0 {
+                tracing::warn!("fell {:.2} s behind real time; skipping ahead", now_s - next_frame_s);
+                next_frame_s = now_s;
+            }
+        }
+    }
+
+    async fn run_lockstep(&mut self) -> anyhow::Result<()> {
+        let clock = self.bus.clock().clone();
+        let frames_per_tick = (self.control_period_s / self.frame_period_s).round() as u64;
+        let mut tick = 0u64;
+        loop {
+            if self.options.ticks.is_some_and(|n| tick >= n) {
+                tracing::info!(tick, "tick budget spent");
+                return Ok(());
+            }
+            let t_k = tick as f64 * self.control_period_s;
+            clock.advance_to_ns((t_k * 1e9).round() as u64);
+            let frame_stamp = clock.stamp();
+            let frame_message = self.render_frame(tick)?;
+            let truth = self.truth(tick);
+            self.send_frame(frame_message.clone(), truth.clone(), frame_stamp).await?;
+            self.send_clock(tick).await?;
+            self.publish_telemetry_if_due().await?;
+
+            let command = self
+                .await_command(tick, frame_message, truth, frame_stamp)
+                .await?;
+            self.apply_velocity(command);
+            for j in 1..frames_per_tick {
+                let t = t_k + j as f64 * self.frame_period_s;
+                let events = self.world.advance_to(t);
+                clock.advance_to_ns((t * 1e9).round() as u64);
+                self.publish_events(&events, tick).await?;
+                self.publish_frame(tick).await?;
+                self.publish_telemetry_if_due().await?;
+            }
+            let events = self.world.advance_to(t_k + self.control_period_s);
+            self.publish_events(&events, tick).await?;
+            tick += 1;
+        }
+    }
+
+    /// Waits for the command of `tick`, resending the tick's frame and clock while none comes.
+    async fn await_command(&mut self, tick: u64, frame: CameraFrame, truth: SimGroundTruth, stamp: Stamp) -> anyhow::Result<Velocity3> {
+        let clock = self.bus.clock().clone();
+        let started = std::time::Instant::now();
+        loop {
+            tokio::select! {
+                received = self.commands.recv_timeout(RESEND_AFTER) => {
+                    match received {
+                        Some(r) if r.message.tick == tick => {
+                            return match self.gate.offer(r.message, &clock) {
+                                Ok(()) => Ok(self.gate.velocity(&clock)),
+                                Err(e) => {
+                                    tracing::warn!(tick, "command refused, hovering: {e}");
+                                    Ok(Velocity3::ZERO)
+                                }
+                            };
+                        }
+                        Some(r) => tracing::debug!(tick, got = r.message.tick, "command for another tick ignored"),
+                        None => {
+                            if started.elapsed() > self.options.command_timeout {
+                                bail!(
+                                    "no velocity command for tick {tick} within {:?}: is the planner running on drone `{}`?",
+                                    self.options.command_timeout,
+                                    self.bus.drone()
+                                );
+                            }
+                            tracing::debug!(tick, "no command yet; publishing the tick's frame and clock again");
+                            self.send_frame(frame.clone(), truth.clone(), stamp).await?;
+                            self.send_clock(tick).await?;
+                        }
+                    }
+                }
+                flight = self.flight.recv() => {
+                    if let Some(f) = flight {
+                        self.handle_flight(f.message.action, tick).await?;
+                    }
+                }
+            }
+        }
+    }
+
+    fn apply_velocity(&mut self, velocity: Velocity3) {
+        self.world.command_velocity(Vec3::new(velocity.x_mps, velocity.y_mps, velocity.z_mps));
+    }
+
+    async fn take_flight_commands(&mut self) -> anyhow::Result<()> {
+        while let Some(r) = self.flight.try_recv() {
+            let tick = self.tick_of(self.world.time_s());
+            self.handle_flight(r.message.action, tick).await?;
+        }
+        Ok(())
+    }
+
+    async fn handle_flight(&mut self, action: FlightAction, tick: u64) -> anyhow::Result<()> {
+        tracing::info!(?action, "flight command");
+        if matches!(action, FlightAction::Land | FlightAction::Emergency) {
+            self.gate.clear();
+        }
+        if let Some(event) = self.world.flight_action(action) {
+            self.publish_events(&[event], tick).await?;
+        }
+        Ok(())
+    }
+
+    async fn publish_events(&mut self, events: &[WorldEvent], tick: u64) -> anyhow::Result<()> {
+        for event in events {
+            let phase = match event {
+                WorldEvent::PayloadAttached(i) => {
+                    tracing::info!(payload = i, "payload attached");
+                    Phase::PayloadAttached
+                }
+                WorldEvent::PayloadDetached(i) => {
+                    tracing::info!(payload = i, "payload detached");
+                    Phase::PayloadDetached
+                }
+            };
+            self.outputs
+                .phase
+                .publish(PhaseEvent {
+                    header: Header::default(),
+                    tick,
+                    phase,
+                })
+                .await?;
+        }
+        Ok(())
+    }
+
+    fn render_frame(&mut self, tick: u64) -> anyhow::Result<CameraFrame> {
+        let (lo, hi) = self.world.params.exposure_gain_range;
+        let gain = if hi > lo {
+            use rand::Rng;
+            self.world.rng().random_range(lo..=hi)
+        } else {
+            lo
+        };
+        let scene = self.world.scene();
+        let mut rng = frame_noise_rng(self.noise_seed, self.frames_rendered);
+        let mat = self.renderer.render(&scene, gain, &mut rng).context("rendering a frame")?;
+        use opencv::prelude::*;
+        let data = mat.data_bytes().context("reading the rendered frame")?.to_vec();
+        self.frames_rendered += 1;
+        Ok(CameraFrame {
+            header: Header::default(),
+            tick,
+            width: mat.cols() as u32,
+            height: mat.rows() as u32,
+            encoding: PixelEncoding::Bgr8,
+            stride_bytes: mat.cols() as u32 * 3,
+            data,
+        })
+    }
+
+    /// Ground truth of this instant; `frame_seq` is filled in when its frame is sent.
+    fn truth(&self, tick: u64) -> SimGroundTruth {
+        let s = self.world.system();
+        SimGroundTruth {
+            header: Header::default(),
+            tick,
+            frame_seq: 0,
+            drone_position_m: s.drone_position_m().into(),
+            drone_velocity_mps: s.drone_velocity_mps().into(),
+            payload_position_m: self
+                .world
+                .payloads()
+                .first()
+                .map(|p| p.position_m.into())
+                .unwrap_or([0.0; 3]),
+            payload_velocity_mps: self
+                .world
+                .payloads()
+                .first()
+                .map(|p| p.velocity_mps.into())
+                .unwrap_or([0.0; 3]),
+            cable_length_m: s.params.cable_length_m,
+            cable_taut: s.is_taut(),
+            payload_attached: self.world.attached_payload() == Some(0),
+            projection: self.world.payload_projection(),
+        }
+    }
+
+    async fn publish_frame(&mut self, tick: u64) -> anyhow::Result<()> {
+        let stamp = self.bus.clock().stamp();
+        let frame = self.render_frame(tick)?;
+        let truth = self.truth(tick);
+        self.send_frame(frame, truth, stamp).await
+    }
+
+    /// Publishes a frame and its ground truth with the same stamp, the truth naming the
+    /// frame's sequence number.
+    async fn send_frame(&mut self, frame: CameraFrame, mut truth: SimGroundTruth, stamp: Stamp) -> anyhow::Result<()> {
+        truth.frame_seq = self.outputs.frame.next_seq();
+        self.outputs.frame.publish_stamped(frame, stamp).await?;
+        self.outputs.truth.publish_stamped(truth, stamp).await?;
+        Ok(())
+    }
+
+    async fn send_clock(&mut self, tick: u64) -> anyhow::Result<()> {
+        self.outputs
+            .clock
+            .publish(Clock {
+                header: Header::default(),
+                tick,
+                control_period_ns: (self.control_period_s * 1e9).round() as u64,
+            })
+            .await?;
+        Ok(())
+    }
+
+    async fn publish_telemetry_if_due(&mut self) -> anyhow::Result<()> {
+        let now = self.world.time_s();
+        if now + 1e-9 < self.next_telemetry_s {
+            return Ok(());
+        }
+        if self.world.is_flying() {
+            self.flight_time_s += TELEMETRY_PERIOD_S;
+        }
+        self.next_telemetry_s = now + TELEMETRY_PERIOD_S;
+        let s = self.world.system();
+        let g = s.params.gravity_mps2;
+        let a = s.inner_loop.desired_acceleration(s.drone_velocity_mps());
+        let v = s.drone_velocity_mps();
+        let z = s.drone_position_m().z;
+        let battery = (100.0 * (1.0 - self.flight_time_s / FLIGHT_TIME_S)).clamp(0.0, 100.0);
+        let telemetry = Telemetry {
+            header: Header::default(),
+            link: LinkState::Simulated,
+            flying: self.world.is_flying(),
+            // Tilt that would produce the loop's horizontal acceleration.
+            pitch_deg: (a.y / g).atan().to_degrees(),
+            roll_deg: (a.x / g).atan().to_degrees(),
+            yaw_deg: 0.0,
+            velocity: Velocity3 {
+                x_mps: v.x,
+                y_mps: v.y,
+                z_mps: v.z,
+            },
+            height_m: z,
+            tof_m: z,
+            flight_time_s: self.flight_time_s,
+            battery_pct: battery.round() as u8,
+            temperature_c: 60.0,
+        };
+        self.outputs.telemetry.publish(telemetry).await?;
+        Ok(())
+    }
+}
+
+/// The noise of frame n comes from stream n of the episode's seed, so a frame's noise does
+/// not depend on anything but the seed and its index.
+fn frame_noise_rng(seed: u64, frame: u64) -> rand_chacha::ChaCha8Rng {
+    use rand::SeedableRng;
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0x5ca1_ab1e_f00d_cafe);
+    rng.set_stream(frame);
+    rng
+}
