@@ -1,1 +1,144 @@
+//! Helpers for tests that start real Skyhook processes on a loopback Zenoh bus.
+//!
+//! Each test gets its own hub (a Zenoh router on a free port) and its own drone id, so tests
+//! running in parallel never hear each other.
 
+use std::path::PathBuf;
+use std::process::Stdio;
+use std::sync::atomic::{AtomicU32, Ordering};
+use std::time::Duration;
+
+use skyhook_bus::{Bus, BusArgs, ClockMode, ClockRole};
+use skyhook_msgs::DroneId;
+use tokio::process::{Child, Command};
+
+/// Where the workspace's binaries are: beside the directory holding this test executable.
+pub fn bin_path(name: &str) -> PathBuf {
+    let exe = std::env::current_exe().expect("test executable path");
+    let dir = exe.parent().and_then(|d| d.parent()).expect("target directory");
+    let path = dir.join(name);
+    assert!(
+        path.exists(),
+        "{} is missing: build the binaries first (`cargo build --workspace --bins`, which `just test` does)",
+        path.display()
+    );
+    path
+}
+
+pub fn workspace_root() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..")
+}
+
+pub fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
+}
+
+/// A unique drone id per test in this process.
+pub fn unique_drone(prefix: &str) -> DroneId {
+    static COUNTER: AtomicU32 = AtomicU32::new(0);
+    let n = COUNTER.fetch_add(1, Ordering::Relaxed);
+    DroneId::new(format!("{prefix}-{}-{n}", std::process::id())).unwrap()
+}
+
+/// A Zenoh router on a free loopback port: the test's hub.
+pub struct Hub {
+    pub endpoint: String,
+    session: Option<zenoh::Session>,
+}
+
+impl Hub {
+    pub async fn start() -> Self {
+        let endpoint = format!("tcp/127.0.0.1:{}", free_port());
+        let mut config = zenoh::Config::default();
+        config.insert_json5("mode", r#""router""#).unwrap();
+        config.insert_json5("scouting/multicast/enabled", "false").unwrap();
+        config
+            .insert_json5("listen/endpoints", &serde_json::to_string(&[&endpoint]).unwrap())
+            .unwrap();
+        let session = zenoh::open(config).await.expect("hub opens");
+        Self { endpoint, session: Some(session) }
+    }
+
+    /// A session for the test itself, joined to this hub.
+    pub async fn join(&self, drone: &DroneId, clock: ClockMode) -> Bus {
+        let args = BusArgs::connecting_to(drone.clone(), &self.endpoint, clock);
+        Bus::open(&args, "test", ClockRole::Owner).await.expect("test session opens")
+    }
+
+    pub async fn close(mut self) {
+        if let Some(s) = self.session.take() {
+            let _ = s.close().await;
+        }
+    }
+}
+
+/// A node process, killed when dropped.
+pub struct NodeProcess {
+    pub name: String,
+    pub child: Child,
+}
+
+impl NodeProcess {
+    pub fn start(program: &str, args: &[&str], hub: &Hub, drone: &DroneId, clock: ClockMode) -> Self {
+        let child = Command::new(bin_path(program))
+            .args(args)
+            .current_dir(workspace_root())
+            .env("SKYHOOK_CONNECT", &hub.endpoint)
+            .env("SKYHOOK_DRONE", drone.as_str())
+            .env("SKYHOOK_CLOCK", match clock {
+                ClockMode::Wall => "wall",
+                ClockMode::Sim => "sim",
+            })
+            .env("RUST_LOG", std::env::var("RUST_LOG").unwrap_or_else(|_| "warn".into()))
+            .stdin(Stdio::null())
+            .kill_on_drop(true)
+            .spawn()
+            .unwrap_or_else(|e| panic!("starting {program}: {e}"));
+        Self { name: program.to_owned(), child }
+    }
+
+    pub fn pid(&self) -> u32 {
+        self.child.id().expect("running")
+    }
+
+    /// Asks the process to stop (SIGTERM) and waits for it.
+    pub async fn stop(mut self) -> std::process::ExitStatus {
+        if let Some(pid) = self.child.id() {
+            let _ = nix::sys::signal::kill(nix::unistd::Pid::from_raw(pid as i32), nix::sys::signal::Signal::SIGTERM);
+        }
+        tokio::time::timeout(Duration::from_secs(10), self.child.wait())
+            .await
+            .unwrap_or_else(|_| panic!("{} did not stop within 10 s of SIGTERM", self.name))
+            .unwrap()
+    }
+}
+
+/// Waits until `node`'s liveliness token for `drone` is visible, or panics after `timeout`.
+pub async fn wait_alive(bus: &Bus, drone: &DroneId, node: &str, timeout: Duration) {
+    let key = drone.alive_key(node);
+    let deadline = tokio::time::Instant::now() + timeout;
+    loop {
+        let replies = bus.session().liveliness().get(key.clone()).await.unwrap();
+        let mut found = false;
+        while let Ok(reply) = replies.recv_async().await {
+            if reply.result().is_ok() {
+                found = true;
+            }
+        }
+        if found {
+            return;
+        }
+        assert!(tokio::time::Instant::now() < deadline, "{node} never joined the bus as {key}");
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+}
+
+/// Whether `node`'s liveliness token is visible now.
+pub async fn is_alive(bus: &Bus, drone: &DroneId, node: &str) -> bool {
+    let replies = bus.session().liveliness().get(drone.alive_key(node)).await.unwrap();
+    let mut found = false;
+    while let Ok(reply) = replies.recv_async().await {
+        found |= reply.result().is_ok();
+    }
+    found
+}
