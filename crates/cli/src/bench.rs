@@ -28,17 +28,12 @@ fn free_port() -> anyhow::Result<u16> {
 
 /// Publishes `count` state-sized and frame-sized messages from a child process to this one,
 /// and reports the publish-to-receive latency (both processes read the same system clock).
+/// The topology is a deployment's: a hub, and two peer nodes joined through it.
 pub async fn bus(state_count: usize, frame_count: usize) -> anyhow::Result<()> {
-    let port = free_port()?;
-    let endpoint = format!("tcp/127.0.0.1:{port}");
+    let endpoint = format!("tcp/127.0.0.1:{}", free_port()?);
+    let hub = crate::launcher::open_hub(&endpoint, std::path::Path::new("")).await?;
     let drone = DroneId::new(BENCH_DRONE)?;
-    let args = BusArgs {
-        drone: drone.clone(),
-        zenoh_config: None,
-        connect: vec![],
-        listen: vec![endpoint.clone()],
-        clock: ClockMode::Wall,
-    };
+    let args = BusArgs::connecting_to(drone.clone(), &endpoint, ClockMode::Wall);
     let bus = Bus::open(&args, "bench-receiver", ClockRole::Owner).await?;
     let mut states = bus.subscriber(STATE, Delivery::Fifo { capacity: state_count + 16 }).await?;
     let mut frames = bus.subscriber(CAMERA_FRAME, Delivery::Fifo { capacity: frame_count + 16 }).await?;
@@ -48,7 +43,6 @@ pub async fn bus(state_count: usize, frame_count: usize) -> anyhow::Result<()> {
         .args(["bench", "bus-publisher", "--state-count", &state_count.to_string(), "--frame-count", &frame_count.to_string()])
         .env("SKYHOOK_CONNECT", &endpoint)
         .env("SKYHOOK_DRONE", BENCH_DRONE)
-        .env("SKYHOOK_LISTEN", "tcp/127.0.0.1:0")
         .kill_on_drop(true)
         .spawn()
         .context("starting the publishing process")?;
@@ -73,18 +67,14 @@ pub async fn bus(state_count: usize, frame_count: usize) -> anyhow::Result<()> {
         figure(&format!("bus.{name}.received"), samples.len() as f64 / total as f64 * 100.0, "%");
     }
     bus.close().await;
+    let _ = hub.close().await;
     Ok(())
 }
 
 /// The other end of [`bus`]: a separate process publishing at a steady rate.
 pub async fn bus_publisher(state_count: usize, frame_count: usize) -> anyhow::Result<()> {
-    let args = BusArgs {
-        drone: DroneId::new(BENCH_DRONE)?,
-        zenoh_config: None,
-        connect: std::env::var("SKYHOOK_CONNECT").ok().into_iter().collect(),
-        listen: vec!["tcp/127.0.0.1:0".to_owned()],
-        clock: ClockMode::Wall,
-    };
+    let endpoint = std::env::var("SKYHOOK_CONNECT").context("SKYHOOK_CONNECT names the hub")?;
+    let args = BusArgs::connecting_to(DroneId::new(BENCH_DRONE)?, &endpoint, ClockMode::Wall);
     let bus = Bus::open(&args, "bench-publisher", ClockRole::Owner).await?;
     let states = bus.publisher(STATE).await?;
     let frames = bus.publisher(CAMERA_FRAME).await?;

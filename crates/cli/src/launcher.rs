@@ -207,7 +207,8 @@ fn signal(pid: u32, sig: nix::sys::signal::Signal, name: &str) {
     }
 }
 
-async fn open_hub(endpoint: &str, config_path: &Path) -> anyhow::Result<zenoh::Session> {
+/// Opens a deployment's hub: a Zenoh router listening on `endpoint`.
+pub async fn open_hub(endpoint: &str, config_path: &Path) -> anyhow::Result<zenoh::Session> {
     let text = if config_path.as_os_str().is_empty() {
         include_str!("../../../deploy/zenoh/hub.json5").to_owned()
     } else {

@@ -407,3 +407,29 @@ fn golden_bytes_match_both_ways() {
         assert_eq!(decoded, message, "{name}: golden bytes decode to something else");
     }
 }
+
+#[test]
+fn python_reference_decoder_reads_the_golden_observation() {
+    let script = schemas_dir().join("decode_state.py");
+    let output = std::process::Command::new("python3")
+        .arg(&script)
+        .arg("--golden")
+        .output()
+        .expect("python3 runs (it is part of every supported machine)");
+    assert!(output.status.success(), "{}", String::from_utf8_lossy(&output.stderr));
+    let decoded: serde_json::Value = serde_json::from_slice(&output.stdout).unwrap();
+    let AnyMessage::PayloadObservation(expected) = samples()
+        .into_iter()
+        .find(|(n, _)| *n == PayloadObservation::NAME)
+        .unwrap()
+        .1
+    else {
+        unreachable!()
+    };
+    assert_eq!(decoded["tick"], expected.tick);
+    assert_eq!(decoded["valid"], expected.valid);
+    assert_eq!(decoded["state"]["area_frac"].as_f64().unwrap(), expected.state.area_frac);
+    assert_eq!(decoded["u_px"].as_f64().unwrap(), expected.u_px);
+    assert_eq!(decoded["header"]["stamp"]["wall_time_ns"], expected.header.stamp.wall_time_ns);
+    assert_eq!(decoded["image_height"], expected.image_height);
+}

@@ -49,6 +49,9 @@ impl Default for PlannerOptions {
     }
 }
 
+/// Ticks between status lines in the log.
+const STATUS_EVERY_TICKS: u64 = 16;
+
 /// How long, in wall time, a simulation-time tick waits for its observation before hovering.
 const OBSERVATION_WAIT: Duration = Duration::from_millis(1500);
 
@@ -99,6 +102,23 @@ impl Planner {
         }
         let goal = self.follower.goal(0);
         let action = self.pid.command(&state, &goal, dt);
+        if tick % STATUS_EVERY_TICKS == 0 {
+            tracing::info!(
+                tick,
+                "payload ({:.3}, {:.3}, {:.2e}), goal ({:.3}, {:.3}, {:.2e}), cost {:.2}, {}, command ({:+.2}, {:+.2}, {:+.2}) m/s",
+                state.u_frac,
+                state.v_frac,
+                state.area_frac,
+                goal.u_frac,
+                goal.v_frac,
+                goal.area_frac,
+                crate::reference::weighted_l1(&state, &goal),
+                if self.follower.started() { "on the path" } else { "going to the first waypoint" },
+                action.x_mps,
+                action.y_mps,
+                action.z_mps
+            );
+        }
         self.follower.step(&state);
 
         let transition = match self.previous.take() {

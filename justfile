@@ -1,0 +1,40 @@
+# Skyhook recipes. `just` lists them. All builds share one target directory outside the
+# clone (override with CARGO_TARGET_DIR), so repeated runs are incremental.
+
+set shell := ["bash", "-euo", "pipefail", "-c"]
+
+export CARGO_TARGET_DIR := env_var_or_default("CARGO_TARGET_DIR", home_directory() / ".cache" / "skyhook" / "target")
+bin := CARGO_TARGET_DIR / "debug"
+
+# List the recipes.
+default:
+    @just --list
+
+# Build every node binary and the `skyhook` tool.
+build:
+    cargo build --workspace --bins
+
+# Start every node of a deployment (deploy/<name>.toml); Ctrl-C stops them all.
+up deployment="sim": build
+    {{bin}}/skyhook up deploy/{{deployment}}.toml
+
+# Watch every key of a drone: rates and decoded messages (e.g. `just monitor --drone sim0`).
+monitor *args: build
+    {{bin}}/skyhook monitor {{args}}
+
+# Run the whole test suite: unit, contract, physics and cross-process tests.
+test: build
+    cargo test --workspace
+
+# Performance figures of one part: bus, sim.
+bench part *args: build
+    {{bin}}/skyhook bench {{part}} {{args}}
+
+# Formatting and lints, as CI would want them.
+lint:
+    cargo fmt --all --check
+    cargo clippy --workspace --all-targets -- -D warnings
+
+# Run any `skyhook` command (e.g. `just skyhook --help`).
+skyhook *args: build
+    {{bin}}/skyhook {{args}}
