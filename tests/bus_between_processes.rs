@@ -23,13 +23,28 @@ async fn sim_and_vision_processes_exchange_frames_and_observations() {
     wait_alive(&bus, &drone, "vision", Duration::from_secs(10)).await;
 
     // Frames from the sim process: the camera's size and encoding, numbered in order.
-    let frame = frames.recv_timeout(Duration::from_secs(10)).await.expect("a frame").message;
-    assert_eq!((frame.width, frame.height, frame.encoding), (640, 480, PixelEncoding::Bgr8));
+    let frame = frames
+        .recv_timeout(Duration::from_secs(10))
+        .await
+        .expect("a frame")
+        .message;
+    assert_eq!(
+        (frame.width, frame.height, frame.encoding),
+        (640, 480, PixelEncoding::Bgr8)
+    );
     assert_eq!(frame.data.len(), 640 * 480 * 3);
-    let next = frames.recv_timeout(Duration::from_secs(2)).await.expect("another frame").message;
+    let next = frames
+        .recv_timeout(Duration::from_secs(2))
+        .await
+        .expect("another frame")
+        .message;
     assert!(next.header.seq > frame.header.seq);
 
-    let telemetry = telemetry.recv_timeout(Duration::from_secs(5)).await.expect("telemetry").message;
+    let telemetry = telemetry
+        .recv_timeout(Duration::from_secs(5))
+        .await
+        .expect("telemetry")
+        .message;
     assert_eq!(telemetry.link, LinkState::Simulated);
     assert!(telemetry.flying);
 
@@ -41,21 +56,36 @@ async fn sim_and_vision_processes_exchange_frames_and_observations() {
         while let Some(t) = truths.try_recv() {
             truth_by_frame.insert(t.message.frame_seq, t.message.projection);
         }
-        let Some(observation) = states.recv_timeout(Duration::from_secs(2)).await else { continue };
+        let Some(observation) = states.recv_timeout(Duration::from_secs(2)).await else {
+            continue;
+        };
         let observation = observation.message;
         while let Some(t) = truths.try_recv() {
             truth_by_frame.insert(t.message.frame_seq, t.message.projection);
         }
-        let Some(truth) = truth_by_frame.get(&observation.frame_seq) else { continue };
+        let Some(truth) = truth_by_frame.get(&observation.frame_seq) else {
+            continue;
+        };
         assert!(truth.in_view);
-        assert!(observation.valid, "vision lost the payload in frame {}", observation.frame_seq);
+        assert!(
+            observation.valid,
+            "vision lost the payload in frame {}",
+            observation.frame_seq
+        );
         // A few pixels: blur, noise and pixel-grid effects on a ~16 px blob.
         let error_px = (observation.u_px - truth.u_px).hypot(observation.v_px - truth.v_px);
-        assert!(error_px < 2.0, "frame {}: centre off by {error_px:.2} px", observation.frame_seq);
+        assert!(
+            error_px < 2.0,
+            "frame {}: centre off by {error_px:.2} px",
+            observation.frame_seq
+        );
         assert!((observation.state.u_frac - observation.u_px / 640.0).abs() < 1e-12);
         checked += 1;
     }
-    assert_eq!(checked, 20, "matched only {checked} observations to ground truth");
+    assert_eq!(
+        checked, 20,
+        "matched only {checked} observations to ground truth"
+    );
 
     assert!(vision.stop().await.success());
     assert!(sim.stop().await.success());

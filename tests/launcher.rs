@@ -9,7 +9,11 @@ use tokio::io::{AsyncBufReadExt, BufReader};
 use tokio::process::Command;
 
 /// Reads launcher output until a line contains `needle`; returns that line.
-async fn wait_for_line(lines: &mut tokio::io::Lines<BufReader<tokio::process::ChildStdout>>, needle: &str, timeout: Duration) -> String {
+async fn wait_for_line(
+    lines: &mut tokio::io::Lines<BufReader<tokio::process::ChildStdout>>,
+    needle: &str,
+    timeout: Duration,
+) -> String {
     let deadline = tokio::time::Instant::now() + timeout;
     loop {
         match tokio::time::timeout_at(deadline, lines.next_line()).await {
@@ -66,23 +70,37 @@ async fn launcher_starts_every_node_restarts_a_killed_one_and_stops_all_on_ctrl_
     assert!(vision_pid > 0, "vision started: {started:?}");
 
     // Join the launcher's hub and see every node on the bus.
-    let hub_client = skyhook_bus::BusArgs::connecting_to(drone.clone(), &hub_endpoint, ClockMode::Wall);
-    let bus = skyhook_bus::Bus::open(&hub_client, "test", skyhook_bus::ClockRole::Owner).await.unwrap();
+    let hub_client =
+        skyhook_bus::BusArgs::connecting_to(drone.clone(), &hub_endpoint, ClockMode::Wall);
+    let bus = skyhook_bus::Bus::open(&hub_client, "test", skyhook_bus::ClockRole::Owner)
+        .await
+        .unwrap();
     for node in ["sim", "vision", "adapter", "planner"] {
         wait_alive(&bus, &drone, node, Duration::from_secs(10)).await;
     }
 
     // SIGKILL vision: the launcher starts it again.
-    nix::sys::signal::kill(nix::unistd::Pid::from_raw(vision_pid), nix::sys::signal::Signal::SIGKILL).unwrap();
+    nix::sys::signal::kill(
+        nix::unistd::Pid::from_raw(vision_pid),
+        nix::sys::signal::Signal::SIGKILL,
+    )
+    .unwrap();
     let restarted = wait_for_line(&mut lines, "started vision", Duration::from_secs(10)).await;
     assert!(restarted.contains("restart 1"), "{restarted}");
     assert_ne!(pid_in(&restarted), vision_pid);
     wait_alive(&bus, &drone, "vision", Duration::from_secs(10)).await;
 
     // Ctrl-C: every node stops, the launcher exits cleanly.
-    nix::sys::signal::kill(nix::unistd::Pid::from_raw(launcher.id().unwrap() as i32), nix::sys::signal::Signal::SIGINT).unwrap();
+    nix::sys::signal::kill(
+        nix::unistd::Pid::from_raw(launcher.id().unwrap() as i32),
+        nix::sys::signal::Signal::SIGINT,
+    )
+    .unwrap();
     wait_for_line(&mut lines, "all nodes stopped", Duration::from_secs(15)).await;
-    let status = tokio::time::timeout(Duration::from_secs(10), launcher.wait()).await.unwrap().unwrap();
+    let status = tokio::time::timeout(Duration::from_secs(10), launcher.wait())
+        .await
+        .unwrap()
+        .unwrap();
     assert!(status.success(), "launcher exit: {status}");
     bus.close().await;
     let _ = std::fs::remove_dir_all(&dir);

@@ -23,7 +23,10 @@ async fn fly(seed: u64) -> Episode {
     let drone = unique_drone("lockstep");
     let bus = hub.join(&drone, ClockMode::Sim).await;
     let mut commands = bus.subscriber(CMD_VEL, Delivery::FIFO).await.unwrap();
-    let mut truths = bus.subscriber(SIM_TRUTH, Delivery::Fifo { capacity: 4096 }).await.unwrap();
+    let mut truths = bus
+        .subscriber(SIM_TRUTH, Delivery::Fifo { capacity: 4096 })
+        .await
+        .unwrap();
     let vision = NodeProcess::start("skyhook-vision", &[], &hub, &drone, ClockMode::Sim);
     let planner = NodeProcess::start("skyhook-planner", &[], &hub, &drone, ClockMode::Sim);
     wait_alive(&bus, &drone, "vision", Duration::from_secs(10)).await;
@@ -32,7 +35,14 @@ async fn fly(seed: u64) -> Episode {
     let ticks_arg = TICKS.to_string();
     let mut sim = NodeProcess::start(
         "skyhook-sim",
-        &["--seed", &seed_arg, "--ticks", &ticks_arg, "--command-timeout-s", "20"],
+        &[
+            "--seed",
+            &seed_arg,
+            "--ticks",
+            &ticks_arg,
+            "--command-timeout-s",
+            "20",
+        ],
         &hub,
         &drone,
         ClockMode::Sim,
@@ -43,16 +53,24 @@ async fn fly(seed: u64) -> Episode {
         .unwrap();
     assert!(status.success(), "sim exited with {status}");
 
-    let mut episode = Episode { commands: BTreeMap::new(), truth: BTreeMap::new() };
+    let mut episode = Episode {
+        commands: BTreeMap::new(),
+        truth: BTreeMap::new(),
+    };
     while let Some(r) = commands.recv_timeout(Duration::from_millis(300)).await {
         let v = r.message.velocity;
         // A resent tick is answered again with the same command.
-        let previous = episode.commands.insert(r.message.tick, [v.x_mps, v.y_mps, v.z_mps]);
+        let previous = episode
+            .commands
+            .insert(r.message.tick, [v.x_mps, v.y_mps, v.z_mps]);
         assert!(previous.is_none_or(|p| p == [v.x_mps, v.y_mps, v.z_mps]));
     }
     while let Some(r) = truths.recv_timeout(Duration::from_millis(300)).await {
         let t = r.message;
-        episode.truth.insert(t.header.stamp.sim_time_ns, (t.drone_position_m, t.payload_position_m));
+        episode.truth.insert(
+            t.header.stamp.sim_time_ns,
+            (t.drone_position_m, t.payload_position_m),
+        );
     }
     vision.stop().await;
     planner.stop().await;
@@ -64,11 +82,26 @@ async fn fly(seed: u64) -> Episode {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn same_seed_gives_the_same_episode_through_real_processes() {
     let first = fly(5).await;
-    assert_eq!(first.commands.keys().copied().collect::<Vec<_>>(), (0..TICKS).collect::<Vec<_>>(), "a command for every tick");
+    assert_eq!(
+        first.commands.keys().copied().collect::<Vec<_>>(),
+        (0..TICKS).collect::<Vec<_>>(),
+        "a command for every tick"
+    );
     // 8 frames per 0.25 s tick (the camera is triggered on the tick grid in simulation time).
-    assert_eq!(first.truth.len() as u64, TICKS * 8, "every frame's ground truth");
-    let moved = first.commands.values().filter(|v| v.iter().any(|c| c.abs() > 1e-3)).count();
-    assert!(moved > TICKS as usize / 2, "the planner flew: {moved} non-zero commands");
+    assert_eq!(
+        first.truth.len() as u64,
+        TICKS * 8,
+        "every frame's ground truth"
+    );
+    let moved = first
+        .commands
+        .values()
+        .filter(|v| v.iter().any(|c| c.abs() > 1e-3))
+        .count();
+    assert!(
+        moved > TICKS as usize / 2,
+        "the planner flew: {moved} non-zero commands"
+    );
 
     let again = fly(5).await;
     assert_eq!(first, again, "same seed, same flight");

@@ -11,7 +11,11 @@ fn command(tick: u64) -> VelocityCommand {
     VelocityCommand {
         header: Header::default(),
         tick,
-        velocity: Velocity3 { x_mps: 0.1, y_mps: 0.0, z_mps: 0.0 },
+        velocity: Velocity3 {
+            x_mps: 0.1,
+            y_mps: 0.0,
+            z_mps: 0.0,
+        },
         yaw_rate_radps: 0.0,
         ttl_ms: 500,
     }
@@ -50,7 +54,11 @@ async fn typed_subscriber_counts_bad_payloads_and_delivers_every_valid_one() {
     let sender = hub.join(&drone, ClockMode::Wall).await;
     let mut commands = receiver.subscriber(CMD_VEL, Delivery::FIFO).await.unwrap();
     let publisher = sender.publisher(CMD_VEL).await.unwrap();
-    assert!(publisher.wait_for_subscribers(Duration::from_secs(10)).await);
+    assert!(
+        publisher
+            .wait_for_subscribers(Duration::from_secs(10))
+            .await
+    );
 
     let valid = encode(&command(0)).unwrap();
     let bad = bad_payloads(&valid);
@@ -63,10 +71,17 @@ async fn typed_subscriber_counts_bad_payloads_and_delivers_every_valid_one() {
     }
     let mut ticks = Vec::new();
     while ticks.len() < rounds as usize {
-        let r = commands.recv_timeout(Duration::from_secs(10)).await.expect("every valid command arrives");
+        let r = commands
+            .recv_timeout(Duration::from_secs(10))
+            .await
+            .expect("every valid command arrives");
         ticks.push(r.message.tick);
     }
-    assert_eq!(ticks, (0..rounds).collect::<Vec<_>>(), "valid commands in order, none lost");
+    assert_eq!(
+        ticks,
+        (0..rounds).collect::<Vec<_>>(),
+        "valid commands in order, none lost"
+    );
     // Give the last bad payloads time to be counted.
     let expected = (rounds as usize * bad.len()) as u64;
     let deadline = tokio::time::Instant::now() + Duration::from_secs(5);
@@ -126,13 +141,22 @@ async fn vision_process_keeps_tracking_through_a_flood_of_malformed_frames() {
     }
     let mut answered = Vec::new();
     while answered.len() < rounds as usize {
-        let r = states.recv_timeout(Duration::from_secs(10)).await.expect("an observation per valid frame");
+        let r = states
+            .recv_timeout(Duration::from_secs(10))
+            .await
+            .expect("an observation per valid frame");
         assert!(!r.message.valid, "a grey frame has no payload");
         answered.push(r.message.tick);
     }
     assert_eq!(answered, (0..rounds).collect::<Vec<_>>());
-    assert!(is_alive(&bus, &drone, "vision").await, "vision still on the bus");
-    assert!(vision.stop().await.success(), "vision exits cleanly after the flood");
+    assert!(
+        is_alive(&bus, &drone, "vision").await,
+        "vision still on the bus"
+    );
+    assert!(
+        vision.stop().await.success(),
+        "vision exits cleanly after the flood"
+    );
     bus.close().await;
     hub.close().await;
 }

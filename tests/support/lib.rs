@@ -15,7 +15,10 @@ use tokio::process::{Child, Command};
 /// Where the workspace's binaries are: beside the directory holding this test executable.
 pub fn bin_path(name: &str) -> PathBuf {
     let exe = std::env::current_exe().expect("test executable path");
-    let dir = exe.parent().and_then(|d| d.parent()).expect("target directory");
+    let dir = exe
+        .parent()
+        .and_then(|d| d.parent())
+        .expect("target directory");
     let path = dir.join(name);
     assert!(
         path.exists(),
@@ -30,7 +33,11 @@ pub fn workspace_root() -> PathBuf {
 }
 
 pub fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
+    std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port()
 }
 
 /// A unique drone id per test in this process.
@@ -51,18 +58,28 @@ impl Hub {
         let endpoint = format!("tcp/127.0.0.1:{}", free_port());
         let mut config = zenoh::Config::default();
         config.insert_json5("mode", r#""router""#).unwrap();
-        config.insert_json5("scouting/multicast/enabled", "false").unwrap();
         config
-            .insert_json5("listen/endpoints", &serde_json::to_string(&[&endpoint]).unwrap())
+            .insert_json5("scouting/multicast/enabled", "false")
+            .unwrap();
+        config
+            .insert_json5(
+                "listen/endpoints",
+                &serde_json::to_string(&[&endpoint]).unwrap(),
+            )
             .unwrap();
         let session = zenoh::open(config).await.expect("hub opens");
-        Self { endpoint, session: Some(session) }
+        Self {
+            endpoint,
+            session: Some(session),
+        }
     }
 
     /// A session for the test itself, joined to this hub.
     pub async fn join(&self, drone: &DroneId, clock: ClockMode) -> Bus {
         let args = BusArgs::connecting_to(drone.clone(), &self.endpoint, clock);
-        Bus::open(&args, "test", ClockRole::Owner).await.expect("test session opens")
+        Bus::open(&args, "test", ClockRole::Owner)
+            .await
+            .expect("test session opens")
     }
 
     pub async fn close(mut self) {
@@ -79,22 +96,37 @@ pub struct NodeProcess {
 }
 
 impl NodeProcess {
-    pub fn start(program: &str, args: &[&str], hub: &Hub, drone: &DroneId, clock: ClockMode) -> Self {
+    pub fn start(
+        program: &str,
+        args: &[&str],
+        hub: &Hub,
+        drone: &DroneId,
+        clock: ClockMode,
+    ) -> Self {
         let child = Command::new(bin_path(program))
             .args(args)
             .current_dir(workspace_root())
             .env("SKYHOOK_CONNECT", &hub.endpoint)
             .env("SKYHOOK_DRONE", drone.as_str())
-            .env("SKYHOOK_CLOCK", match clock {
-                ClockMode::Wall => "wall",
-                ClockMode::Sim => "sim",
-            })
-            .env("RUST_LOG", std::env::var("RUST_LOG").unwrap_or_else(|_| "warn".into()))
+            .env(
+                "SKYHOOK_CLOCK",
+                match clock {
+                    ClockMode::Wall => "wall",
+                    ClockMode::Sim => "sim",
+                },
+            )
+            .env(
+                "RUST_LOG",
+                std::env::var("RUST_LOG").unwrap_or_else(|_| "warn".into()),
+            )
             .stdin(Stdio::null())
             .kill_on_drop(true)
             .spawn()
             .unwrap_or_else(|e| panic!("starting {program}: {e}"));
-        Self { name: program.to_owned(), child }
+        Self {
+            name: program.to_owned(),
+            child,
+        }
     }
 
     pub fn pid(&self) -> u32 {
@@ -104,7 +136,10 @@ impl NodeProcess {
     /// Asks the process to stop (SIGTERM) and waits for it.
     pub async fn stop(mut self) -> std::process::ExitStatus {
         if let Some(pid) = self.child.id() {
-            let _ = nix::sys::signal::kill(nix::unistd::Pid::from_raw(pid as i32), nix::sys::signal::Signal::SIGTERM);
+            let _ = nix::sys::signal::kill(
+                nix::unistd::Pid::from_raw(pid as i32),
+                nix::sys::signal::Signal::SIGTERM,
+            );
         }
         tokio::time::timeout(Duration::from_secs(10), self.child.wait())
             .await
@@ -128,14 +163,22 @@ pub async fn wait_alive(bus: &Bus, drone: &DroneId, node: &str, timeout: Duratio
         if found {
             return;
         }
-        assert!(tokio::time::Instant::now() < deadline, "{node} never joined the bus as {key}");
+        assert!(
+            tokio::time::Instant::now() < deadline,
+            "{node} never joined the bus as {key}"
+        );
         tokio::time::sleep(Duration::from_millis(50)).await;
     }
 }
 
 /// Whether `node`'s liveliness token is visible now.
 pub async fn is_alive(bus: &Bus, drone: &DroneId, node: &str) -> bool {
-    let replies = bus.session().liveliness().get(drone.alive_key(node)).await.unwrap();
+    let replies = bus
+        .session()
+        .liveliness()
+        .get(drone.alive_key(node))
+        .await
+        .unwrap();
     let mut found = false;
     while let Ok(reply) = replies.recv_async().await {
         found |= reply.result().is_ok();

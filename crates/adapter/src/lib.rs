@@ -41,7 +41,10 @@ pub struct TestTimeData {
 
 impl TestTimeData {
     pub fn new(window: Option<usize>) -> Self {
-        Self { transitions: VecDeque::new(), window }
+        Self {
+            transitions: VecDeque::new(),
+            window,
+        }
     }
     pub fn push(&mut self, t: Transition) {
         self.transitions.push_back(t);
@@ -78,7 +81,11 @@ pub fn prior(dim: usize, data: &TestTimeData) -> LatentPosterior {
     }
 }
 
-pub async fn run(bus: Bus, options: AdapterOptions, shutdown: impl std::future::Future<Output = ()>) -> anyhow::Result<()> {
+pub async fn run(
+    bus: Bus,
+    options: AdapterOptions,
+    shutdown: impl std::future::Future<Output = ()>,
+) -> anyhow::Result<()> {
     let mut transitions = bus.subscriber(TRANSITION, Delivery::FIFO).await?;
     let mut phases = bus.subscriber(PHASE, Delivery::FIFO).await?;
     let posterior = bus.publisher(POSTERIOR).await?;

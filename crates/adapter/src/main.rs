@@ -30,13 +30,22 @@ struct Args {
 async fn main() -> anyhow::Result<()> {
     init_tracing();
     let args = Args::parse();
-    anyhow::ensure!((1..=skyhook_msgs::MAX_LATENT_DIM).contains(&args.latent_dim), "--latent-dim must be within 1..={}", skyhook_msgs::MAX_LATENT_DIM);
-    anyhow::ensure!(args.rate_hz.is_finite() && (0.1..=1000.0).contains(&args.rate_hz), "--rate-hz must be within 0.1..=1000");
+    anyhow::ensure!(
+        (1..=skyhook_msgs::MAX_LATENT_DIM).contains(&args.latent_dim),
+        "--latent-dim must be within 1..={}",
+        skyhook_msgs::MAX_LATENT_DIM
+    );
+    anyhow::ensure!(
+        args.rate_hz.is_finite() && (0.1..=1000.0).contains(&args.rate_hz),
+        "--rate-hz must be within 0.1..=1000"
+    );
     let options = AdapterOptions {
         latent_dim: args.latent_dim,
         window: args.window,
         publish_period: Duration::from_secs_f64(1.0 / args.rate_hz),
     };
-    let bus = Bus::open(&args.bus, "adapter", ClockRole::Follower).await.context("joining the bus")?;
+    let bus = Bus::open(&args.bus, "adapter", ClockRole::Follower)
+        .await
+        .context("joining the bus")?;
     skyhook_adapter::run(bus, options, shutdown_signal()).await
 }

@@ -12,6 +12,6 @@ pub mod staleness;
 mod typed;
 
 pub use clock::{unix_time_ns, Clock, ClockMode};
-pub use staleness::{CommandGate, Rejected};
 pub use node::{init_tracing, shutdown_signal, Bus, BusArgs, BusError, ClockRole};
+pub use staleness::{CommandGate, Rejected};
 pub use typed::{Delivery, Publisher, Received, SubscriberStats, TypedSubscriber};

@@ -85,13 +85,17 @@ impl BusArgs {
     pub fn zenoh_config(&self) -> Result<zenoh::Config, BusError> {
         let (origin, text) = match &self.zenoh_config {
             Some(path) => {
-                let text = std::fs::read_to_string(path).map_err(|source| BusError::ReadConfig {
-                    path: path.clone(),
-                    source,
-                })?;
+                let text =
+                    std::fs::read_to_string(path).map_err(|source| BusError::ReadConfig {
+                        path: path.clone(),
+                        source,
+                    })?;
                 (path.display().to_string(), text)
             }
-            None => ("(built-in peer.json5)".to_owned(), DEFAULT_PEER_CONFIG.to_owned()),
+            None => (
+                "(built-in peer.json5)".to_owned(),
+                DEFAULT_PEER_CONFIG.to_owned(),
+            ),
         };
         let config_error = |source| BusError::Config {
             origin: origin.clone(),
@@ -149,8 +153,7 @@ impl Bus {
                 source,
             })?;
         let clock = Clock::new(args.clock);
-        let clock_task = if args.clock == ClockMode::Sim && role == ClockRole::Follower
-        {
+        let clock_task = if args.clock == ClockMode::Sim && role == ClockRole::Follower {
             let mut sub = TypedSubscriber::<skyhook_msgs::Clock>::declare(
                 &session,
                 CLOCK.key(&drone),
@@ -198,7 +201,13 @@ impl Bus {
 
     /// A lossless publisher: a congested link makes it wait rather than drop.
     pub async fn publisher<T: Message>(&self, topic: Topic<T>) -> Result<Publisher<T>, BusError> {
-        Publisher::declare(&self.session, topic.key(&self.drone), self.clock.clone(), true).await
+        Publisher::declare(
+            &self.session,
+            topic.key(&self.drone),
+            self.clock.clone(),
+            true,
+        )
+        .await
     }
 
     /// A publisher that drops messages on a congested link (high-rate data in wall-clock mode).
@@ -206,7 +215,13 @@ impl Bus {
         &self,
         topic: Topic<T>,
     ) -> Result<Publisher<T>, BusError> {
-        Publisher::declare(&self.session, topic.key(&self.drone), self.clock.clone(), false).await
+        Publisher::declare(
+            &self.session,
+            topic.key(&self.drone),
+            self.clock.clone(),
+            false,
+        )
+        .await
     }
 
     pub async fn subscriber<T: Message>(
@@ -255,8 +270,9 @@ pub async fn shutdown_signal() {
 
 /// Logs to stderr, filtered by `RUST_LOG` (default: info for Skyhook, warnings for Zenoh).
 pub fn init_tracing() {
-    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
-        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info,zenoh=warn,zenoh_transport=warn"));
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| {
+        tracing_subscriber::EnvFilter::new("info,zenoh=warn,zenoh_transport=warn")
+    });
     let _ = tracing_subscriber::fmt()
         .with_env_filter(filter)
         .with_writer(std::io::stderr)

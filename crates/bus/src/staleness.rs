@@ -66,7 +66,9 @@ impl CommandGate {
 
     /// The velocity to fly now: the live command's, or zero (hover).
     pub fn velocity(&mut self, clock: &Clock) -> Velocity3 {
-        self.live(clock).map(|c| c.velocity).unwrap_or(Velocity3::ZERO)
+        self.live(clock)
+            .map(|c| c.velocity)
+            .unwrap_or(Velocity3::ZERO)
     }
 
     /// The command in force, if it has not expired; an expired one is forgotten.
@@ -126,12 +128,28 @@ mod tests {
         let clock = Clock::simulated();
         let mut gate = CommandGate::new();
         clock.advance_to_ns(2_000_000_000);
-        let err = gate.offer(command(1, 1_000_000_000, 500), &clock).unwrap_err();
-        assert!(matches!(err, Rejected::Stale { age_ms: 1000, ttl_ms: 500 }));
+        let err = gate
+            .offer(command(1, 1_000_000_000, 500), &clock)
+            .unwrap_err();
+        assert!(matches!(
+            err,
+            Rejected::Stale {
+                age_ms: 1000,
+                ttl_ms: 500
+            }
+        ));
         assert_eq!(gate.stale_count, 1);
         gate.offer(command(5, 2_000_000_000, 500), &clock).unwrap();
-        let err = gate.offer(command(4, 2_000_000_000, 500), &clock).unwrap_err();
-        assert!(matches!(err, Rejected::Superseded { tick: 4, current: 5 }));
+        let err = gate
+            .offer(command(4, 2_000_000_000, 500), &clock)
+            .unwrap_err();
+        assert!(matches!(
+            err,
+            Rejected::Superseded {
+                tick: 4,
+                current: 5
+            }
+        ));
         assert_eq!(gate.velocity(&clock).x_mps, 0.3);
     }
 }

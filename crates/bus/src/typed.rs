@@ -150,13 +150,10 @@ impl<T: Message> Publisher<T> {
 
     /// Publishes raw bytes on this key: for tests that must send malformed payloads.
     pub async fn put_bytes(&self, bytes: Vec<u8>) -> Result<(), BusError> {
-        self.inner
-            .put(bytes)
-            .await
-            .map_err(|source| BusError::Put {
-                key: self.key.clone(),
-                source,
-            })
+        self.inner.put(bytes).await.map_err(|source| BusError::Put {
+            key: self.key.clone(),
+            source,
+        })
     }
 
     /// Whether at least one subscriber currently matches this key.
@@ -267,7 +264,10 @@ impl<T: Message> TypedSubscriber<T> {
 
     /// The next valid message, or `None` if none arrives within `timeout`.
     pub async fn recv_timeout(&mut self, timeout: Duration) -> Option<Received<T>> {
-        tokio::time::timeout(timeout, self.recv()).await.ok().flatten()
+        tokio::time::timeout(timeout, self.recv())
+            .await
+            .ok()
+            .flatten()
     }
 
     /// Whatever is waiting, without blocking. With [`Delivery::Latest`], the newest message

@@ -23,7 +23,9 @@ fn percentile(sorted: &[f64], p: f64) -> f64 {
 const BENCH_DRONE: &str = "bench";
 
 fn free_port() -> anyhow::Result<u16> {
-    Ok(std::net::TcpListener::bind("127.0.0.1:0")?.local_addr()?.port())
+    Ok(std::net::TcpListener::bind("127.0.0.1:0")?
+        .local_addr()?
+        .port())
 }
 
 /// Publishes `count` state-sized and frame-sized messages from a child process to this one,
@@ -35,12 +37,33 @@ pub async fn bus(state_count: usize, frame_count: usize) -> anyhow::Result<()> {
     let drone = DroneId::new(BENCH_DRONE)?;
     let args = BusArgs::connecting_to(drone.clone(), &endpoint, ClockMode::Wall);
     let bus = Bus::open(&args, "bench-receiver", ClockRole::Owner).await?;
-    let mut states = bus.subscriber(STATE, Delivery::Fifo { capacity: state_count + 16 }).await?;
-    let mut frames = bus.subscriber(CAMERA_FRAME, Delivery::Fifo { capacity: frame_count + 16 }).await?;
+    let mut states = bus
+        .subscriber(
+            STATE,
+            Delivery::Fifo {
+                capacity: state_count + 16,
+            },
+        )
+        .await?;
+    let mut frames = bus
+        .subscriber(
+            CAMERA_FRAME,
+            Delivery::Fifo {
+                capacity: frame_count + 16,
+            },
+        )
+        .await?;
 
     let exe = std::env::current_exe()?;
     let mut child = tokio::process::Command::new(exe)
-        .args(["bench", "bus-publisher", "--state-count", &state_count.to_string(), "--frame-count", &frame_count.to_string()])
+        .args([
+            "bench",
+            "bus-publisher",
+            "--state-count",
+            &state_count.to_string(),
+            "--frame-count",
+            &frame_count.to_string(),
+        ])
         .env("SKYHOOK_CONNECT", &endpoint)
         .env("SKYHOOK_DRONE", BENCH_DRONE)
         .kill_on_drop(true)
@@ -51,7 +74,9 @@ pub async fn bus(state_count: usize, frame_count: usize) -> anyhow::Result<()> {
     let mut frame_ms = Vec::with_capacity(frame_count);
     let deadline = Duration::from_secs(60);
     let started = Instant::now();
-    while (state_ms.len() < state_count || frame_ms.len() < frame_count) && started.elapsed() < deadline {
+    while (state_ms.len() < state_count || frame_ms.len() < frame_count)
+        && started.elapsed() < deadline
+    {
         tokio::select! {
             Some(r) = states.recv() => state_ms.push((unix_time_ns() as f64 - r.message.header.stamp.wall_time_ns as f64) / 1e6),
             Some(r) = frames.recv() => frame_ms.push((unix_time_ns() as f64 - r.message.header.stamp.wall_time_ns as f64) / 1e6),
@@ -60,11 +85,26 @@ pub async fn bus(state_count: usize, frame_count: usize) -> anyhow::Result<()> {
     }
     let status = child.wait().await?;
     anyhow::ensure!(status.success(), "the publishing process failed: {status}");
-    for (name, mut samples, total) in [("state", state_ms, state_count), ("frame", frame_ms, frame_count)] {
+    for (name, mut samples, total) in [
+        ("state", state_ms, state_count),
+        ("frame", frame_ms, frame_count),
+    ] {
         samples.sort_by(f64::total_cmp);
-        figure(&format!("bus.{name}.latency_p50"), percentile(&samples, 50.0), "ms");
-        figure(&format!("bus.{name}.latency_p99"), percentile(&samples, 99.0), "ms");
-        figure(&format!("bus.{name}.received"), samples.len() as f64 / total as f64 * 100.0, "%");
+        figure(
+            &format!("bus.{name}.latency_p50"),
+            percentile(&samples, 50.0),
+            "ms",
+        );
+        figure(
+            &format!("bus.{name}.latency_p99"),
+            percentile(&samples, 99.0),
+            "ms",
+        );
+        figure(
+            &format!("bus.{name}.received"),
+            samples.len() as f64 / total as f64 * 100.0,
+            "%",
+        );
     }
     bus.close().await;
     let _ = hub.close().await;
@@ -78,8 +118,14 @@ pub async fn bus_publisher(state_count: usize, frame_count: usize) -> anyhow::Re
     let bus = Bus::open(&args, "bench-publisher", ClockRole::Owner).await?;
     let states = bus.publisher(STATE).await?;
     let frames = bus.publisher(CAMERA_FRAME).await?;
-    anyhow::ensure!(states.wait_for_subscribers(Duration::from_secs(10)).await, "no receiver for states");
-    anyhow::ensure!(frames.wait_for_subscribers(Duration::from_secs(10)).await, "no receiver for frames");
+    anyhow::ensure!(
+        states.wait_for_subscribers(Duration::from_secs(10)).await,
+        "no receiver for states"
+    );
+    anyhow::ensure!(
+        frames.wait_for_subscribers(Duration::from_secs(10)).await,
+        "no receiver for frames"
+    );
     // A moment for the subscriber's declarations to settle on both paths.
     tokio::time::sleep(Duration::from_millis(300)).await;
     let observation = PayloadObservation {
@@ -88,7 +134,11 @@ pub async fn bus_publisher(state_count: usize, frame_count: usize) -> anyhow::Re
         frame_seq: 0,
         frame_stamp: Stamp::default(),
         valid: true,
-        state: PayloadState { u_frac: 0.5, v_frac: 0.35, area_frac: 7.5e-4 },
+        state: PayloadState {
+            u_frac: 0.5,
+            v_frac: 0.35,
+            area_frac: 7.5e-4,
+        },
         u_px: 320.0,
         v_px: 168.0,
         area_px2: 229.0,
@@ -135,18 +185,31 @@ pub fn sim(seconds: f64, frames: usize) -> anyhow::Result<()> {
     for i in 0..steps {
         if i % 250 == 0 {
             let t = world.time_s();
-            world.command_velocity(Vec3::new(0.4 * (t * 0.9).sin(), 0.1 * (t * 0.5).cos(), 0.2 * (t * 1.7).sin()));
+            world.command_velocity(Vec3::new(
+                0.4 * (t * 0.9).sin(),
+                0.1 * (t * 0.5).cos(),
+                0.2 * (t * 1.7).sin(),
+            ));
         }
         world.step();
     }
     let elapsed = started.elapsed().as_secs_f64();
     let steps_per_s = steps as f64 / elapsed;
     figure("sim.physics.steps_per_second", steps_per_s, "steps/s");
-    figure("sim.physics.real_time_factor", steps_per_s * world.dt_s(), "x");
+    figure(
+        "sim.physics.real_time_factor",
+        steps_per_s * world.dt_s(),
+        "x",
+    );
     figure("sim.physics.rate", 1.0 / world.dt_s(), "Hz");
 
     let mut rng = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(1);
-    let mut renderer = Renderer::new(world.camera.clone(), scenario.camera.noise_std, 0.0, &mut rng)?;
+    let mut renderer = Renderer::new(
+        world.camera.clone(),
+        scenario.camera.noise_std,
+        0.0,
+        &mut rng,
+    )?;
     let scene = world.scene();
     let started = Instant::now();
     for _ in 0..frames {
@@ -154,7 +217,12 @@ pub fn sim(seconds: f64, frames: usize) -> anyhow::Result<()> {
     }
     let per_s = frames as f64 / started.elapsed().as_secs_f64();
     figure("sim.render.frames_per_second", per_s, "frames/s");
-    let mut blurred = Renderer::new(world.camera.clone(), scenario.camera.noise_std, 0.02, &mut rng)?;
+    let mut blurred = Renderer::new(
+        world.camera.clone(),
+        scenario.camera.noise_std,
+        0.02,
+        &mut rng,
+    )?;
     let mut moving = scene.clone();
     for s in &mut moving.spheres {
         s.velocity_mps = Vec3::new(0.8, 0.0, 0.3);
@@ -163,6 +231,10 @@ pub fn sim(seconds: f64, frames: usize) -> anyhow::Result<()> {
     for _ in 0..frames {
         blurred.render(&moving, 1.0, &mut rng)?;
     }
-    figure("sim.render.motion_blur_frames_per_second", frames as f64 / started.elapsed().as_secs_f64(), "frames/s");
+    figure(
+        "sim.render.motion_blur_frames_per_second",
+        frames as f64 / started.elapsed().as_secs_f64(),
+        "frames/s",
+    );
     Ok(())
 }

@@ -60,16 +60,23 @@ pub struct NodeSpec {
 
 impl Deployment {
     pub fn load(path: &Path) -> anyhow::Result<Self> {
-        let text = std::fs::read_to_string(path).with_context(|| format!("reading deployment {}", path.display()))?;
-        let deployment: Deployment = toml::from_str(&text).with_context(|| format!("deployment {}", path.display()))?;
-        DroneId::new(deployment.drone.clone()).with_context(|| format!("deployment {}: field `drone`", path.display()))?;
+        let text = std::fs::read_to_string(path)
+            .with_context(|| format!("reading deployment {}", path.display()))?;
+        let deployment: Deployment =
+            toml::from_str(&text).with_context(|| format!("deployment {}", path.display()))?;
+        DroneId::new(deployment.drone.clone())
+            .with_context(|| format!("deployment {}: field `drone`", path.display()))?;
         if deployment.nodes.is_empty() {
             bail!("deployment {}: no [[nodes]]", path.display());
         }
         let mut names: Vec<&str> = deployment.nodes.iter().map(|n| n.name.as_str()).collect();
         names.sort_unstable();
         if let Some(w) = names.windows(2).find(|w| w[0] == w[1]) {
-            bail!("deployment {}: node name `{}` appears twice", path.display(), w[0]);
+            bail!(
+                "deployment {}: node name `{}` appears twice",
+                path.display(),
+                w[0]
+            );
         }
         Ok(deployment)
     }
@@ -79,7 +86,11 @@ impl Deployment {
 fn resolve_program(program: &str) -> anyhow::Result<PathBuf> {
     let candidate = PathBuf::from(program);
     if candidate.components().count() > 1 {
-        anyhow::ensure!(candidate.exists(), "node program {} does not exist", candidate.display());
+        anyhow::ensure!(
+            candidate.exists(),
+            "node program {} does not exist",
+            candidate.display()
+        );
         return Ok(candidate);
     }
     let dir = std::env::current_exe()
@@ -96,7 +107,9 @@ fn resolve_program(program: &str) -> anyhow::Result<PathBuf> {
     Ok(beside)
 }
 
-const COLOURS: [&str; 6] = ["\x1b[36m", "\x1b[33m", "\x1b[35m", "\x1b[32m", "\x1b[34m", "\x1b[31m"];
+const COLOURS: [&str; 6] = [
+    "\x1b[36m", "\x1b[33m", "\x1b[35m", "\x1b[32m", "\x1b[34m", "\x1b[31m",
+];
 const RESET: &str = "\x1b[0m";
 /// Longest wait between restarts of a crashing node.
 const MAX_BACKOFF: Duration = Duration::from_secs(5);
@@ -128,7 +141,11 @@ pub async fn up(deployment_path: &Path, stop_after: Option<Duration>) -> anyhow:
         } else {
             format!("[{}]", spec.name)
         };
-        nodes.push(Supervised { spec: spec.clone(), program, prefix });
+        nodes.push(Supervised {
+            spec: spec.clone(),
+            program,
+            prefix,
+        });
     }
 
     let hub_config = match &deployment.hub_config {
@@ -151,7 +168,9 @@ pub async fn up(deployment_path: &Path, stop_after: Option<Duration>) -> anyhow:
         let stopping = stopping.clone();
         let deployment = deployment.clone();
         let children_tx = children_tx.clone();
-        tasks.push(tokio::spawn(async move { supervise(node, deployment, stopping, children_tx).await }));
+        tasks.push(tokio::spawn(async move {
+            supervise(node, deployment, stopping, children_tx).await
+        }));
     }
     drop(children_tx);
 
@@ -180,7 +199,12 @@ pub async fn up(deployment_path: &Path, stop_after: Option<Duration>) -> anyhow:
     }
     say("shutting down");
     stopping.store(true, Ordering::SeqCst);
-    let pids: Vec<(String, u32)> = live.lock().unwrap_or_else(|p| p.into_inner()).iter().map(|(n, p)| (n.clone(), *p)).collect();
+    let pids: Vec<(String, u32)> = live
+        .lock()
+        .unwrap_or_else(|p| p.into_inner())
+        .iter()
+        .map(|(n, p)| (n.clone(), *p))
+        .collect();
     for (name, pid) in &pids {
         signal(*pid, nix::sys::signal::Signal::SIGTERM, name);
     }
@@ -192,7 +216,9 @@ pub async fn up(deployment_path: &Path, stop_after: Option<Duration>) -> anyhow:
         }
     }
     for (name, pid) in live.lock().unwrap_or_else(|p| p.into_inner()).iter() {
-        say(&format!("{name} did not stop within {STOP_GRACE:?}: killing it"));
+        say(&format!(
+            "{name} did not stop within {STOP_GRACE:?}: killing it"
+        ));
         signal(*pid, nix::sys::signal::Signal::SIGKILL, name);
     }
     let _ = hub.close().await;
@@ -212,15 +238,17 @@ pub async fn open_hub(endpoint: &str, config_path: &Path) -> anyhow::Result<zeno
     let text = if config_path.as_os_str().is_empty() {
         include_str!("../../../deploy/zenoh/hub.json5").to_owned()
     } else {
-        std::fs::read_to_string(config_path).with_context(|| format!("reading hub config {}", config_path.display()))?
+        std::fs::read_to_string(config_path)
+            .with_context(|| format!("reading hub config {}", config_path.display()))?
     };
-    let mut config = zenoh::Config::from_json5(&text).map_err(|e| anyhow::anyhow!("hub config: {e}"))?;
+    let mut config =
+        zenoh::Config::from_json5(&text).map_err(|e| anyhow::anyhow!("hub config: {e}"))?;
     config
         .insert_json5("listen/endpoints", &serde_json::to_string(&[endpoint])?)
         .map_err(|e| anyhow::anyhow!("hub endpoint {endpoint}: {e}"))?;
-    zenoh::open(config)
-        .await
-        .map_err(|e| anyhow::anyhow!("cannot open the hub on {endpoint} (is another deployment running?): {e}"))
+    zenoh::open(config).await.map_err(|e| {
+        anyhow::anyhow!("cannot open the hub on {endpoint} (is another deployment running?): {e}")
+    })
 }
 
 async fn supervise(
@@ -248,7 +276,11 @@ async fn supervise(
         say(&format!(
             "started {} (pid {pid}){}",
             node.spec.name,
-            if starts > 1 { format!(", restart {}", starts - 1) } else { String::new() }
+            if starts > 1 {
+                format!(", restart {}", starts - 1)
+            } else {
+                String::new()
+            }
         ));
         forward_output(&mut child, &node.prefix);
         let status = child.wait().await;
@@ -269,13 +301,20 @@ async fn supervise(
             Restart::Never => false,
         };
         if !restart {
-            say(&format!("{} exited ({how}); not restarting", node.spec.name));
+            say(&format!(
+                "{} exited ({how}); not restarting",
+                node.spec.name
+            ));
             break;
         }
         if ran >= HEALTHY_RUN {
             backoff = FIRST_BACKOFF;
         }
-        say(&format!("{} exited ({how}) after {:.1} s; restarting in {backoff:?}", node.spec.name, ran.as_secs_f64()));
+        say(&format!(
+            "{} exited ({how}) after {:.1} s; restarting in {backoff:?}",
+            node.spec.name,
+            ran.as_secs_f64()
+        ));
         tokio::time::sleep(backoff).await;
         backoff = (backoff * 2).min(MAX_BACKOFF);
     }
@@ -308,7 +347,9 @@ fn spawn(node: &Supervised, deployment: &Deployment) -> anyhow::Result<Child> {
         .stdout(std::process::Stdio::piped())
         .stderr(std::process::Stdio::piped())
         .kill_on_drop(true);
-    command.spawn().with_context(|| format!("spawning {}", node.program.display()))
+    command
+        .spawn()
+        .with_context(|| format!("spawning {}", node.program.display()))
 }
 
 fn forward_output(child: &mut Child, prefix: &str) {

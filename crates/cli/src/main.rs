@@ -78,7 +78,10 @@ enum BenchPart {
 }
 
 fn seconds(s: f64, flag: &str) -> anyhow::Result<Duration> {
-    anyhow::ensure!(s.is_finite() && s >= 0.0, "{flag} must be a non-negative number of seconds");
+    anyhow::ensure!(
+        s.is_finite() && s >= 0.0,
+        "{flag} must be a non-negative number of seconds"
+    );
     Ok(Duration::from_secs_f64(s))
 }
 
@@ -87,19 +90,40 @@ async fn main() -> anyhow::Result<()> {
     init_tracing();
     let cli = Cli::parse();
     match cli.command {
-        Command::Up { deployment, stop_after_s } => {
-            let stop_after = stop_after_s.map(|s| seconds(s, "--stop-after-s")).transpose()?;
+        Command::Up {
+            deployment,
+            stop_after_s,
+        } => {
+            let stop_after = stop_after_s
+                .map(|s| seconds(s, "--stop-after-s"))
+                .transpose()?;
             launcher::up(&deployment, stop_after).await
         }
-        Command::Monitor { bus, all, duration_s } => {
+        Command::Monitor {
+            bus,
+            all,
+            duration_s,
+        } => {
             let duration = duration_s.map(|s| seconds(s, "--duration-s")).transpose()?;
-            let key_expr = if all { format!("{}/**", skyhook_msgs::keys::ROOT) } else { bus.drone.everything() };
-            let session = Bus::open(&bus, "monitor", ClockRole::Owner).await.context("joining the bus")?;
+            let key_expr = if all {
+                format!("{}/**", skyhook_msgs::keys::ROOT)
+            } else {
+                bus.drone.everything()
+            };
+            let session = Bus::open(&bus, "monitor", ClockRole::Owner)
+                .await
+                .context("joining the bus")?;
             monitor::run(session, key_expr, duration).await
         }
         Command::Bench { part } => match part {
-            BenchPart::Bus { state_count, frame_count } => bench::bus(state_count, frame_count).await,
-            BenchPart::BusPublisher { state_count, frame_count } => bench::bus_publisher(state_count, frame_count).await,
+            BenchPart::Bus {
+                state_count,
+                frame_count,
+            } => bench::bus(state_count, frame_count).await,
+            BenchPart::BusPublisher {
+                state_count,
+                frame_count,
+            } => bench::bus_publisher(state_count, frame_count).await,
             BenchPart::Sim { seconds, frames } => bench::sim(seconds, frames),
         },
     }

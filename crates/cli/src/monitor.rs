@@ -21,7 +21,11 @@ struct KeyStats {
 
 impl KeyStats {
     fn rate_hz(&mut self, now: Instant) -> f64 {
-        while self.arrivals.front().is_some_and(|t| now.duration_since(*t) > RATE_WINDOW) {
+        while self
+            .arrivals
+            .front()
+            .is_some_and(|t| now.duration_since(*t) > RATE_WINDOW)
+        {
             self.arrivals.pop_front();
         }
         self.arrivals.len() as f64 / RATE_WINDOW.as_secs_f64()
@@ -32,20 +36,38 @@ impl KeyStats {
 pub fn summarise(message: &AnyMessage) -> String {
     let age_ms = |wall_ns: u64| (unix_time_ns() as i128 - wall_ns as i128) as f64 / 1e6;
     match message {
-        AnyMessage::CameraFrame(f) => format!("{}x{} {:?} tick {}", f.width, f.height, f.encoding, f.tick),
+        AnyMessage::CameraFrame(f) => {
+            format!("{}x{} {:?} tick {}", f.width, f.height, f.encoding, f.tick)
+        }
         AnyMessage::PayloadObservation(o) if o.valid => format!(
             "u {:.3} v {:.3} area {:.2e} ({:.0}, {:.0}) px, {:.0} px², frame age {:.1} ms",
-            o.state.u_frac, o.state.v_frac, o.state.area_frac, o.u_px, o.v_px, o.area_px2, age_ms(o.frame_stamp.wall_time_ns)
+            o.state.u_frac,
+            o.state.v_frac,
+            o.state.area_frac,
+            o.u_px,
+            o.v_px,
+            o.area_px2,
+            age_ms(o.frame_stamp.wall_time_ns)
         ),
         AnyMessage::PayloadObservation(o) => format!("invalid (tick {})", o.tick),
         AnyMessage::Transition(t) => format!(
             "tick {} a ({:+.2}, {:+.2}, {:+.2}) m/s, {} history",
-            t.tick, t.action.x_mps, t.action.y_mps, t.action.z_mps, t.history.len()
+            t.tick,
+            t.action.x_mps,
+            t.action.y_mps,
+            t.action.z_mps,
+            t.history.len()
         ),
         AnyMessage::LatentPosterior(p) => format!(
             "mean {:?} var {:?} from {} transitions, {} steps",
-            p.mean.iter().map(|m| (m * 1000.0).round() / 1000.0).collect::<Vec<_>>(),
-            p.variance.iter().map(|v| (v * 1000.0).round() / 1000.0).collect::<Vec<_>>(),
+            p.mean
+                .iter()
+                .map(|m| (m * 1000.0).round() / 1000.0)
+                .collect::<Vec<_>>(),
+            p.variance
+                .iter()
+                .map(|v| (v * 1000.0).round() / 1000.0)
+                .collect::<Vec<_>>(),
             p.transitions_used,
             p.steps
         ),
@@ -79,7 +101,11 @@ pub fn summarise(message: &AnyMessage) -> String {
             if g.cable_taut { "taut" } else { "slack" },
             g.cable_length_m
         ),
-        AnyMessage::Clock(c) => format!("t {:.2} s, tick {}", c.header.stamp.sim_time_ns as f64 * 1e-9, c.tick),
+        AnyMessage::Clock(c) => format!(
+            "t {:.2} s, tick {}",
+            c.header.stamp.sim_time_ns as f64 * 1e-9,
+            c.tick
+        ),
     }
 }
 
@@ -91,7 +117,10 @@ pub async fn run(bus: Bus, key_expr: String, duration: Option<Duration>) -> anyh
         .session()
         .declare_subscriber(key_expr.clone())
         .callback(move |sample| {
-            let _ = tx.try_send((sample.key_expr().as_str().to_owned(), sample.payload().to_bytes().into_owned()));
+            let _ = tx.try_send((
+                sample.key_expr().as_str().to_owned(),
+                sample.payload().to_bytes().into_owned(),
+            ));
         })
         .await
         .map_err(|e| anyhow::anyhow!("subscribing to {key_expr}: {e}"))?;
@@ -151,18 +180,36 @@ pub async fn run(bus: Bus, key_expr: String, duration: Option<Duration>) -> anyh
     Ok(())
 }
 
-fn print_table(stats: &mut BTreeMap<String, KeyStats>, alive: &BTreeSet<String>, tty: bool, key_expr: &str) {
+fn print_table(
+    stats: &mut BTreeMap<String, KeyStats>,
+    alive: &BTreeSet<String>,
+    tty: bool,
+    key_expr: &str,
+) {
     let now = Instant::now();
     let mut out = String::new();
     if tty {
         out.push_str("\x1b[2J\x1b[H");
     }
     out.push_str(&format!("skyhook monitor: {key_expr}\n"));
-    out.push_str(&format!("nodes alive: {}\n", if alive.is_empty() { "none".to_owned() } else { alive.iter().cloned().collect::<Vec<_>>().join(", ") }));
-    out.push_str(&format!("{:<32} {:>8} {:>9} {:>8}  last\n", "key", "rate Hz", "messages", "rejected"));
+    out.push_str(&format!(
+        "nodes alive: {}\n",
+        if alive.is_empty() {
+            "none".to_owned()
+        } else {
+            alive.iter().cloned().collect::<Vec<_>>().join(", ")
+        }
+    ));
+    out.push_str(&format!(
+        "{:<32} {:>8} {:>9} {:>8}  last\n",
+        "key", "rate Hz", "messages", "rejected"
+    ));
     for (key, s) in stats.iter_mut() {
         let rate = s.rate_hz(now);
-        out.push_str(&format!("{key:<32} {rate:>8.1} {:>9} {:>8}  {}\n", s.total, s.rejected, s.last));
+        out.push_str(&format!(
+            "{key:<32} {rate:>8.1} {:>9} {:>8}  {}\n",
+            s.total, s.rejected, s.last
+        ));
         if let Some(e) = &s.last_error {
             out.push_str(&format!("{:<32} last rejection: {e}\n", ""));
         }

@@ -113,7 +113,11 @@ pub fn decode_any(suffix: &str, bytes: &[u8]) -> Result<AnyMessage, DecodeError>
         Telemetry::NAME => AnyMessage::Telemetry(decode(bytes)?),
         SimGroundTruth::NAME => AnyMessage::SimGroundTruth(decode(bytes)?),
         Clock::NAME => AnyMessage::Clock(decode(bytes)?),
-        other => return Err(DecodeError::UnknownTopic(format!("{suffix} (message {other})"))),
+        other => {
+            return Err(DecodeError::UnknownTopic(format!(
+                "{suffix} (message {other})"
+            )))
+        }
     })
 }
 
@@ -155,7 +159,10 @@ mod tests {
         let mut bytes = encode(&command()).unwrap();
         bytes.push(0);
         let err = decode::<VelocityCommand>(&bytes).unwrap_err();
-        assert!(matches!(err, DecodeError::TrailingBytes { count: 1, .. }), "{err}");
+        assert!(
+            matches!(err, DecodeError::TrailingBytes { count: 1, .. }),
+            "{err}"
+        );
     }
 
     #[test]

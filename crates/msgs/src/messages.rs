@@ -244,7 +244,9 @@ impl Validate for Transition {
     fn validate(&self) -> Result<(), InvalidField> {
         self.state.validate().map_err(|e| e.within("state"))?;
         self.action.validate().map_err(|e| e.within("action"))?;
-        self.next_state.validate().map_err(|e| e.within("next_state"))?;
+        self.next_state
+            .validate()
+            .map_err(|e| e.within("next_state"))?;
         length_within("history", self.history.len(), 0, MAX_HISTORY_STEPS)?;
         for (i, step) in self.history.iter().enumerate() {
             let at = format!("history[{i}]");
@@ -382,7 +384,8 @@ impl Validate for Reference {
             MAX_REFERENCE_WAYPOINTS,
         )?;
         for (i, w) in self.waypoints.iter().enumerate() {
-            w.validate().map_err(|e| e.within(&format!("waypoints[{i}]")))?;
+            w.validate()
+                .map_err(|e| e.within(&format!("waypoints[{i}]")))?;
         }
         Ok(())
     }
@@ -441,10 +444,7 @@ pub struct Telemetry {
 
 impl Validate for Telemetry {
     fn validate(&self) -> Result<(), InvalidField> {
-        all_finite(
-            "attitude",
-            &[self.pitch_deg, self.roll_deg, self.yaw_deg],
-        )?;
+        all_finite("attitude", &[self.pitch_deg, self.roll_deg, self.yaw_deg])?;
         self.velocity.validate().map_err(|e| e.within("velocity"))?;
         all_finite(
             "heights",

@@ -44,7 +44,10 @@ pub fn finite(field: &str, value: f64) -> Result<(), InvalidField> {
     if value.is_finite() {
         Ok(())
     } else {
-        Err(InvalidField::new(field, format!("must be finite, got {value}")))
+        Err(InvalidField::new(
+            field,
+            format!("must be finite, got {value}"),
+        ))
     }
 }
 

@@ -140,8 +140,11 @@ fn schema_file_describes_exactly_the_rust_types() {
                 match schema.structs.get(name) {
                     None => mismatches.push(format!("struct {name} is missing from messages.toml")),
                     Some(s) => {
-                        let file: Vec<(String, String)> =
-                            s.fields.iter().map(|f| (f.name.clone(), f.ty.clone())).collect();
+                        let file: Vec<(String, String)> = s
+                            .fields
+                            .iter()
+                            .map(|f| (f.name.clone(), f.ty.clone()))
+                            .collect();
                         if file != code {
                             mismatches.push(format!(
                                 "struct {name}: code has {code:?}, messages.toml has {file:?}"
@@ -166,10 +169,16 @@ fn schema_file_describes_exactly_the_rust_types() {
     }
     for name in schema.structs.keys().chain(schema.enums.keys()) {
         if !registry.contains_key(name) {
-            mismatches.push(format!("messages.toml describes {name}, which the code does not have"));
+            mismatches.push(format!(
+                "messages.toml describes {name}, which the code does not have"
+            ));
         }
     }
-    assert!(mismatches.is_empty(), "schemas/messages.toml disagrees with the code:\n{}", mismatches.join("\n"));
+    assert!(
+        mismatches.is_empty(),
+        "schemas/messages.toml disagrees with the code:\n{}",
+        mismatches.join("\n")
+    );
 }
 
 #[test]
@@ -184,7 +193,10 @@ fn key_table_lists_exactly_the_keys_in_code() {
         .iter()
         .map(|t| (t.suffix.to_owned(), t.message.to_owned()))
         .collect();
-    assert_eq!(from_file, from_code, "schemas/keys.toml disagrees with keys.rs");
+    assert_eq!(
+        from_file, from_code,
+        "schemas/keys.toml disagrees with keys.rs"
+    );
 }
 
 fn header(seq: u64) -> Header {
@@ -390,7 +402,10 @@ fn golden_bytes_match_both_ways() {
     let mut in_topics: Vec<_> = ALL_TOPICS.iter().map(|t| t.message).collect();
     in_topics.sort_unstable();
     in_topics.dedup();
-    assert_eq!(names, in_topics, "every message needs exactly one golden sample");
+    assert_eq!(
+        names, in_topics,
+        "every message needs exactly one golden sample"
+    );
 
     for (name, message) in samples {
         let path = schemas_dir().join("golden").join(format!("{name}.hex"));
@@ -402,9 +417,17 @@ fn golden_bytes_match_both_ways() {
         let text = std::fs::read_to_string(&path)
             .unwrap_or_else(|e| panic!("{}: {e} (bless with SKYHOOK_BLESS=1)", path.display()));
         let golden = hex::decode(text.trim()).unwrap();
-        assert_eq!(hex::encode(&bytes), hex::encode(&golden), "{name}: encoding differs from {}", path.display());
+        assert_eq!(
+            hex::encode(&bytes),
+            hex::encode(&golden),
+            "{name}: encoding differs from {}",
+            path.display()
+        );
         let decoded = decode_any(suffix_of(name), &golden).unwrap();
-        assert_eq!(decoded, message, "{name}: golden bytes decode to something else");
+        assert_eq!(
+            decoded, message,
+            "{name}: golden bytes decode to something else"
+        );
     }
 }
 
@@ -416,7 +439,11 @@ fn python_reference_decoder_reads_the_golden_observation() {
         .arg("--golden")
         .output()
         .expect("python3 runs (it is part of every supported machine)");
-    assert!(output.status.success(), "{}", String::from_utf8_lossy(&output.stderr));
+    assert!(
+        output.status.success(),
+        "{}",
+        String::from_utf8_lossy(&output.stderr)
+    );
     let decoded: serde_json::Value = serde_json::from_slice(&output.stdout).unwrap();
     let AnyMessage::PayloadObservation(expected) = samples()
         .into_iter()
@@ -428,8 +455,14 @@ fn python_reference_decoder_reads_the_golden_observation() {
     };
     assert_eq!(decoded["tick"], expected.tick);
     assert_eq!(decoded["valid"], expected.valid);
-    assert_eq!(decoded["state"]["area_frac"].as_f64().unwrap(), expected.state.area_frac);
+    assert_eq!(
+        decoded["state"]["area_frac"].as_f64().unwrap(),
+        expected.state.area_frac
+    );
     assert_eq!(decoded["u_px"].as_f64().unwrap(), expected.u_px);
-    assert_eq!(decoded["header"]["stamp"]["wall_time_ns"], expected.header.stamp.wall_time_ns);
+    assert_eq!(
+        decoded["header"]["stamp"]["wall_time_ns"],
+        expected.header.stamp.wall_time_ns
+    );
     assert_eq!(decoded["image_height"], expected.image_height);
 }

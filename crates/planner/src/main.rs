@@ -42,12 +42,21 @@ struct Args {
 async fn main() -> anyhow::Result<()> {
     init_tracing();
     let args = Args::parse();
-    anyhow::ensure!(args.rate_hz.is_finite() && (0.5..=100.0).contains(&args.rate_hz), "--rate-hz must be within 0.5..=100");
-    anyhow::ensure!((1..=skyhook_msgs::MAX_COMMAND_TTL_MS).contains(&args.ttl_ms), "--ttl-ms must be within 1..={}", skyhook_msgs::MAX_COMMAND_TTL_MS);
+    anyhow::ensure!(
+        args.rate_hz.is_finite() && (0.5..=100.0).contains(&args.rate_hz),
+        "--rate-hz must be within 0.5..=100"
+    );
+    anyhow::ensure!(
+        (1..=skyhook_msgs::MAX_COMMAND_TTL_MS).contains(&args.ttl_ms),
+        "--ttl-ms must be within 1..={}",
+        skyhook_msgs::MAX_COMMAND_TTL_MS
+    );
     let pid: PidConfig = match &args.pid {
         Some(path) => {
-            let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
-            toml::from_str(&text).with_context(|| format!("parsing PID gains {}", path.display()))?
+            let text = std::fs::read_to_string(path)
+                .with_context(|| format!("reading {}", path.display()))?;
+            toml::from_str(&text)
+                .with_context(|| format!("parsing PID gains {}", path.display()))?
         }
         None => PidConfig::default(),
     };
@@ -60,6 +69,8 @@ async fn main() -> anyhow::Result<()> {
         stale_after: Duration::from_millis(args.stale_after_ms),
         ..PlannerOptions::default()
     };
-    let bus = Bus::open(&args.bus, "planner", ClockRole::Follower).await.context("joining the bus")?;
+    let bus = Bus::open(&args.bus, "planner", ClockRole::Follower)
+        .await
+        .context("joining the bus")?;
     skyhook_planner::node::run(bus, options, shutdown_signal()).await
 }

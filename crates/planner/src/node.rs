@@ -84,7 +84,11 @@ impl Planner {
 
     /// Decides tick `tick`'s velocity from a fresh valid state, or hovers on `None`.
     /// Returns the velocity and the transition that this observation completes.
-    pub fn decide(&mut self, tick: u64, fresh_state: Option<PayloadState>) -> (Velocity3, Option<Transition>) {
+    pub fn decide(
+        &mut self,
+        tick: u64,
+        fresh_state: Option<PayloadState>,
+    ) -> (Velocity3, Option<Transition>) {
         let dt = self.options.control_period.as_secs_f64();
         let Some(state) = fresh_state else {
             if !self.hovering {
@@ -131,7 +135,10 @@ impl Planner {
                     next_state: state,
                     history: self.history.iter().copied().collect(),
                 };
-                self.history.push_front(HistoryStep { state: prev.state, action: prev.action });
+                self.history.push_front(HistoryStep {
+                    state: prev.state,
+                    action: prev.action,
+                });
                 self.history.truncate(self.options.history_steps);
                 Some(t)
             }
@@ -140,7 +147,11 @@ impl Planner {
                 None
             }
         };
-        self.previous = Some(Step { tick, state, action });
+        self.previous = Some(Step {
+            tick,
+            state,
+            action,
+        });
         (action, transition)
     }
 
@@ -161,7 +172,14 @@ struct Io {
 }
 
 impl Io {
-    async fn send(&self, tick: u64, velocity: Velocity3, transition: Option<Transition>, stamp: Stamp, ttl_ms: u32) -> anyhow::Result<()> {
+    async fn send(
+        &self,
+        tick: u64,
+        velocity: Velocity3,
+        transition: Option<Transition>,
+        stamp: Stamp,
+        ttl_ms: u32,
+    ) -> anyhow::Result<()> {
         let command = VelocityCommand {
             header: Header::default(),
             tick,
@@ -177,7 +195,11 @@ impl Io {
     }
 }
 
-pub async fn run(bus: Bus, options: PlannerOptions, shutdown: impl std::future::Future<Output = ()>) -> anyhow::Result<()> {
+pub async fn run(
+    bus: Bus,
+    options: PlannerOptions,
+    shutdown: impl std::future::Future<Output = ()>,
+) -> anyhow::Result<()> {
     let io = Io {
         commands: bus.publisher(CMD_VEL).await?,
         transitions: bus.publisher(TRANSITION).await?,
@@ -186,15 +208,24 @@ pub async fn run(bus: Bus, options: PlannerOptions, shutdown: impl std::future::
     let planner = Planner::new(options);
     let result = match bus.clock().mode() {
         ClockMode::Wall => {
-            let states = bus.subscriber(STATE, Delivery::Latest).await.context("subscribing to the state")?;
+            let states = bus
+                .subscriber(STATE, Delivery::Latest)
+                .await
+                .context("subscribing to the state")?;
             tokio::select! {
                 r = run_wall_clock(&bus, planner, states, &io) => r,
                 _ = shutdown => Ok(()),
             }
         }
         ClockMode::Sim => {
-            let states = bus.subscriber(STATE, Delivery::FIFO).await.context("subscribing to the state")?;
-            let clock = bus.subscriber(CLOCK, Delivery::FIFO).await.context("subscribing to the clock")?;
+            let states = bus
+                .subscriber(STATE, Delivery::FIFO)
+                .await
+                .context("subscribing to the state")?;
+            let clock = bus
+                .subscriber(CLOCK, Delivery::FIFO)
+                .await
+                .context("subscribing to the clock")?;
             tokio::select! {
                 r = run_lockstep(planner, states, clock, &io) => r,
                 _ = shutdown => Ok(()),
@@ -205,7 +236,12 @@ pub async fn run(bus: Bus, options: PlannerOptions, shutdown: impl std::future::
     result
 }
 
-async fn run_wall_clock(bus: &Bus, mut planner: Planner, states: TypedSubscriber<PayloadObservation>, io: &Io) -> anyhow::Result<()> {
+async fn run_wall_clock(
+    bus: &Bus,
+    mut planner: Planner,
+    states: TypedSubscriber<PayloadObservation>,
+    io: &Io,
+) -> anyhow::Result<()> {
     let clock = bus.clock().clone();
     let period_ns = planner.options.control_period.as_nanos() as u64;
     let stale_ns = planner.options.stale_after.as_nanos() as i128;
@@ -221,7 +257,14 @@ async fn run_wall_clock(bus: &Bus, mut planner: Planner, states: TypedSubscriber
             o.valid && age_ns <= stale_ns
         });
         let (velocity, transition) = planner.decide(tick, fresh.map(|o| o.state));
-        io.send(tick, velocity, transition, clock.stamp(), planner.options.command_ttl_ms).await?;
+        io.send(
+            tick,
+            velocity,
+            transition,
+            clock.stamp(),
+            planner.options.command_ttl_ms,
+        )
+        .await?;
         tick += 1;
         // After a stall (suspend, debugger), skip the missed ticks instead of bursting.
         let now_tick = clock.now_ns() / period_ns;
@@ -242,15 +285,21 @@ async fn run_lockstep(
     while let Some(r) = clock.recv().await {
         let tick = r.message.tick;
         let t_k = r.message.header.stamp.sim_time_ns;
-        let stamp = Stamp { wall_time_ns: unix_time_ns(), sim_time_ns: t_k };
+        let stamp = Stamp {
+            wall_time_ns: unix_time_ns(),
+            sim_time_ns: t_k,
+        };
         if !reference_sent {
-            io.reference.publish_stamped(planner.reference_message(), stamp).await?;
+            io.reference
+                .publish_stamped(planner.reference_message(), stamp)
+                .await?;
             reference_sent = true;
         }
         if let Some((done, velocity)) = answered {
             if done == tick {
                 // The sim resent the tick: it did not get our command. Send it again.
-                io.send(tick, velocity, None, stamp, planner.options.command_ttl_ms).await?;
+                io.send(tick, velocity, None, stamp, planner.options.command_ttl_ms)
+                    .await?;
                 continue;
             }
         }
@@ -265,7 +314,14 @@ async fn run_lockstep(
         }
         let fresh = observation.filter(|o| o.valid).map(|o| o.state);
         let (velocity, transition) = planner.decide(tick, fresh);
-        io.send(tick, velocity, transition, stamp, planner.options.command_ttl_ms).await?;
+        io.send(
+            tick,
+            velocity,
+            transition,
+            stamp,
+            planner.options.command_ttl_ms,
+        )
+        .await?;
         answered = Some((tick, velocity));
     }
     Ok(())

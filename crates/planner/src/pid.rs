@@ -33,9 +33,21 @@ pub struct PidConfig {
 impl Default for PidConfig {
     fn default() -> Self {
         Self {
-            lateral: PidGains { kp: 2.5, ki: 0.3, kd: 0.3 },
-            vertical: PidGains { kp: 2.0, ki: 0.3, kd: 0.2 },
-            depth: PidGains { kp: 0.8, ki: 0.1, kd: 0.1 },
+            lateral: PidGains {
+                kp: 2.5,
+                ki: 0.3,
+                kd: 0.3,
+            },
+            vertical: PidGains {
+                kp: 2.0,
+                ki: 0.3,
+                kd: 0.2,
+            },
+            depth: PidGains {
+                kp: 0.8,
+                ki: 0.1,
+                kd: 0.1,
+            },
             max_speed_mps: 0.8,
             max_integral_mps: 0.2,
         }
@@ -51,9 +63,13 @@ struct Axis {
 impl Axis {
     fn update(&mut self, gains: &PidGains, error: f64, dt_s: f64, max_integral: f64) -> f64 {
         if gains.ki > 0.0 {
-            self.integral = (self.integral + error * dt_s).clamp(-max_integral / gains.ki, max_integral / gains.ki);
+            self.integral = (self.integral + error * dt_s)
+                .clamp(-max_integral / gains.ki, max_integral / gains.ki);
         }
-        let derivative = self.previous_error.map(|p| (error - p) / dt_s).unwrap_or(0.0);
+        let derivative = self
+            .previous_error
+            .map(|p| (error - p) / dt_s)
+            .unwrap_or(0.0);
         self.previous_error = Some(error);
         gains.kp * error + gains.ki * self.integral + gains.kd * derivative
     }
@@ -69,7 +85,10 @@ pub struct PidController {
 
 impl PidController {
     pub fn new(config: PidConfig) -> Self {
-        Self { config, ..Self::default() }
+        Self {
+            config,
+            ..Self::default()
+        }
     }
 
     /// Forgets integrators and derivatives (after a gap in observations).
@@ -79,12 +98,24 @@ impl PidController {
 
     pub fn command(&mut self, state: &PayloadState, goal: &PayloadState, dt_s: f64) -> Velocity3 {
         let c = &self.config;
-        let lateral = self.lateral.update(&c.lateral, goal.u_frac - state.u_frac, dt_s, c.max_integral_mps);
+        let lateral = self.lateral.update(
+            &c.lateral,
+            goal.u_frac - state.u_frac,
+            dt_s,
+            c.max_integral_mps,
+        );
         // Image v grows downward; up is +z.
-        let vertical = self.vertical.update(&c.vertical, state.v_frac - goal.v_frac, dt_s, c.max_integral_mps);
+        let vertical = self.vertical.update(
+            &c.vertical,
+            state.v_frac - goal.v_frac,
+            dt_s,
+            c.max_integral_mps,
+        );
         // Too big a blob: too close, fly away (+y).
         let relative_area = (state.area_frac - goal.area_frac) / goal.area_frac.max(1e-9);
-        let depth = self.depth.update(&c.depth, relative_area, dt_s, c.max_integral_mps);
+        let depth = self
+            .depth
+            .update(&c.depth, relative_area, dt_s, c.max_integral_mps);
         let m = c.max_speed_mps;
         Velocity3 {
             x_mps: lateral.clamp(-m, m),
@@ -101,12 +132,24 @@ mod tests {
     #[test]
     fn commands_point_toward_the_goal_and_are_bounded() {
         let mut pid = PidController::new(PidConfig::default());
-        let goal = PayloadState { u_frac: 0.5, v_frac: 0.5, area_frac: 0.001 };
+        let goal = PayloadState {
+            u_frac: 0.5,
+            v_frac: 0.5,
+            area_frac: 0.001,
+        };
         // Payload left of, below and farther than the goal.
-        let state = PayloadState { u_frac: 0.3, v_frac: 0.7, area_frac: 0.0005 };
+        let state = PayloadState {
+            u_frac: 0.3,
+            v_frac: 0.7,
+            area_frac: 0.0005,
+        };
         let v = pid.command(&state, &goal, 0.25);
         assert!(v.x_mps > 0.0 && v.z_mps > 0.0 && v.y_mps < 0.0, "{v:?}");
-        let far = PayloadState { u_frac: -5.0, v_frac: 5.0, area_frac: 0.0 };
+        let far = PayloadState {
+            u_frac: -5.0,
+            v_frac: 5.0,
+            area_frac: 0.0,
+        };
         let v = pid.command(&far, &goal, 0.25);
         assert!(v.x_mps <= 0.8 && v.z_mps <= 0.8 && v.y_mps >= -0.8);
     }

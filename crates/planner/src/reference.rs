@@ -38,7 +38,11 @@ impl PathShape {
 }
 
 fn state(u_frac: f64, v_frac: f64, area_frac: f64) -> PayloadState {
-    PayloadState { u_frac, v_frac, area_frac }
+    PayloadState {
+        u_frac,
+        v_frac,
+        area_frac,
+    }
 }
 
 /// Centre (0.5, 0.35), radius 0.25, 50 points per lap (12.5 s at 4 Hz).
@@ -78,7 +82,11 @@ fn figure8() -> Vec<PayloadState> {
         .map(|k| {
             let theta = std::f64::consts::TAU * k as f64 / 80.0;
             let s = theta.sin();
-            let side = if s >= 0.0 { s0 + a_in * s } else { s0 + a_out * s };
+            let side = if s >= 0.0 {
+                s0 + a_in * s
+            } else {
+                s0 + a_out * s
+            };
             state(0.5 + 0.3 * (2.0 * theta).sin(), 0.5, side * side)
         })
         .collect()
@@ -102,7 +110,10 @@ pub struct ReferenceFollower {
 
 impl ReferenceFollower {
     pub fn new(waypoints: Vec<PayloadState>, repeat: bool) -> Self {
-        assert!(!waypoints.is_empty(), "a reference needs at least one waypoint");
+        assert!(
+            !waypoints.is_empty(),
+            "a reference needs at least one waypoint"
+        );
         Self {
             waypoints,
             repeat,
@@ -134,7 +145,9 @@ impl ReferenceFollower {
     pub fn step(&mut self, state: &PayloadState) {
         if !self.started {
             // The authors' rule: cost below the tolerance's own weighted L1 (0.244).
-            let tolerance: f64 = (0..3).map(|i| FIRST_WAYPOINT_TOLERANCE[i] / STATE_STD[i]).sum();
+            let tolerance: f64 = (0..3)
+                .map(|i| FIRST_WAYPOINT_TOLERANCE[i] / STATE_STD[i])
+                .sum();
             if weighted_l1(state, &self.waypoints[0]) < tolerance {
                 self.started = true;
             } else {
@@ -158,9 +171,14 @@ mod tests {
         assert_eq!(PathShape::Square.waypoints().len(), 57);
         assert_eq!(PathShape::Figure8.waypoints().len(), 80);
         let f8 = PathShape::Figure8.waypoints();
-        let (lo, hi) = f8.iter().fold((f64::MAX, f64::MIN), |(lo, hi), s| (lo.min(s.area_frac), hi.max(s.area_frac)));
+        let (lo, hi) = f8.iter().fold((f64::MAX, f64::MIN), |(lo, hi), s| {
+            (lo.min(s.area_frac), hi.max(s.area_frac))
+        });
         // side in [0.0222, 0.0462] -> area 152..654 px² of 640x480.
-        assert!((lo * 307200.0 - 152.0).abs() < 2.0 && (hi * 307200.0 - 654.0).abs() < 2.0, "{lo} {hi}");
+        assert!(
+            (lo * 307200.0 - 152.0).abs() < 2.0 && (hi * 307200.0 - 654.0).abs() < 2.0,
+            "{lo} {hi}"
+        );
     }
 
     #[test]

@@ -61,7 +61,8 @@ impl PinholeCamera {
         let world_up = Vec3::new(0.0, 0.0, 1.0);
         let right = forward.cross(&world_up).normalize();
         let down = forward.cross(&right);
-        let rotation = Matrix3::from_rows(&[right.transpose(), down.transpose(), forward.transpose()]);
+        let rotation =
+            Matrix3::from_rows(&[right.transpose(), down.transpose(), forward.transpose()]);
         let mut camera = Self {
             width_px: c.width_px,
             height_px: c.height_px,
@@ -179,7 +180,12 @@ fn scalar(bgr: [u8; 3]) -> Scalar {
 fn subpixel(points: &[(f64, f64)]) -> Vector<Point> {
     points
         .iter()
-        .map(|&(u, v)| Point::new((u * SUBPIXEL_SCALE).round() as i32, (v * SUBPIXEL_SCALE).round() as i32))
+        .map(|&(u, v)| {
+            Point::new(
+                (u * SUBPIXEL_SCALE).round() as i32,
+                (v * SUBPIXEL_SCALE).round() as i32,
+            )
+        })
         .collect()
 }
 
@@ -191,17 +197,41 @@ const MOTION_BLUR_SAMPLES: usize = 6;
 /// [`SUPERSAMPLING`]× and averaging down, so edges are anti-aliased without growing the shape.
 fn coverage_mask(outline: &[(f64, f64)], roi: core::Rect) -> opencv::Result<Mat> {
     let s = f64::from(SUPERSAMPLING);
-    let mut big = Mat::new_rows_cols_with_default(roi.height * SUPERSAMPLING, roi.width * SUPERSAMPLING, core::CV_8UC1, Scalar::all(0.0))?;
+    let mut big = Mat::new_rows_cols_with_default(
+        roi.height * SUPERSAMPLING,
+        roi.width * SUPERSAMPLING,
+        core::CV_8UC1,
+        Scalar::all(0.0),
+    )?;
     // Pixel j of the frame spans [j − ½, j + ½]; its sub-pixels' centres sit at integer
     // coordinates of the big mask.
     let scaled: Vec<(f64, f64)> = outline
         .iter()
-        .map(|&(u, v)| ((u - f64::from(roi.x) + 0.5) * s - 0.5, (v - f64::from(roi.y) + 0.5) * s - 0.5))
+        .map(|&(u, v)| {
+            (
+                (u - f64::from(roi.x) + 0.5) * s - 0.5,
+                (v - f64::from(roi.y) + 0.5) * s - 0.5,
+            )
+        })
         .collect();
     let polygon: Vector<Vector<Point>> = std::iter::once(subpixel(&scaled)).collect();
-    opencv::imgproc::fill_poly(&mut big, &polygon, Scalar::all(255.0), opencv::imgproc::LINE_8, SUBPIXEL_SHIFT, Point::new(0, 0))?;
+    opencv::imgproc::fill_poly(
+        &mut big,
+        &polygon,
+        Scalar::all(255.0),
+        opencv::imgproc::LINE_8,
+        SUBPIXEL_SHIFT,
+        Point::new(0, 0),
+    )?;
     let mut small = Mat::default();
-    opencv::imgproc::resize(&big, &mut small, core::Size::new(roi.width, roi.height), 0.0, 0.0, opencv::imgproc::INTER_AREA)?;
+    opencv::imgproc::resize(
+        &big,
+        &mut small,
+        core::Size::new(roi.width, roi.height),
+        0.0,
+        0.0,
+        opencv::imgproc::INTER_AREA,
+    )?;
     Ok(small)
 }
 
@@ -246,7 +276,12 @@ pub struct Renderer {
 }
 
 impl Renderer {
-    pub fn new(camera: PinholeCamera, noise_std: f64, exposure_time_s: f64, rng: &mut impl Rng) -> opencv::Result<Self> {
+    pub fn new(
+        camera: PinholeCamera,
+        noise_std: f64,
+        exposure_time_s: f64,
+        rng: &mut impl Rng,
+    ) -> opencv::Result<Self> {
         let background = textured_background(camera.width_px as i32, camera.height_px as i32, rng)?;
         let mut noise_bank = Vec::new();
         if noise_std > 0.0 {
@@ -313,10 +348,17 @@ impl Renderer {
             let pick = rng.random_range(0..self.noise_bank.len());
             let offset = rng.random_range(0..NOISE_MARGIN_ROWS);
             let rows = self.camera.height_px as i32;
-            let noise = self.noise_bank[pick].row_range(&core::Range::new(offset, offset + rows)?)?;
+            let noise =
+                self.noise_bank[pick].row_range(&core::Range::new(offset, offset + rows)?)?;
             let mut noisy = Mat::default();
             // Signed noise added with saturation back into bytes.
-            core::add(&self.frame, &noise, &mut noisy, &core::no_array(), core::CV_8U)?;
+            core::add(
+                &self.frame,
+                &noise,
+                &mut noisy,
+                &core::no_array(),
+                core::CV_8U,
+            )?;
             self.frame = noisy;
         }
         Ok(&self.frame)
@@ -325,10 +367,18 @@ impl Renderer {
     fn draw_sphere(&mut self, sprite: &SphereSprite, image: &SphereImage) -> opencv::Result<()> {
         let blur_px = self.motion_blur_px(sprite);
         // Motion blur: the coverage is averaged over several instants of the exposure.
-        let samples = if blur_px.0.hypot(blur_px.1) < 0.5 { 1 } else { MOTION_BLUR_SAMPLES };
+        let samples = if blur_px.0.hypot(blur_px.1) < 0.5 {
+            1
+        } else {
+            MOTION_BLUR_SAMPLES
+        };
         let outlines: Vec<Vec<(f64, f64)>> = (0..samples)
             .map(|i| {
-                let f = if samples == 1 { 0.0 } else { i as f64 / (samples - 1) as f64 - 0.5 };
+                let f = if samples == 1 {
+                    0.0
+                } else {
+                    i as f64 / (samples - 1) as f64 - 0.5
+                };
                 image
                     .outline_px
                     .iter()
@@ -356,7 +406,8 @@ impl Renderer {
             let mask = coverage_mask(outline, roi)?;
             for (row, chunk) in coverage.chunks_mut(roi.width as usize).enumerate() {
                 for (col, c) in chunk.iter_mut().enumerate() {
-                    *c += f32::from(*mask.at_2d::<u8>(row as i32, col as i32)?) / (255.0 * samples as f32);
+                    *c += f32::from(*mask.at_2d::<u8>(row as i32, col as i32)?)
+                        / (255.0 * samples as f32);
                 }
             }
         }
@@ -417,7 +468,8 @@ impl Renderer {
             Vec3::new(DRONE_HALF_WIDTH_M, 0.0, DRONE_HALF_HEIGHT_M),
             Vec3::new(-DRONE_HALF_WIDTH_M, 0.0, DRONE_HALF_HEIGHT_M),
         ];
-        let projected: Option<Vec<(f64, f64)>> = corners.iter().map(|c| self.camera.project(p + c)).collect();
+        let projected: Option<Vec<(f64, f64)>> =
+            corners.iter().map(|c| self.camera.project(p + c)).collect();
         let Some(face) = projected else {
             return Ok(());
         };
@@ -425,7 +477,14 @@ impl Renderer {
             return Ok(());
         }
         let polygon: Vector<Vector<Point>> = std::iter::once(subpixel(&face)).collect();
-        opencv::imgproc::fill_poly(&mut self.frame, &polygon, scalar(DRONE_BODY_BGR), opencv::imgproc::LINE_AA, SUBPIXEL_SHIFT, Point::new(0, 0))?;
+        opencv::imgproc::fill_poly(
+            &mut self.frame,
+            &polygon,
+            scalar(DRONE_BODY_BGR),
+            opencv::imgproc::LINE_AA,
+            SUBPIXEL_SHIFT,
+            Point::new(0, 0),
+        )?;
         // Rotor guards at the four corners of the top.
         for dx in [-DRONE_HALF_WIDTH_M, DRONE_HALF_WIDTH_M] {
             let hub = p + Vec3::new(dx, 0.0, DRONE_HALF_HEIGHT_M);
@@ -436,7 +495,10 @@ impl Renderer {
                     opencv::imgproc::ellipse(
                         &mut self.frame,
                         Point::new(h.0 as i32, h.1 as i32),
-                        core::Size::new(half_width.max(1.0) as i32, (half_width / 5.0).max(1.0) as i32),
+                        core::Size::new(
+                            half_width.max(1.0) as i32,
+                            (half_width / 5.0).max(1.0) as i32,
+                        ),
                         0.0,
                         0.0,
                         360.0,
@@ -487,10 +549,26 @@ fn textured_background(width: i32, height: i32, rng: &mut impl Rng) -> opencv::R
     opencv::imgproc::gaussian_blur_def(&bg, &mut blurred, core::Size::new(31, 31), 0.0)?;
     let grid = Scalar::new(120.0, 115.0, 108.0, 0.0);
     for x in (0..width).step_by(80) {
-        opencv::imgproc::line(&mut blurred, Point::new(x, 0), Point::new(x, height - 1), grid, 1, opencv::imgproc::LINE_8, 0)?;
+        opencv::imgproc::line(
+            &mut blurred,
+            Point::new(x, 0),
+            Point::new(x, height - 1),
+            grid,
+            1,
+            opencv::imgproc::LINE_8,
+            0,
+        )?;
     }
     for y in (0..height).step_by(80) {
-        opencv::imgproc::line(&mut blurred, Point::new(0, y), Point::new(width - 1, y), grid, 1, opencv::imgproc::LINE_8, 0)?;
+        opencv::imgproc::line(
+            &mut blurred,
+            Point::new(0, y),
+            Point::new(width - 1, y),
+            grid,
+            1,
+            opencv::imgproc::LINE_8,
+            0,
+        )?;
     }
     Ok(blurred)
 }

@@ -75,7 +75,8 @@ impl InnerLoop {
 
     /// Queues an SDK `rc a b c` stick command received at `now_s`.
     pub fn command_rc(&mut self, now_s: f64, rc: [i32; 3]) {
-        let v = Vec3::new(rc[0] as f64, rc[1] as f64, rc[2] as f64) * self.params.speed_per_rc_unit_mps;
+        let v =
+            Vec3::new(rc[0] as f64, rc[1] as f64, rc[2] as f64) * self.params.speed_per_rc_unit_mps;
         self.pending
             .push_back((now_s + self.params.transport_delay_s, v));
     }

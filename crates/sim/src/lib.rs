@@ -6,6 +6,7 @@
 //! - [`world`]: one episode: flight states, magnet pick-up, release, payloads.
 //! - [`camera`]: OpenCV's pinhole model and the frame renderer.
 //! - [`scenario`]: the TOML scenario files, validated before anything starts.
+//! - [`tello_peer`]: the drone as a Tello SDK 2.0 peer on UDP, for testing the bridge.
 //! - [`node`]: the `sim` node on the bus, in wall-clock or lockstep simulation time.
 
 pub mod camera;
@@ -13,6 +14,7 @@ pub mod dynamics;
 pub mod inner_loop;
 pub mod node;
 pub mod scenario;
+pub mod tello_peer;
 pub mod world;
 
 /// A vector in the world frame (x right as the camera sees it, y away from it, z up).

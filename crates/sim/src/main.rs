@@ -8,6 +8,7 @@ use clap::Parser;
 use skyhook_bus::{init_tracing, shutdown_signal, Bus, BusArgs, ClockRole};
 use skyhook_sim::node::{SimNode, SimNodeOptions};
 use skyhook_sim::scenario::Scenario;
+use skyhook_sim::tello_peer::TelloPeerConfig;
 
 /// Simulated Tello with a payload on a string, seen by a fixed camera. Publishes camera
 /// frames, ground truth, telemetry and (in simulation time) the clock on skyhook/<drone>/...,
@@ -30,6 +31,25 @@ struct Args {
     /// seconds of wall time.
     #[arg(long, default_value_t = 30.0)]
     command_timeout_s: f64,
+    /// Also present the drone as a Tello on UDP (SDK 2.0 text protocol), for testing
+    /// tello-bridge without hardware. The SDK is then the only way to command the drone.
+    #[arg(long)]
+    tello_peer: bool,
+    /// Address the SDK peer listens on for commands.
+    #[arg(long, default_value = "127.0.0.1:8889")]
+    tello_command_addr: std::net::SocketAddr,
+    /// Port on the client's host that receives the state string.
+    #[arg(long, default_value_t = 8890)]
+    tello_state_port: u16,
+    /// Land by itself after this long without an SDK command.
+    #[arg(long, default_value_t = 15.0)]
+    tello_watchdog_s: f64,
+    /// Probability (0..1) that the peer drops a reply.
+    #[arg(long, default_value_t = 0.0)]
+    tello_reply_loss: f64,
+    /// Delay before each reply, milliseconds.
+    #[arg(long, default_value_t = 0)]
+    tello_reply_delay_ms: u64,
 }
 
 #[tokio::main]
@@ -48,12 +68,29 @@ async fn main() -> anyhow::Result<()> {
         args.command_timeout_s.is_finite() && args.command_timeout_s > 0.0,
         "--command-timeout-s must be a positive number of seconds"
     );
+    anyhow::ensure!(
+        (0.0..=1.0).contains(&args.tello_reply_loss),
+        "--tello-reply-loss must be within 0..=1"
+    );
+    anyhow::ensure!(
+        args.tello_watchdog_s.is_finite() && args.tello_watchdog_s > 0.0,
+        "--tello-watchdog-s must be a positive number of seconds"
+    );
+    let tello_peer = args.tello_peer.then(|| TelloPeerConfig {
+        command_addr: args.tello_command_addr,
+        state_port: args.tello_state_port,
+        watchdog: Duration::from_secs_f64(args.tello_watchdog_s),
+        reply_loss: args.tello_reply_loss,
+        reply_delay: Duration::from_millis(args.tello_reply_delay_ms),
+        ..TelloPeerConfig::default()
+    });
     let bus = Bus::open(&args.bus, "sim", ClockRole::Owner)
         .await
         .context("joining the bus")?;
     let options = SimNodeOptions {
         ticks: args.ticks,
         command_timeout: Duration::from_secs_f64(args.command_timeout_s),
+        tello_peer,
     };
     let node = SimNode::new(bus, &scenario, options).await?;
     node.run(shutdown_signal()).await

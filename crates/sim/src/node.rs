@@ -22,6 +22,8 @@ use skyhook_msgs::*;
 
 use crate::camera::Renderer;
 use crate::scenario::Scenario;
+use crate::tello_peer::{SdkCommand, TelloPeer, TelloPeerConfig, TelloState};
+use crate::world::FlightState;
 use crate::world::{World, WorldEvent};
 use crate::Vec3;
 
@@ -32,6 +34,9 @@ pub struct SimNodeOptions {
     pub ticks: Option<u64>,
     /// Simulation-time mode: how long to wait for a tick's command before failing.
     pub command_timeout: Duration,
+    /// Present the drone as a Tello on UDP (wall-clock mode only). The SDK is then the only
+    /// way to command it, as with the real drone: bus commands are ignored.
+    pub tello_peer: Option<TelloPeerConfig>,
 }
 
 impl Default for SimNodeOptions {
@@ -39,6 +44,7 @@ impl Default for SimNodeOptions {
         Self {
             ticks: None,
             command_timeout: Duration::from_secs(30),
+            tello_peer: None,
         }
     }
 }
@@ -73,10 +79,24 @@ pub struct SimNode {
     frames_rendered: u64,
     next_telemetry_s: f64,
     flight_time_s: f64,
+    sdk: Option<SdkSide>,
+}
+
+/// The Tello SDK peer and what it is waiting to answer.
+struct SdkSide {
+    peer: TelloPeer,
+    last_command_s: f64,
+    next_state_s: f64,
+    /// `takeoff` and `land` are answered when the manoeuvre is over, as on the drone.
+    pending: Option<(FlightState, std::net::SocketAddr)>,
 }
 
 impl SimNode {
-    pub async fn new(bus: Bus, scenario: &Scenario, options: SimNodeOptions) -> anyhow::Result<Self> {
+    pub async fn new(
+        bus: Bus,
+        scenario: &Scenario,
+        options: SimNodeOptions,
+    ) -> anyhow::Result<Self> {
         let mut world = World::new(scenario);
         let renderer = Renderer::new(
             world.camera.clone(),
@@ -102,7 +122,9 @@ impl SimNode {
         let flight = bus.subscriber(CMD_FLIGHT, Delivery::FIFO).await?;
         let control_period_s = 1.0 / scenario.physics.control_rate_hz;
         let frame_period_s = if lockstep {
-            let per_tick = (scenario.camera.frame_rate_hz * control_period_s).round().max(1.0);
+            let per_tick = (scenario.camera.frame_rate_hz * control_period_s)
+                .round()
+                .max(1.0);
             control_period_s / per_tick
         } else {
             1.0 / scenario.camera.frame_rate_hz
@@ -117,7 +139,24 @@ impl SimNode {
             seed = scenario.seed,
             "episode parameters"
         );
+        let sdk = match &options.tello_peer {
+            Some(config) => {
+                anyhow::ensure!(!lockstep, "the Tello SDK peer runs on the wall clock only");
+                let peer = TelloPeer::bind(config.clone()).await.with_context(|| {
+                    format!("binding the Tello SDK peer on {}", config.command_addr)
+                })?;
+                tracing::info!(addr = %peer.local_addr()?, "Tello SDK peer listening; bus velocity commands are ignored");
+                Some(SdkSide {
+                    peer,
+                    last_command_s: 0.0,
+                    next_state_s: 0.0,
+                    pending: None,
+                })
+            }
+            None => None,
+        };
         Ok(Self {
+            sdk,
             bus,
             world,
             renderer,
@@ -144,7 +183,10 @@ impl SimNode {
     }
 
     /// Runs until `shutdown` resolves (or the tick budget is spent), then leaves the bus.
-    pub async fn run(mut self, shutdown: impl std::future::Future<Output = ()>) -> anyhow::Result<()> {
+    pub async fn run(
+        mut self,
+        shutdown: impl std::future::Future<Output = ()>,
+    ) -> anyhow::Result<()> {
         let result = match self.bus.clock().mode() {
             skyhook_bus::ClockMode::Wall => {
                 tokio::select! {
@@ -169,23 +211,33 @@ impl SimNode {
         loop {
             clock.sleep_until_ns((next_frame_s * 1e9) as u64).await;
             let now_s = clock.now_s();
-            self.take_flight_commands().await?;
-            while let Some(r) = self.commands.try_recv() {
-                if let Err(e) = self.gate.offer(r.message, &clock) {
-                    tracing::warn!("ignored a velocity command: {e}");
+            if self.sdk.is_some() {
+                self.serve_sdk(now_s).await?;
+                // As on the real drone, only the SDK commands it.
+                while self.commands.try_recv().is_some() {}
+                while self.flight.try_recv().is_some() {}
+            } else {
+                self.take_flight_commands().await?;
+                while let Some(r) = self.commands.try_recv() {
+                    if let Err(e) = self.gate.offer(r.message, &clock) {
+                        tracing::warn!("ignored a velocity command: {e}");
+                    }
                 }
+                // Physics runs to now in steps; the gate is re-read at every frame, so a
+                // command stops acting within one frame period of its expiry.
+                let velocity = self.gate.velocity(&clock);
+                self.apply_velocity(velocity);
             }
-            // Physics runs to now in steps; the gate is re-read at every frame, so a command
-            // stops acting within one frame period of its expiry.
-            let velocity = self.gate.velocity(&clock);
-            self.apply_velocity(velocity);
             let events = self.world.advance_to(now_s);
             self.publish_events(&events, self.tick_of(now_s)).await?;
             self.publish_frame(self.tick_of(now_s)).await?;
             self.publish_telemetry_if_due().await?;
             next_frame_s += self.frame_period_s;
             if next_frame_s < now_s - 1.0 {
-                tracing::warn!("fell {:.2} s behind real time; skipping ahead", now_s - next_frame_s);
+                tracing::warn!(
+                    "fell {:.2} s behind real time; skipping ahead",
+                    now_s - next_frame_s
+                );
                 next_frame_s = now_s;
             }
         }
@@ -205,7 +257,8 @@ impl SimNode {
             let frame_stamp = clock.stamp();
             let frame_message = self.render_frame(tick)?;
             let truth = self.truth(tick);
-            self.send_frame(frame_message.clone(), truth.clone(), frame_stamp).await?;
+            self.send_frame(frame_message.clone(), truth.clone(), frame_stamp)
+                .await?;
             self.send_clock(tick).await?;
             self.publish_telemetry_if_due().await?;
 
@@ -228,7 +281,13 @@ impl SimNode {
     }
 
     /// Waits for the command of `tick`, resending the tick's frame and clock while none comes.
-    async fn await_command(&mut self, tick: u64, frame: CameraFrame, truth: SimGroundTruth, stamp: Stamp) -> anyhow::Result<Velocity3> {
+    async fn await_command(
+        &mut self,
+        tick: u64,
+        frame: CameraFrame,
+        truth: SimGroundTruth,
+        stamp: Stamp,
+    ) -> anyhow::Result<Velocity3> {
         let clock = self.bus.clock().clone();
         let started = std::time::Instant::now();
         loop {
@@ -268,8 +327,132 @@ impl SimNode {
         }
     }
 
+    /// Handles the SDK side: commands, deferred replies, the watchdog, the state string.
+    async fn serve_sdk(&mut self, now_s: f64) -> anyhow::Result<()> {
+        let Some(mut sdk) = self.sdk.take() else {
+            return Ok(());
+        };
+        while let Some(request) = sdk.peer.try_next() {
+            sdk.last_command_s = now_s;
+            let from = request.from;
+            if request.command == SdkCommand::Command {
+                sdk.peer.enter_sdk_mode(from);
+                sdk.peer.reply(from, "ok");
+                continue;
+            }
+            if !sdk.peer.in_sdk_mode() {
+                // The drone ignores everything before `command`.
+                continue;
+            }
+            match request.command {
+                SdkCommand::Command => {}
+                SdkCommand::Takeoff | SdkCommand::Land => {
+                    let (action, done) = if request.command == SdkCommand::Takeoff {
+                        (FlightAction::Takeoff, FlightState::Flying)
+                    } else {
+                        (FlightAction::Land, FlightState::Landed)
+                    };
+                    let before = self.world.flight_state();
+                    self.world.flight_action(action);
+                    if self.world.flight_state() == before && before != done {
+                        sdk.peer.reply(from, "error");
+                    } else {
+                        sdk.pending = Some((done, from));
+                    }
+                }
+                SdkCommand::Emergency => {
+                    self.world.flight_action(FlightAction::Emergency);
+                    sdk.peer.reply(from, "ok");
+                }
+                SdkCommand::Rc([a, b, c, _yaw]) => self.world.command_rc([a, b, c]),
+                SdkCommand::Speed(_) | SdkCommand::StreamOn | SdkCommand::StreamOff => {
+                    sdk.peer.reply(from, "ok")
+                }
+                SdkCommand::Read(query) => {
+                    let answer = self.sdk_read(&query);
+                    sdk.peer.reply(from, &answer);
+                }
+            }
+        }
+        if let Some((done, to)) = sdk.pending {
+            if self.world.flight_state() == done {
+                sdk.peer.reply(to, "ok");
+                sdk.pending = None;
+            }
+        }
+        if self.world.is_flying()
+            && self.world.flight_state() != FlightState::Landing
+            && now_s - sdk.last_command_s > sdk.peer.config().watchdog.as_secs_f64()
+        {
+            tracing::warn!(
+                "no SDK command for {:?}: landing by itself, as the Tello does",
+                sdk.peer.config().watchdog
+            );
+            self.world.flight_action(FlightAction::Land);
+        }
+        if now_s >= sdk.next_state_s {
+            sdk.next_state_s = now_s + sdk.peer.config().state_period.as_secs_f64();
+            sdk.peer.send_state(&self.tello_state()).await;
+        }
+        self.sdk = Some(sdk);
+        Ok(())
+    }
+
+    fn tello_state(&self) -> TelloState {
+        let s = self.world.system();
+        let v = s.drone_velocity_mps();
+        let a = s.inner_loop.desired_acceleration(v);
+        let g = s.params.gravity_mps2;
+        let height_cm = (s.drone_position_m().z * 100.0).round() as i32;
+        TelloState {
+            pitch_deg: (a.y / g).atan().to_degrees().round() as i32,
+            roll_deg: (a.x / g).atan().to_degrees().round() as i32,
+            yaw_deg: 0,
+            vgx_cmps: (v.y * 100.0).round() as i32,
+            vgy_cmps: (v.x * 100.0).round() as i32,
+            vgz_cmps: (-v.z * 100.0).round() as i32,
+            temp_low_c: 58,
+            temp_high_c: 61,
+            tof_cm: height_cm.max(10),
+            height_cm,
+            battery_pct: self.battery_pct() as i32,
+            baro_m: s.drone_position_m().z,
+            flight_time_s: self.flight_time_s as i32,
+            agx: a.x * 100.0,
+            agy: a.y * 100.0,
+            agz: -a.z * 100.0,
+        }
+    }
+
+    fn battery_pct(&self) -> u8 {
+        (100.0 * (1.0 - self.flight_time_s / FLIGHT_TIME_S))
+            .clamp(0.0, 100.0)
+            .round() as u8
+    }
+
+    /// Answers to the SDK's read commands, in the drone's formats.
+    fn sdk_read(&self, query: &str) -> String {
+        let state = self.tello_state();
+        match query {
+            "battery?" => state.battery_pct.to_string(),
+            "speed?" => "100.0".to_owned(),
+            "time?" => format!("{}s", state.flight_time_s),
+            "height?" => format!("{}dm", state.height_cm / 10),
+            "temp?" => format!("{}~{}C", state.temp_low_c, state.temp_high_c),
+            "attitude?" => format!(
+                "pitch:{};roll:{};yaw:{};",
+                state.pitch_deg, state.roll_deg, state.yaw_deg
+            ),
+            "tof?" => format!("{}mm", state.tof_cm * 10),
+            "sdk?" => "20".to_owned(),
+            "sn?" => "0TQSKYHOOKSIM".to_owned(),
+            _ => "error".to_owned(),
+        }
+    }
+
     fn apply_velocity(&mut self, velocity: Velocity3) {
-        self.world.command_velocity(Vec3::new(velocity.x_mps, velocity.y_mps, velocity.z_mps));
+        self.world
+            .command_velocity(Vec3::new(velocity.x_mps, velocity.y_mps, velocity.z_mps));
     }
 
     async fn take_flight_commands(&mut self) -> anyhow::Result<()> {
@@ -325,9 +508,15 @@ impl SimNode {
         };
         let scene = self.world.scene();
         let mut rng = frame_noise_rng(self.noise_seed, self.frames_rendered);
-        let mat = self.renderer.render(&scene, gain, &mut rng).context("rendering a frame")?;
+        let mat = self
+            .renderer
+            .render(&scene, gain, &mut rng)
+            .context("rendering a frame")?;
         use opencv::prelude::*;
-        let data = mat.data_bytes().context("reading the rendered frame")?.to_vec();
+        let data = mat
+            .data_bytes()
+            .context("reading the rendered frame")?
+            .to_vec();
         self.frames_rendered += 1;
         Ok(CameraFrame {
             header: Header::default(),
@@ -377,7 +566,12 @@ impl SimNode {
 
     /// Publishes a frame and its ground truth with the same stamp, the truth naming the
     /// frame's sequence number.
-    async fn send_frame(&mut self, frame: CameraFrame, mut truth: SimGroundTruth, stamp: Stamp) -> anyhow::Result<()> {
+    async fn send_frame(
+        &mut self,
+        frame: CameraFrame,
+        mut truth: SimGroundTruth,
+        stamp: Stamp,
+    ) -> anyhow::Result<()> {
         truth.frame_seq = self.outputs.frame.next_seq();
         self.outputs.frame.publish_stamped(frame, stamp).await?;
         self.outputs.truth.publish_stamped(truth, stamp).await?;
@@ -410,7 +604,7 @@ impl SimNode {
         let a = s.inner_loop.desired_acceleration(s.drone_velocity_mps());
         let v = s.drone_velocity_mps();
         let z = s.drone_position_m().z;
-        let battery = (100.0 * (1.0 - self.flight_time_s / FLIGHT_TIME_S)).clamp(0.0, 100.0);
+        let battery_pct = self.battery_pct();
         let telemetry = Telemetry {
             header: Header::default(),
             link: LinkState::Simulated,
@@ -427,7 +621,7 @@ impl SimNode {
             height_m: z,
             tof_m: z,
             flight_time_s: self.flight_time_s,
-            battery_pct: battery.round() as u8,
+            battery_pct,
             temperature_c: 60.0,
         };
         self.outputs.telemetry.publish(telemetry).await?;

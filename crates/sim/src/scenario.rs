@@ -340,42 +340,116 @@ impl Scenario {
     pub fn validate(&self) -> Result<(), ScenarioError> {
         let p = &self.physics;
         check("physics.rate_hz", &p.rate_hz.into(), 200.0, 100_000.0)?;
-        check("physics.control_rate_hz", &p.control_rate_hz.into(), 0.5, 100.0)?;
+        check(
+            "physics.control_rate_hz",
+            &p.control_rate_hz.into(),
+            0.5,
+            100.0,
+        )?;
         check("physics.gravity_mps2", &p.gravity_mps2.into(), 0.0, 100.0)?;
         let d = &self.drone;
         check("drone.mass_kg", &d.mass_kg, 0.01, 10.0)?;
-        check("drone.velocity_time_constant_s", &d.velocity_time_constant_s, 0.01, 5.0)?;
+        check(
+            "drone.velocity_time_constant_s",
+            &d.velocity_time_constant_s,
+            0.01,
+            5.0,
+        )?;
         check("drone.transport_delay_s", &d.transport_delay_s, 0.0, 1.0)?;
-        check("drone.max_horizontal_accel_mps2", &d.max_horizontal_accel_mps2, 0.1, 100.0)?;
-        check("drone.max_vertical_accel_mps2", &d.max_vertical_accel_mps2, 0.1, 100.0)?;
-        check("drone.vertical_integral_gain_per_s2", &d.vertical_integral_gain_per_s2, 0.0, 1000.0)?;
-        check("drone.speed_per_rc_unit_mps", &d.speed_per_rc_unit_mps, 0.0001, 1.0)?;
+        check(
+            "drone.max_horizontal_accel_mps2",
+            &d.max_horizontal_accel_mps2,
+            0.1,
+            100.0,
+        )?;
+        check(
+            "drone.max_vertical_accel_mps2",
+            &d.max_vertical_accel_mps2,
+            0.1,
+            100.0,
+        )?;
+        check(
+            "drone.vertical_integral_gain_per_s2",
+            &d.vertical_integral_gain_per_s2,
+            0.0,
+            1000.0,
+        )?;
+        check(
+            "drone.speed_per_rc_unit_mps",
+            &d.speed_per_rc_unit_mps,
+            0.0001,
+            1.0,
+        )?;
         check("drone.drift_std_mps", &d.drift_std_mps, 0.0, 1.0)?;
-        check("drone.drift_correlation_s", &d.drift_correlation_s, 0.01, 1000.0)?;
-        check("drone.velocity_noise_std_mps", &d.velocity_noise_std_mps, 0.0, 1.0)?;
+        check(
+            "drone.drift_correlation_s",
+            &d.drift_correlation_s,
+            0.01,
+            1000.0,
+        )?;
+        check(
+            "drone.velocity_noise_std_mps",
+            &d.velocity_noise_std_mps,
+            0.0,
+            1.0,
+        )?;
         check("drone.drag_n_per_mps", &d.drag_n_per_mps, 0.0, 10.0)?;
         for (i, v) in d.start_position_m.iter().enumerate() {
-            check(&format!("drone.start_position_m[{i}]"), &(*v).into(), -100.0, 100.0)?;
+            check(
+                &format!("drone.start_position_m[{i}]"),
+                &(*v).into(),
+                -100.0,
+                100.0,
+            )?;
         }
         if d.start_position_m[2] < 0.0 {
-            return Err(invalid("drone.start_position_m[2]", "the drone cannot start below the floor"));
+            return Err(invalid(
+                "drone.start_position_m[2]",
+                "the drone cannot start below the floor",
+            ));
         }
         let c = &self.cable;
         check("cable.length_m", &c.length_m, 0.01, 5.0)?;
         check("cable.magnet_mass_kg", &c.magnet_mass_kg, 0.0001, 1.0)?;
-        check("cable.swing_damping_n_per_mps", &c.swing_damping_n_per_mps, 0.0, 10.0)?;
-        check("cable.capture_radius_m", &c.capture_radius_m.into(), 0.0, 1.0)?;
+        check(
+            "cable.swing_damping_n_per_mps",
+            &c.swing_damping_n_per_mps,
+            0.0,
+            10.0,
+        )?;
+        check(
+            "cable.capture_radius_m",
+            &c.capture_radius_m.into(),
+            0.0,
+            1.0,
+        )?;
         if self.payloads.len() > 8 {
-            return Err(invalid("payloads", format!("{} payloads, at most 8", self.payloads.len())));
+            return Err(invalid(
+                "payloads",
+                format!("{} payloads, at most 8", self.payloads.len()),
+            ));
         }
         if self.payloads.iter().filter(|p| p.attached).count() > 1 {
-            return Err(invalid("payloads", "at most one payload can start attached"));
+            return Err(invalid(
+                "payloads",
+                "at most one payload can start attached",
+            ));
         }
         for (i, pl) in self.payloads.iter().enumerate() {
             check(&format!("payloads[{i}].mass_kg"), &pl.mass_kg, 0.0001, 5.0)?;
-            check(&format!("payloads[{i}].radius_m"), &pl.radius_m.into(), 0.001, 0.5)?;
+            check(
+                &format!("payloads[{i}].radius_m"),
+                &pl.radius_m.into(),
+                0.001,
+                0.5,
+            )?;
             for (j, v) in pl.position_m.iter().enumerate() {
-                check(&format!("payloads[{i}].position_m[{j}]"), &(*v).into(), -100.0, 100.0)?;
+                check(
+                    &format!("payloads[{i}].position_m[{j}]"),
+                    &(*v).into(),
+                    -100.0,
+                    100.0,
+                )?;
             }
         }
         let w = &self.wind;
@@ -383,31 +457,89 @@ impl Scenario {
             check(&format!("wind.mean_mps[{i}]"), &(*v).into(), -20.0, 20.0)?;
         }
         check("wind.gust_std_mps", &w.gust_std_mps, 0.0, 20.0)?;
-        check("wind.gust_correlation_s", &w.gust_correlation_s.into(), 0.01, 1000.0)?;
-        check("wind.payload_drag_n_per_mps", &w.payload_drag_n_per_mps, 0.0, 10.0)?;
+        check(
+            "wind.gust_correlation_s",
+            &w.gust_correlation_s.into(),
+            0.01,
+            1000.0,
+        )?;
+        check(
+            "wind.payload_drag_n_per_mps",
+            &w.payload_drag_n_per_mps,
+            0.0,
+            10.0,
+        )?;
         let cam = &self.camera;
-        check("camera.width_px", &f64::from(cam.width_px).into(), 16.0, 4096.0)?;
-        check("camera.height_px", &f64::from(cam.height_px).into(), 16.0, 4096.0)?;
-        check("camera.frame_rate_hz", &cam.frame_rate_hz.into(), 1.0, 1000.0)?;
+        check(
+            "camera.width_px",
+            &f64::from(cam.width_px).into(),
+            16.0,
+            4096.0,
+        )?;
+        check(
+            "camera.height_px",
+            &f64::from(cam.height_px).into(),
+            16.0,
+            4096.0,
+        )?;
+        check(
+            "camera.frame_rate_hz",
+            &cam.frame_rate_hz.into(),
+            1.0,
+            1000.0,
+        )?;
         check("camera.fx_px", &cam.fx_px.into(), 1.0, 100_000.0)?;
         check("camera.fy_px", &cam.fy_px.into(), 1.0, 100_000.0)?;
-        check("camera.cx_px", &cam.cx_px.into(), 0.0, f64::from(cam.width_px))?;
-        check("camera.cy_px", &cam.cy_px.into(), 0.0, f64::from(cam.height_px))?;
+        check(
+            "camera.cx_px",
+            &cam.cx_px.into(),
+            0.0,
+            f64::from(cam.width_px),
+        )?;
+        check(
+            "camera.cy_px",
+            &cam.cy_px.into(),
+            0.0,
+            f64::from(cam.height_px),
+        )?;
         for (i, k) in cam.distortion.iter().enumerate() {
-            check(&format!("camera.distortion[{i}]"), &(*k).into(), -10.0, 10.0)?;
+            check(
+                &format!("camera.distortion[{i}]"),
+                &(*k).into(),
+                -10.0,
+                10.0,
+            )?;
         }
-        let axis: Vec<f64> = (0..3).map(|i| cam.look_at_m[i] - cam.position_m[i]).collect();
+        let axis: Vec<f64> = (0..3)
+            .map(|i| cam.look_at_m[i] - cam.position_m[i])
+            .collect();
         if axis.iter().map(|a| a * a).sum::<f64>().sqrt() < 1e-6 {
-            return Err(invalid("camera.look_at_m", "must differ from camera.position_m"));
+            return Err(invalid(
+                "camera.look_at_m",
+                "must differ from camera.position_m",
+            ));
         }
         if axis[0].hypot(axis[1]) < 1e-6 {
-            return Err(invalid("camera.look_at_m", "a camera looking straight up or down is not supported"));
+            return Err(invalid(
+                "camera.look_at_m",
+                "a camera looking straight up or down is not supported",
+            ));
         }
         check("camera.noise_std", &cam.noise_std.into(), 0.0, 100.0)?;
         check("camera.exposure_gain", &cam.exposure_gain, 0.05, 20.0)?;
-        check("camera.exposure_time_s", &cam.exposure_time_s.into(), 0.0, 0.5)?;
+        check(
+            "camera.exposure_time_s",
+            &cam.exposure_time_s.into(),
+            0.0,
+            0.5,
+        )?;
         for (i, dist) in self.distractors.iter().enumerate() {
-            check(&format!("distractors[{i}].radius_m"), &dist.radius_m.into(), 0.001, 1.0)?;
+            check(
+                &format!("distractors[{i}].radius_m"),
+                &dist.radius_m.into(),
+                0.001,
+                1.0,
+            )?;
         }
         Ok(())
     }
@@ -451,7 +583,10 @@ mod tests {
     #[test]
     fn ranges_are_drawn_within_bounds() {
         let mut rng = rand::rngs::StdRng::seed_from_u64(3);
-        let p = Param::Range { min: 0.18, max: 0.3 };
+        let p = Param::Range {
+            min: 0.18,
+            max: 0.3,
+        };
         for _ in 0..100 {
             let v = p.draw(&mut rng);
             assert!((0.18..=0.3).contains(&v));

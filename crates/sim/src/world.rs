@@ -110,8 +110,11 @@ impl World {
             bob_drag_n_per_mps: scenario.wind.payload_drag_n_per_mps.draw(&mut draws),
             bob_radius_m: MAGNET_RADIUS_M,
         };
-        let payload_masses_kg: Vec<f64> =
-            scenario.payloads.iter().map(|p| p.mass_kg.draw(&mut draws)).collect();
+        let payload_masses_kg: Vec<f64> = scenario
+            .payloads
+            .iter()
+            .map(|p| p.mass_kg.draw(&mut draws))
+            .collect();
         let wind = Wind::new(
             Vec3::from(scenario.wind.mean_mps),
             scenario.wind.gust_std_mps.draw(&mut draws),
@@ -157,10 +160,22 @@ impl World {
         }
         if flight == FlightState::Landed {
             // Sitting on the floor with the tether lying slack beside it.
-            let bob = Vec3::new(start.x + bodies.cable_length_m * 0.5, start.y, system.params.bob_radius_m);
-            system.set_state(Vec3::new(start.x, start.y, 0.0), Vec3::zeros(), bob, Vec3::zeros());
+            let bob = Vec3::new(
+                start.x + bodies.cable_length_m * 0.5,
+                start.y,
+                system.params.bob_radius_m,
+            );
+            system.set_state(
+                Vec3::new(start.x, start.y, 0.0),
+                Vec3::zeros(),
+                bob,
+                Vec3::zeros(),
+            );
         }
-        for p in payloads.iter_mut().filter(|p| p.place == PayloadPlace::Attached) {
+        for p in payloads
+            .iter_mut()
+            .filter(|p| p.place == PayloadPlace::Attached)
+        {
             p.position_m = system.bob_position_m();
         }
         let carried = system.bob_mass_kg();
@@ -219,10 +234,15 @@ impl World {
         &mut self.rng
     }
     pub fn attached_payload(&self) -> Option<usize> {
-        self.payloads.iter().position(|p| p.place == PayloadPlace::Attached)
+        self.payloads
+            .iter()
+            .position(|p| p.place == PayloadPlace::Attached)
     }
     pub fn is_flying(&self) -> bool {
-        matches!(self.flight, FlightState::Flying | FlightState::TakingOff | FlightState::Landing)
+        matches!(
+            self.flight,
+            FlightState::Flying | FlightState::TakingOff | FlightState::Landing
+        )
     }
 
     /// A velocity command from the bus (m/s, rc = 100 v). Ignored unless flying.

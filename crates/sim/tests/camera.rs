@@ -22,20 +22,34 @@ fn opencv_projection(camera: &PinholeCamera, points: &[Vec3]) -> Vec<(f64, f64)>
     let mut rvec = Mat::default();
     opencv::calib3d::rodrigues_def(&rotation, &mut rvec).unwrap();
     let t = -(camera.rotation * camera.position_m);
-    let tvec = Mat::from_slice(&[t.x, t.y, t.z]).unwrap().t().unwrap().to_mat().unwrap();
+    let tvec = Mat::from_slice(&[t.x, t.y, t.z])
+        .unwrap()
+        .t()
+        .unwrap()
+        .to_mat()
+        .unwrap();
     let intrinsics = Mat::from_slice_2d(&[
         [camera.fx_px, 0.0, camera.cx_px],
         [0.0, camera.fy_px, camera.cy_px],
         [0.0, 0.0, 1.0],
     ])
     .unwrap();
-    let mut distortion = Mat::new_rows_cols_with_default(1, 5, CV_64F, core::Scalar::all(0.0)).unwrap();
+    let mut distortion =
+        Mat::new_rows_cols_with_default(1, 5, CV_64F, core::Scalar::all(0.0)).unwrap();
     for (i, k) in camera.distortion.iter().enumerate() {
         *distortion.at_2d_mut::<f64>(0, i as i32).unwrap() = *k;
     }
     let object: Vector<Point3d> = points.iter().map(|p| Point3d::new(p.x, p.y, p.z)).collect();
     let mut image: Vector<core::Point2d> = Vector::new();
-    opencv::calib3d::project_points_def(&object, &rvec, &tvec, &intrinsics, &distortion, &mut image).unwrap();
+    opencv::calib3d::project_points_def(
+        &object,
+        &rvec,
+        &tvec,
+        &intrinsics,
+        &distortion,
+        &mut image,
+    )
+    .unwrap();
     image.iter().map(|p| (p.x, p.y)).collect()
 }
 
@@ -43,8 +57,16 @@ fn opencv_projection(camera: &PinholeCamera, points: &[Vec3]) -> Vec<(f64, f64)>
 fn projection_matches_opencv_project_points() {
     let mut config = CameraConfig::default();
     for (position, look_at, distortion) in [
-        ([0.0, 0.0, 1.0], [0.0, 1.0, 1.0], [0.134, -0.312, 0.0, 0.0, 0.0]),
-        ([0.3, -0.2, 1.2], [0.0, 1.0, 1.0], [0.05, -0.1, 0.002, -0.001, 0.01]),
+        (
+            [0.0, 0.0, 1.0],
+            [0.0, 1.0, 1.0],
+            [0.134, -0.312, 0.0, 0.0, 0.0],
+        ),
+        (
+            [0.3, -0.2, 1.2],
+            [0.0, 1.0, 1.0],
+            [0.05, -0.1, 0.002, -0.001, 0.01],
+        ),
     ] {
         config.position_m = position;
         config.look_at_m = look_at;
@@ -79,17 +101,24 @@ fn sphere_area_follows_the_inverse_square_of_depth() {
     let camera = PinholeCamera::from_config(&config);
     let radius = 0.0125;
     for depth in [0.6, 0.9, 1.5] {
-        let image = camera.project_sphere(Vec3::new(0.0, depth, 1.0), radius).unwrap();
+        let image = camera
+            .project_sphere(Vec3::new(0.0, depth, 1.0), radius)
+            .unwrap();
         // On the axis, the silhouette is a circle of image radius f R / sqrt(Z² − R²); the
         // 48-gon's area is (48/2π) sin(2π/48) of the circle's.
         let r_px = config.fx_px * radius / (depth * depth - radius * radius).sqrt();
         let n = 48.0;
-        let polygon_factor = n / (2.0 * std::f64::consts::PI) * (2.0 * std::f64::consts::PI / n).sin();
+        let polygon_factor =
+            n / (2.0 * std::f64::consts::PI) * (2.0 * std::f64::consts::PI / n).sin();
         let expected = std::f64::consts::PI * r_px * r_px * polygon_factor;
         // fx and fy differ slightly, so the disc is a slight ellipse.
         let aspect = config.fy_px / config.fx_px;
         let expected = expected * aspect;
-        assert!((image.area_px2 - expected).abs() / expected < 1e-3, "depth {depth}: {} vs {expected}", image.area_px2);
+        assert!(
+            (image.area_px2 - expected).abs() / expected < 1e-3,
+            "depth {depth}: {} vs {expected}",
+            image.area_px2
+        );
     }
 }
 
@@ -98,7 +127,13 @@ fn rendered_payload_is_orange_where_the_ground_truth_says() {
     let scenario = Scenario::default_scenario();
     let world = World::new(&scenario);
     let mut rng = ChaCha8Rng::seed_from_u64(5);
-    let mut renderer = Renderer::new(world.camera.clone(), scenario.camera.noise_std, 0.0, &mut rng).unwrap();
+    let mut renderer = Renderer::new(
+        world.camera.clone(),
+        scenario.camera.noise_std,
+        0.0,
+        &mut rng,
+    )
+    .unwrap();
     let truth = world.payload_projection();
     assert!(truth.in_view);
     let frame = renderer.render(&world.scene(), 1.0, &mut rng).unwrap();
@@ -108,16 +143,27 @@ fn rendered_payload_is_orange_where_the_ground_truth_says() {
         .unwrap();
     let [b, g, r] = scenario.payloads[0].colour_bgr;
     let close = |a: u8, e: u8| (i32::from(a) - i32::from(e)).abs() <= 12;
-    assert!(close(pixel[0], b) && close(pixel[1], g) && close(pixel[2], r), "payload pixel {pixel:?}");
+    assert!(
+        close(pixel[0], b) && close(pixel[1], g) && close(pixel[2], r),
+        "payload pixel {pixel:?}"
+    );
     let with_payload = frame.try_clone().unwrap();
 
     // Drawn area: per-pixel coverage (anti-aliased edges count in part), from a noise-free
     // render with and without the payload.
     let mut clean = Renderer::new(world.camera.clone(), 0.0, 0.0, &mut rng).unwrap();
-    let drawn = clean.render(&world.scene(), 1.0, &mut rng).unwrap().try_clone().unwrap();
+    let drawn = clean
+        .render(&world.scene(), 1.0, &mut rng)
+        .unwrap()
+        .try_clone()
+        .unwrap();
     let mut scene = world.scene();
     scene.spheres.clear();
-    let empty = clean.render(&scene, 1.0, &mut rng).unwrap().try_clone().unwrap();
+    let empty = clean
+        .render(&scene, 1.0, &mut rng)
+        .unwrap()
+        .try_clone()
+        .unwrap();
     let mut coverage = 0.0;
     for row in 0..drawn.rows() {
         for col in 0..drawn.cols() {
@@ -129,13 +175,21 @@ fn rendered_payload_is_orange_where_the_ground_truth_says() {
         }
     }
     let ratio = coverage / truth.area_px2;
-    assert!((0.97..1.03).contains(&ratio), "drawn area {coverage:.1} px² for a reported {:.1} px²", truth.area_px2);
+    assert!(
+        (0.97..1.03).contains(&ratio),
+        "drawn area {coverage:.1} px² for a reported {:.1} px²",
+        truth.area_px2
+    );
     assert_eq!(with_payload.rows(), 480);
 }
 
 #[test]
 fn payload_leaving_the_image_is_reported_out_of_view() {
-    let scenario = Scenario::parse("seed = 3\n[drone]\nstart_position_m = [2.0, 0.9, 1.35]\n", "t").unwrap();
+    let scenario = Scenario::parse(
+        "seed = 3\n[drone]\nstart_position_m = [2.0, 0.9, 1.35]\n",
+        "t",
+    )
+    .unwrap();
     let world = World::new(&scenario);
     assert!(!world.payload_projection().in_view);
 }

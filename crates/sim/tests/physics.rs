@@ -87,7 +87,12 @@ fn assert_within(measured: f64, expected: f64, tolerance: f64, what: &str) {
 #[test]
 fn pinned_drone_swings_with_the_simple_pendulum_period() {
     for l in [0.18, 0.30] {
-        let mut sys = system(l, DroneDrive::Kinematic { acceleration_mps2: Vec3::zeros() });
+        let mut sys = system(
+            l,
+            DroneDrive::Kinematic {
+                acceleration_mps2: Vec3::zeros(),
+            },
+        );
         sys.set_swing_angle(2f64.to_radians());
         let period = swing_period_s(&mut sys, 20.0);
         assert_within(period, 2.0 * PI * (l / G).sqrt(), 0.01, &format!("l = {l}"));
@@ -143,12 +148,25 @@ fn energy_drift_fraction(mut sys: CableSystem, angle_rad: f64, seconds: f64) -> 
 
 #[test]
 fn undamped_swing_keeps_its_energy_for_a_minute() {
-    let pinned = system(0.24, DroneDrive::Kinematic { acceleration_mps2: Vec3::zeros() });
+    let pinned = system(
+        0.24,
+        DroneDrive::Kinematic {
+            acceleration_mps2: Vec3::zeros(),
+        },
+    );
     let drift = energy_drift_fraction(pinned, 10f64.to_radians(), 60.0);
-    assert!(drift < 0.01, "pinned: energy drifted {:.4}% of the swing energy", drift * 100.0);
+    assert!(
+        drift < 0.01,
+        "pinned: energy drifted {:.4}% of the swing energy",
+        drift * 100.0
+    );
     let free = system(0.24, free_thrust());
     let drift = energy_drift_fraction(free, 10f64.to_radians(), 60.0);
-    assert!(drift < 0.01, "free: energy drifted {:.4}% of the swing energy", drift * 100.0);
+    assert!(
+        drift < 0.01,
+        "free: energy drifted {:.4}% of the swing energy",
+        drift * 100.0
+    );
 }
 
 #[test]
@@ -183,31 +201,56 @@ fn velocity_step_is_tracked_with_the_configured_time_constant() {
     }
     let measured_tau = reached_at.expect("reached 63 %") - delay;
     assert_within(measured_tau, tau, 0.05, "time constant");
-    assert!((sys.drone_velocity_mps().x - step_mps).abs() < 1e-3, "settles on the command");
+    assert!(
+        (sys.drone_velocity_mps().x - step_mps).abs() < 1e-3,
+        "settles on the command"
+    );
 }
 
 #[test]
 fn cable_goes_slack_only_when_the_drone_falls_faster_than_gravity() {
     let mut rng = ChaCha8Rng::seed_from_u64(0);
-    let mut slower = system(0.24, DroneDrive::Kinematic { acceleration_mps2: Vec3::new(0.0, 0.0, -0.9 * G) });
+    let mut slower = system(
+        0.24,
+        DroneDrive::Kinematic {
+            acceleration_mps2: Vec3::new(0.0, 0.0, -0.9 * G),
+        },
+    );
     for i in 1..=200 {
         slower.step(i as f64 * DT, DT, &mut rng);
-        assert!(slower.is_taut(), "slack at step {i} while accelerating down at 0.9 g");
+        assert!(
+            slower.is_taut(),
+            "slack at step {i} while accelerating down at 0.9 g"
+        );
     }
     let expected_tension = BOB_KG * (G - 0.9 * G);
-    assert!((slower.tension_n() - expected_tension).abs() < 1e-6 * G, "tension {}", slower.tension_n());
+    assert!(
+        (slower.tension_n() - expected_tension).abs() < 1e-6 * G,
+        "tension {}",
+        slower.tension_n()
+    );
 
-    let mut faster = system(0.24, DroneDrive::Kinematic { acceleration_mps2: Vec3::new(0.0, 0.0, -1.1 * G) });
+    let mut faster = system(
+        0.24,
+        DroneDrive::Kinematic {
+            acceleration_mps2: Vec3::new(0.0, 0.0, -1.1 * G),
+        },
+    );
     faster.step(DT, DT, &mut rng);
     assert!(!faster.is_taut(), "taut while accelerating down at 1.1 g");
     for i in 2..=100 {
         faster.step(i as f64 * DT, DT, &mut rng);
     }
     let gap = 0.24 - (faster.bob_position_m() - faster.drone_position_m()).norm();
-    assert!(gap > 0.0, "the drone falls toward the bob, the cable shortens");
+    assert!(
+        gap > 0.0,
+        "the drone falls toward the bob, the cable shortens"
+    );
 
     // Stop the drone: the bob keeps falling at g until the cable snaps taut, inelastically.
-    faster.drive = DroneDrive::Kinematic { acceleration_mps2: Vec3::zeros() };
+    faster.drive = DroneDrive::Kinematic {
+        acceleration_mps2: Vec3::zeros(),
+    };
     let drone_v = faster.drone_velocity_mps();
     let mut snapped = false;
     for i in 101..=2000 {
@@ -220,7 +263,11 @@ fn cable_goes_slack_only_when_the_drone_falls_faster_than_gravity() {
     assert!(snapped, "the cable never went taut again");
     let relative = faster.bob_velocity_mps() - drone_v;
     let along = (faster.bob_position_m() - faster.drone_position_m()).normalize();
-    assert!(relative.dot(&along).abs() < 1e-9, "separating speed left after the snap: {}", relative.dot(&along));
+    assert!(
+        relative.dot(&along).abs() < 1e-9,
+        "separating speed left after the snap: {}",
+        relative.dot(&along)
+    );
 }
 
 fn scenario(text: &str) -> Scenario {
@@ -249,14 +296,25 @@ fn magnet_picks_up_a_resting_payload_and_release_drops_it() {
             break;
         }
     }
-    assert!(attached, "never picked up; bob at {:?}", world.system().bob_position_m());
+    assert!(
+        attached,
+        "never picked up; bob at {:?}",
+        world.system().bob_position_m()
+    );
     world.command_velocity(Vec3::new(0.0, 0.0, 0.3));
     world.advance_to(world.time_s() + 2.0);
     assert!(world.payloads()[0].position_m.z > 0.1, "carried up");
-    assert_eq!(world.flight_action(FlightAction::ReleasePayload), Some(WorldEvent::PayloadDetached(0)));
+    assert_eq!(
+        world.flight_action(FlightAction::ReleasePayload),
+        Some(WorldEvent::PayloadDetached(0))
+    );
     world.advance_to(world.time_s() + 2.0);
     let p = &world.payloads()[0];
-    assert!((p.position_m.z - p.radius_m).abs() < 1e-9, "rests on the floor: {:?}", p.position_m);
+    assert!(
+        (p.position_m.z - p.radius_m).abs() < 1e-9,
+        "rests on the floor: {:?}",
+        p.position_m
+    );
 }
 
 #[test]
@@ -270,7 +328,10 @@ fn same_seed_same_flight_other_seed_other_flight() {
             let t = k as f64 * 0.25;
             world.command_velocity(Vec3::new(0.3 * (t * 1.3).sin(), 0.0, 0.2 * (t * 0.7).cos()));
             world.advance_to(t + 0.25);
-            trace.push((world.system().drone_position_m(), world.system().bob_position_m()));
+            trace.push((
+                world.system().drone_position_m(),
+                world.system().bob_position_m(),
+            ));
         }
         trace
     };
@@ -280,11 +341,16 @@ fn same_seed_same_flight_other_seed_other_flight() {
 
 #[test]
 fn takeoff_and_land() {
-    let mut world = World::new(&scenario("seed = 2\n[drone]\nstart_flying = false\nstart_position_m = [0.0, 0.9, 0.0]\n"));
+    let mut world = World::new(&scenario(
+        "seed = 2\n[drone]\nstart_flying = false\nstart_position_m = [0.0, 0.9, 0.0]\n",
+    ));
     assert!(!world.is_flying());
     world.command_velocity(Vec3::new(0.5, 0.0, 0.0));
     world.advance_to(1.0);
-    assert!(world.system().drone_position_m().z < 1e-6, "rc ignored while landed");
+    assert!(
+        world.system().drone_position_m().z < 1e-6,
+        "rc ignored while landed"
+    );
     world.flight_action(FlightAction::Takeoff);
     world.advance_to(6.0);
     let z = world.system().drone_position_m().z;
@@ -293,4 +359,30 @@ fn takeoff_and_land() {
     world.advance_to(12.0);
     assert!(world.system().drone_position_m().z < 0.01);
     assert!(!world.is_flying());
+}
+
+#[test]
+fn steady_wind_tilts_the_payload_to_the_drag_over_weight_angle() {
+    let mut params = bodies(0.24, BOB_KG);
+    params.bob_drag_n_per_mps = 0.01;
+    params.swing_damping_n_per_mps = 0.01;
+    let mut sys = CableSystem::hanging(
+        params,
+        DroneDrive::Kinematic {
+            acceleration_mps2: Vec3::zeros(),
+        },
+        quiet_loop(),
+        Vec3::new(0.0, 1.0, 1.5),
+    );
+    let wind_mps = 2.0;
+    sys.wind = skyhook_sim::dynamics::Wind::new(Vec3::new(wind_mps, 0.0, 0.0), 0.0, 1.0);
+    let mut rng = ChaCha8Rng::seed_from_u64(0);
+    for i in 1..=30_000 {
+        sys.step(i as f64 * DT, DT, &mut rng);
+    }
+    let r = sys.bob_position_m() - sys.drone_position_m();
+    let angle = r.x.atan2(-r.z);
+    // At rest in the wind, drag on the payload balances the cable's horizontal pull.
+    let expected = (0.01 * wind_mps / (BOB_KG * G)).atan();
+    assert_within(angle, expected, 0.02, "wind angle");
 }

@@ -17,6 +17,8 @@ struct Args {
 async fn main() -> anyhow::Result<()> {
     init_tracing();
     let args = Args::parse();
-    let bus = Bus::open(&args.bus, "tello-bridge", ClockRole::Follower).await.context("joining the bus")?;
+    let bus = Bus::open(&args.bus, "tello-bridge", ClockRole::Follower)
+        .await
+        .context("joining the bus")?;
     skyhook_tello_bridge::run(bus, shutdown_signal()).await
 }

@@ -23,12 +23,16 @@ async fn main() -> anyhow::Result<()> {
     let args = Args::parse();
     let config = match &args.tracker {
         Some(path) => {
-            let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
-            toml::from_str(&text).with_context(|| format!("parsing tracker settings {}", path.display()))?
+            let text = std::fs::read_to_string(path)
+                .with_context(|| format!("reading {}", path.display()))?;
+            toml::from_str(&text)
+                .with_context(|| format!("parsing tracker settings {}", path.display()))?
         }
         None => TrackerConfig::default(),
     };
     let tracker = Tracker::new(config)?;
-    let bus = Bus::open(&args.bus, "vision", ClockRole::Follower).await.context("joining the bus")?;
+    let bus = Bus::open(&args.bus, "vision", ClockRole::Follower)
+        .await
+        .context("joining the bus")?;
     skyhook_vision::node::run(bus, tracker, shutdown_signal()).await
 }

@@ -15,9 +15,12 @@ pub fn frame_as_mat(frame: &CameraFrame) -> Result<Mat, TrackError> {
         return Err(TrackError::WrongType(opencv::core::CV_8UC1));
     }
     // Rows of `stride_bytes` bytes, seen as 3-channel pixels, cropped to the image width.
-    let bytes = Mat::new_rows_cols_with_data(frame.height as i32, frame.stride_bytes as i32, &frame.data)
+    let bytes =
+        Mat::new_rows_cols_with_data(frame.height as i32, frame.stride_bytes as i32, &frame.data)
+            .map_err(TrackError::OpenCv)?;
+    let mat = bytes
+        .reshape(3, frame.height as i32)
         .map_err(TrackError::OpenCv)?;
-    let mat = bytes.reshape(3, frame.height as i32).map_err(TrackError::OpenCv)?;
     let cols = opencv::core::Range::new(0, frame.width as i32).map_err(TrackError::OpenCv)?;
     let view = mat.col_range(&cols).map_err(TrackError::OpenCv)?;
     view.try_clone().map_err(TrackError::OpenCv)
@@ -50,7 +53,11 @@ pub fn observe(frame: &CameraFrame, blob: Option<Blob>) -> PayloadObservation {
 }
 
 /// Tracks every frame on the camera key until `shutdown`.
-pub async fn run(bus: Bus, mut tracker: Tracker, shutdown: impl std::future::Future<Output = ()>) -> anyhow::Result<()> {
+pub async fn run(
+    bus: Bus,
+    mut tracker: Tracker,
+    shutdown: impl std::future::Future<Output = ()>,
+) -> anyhow::Result<()> {
     let mut frames = bus
         .subscriber(CAMERA_FRAME, Delivery::Fifo { capacity: 64 })
         .await
@@ -71,7 +78,11 @@ pub async fn run(bus: Bus, mut tracker: Tracker, shutdown: impl std::future::Fut
                 untrackable += 1;
                 // The first, then every 100th: a broken source must not flood the log.
                 if untrackable % 100 == 1 {
-                    tracing::warn!(frame = frame.header.seq, untrackable, "cannot track this frame: {e}");
+                    tracing::warn!(
+                        frame = frame.header.seq,
+                        untrackable,
+                        "cannot track this frame: {e}"
+                    );
                 }
                 None
             }
@@ -89,7 +100,12 @@ pub async fn run(bus: Bus, mut tracker: Tracker, shutdown: impl std::future::Fut
         state.publish_stamped(observation, stamp).await?;
         tracked += 1;
         if tracked % 300 == 0 {
-            tracing::info!(tracked, rejected = frames.stats().rejected(), dropped = frames.stats().overflowed(), "frames tracked");
+            tracing::info!(
+                tracked,
+                rejected = frames.stats().rejected(),
+                dropped = frames.stats().overflowed(),
+                "frames tracked"
+            );
         }
     }
     bus.close().await;

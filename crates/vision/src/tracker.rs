@@ -80,7 +80,8 @@ pub struct Tracker {
 impl Tracker {
     pub fn new(config: TrackerConfig) -> Result<Self, TrackError> {
         let side = config.open_px.max(1);
-        let kernel = imgproc::get_structuring_element_def(imgproc::MORPH_ELLIPSE, Size::new(side, side))?;
+        let kernel =
+            imgproc::get_structuring_element_def(imgproc::MORPH_ELLIPSE, Size::new(side, side))?;
         Ok(Self {
             config,
             kernel,
@@ -108,8 +109,18 @@ impl Tracker {
         imgproc::gaussian_blur_def(bgr, &mut self.blurred, Size::new(k, k), 0.0)?;
         imgproc::cvt_color_def(&self.blurred, &mut self.hsv, imgproc::COLOR_BGR2HSV)?;
         for (i, band) in self.config.colour_ranges.iter().enumerate() {
-            let lo = Scalar::new(band.low[0].into(), band.low[1].into(), band.low[2].into(), 0.0);
-            let hi = Scalar::new(band.high[0].into(), band.high[1].into(), band.high[2].into(), 0.0);
+            let lo = Scalar::new(
+                band.low[0].into(),
+                band.low[1].into(),
+                band.low[2].into(),
+                0.0,
+            );
+            let hi = Scalar::new(
+                band.high[0].into(),
+                band.high[1].into(),
+                band.high[2].into(),
+                0.0,
+            );
             if i == 0 {
                 core::in_range(&self.hsv, &lo, &hi, &mut self.mask)?;
             } else {
@@ -120,13 +131,23 @@ impl Tracker {
             }
         }
         let mask = if self.config.open_px > 1 {
-            imgproc::morphology_ex_def(&self.mask, &mut self.opened, imgproc::MORPH_OPEN, &self.kernel)?;
+            imgproc::morphology_ex_def(
+                &self.mask,
+                &mut self.opened,
+                imgproc::MORPH_OPEN,
+                &self.kernel,
+            )?;
             &self.opened
         } else {
             &self.mask
         };
         let mut contours = Vector::<Vector<Point>>::new();
-        imgproc::find_contours_def(mask, &mut contours, imgproc::RETR_EXTERNAL, imgproc::CHAIN_APPROX_SIMPLE)?;
+        imgproc::find_contours_def(
+            mask,
+            &mut contours,
+            imgproc::RETR_EXTERNAL,
+            imgproc::CHAIN_APPROX_SIMPLE,
+        )?;
         let mut best: Option<Blob> = None;
         for contour in contours.iter() {
             let mut hull = Vector::<Point>::new();
