@@ -175,6 +175,9 @@ impl<T: Message> Publisher<T> {
     }
 }
 
+/// What the Zenoh callback does with a decoded message.
+type Push<T> = Box<dyn Fn(Received<T>) + Send + Sync>;
+
 enum Queue<T> {
     Fifo(mpsc::Receiver<Received<T>>),
     Latest(watch::Receiver<Option<Received<T>>>),
@@ -195,7 +198,7 @@ impl<T: Message> TypedSubscriber<T> {
         delivery: Delivery,
     ) -> Result<Self, BusError> {
         let stats = Arc::new(SubscriberStats::default());
-        let (queue, push): (Queue<T>, Box<dyn Fn(Received<T>) + Send + Sync>) = match delivery {
+        let (queue, push): (Queue<T>, Push<T>) = match delivery {
             Delivery::Fifo { capacity } => {
                 let (tx, rx) = mpsc::channel(capacity.max(1));
                 let stats = stats.clone();

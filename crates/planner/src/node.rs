@@ -106,7 +106,7 @@ impl Planner {
         }
         let goal = self.follower.goal(0);
         let action = self.pid.command(&state, &goal, dt);
-        if tick % STATUS_EVERY_TICKS == 0 {
+        if tick.is_multiple_of(STATUS_EVERY_TICKS) {
             tracing::info!(
                 tick,
                 "payload ({:.3}, {:.3}, {:.2e}), goal ({:.3}, {:.3}, {:.2e}), cost {:.2}, {}, command ({:+.2}, {:+.2}, {:+.2}) m/s",
@@ -249,7 +249,7 @@ async fn run_wall_clock(
     let mut tick = 0u64;
     loop {
         clock.sleep_until_ns(tick * period_ns).await;
-        if tick % reference_every == 0 {
+        if tick.is_multiple_of(reference_every) {
             io.reference.publish(planner.reference_message()).await?;
         }
         let fresh = states.latest().map(|r| r.message).filter(|o| {

@@ -96,8 +96,10 @@ fn projection_matches_opencv_project_points() {
 
 #[test]
 fn sphere_area_follows_the_inverse_square_of_depth() {
-    let mut config = CameraConfig::default();
-    config.distortion = [0.0; 5];
+    let config = CameraConfig {
+        distortion: [0.0; 5],
+        ..CameraConfig::default()
+    };
     let camera = PinholeCamera::from_config(&config);
     let radius = 0.0125;
     for depth in [0.6, 0.9, 1.5] {

@@ -99,7 +99,7 @@ pub async fn run(
         };
         state.publish_stamped(observation, stamp).await?;
         tracked += 1;
-        if tracked % 300 == 0 {
+        if tracked.is_multiple_of(300) {
             tracing::info!(
                 tracked,
                 rejected = frames.stats().rejected(),
