@@ -26,9 +26,13 @@ monitor *args: build
 test: build
     cargo test --workspace
 
-# Performance figures of one part: bus, sim.
+# Performance figures of one part: bus, sim, vision.
 bench part *args: build
     {{bin}}/skyhook bench {{part}} {{args}}
+
+# Criterion micro-benchmarks, in the same profile as everything else (no second build).
+criterion *args:
+    cargo bench --profile dev --workspace {{args}}
 
 # Formatting and lints, as CI would want them.
 lint:

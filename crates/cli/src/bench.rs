@@ -238,3 +238,53 @@ pub fn sim(seconds: f64, frames: usize) -> anyhow::Result<()> {
     );
     Ok(())
 }
+
+/// Time to track the payload in one 640x480 frame, on one thread and on all.
+pub fn vision(frames: usize) -> anyhow::Result<()> {
+    use skyhook_sim::camera::Renderer;
+    use skyhook_sim::scenario::Scenario;
+    use skyhook_sim::world::World;
+    use skyhook_vision::tracker::{Tracker, TrackerConfig};
+
+    let scenario = Scenario::default_scenario();
+    let mut world = World::new(&scenario);
+    let mut rng = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(1);
+    let mut renderer = Renderer::new(
+        world.camera.clone(),
+        scenario.camera.noise_std,
+        0.0,
+        world.rng(),
+    )?;
+    let frame = renderer.render(&world.scene(), 1.0, &mut rng)?.clone();
+    let mut tracker = Tracker::new(TrackerConfig::default())?;
+    anyhow::ensure!(
+        tracker.detect(&frame)?.is_some(),
+        "the benchmark frame has no payload in it"
+    );
+    let default_threads = opencv::core::get_num_threads()?;
+    for (label, threads) in [("one_thread", 1), ("all_threads", default_threads)] {
+        opencv::core::set_num_threads(threads)?;
+        for _ in 0..20 {
+            tracker.detect(&frame)?;
+        }
+        let mut ms = Vec::with_capacity(frames);
+        for _ in 0..frames {
+            let started = Instant::now();
+            tracker.detect(&frame)?;
+            ms.push(started.elapsed().as_secs_f64() * 1e3);
+        }
+        ms.sort_by(f64::total_cmp);
+        figure(
+            &format!("vision.tracker.{label}.time_per_frame_p50"),
+            percentile(&ms, 50.0),
+            "ms",
+        );
+        figure(
+            &format!("vision.tracker.{label}.time_per_frame_p99"),
+            percentile(&ms, 99.0),
+            "ms",
+        );
+    }
+    opencv::core::set_num_threads(default_threads)?;
+    Ok(())
+}

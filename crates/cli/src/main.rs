@@ -42,6 +42,18 @@ enum Command {
         #[arg(long)]
         duration_s: Option<f64>,
     },
+    /// Print HSV colour ranges that select a region of an image (a new payload's colour).
+    Calibrate {
+        /// Image file (PNG, JPEG, ...).
+        #[arg(long, conflicts_with = "device")]
+        image: Option<PathBuf>,
+        /// Take one frame from this camera instead.
+        #[arg(long)]
+        device: Option<i32>,
+        /// Region on the payload: x,y,width,height in pixels (or x,y for a 7x7 square).
+        #[arg(long)]
+        region: String,
+    },
     /// Performance figures, one `name: value unit` line each.
     Bench {
         #[command(subcommand)]
@@ -65,6 +77,11 @@ enum BenchPart {
         state_count: usize,
         #[arg(long)]
         frame_count: usize,
+    },
+    /// Tracker time per 640x480 frame (one thread and all threads).
+    Vision {
+        #[arg(long, default_value_t = 1000)]
+        frames: usize,
     },
     /// Physics steps per second, real-time factor, frames rendered per second.
     Sim {
@@ -115,6 +132,11 @@ async fn main() -> anyhow::Result<()> {
                 .context("joining the bus")?;
             monitor::run(session, key_expr, duration).await
         }
+        Command::Calibrate {
+            image,
+            device,
+            region,
+        } => calibrate(image, device, &region),
         Command::Bench { part } => match part {
             BenchPart::Bus {
                 state_count,
@@ -125,6 +147,48 @@ async fn main() -> anyhow::Result<()> {
                 frame_count,
             } => bench::bus_publisher(state_count, frame_count).await,
             BenchPart::Sim { seconds, frames } => bench::sim(seconds, frames),
+            BenchPart::Vision { frames } => bench::vision(frames),
         },
     }
+}
+
+fn calibrate(image: Option<PathBuf>, device: Option<i32>, region: &str) -> anyhow::Result<()> {
+    use opencv::prelude::*;
+    let numbers: Vec<i32> = region
+        .split(',')
+        .map(|n| n.trim().parse())
+        .collect::<Result<_, _>>()
+        .with_context(|| format!("--region `{region}`: expected x,y or x,y,width,height"))?;
+    let rect = match numbers.as_slice() {
+        [x, y] => opencv::core::Rect::new(x - 3, y - 3, 7, 7),
+        [x, y, w, h] => opencv::core::Rect::new(*x, *y, *w, *h),
+        _ => anyhow::bail!("--region `{region}`: expected x,y or x,y,width,height"),
+    };
+    let frame = match (image, device) {
+        (Some(path), _) => {
+            let mat = opencv::imgcodecs::imread(&path, opencv::imgcodecs::IMREAD_COLOR)?;
+            anyhow::ensure!(!mat.empty(), "cannot read image {}", path.display());
+            mat
+        }
+        (None, Some(index)) => {
+            let mut source = skyhook_vision::source::CaptureSource::new(
+                skyhook_vision::source::SourceSpec::Device(index),
+            );
+            source.next_frame(&|| false)?.try_clone()?
+        }
+        (None, None) => anyhow::bail!("give --image FILE or --device N"),
+    };
+    let c = skyhook_vision::calibrate::calibrate(&frame, rect)?;
+    println!(
+        "# {:.0} % of the region and {:.2} % of the image are selected",
+        c.region_selected_frac * 100.0,
+        c.image_selected_frac * 100.0
+    );
+    for r in &c.ranges {
+        println!("[[colour_ranges]]\nlow = {:?}\nhigh = {:?}", r.low, r.high);
+    }
+    if c.image_selected_frac > 0.01 {
+        println!("# warning: this colour covers much of the scene; the tracker may pick up other objects");
+    }
+    Ok(())
 }

@@ -4,9 +4,12 @@ use anyhow::Context;
 use opencv::core::Mat;
 use opencv::prelude::*;
 use skyhook_bus::{Bus, Delivery};
-use skyhook_msgs::keys::{CAMERA_FRAME, STATE};
+use skyhook_msgs::keys::{CAMERA_DEBUG, CAMERA_FRAME, STATE};
 use skyhook_msgs::{CameraFrame, Header, PayloadObservation, PayloadState, PixelEncoding};
 
+use crate::annotate::annotate;
+use crate::gating::{Gated, GatingConfig, StableTrack};
+use crate::source::{mat_to_frame, CaptureSource, SourceError, SourceSpec};
 use crate::tracker::{Blob, TrackError, Tracker};
 
 /// Views a frame's bytes as an OpenCV matrix (BGR only) without copying.
@@ -52,42 +55,128 @@ pub fn observe(frame: &CameraFrame, blob: Option<Blob>) -> PayloadObservation {
     }
 }
 
-/// Tracks every frame on the camera key until `shutdown`.
+/// Where the node's frames come from and what else it publishes.
+#[derive(Debug, Clone)]
+pub struct VisionOptions {
+    pub source: SourceSpec,
+    pub gating: GatingConfig,
+    /// Publish annotated frames on `camera/debug`.
+    pub debug_frames: bool,
+    /// With a `VideoCapture` source, also publish its frames on `camera/frame`.
+    pub publish_frames: bool,
+}
+
+impl Default for VisionOptions {
+    fn default() -> Self {
+        Self {
+            source: SourceSpec::Bus,
+            gating: GatingConfig::default(),
+            debug_frames: false,
+            publish_frames: false,
+        }
+    }
+}
+
+/// Detection then gating, frame after frame.
+pub struct Pipeline {
+    pub tracker: Tracker,
+    pub gate: StableTrack,
+}
+
+impl Pipeline {
+    pub fn new(tracker: Tracker, gating: GatingConfig) -> Self {
+        Self {
+            tracker,
+            gate: StableTrack::new(gating),
+        }
+    }
+
+    /// The gated observation of one frame. A frame that cannot be tracked counts as one
+    /// without a payload.
+    pub fn process(
+        &mut self,
+        frame: &CameraFrame,
+        mat: Result<Mat, TrackError>,
+    ) -> (PayloadObservation, Gated, Option<TrackError>) {
+        let (detection, error) = match mat.and_then(|m| self.tracker.detect(&m)) {
+            Ok(d) => (d, None),
+            Err(e) => (None, Some(e)),
+        };
+        let gated = self.gate.update(detection);
+        (observe(frame, gated.blob()), gated, error)
+    }
+}
+
+/// Tracks every frame of the source until `shutdown`.
 pub async fn run(
     bus: Bus,
-    mut tracker: Tracker,
+    tracker: Tracker,
+    options: VisionOptions,
     shutdown: impl std::future::Future<Output = ()>,
 ) -> anyhow::Result<()> {
-    let mut frames = bus
-        .subscriber(CAMERA_FRAME, Delivery::Fifo { capacity: 64 })
-        .await
-        .context("subscribing to camera frames")?;
     let state = bus.publisher(STATE).await?;
+    let debug = if options.debug_frames {
+        Some(bus.lossy_publisher(CAMERA_DEBUG).await?)
+    } else {
+        None
+    };
+    let mut pipeline = Pipeline::new(tracker, options.gating);
     let clock = bus.clock().clone();
+    let (frames_tx, mut frames_rx) = tokio::sync::mpsc::channel::<CameraFrame>(4);
+    let mut bus_frames = None;
+    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let capture = match &options.source {
+        SourceSpec::Bus => {
+            bus_frames = Some(
+                bus.subscriber(CAMERA_FRAME, Delivery::Fifo { capacity: 64 })
+                    .await
+                    .context("subscribing to camera frames")?,
+            );
+            None
+        }
+        spec => {
+            let republish = if options.publish_frames {
+                Some(bus.lossy_publisher(CAMERA_FRAME).await?)
+            } else {
+                None
+            };
+            Some(spawn_capture(
+                spec.clone(),
+                frames_tx,
+                clock.clone(),
+                republish,
+                stop.clone(),
+            ))
+        }
+    };
     tokio::pin!(shutdown);
     let mut tracked = 0u64;
     let mut untrackable = 0u64;
     loop {
         let frame = tokio::select! {
-            f = frames.recv() => match f { Some(f) => f.message, None => break },
+            f = async { bus_frames.as_mut().expect("bus source").recv().await }, if bus_frames.is_some() => match f {
+                Some(f) => f.message,
+                None => break,
+            },
+            f = frames_rx.recv(), if capture.is_some() => match f {
+                Some(f) => f,
+                None => break,
+            },
             _ = &mut shutdown => break,
         };
-        let blob = match frame_as_mat(&frame).and_then(|mat| tracker.detect(&mat)) {
-            Ok(blob) => blob,
-            Err(e) => {
-                untrackable += 1;
-                // The first, then every 100th: a broken source must not flood the log.
-                if untrackable % 100 == 1 {
-                    tracing::warn!(
-                        frame = frame.header.seq,
-                        untrackable,
-                        "cannot track this frame: {e}"
-                    );
-                }
-                None
+        let mat = frame_as_mat(&frame);
+        let (observation, gated, error) = pipeline.process(&frame, mat);
+        if let Some(e) = error {
+            untrackable += 1;
+            // The first, then every 100th: a broken source must not flood the log.
+            if untrackable % 100 == 1 {
+                tracing::warn!(
+                    frame = frame.header.seq,
+                    untrackable,
+                    "cannot track this frame: {e}"
+                );
             }
-        };
-        let observation = observe(&frame, blob);
+        }
         // In simulation time the observation belongs to the frame's instant; in wall-clock
         // mode it is stamped when it was made (its age is frame_stamp's).
         let stamp = match clock.mode() {
@@ -98,16 +187,83 @@ pub async fn run(
             skyhook_bus::ClockMode::Wall => clock.stamp(),
         };
         state.publish_stamped(observation, stamp).await?;
+        if let Some(debug) = &debug {
+            if let Ok(annotated) = frame_as_mat(&frame)
+                .map_err(anyhow::Error::from)
+                .and_then(|m| Ok(annotate(&m, &gated)?))
+            {
+                let mut out = mat_to_frame(&annotated, frame.tick)?;
+                out.header.stamp = frame.header.stamp;
+                debug.publish_stamped(out, frame.header.stamp).await?;
+            }
+        }
         tracked += 1;
         if tracked.is_multiple_of(300) {
-            tracing::info!(
-                tracked,
-                rejected = frames.stats().rejected(),
-                dropped = frames.stats().overflowed(),
-                "frames tracked"
-            );
+            let rejected = bus_frames
+                .as_ref()
+                .map(|f| f.stats().rejected())
+                .unwrap_or(0);
+            tracing::info!(tracked, rejected, "frames tracked");
         }
+    }
+    stop.store(true, std::sync::atomic::Ordering::SeqCst);
+    if let Some(handle) = capture {
+        let _ = handle.await;
     }
     bus.close().await;
     Ok(())
+}
+
+/// Reads a `VideoCapture` source on a blocking thread, stamping each frame when captured.
+fn spawn_capture(
+    spec: SourceSpec,
+    frames: tokio::sync::mpsc::Sender<CameraFrame>,
+    clock: skyhook_bus::Clock,
+    republish: Option<skyhook_bus::Publisher<CameraFrame>>,
+    stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
+) -> tokio::task::JoinHandle<()> {
+    let runtime = tokio::runtime::Handle::current();
+    tokio::task::spawn_blocking(move || {
+        let is_file = matches!(spec, SourceSpec::File(_));
+        let mut source = CaptureSource::new(spec);
+        let mut seq = 0u64;
+        let give_up = || stop.load(std::sync::atomic::Ordering::SeqCst);
+        while !give_up() {
+            let mat = match source.next_frame(&give_up) {
+                Ok(m) => m,
+                Err(SourceError::EndOfFile(path)) => {
+                    tracing::info!(path, frames = seq, "end of the video file");
+                    break;
+                }
+                Err(e) => {
+                    tracing::error!("frame source: {e}");
+                    break;
+                }
+            };
+            let stamp = clock.stamp();
+            let mut frame = match mat_to_frame(mat, 0) {
+                Ok(f) => f,
+                Err(e) => {
+                    tracing::warn!("cannot convert a captured frame: {e}");
+                    continue;
+                }
+            };
+            frame.header.seq = seq;
+            frame.header.stamp = stamp;
+            seq += 1;
+            if let Some(publisher) = &republish {
+                let _ = runtime.block_on(publisher.publish_stamped(frame.clone(), stamp));
+            }
+            // A file is read as fast as it is tracked; a live source drops frames the tracker
+            // cannot keep up with rather than fall behind.
+            let delivered = if is_file {
+                runtime.block_on(frames.send(frame)).is_ok()
+            } else {
+                frames.try_send(frame).is_ok() || !frames.is_closed()
+            };
+            if !delivered {
+                break;
+            }
+        }
+    })
 }
