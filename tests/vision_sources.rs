@@ -18,47 +18,93 @@ fn write_flight_video(path: &std::path::Path) {
     let scenario = Scenario::default_scenario();
     let mut world = World::new(&scenario);
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(8);
-    let mut renderer = Renderer::new(world.camera.clone(), scenario.camera.noise_std, 0.0, world.rng()).unwrap();
+    let mut renderer = Renderer::new(
+        world.camera.clone(),
+        scenario.camera.noise_std,
+        0.0,
+        world.rng(),
+    )
+    .unwrap();
     let fourcc = videoio::VideoWriter::fourcc('M', 'J', 'P', 'G').unwrap();
-    let mut writer = videoio::VideoWriter::new(path.to_str().unwrap(), fourcc, 30.0, core::Size::new(640, 480), true).unwrap();
+    let mut writer = videoio::VideoWriter::new(
+        path.to_str().unwrap(),
+        fourcc,
+        30.0,
+        core::Size::new(640, 480),
+        true,
+    )
+    .unwrap();
     for i in 0..FRAMES {
         world.advance_to(i as f64 / 30.0);
-        writer.write(renderer.render(&world.scene(), 1.0, &mut rng).unwrap()).unwrap();
+        writer
+            .write(renderer.render(&world.scene(), 1.0, &mut rng).unwrap())
+            .unwrap();
     }
     writer.release().unwrap();
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn vision_tracks_a_video_file_and_publishes_debug_frames() {
-    let path = std::env::temp_dir().join(format!("skyhook-vision-source-{}.avi", std::process::id()));
+    let path =
+        std::env::temp_dir().join(format!("skyhook-vision-source-{}.avi", std::process::id()));
     write_flight_video(&path);
     let hub = Hub::start().await;
     let drone = unique_drone("file-source");
     let bus = hub.join(&drone, ClockMode::Wall).await;
-    let mut states = bus.subscriber(STATE, Delivery::Fifo { capacity: 256 }).await.unwrap();
-    let mut debug = bus.subscriber(CAMERA_DEBUG, Delivery::Fifo { capacity: 256 }).await.unwrap();
+    let mut states = bus
+        .subscriber(STATE, Delivery::Fifo { capacity: 256 })
+        .await
+        .unwrap();
+    let mut debug = bus
+        .subscriber(CAMERA_DEBUG, Delivery::Fifo { capacity: 256 })
+        .await
+        .unwrap();
     let source = format!("file:{}", path.display());
     // Wait for the test's subscriptions to reach the hub before the file is read.
     tokio::time::sleep(Duration::from_millis(300)).await;
-    let mut vision = NodeProcess::start("skyhook-vision", &["--source", &source, "--debug-frames"], &hub, &drone, ClockMode::Wall);
-    let status = tokio::time::timeout(Duration::from_secs(30), vision.child.wait()).await.expect("vision stops at the end of the file").unwrap();
+    let mut vision = NodeProcess::start(
+        "skyhook-vision",
+        &["--source", &source, "--debug-frames"],
+        &hub,
+        &drone,
+        ClockMode::Wall,
+    );
+    let status = tokio::time::timeout(Duration::from_secs(30), vision.child.wait())
+        .await
+        .expect("vision stops at the end of the file")
+        .unwrap();
     assert!(status.success(), "{status}");
     let mut observations = Vec::new();
     while let Some(r) = states.recv_timeout(Duration::from_millis(500)).await {
         observations.push(r.message);
     }
     let mut annotated = 0;
-    while debug.recv_timeout(Duration::from_millis(200)).await.is_some() {
+    while debug
+        .recv_timeout(Duration::from_millis(200))
+        .await
+        .is_some()
+    {
         annotated += 1;
     }
     let _ = std::fs::remove_file(&path);
-    assert_eq!(observations.len(), FRAMES, "one observation per frame of the file");
+    assert_eq!(
+        observations.len(),
+        FRAMES,
+        "one observation per frame of the file"
+    );
     assert_eq!(annotated, FRAMES, "one debug frame per frame");
     // The gate trusts the track from its 7th consistent frame on.
     assert!(observations[..6].iter().all(|o| !o.valid));
-    assert!(observations[6..].iter().all(|o| o.valid), "tracked once stable");
+    assert!(
+        observations[6..].iter().all(|o| o.valid),
+        "tracked once stable"
+    );
     let frame_seqs: Vec<u64> = observations.iter().map(|o| o.frame_seq).collect();
-    assert_eq!(frame_seqs, (0..FRAMES as u64).collect::<Vec<_>>(), "frames in order");
+    assert_eq!(
+        frame_seqs,
+        (0..FRAMES as u64).collect::<Vec<_>>(),
+        "frames in order"
+    );
     bus.close().await;
     hub.close().await;
 }

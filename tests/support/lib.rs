@@ -103,6 +103,33 @@ impl NodeProcess {
         drone: &DroneId,
         clock: ClockMode,
     ) -> Self {
+        Self::spawn(program, args, hub, drone, clock, false)
+    }
+
+    /// Like [`NodeProcess::start`], with stderr piped so the test can read the node's log.
+    pub fn start_logged(
+        program: &str,
+        args: &[&str],
+        hub: &Hub,
+        drone: &DroneId,
+        clock: ClockMode,
+    ) -> Self {
+        Self::spawn(program, args, hub, drone, clock, true)
+    }
+
+    fn spawn(
+        program: &str,
+        args: &[&str],
+        hub: &Hub,
+        drone: &DroneId,
+        clock: ClockMode,
+        logged: bool,
+    ) -> Self {
+        let log_filter = if logged {
+            "info".to_owned()
+        } else {
+            std::env::var("RUST_LOG").unwrap_or_else(|_| "warn".into())
+        };
         let child = Command::new(bin_path(program))
             .args(args)
             .current_dir(workspace_root())
@@ -115,11 +142,13 @@ impl NodeProcess {
                     ClockMode::Sim => "sim",
                 },
             )
-            .env(
-                "RUST_LOG",
-                std::env::var("RUST_LOG").unwrap_or_else(|_| "warn".into()),
-            )
+            .env("RUST_LOG", log_filter)
             .stdin(Stdio::null())
+            .stderr(if logged {
+                Stdio::piped()
+            } else {
+                Stdio::inherit()
+            })
             .kill_on_drop(true)
             .spawn()
             .unwrap_or_else(|e| panic!("starting {program}: {e}"));
@@ -131,6 +160,31 @@ impl NodeProcess {
 
     pub fn pid(&self) -> u32 {
         self.child.id().expect("running")
+    }
+
+    /// Waits for the process to exit and returns its status and everything it logged.
+    pub async fn finish(mut self, timeout: Duration) -> (std::process::ExitStatus, String) {
+        use tokio::io::AsyncReadExt;
+        let mut stderr = self.child.stderr.take().expect("started with start_logged");
+        let mut log = String::new();
+        let read = async {
+            stderr.read_to_string(&mut log).await.unwrap();
+            self.child.wait().await.unwrap()
+        };
+        let status = tokio::time::timeout(timeout, read)
+            .await
+            .unwrap_or_else(|_| panic!("{} did not exit within {timeout:?}", self.name));
+        (status, log)
+    }
+
+    /// Sends SIGINT (Ctrl-C).
+    pub fn interrupt(&self) {
+        if let Some(pid) = self.child.id() {
+            let _ = nix::sys::signal::kill(
+                nix::unistd::Pid::from_raw(pid as i32),
+                nix::sys::signal::Signal::SIGINT,
+            );
+        }
     }
 
     /// Asks the process to stop (SIGTERM) and waits for it.

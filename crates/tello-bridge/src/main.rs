@@ -1,24 +1,98 @@
 //! `skyhook-tello-bridge`: the real drone on the bus.
 
+use std::net::SocketAddr;
+use std::time::Duration;
+
 use anyhow::Context;
 use clap::Parser;
 use skyhook_bus::{init_tracing, shutdown_signal, Bus, BusArgs, ClockRole};
+use skyhook_tello_bridge::envelope::Envelope;
+use skyhook_tello_bridge::sdk::Retry;
+use skyhook_tello_bridge::BridgeOptions;
 
-/// Connects skyhook/<drone>/cmd/* to a DJI Tello over its SDK and publishes its telemetry.
-/// The SDK link is not implemented yet: the node reports the link as lost.
+/// Flies a DJI Tello from the bus: skyhook/<drone>/cmd/vel becomes `rc` at 10 Hz (hover when a
+/// command is stale or none comes), skyhook/<drone>/cmd/flight becomes takeoff/land/emergency,
+/// and the drone's state string becomes skyhook/<drone>/telemetry. Lands the drone on Ctrl-C.
 #[derive(Parser, Debug)]
 #[command(version)]
 struct Args {
     #[command(flatten)]
     bus: BusArgs,
+    /// The Tello's command address.
+    #[arg(long, default_value = "192.168.10.1:8889")]
+    tello: SocketAddr,
+    /// Local address of the command socket.
+    #[arg(long, default_value = "0.0.0.0:0")]
+    command_bind: SocketAddr,
+    /// Local address the state string arrives on.
+    #[arg(long, default_value = "0.0.0.0:8890")]
+    state_bind: SocketAddr,
+    /// Seconds to wait for each reply while entering SDK mode.
+    #[arg(long, default_value_t = 1.0)]
+    handshake_timeout_s: f64,
+    /// Attempts at entering SDK mode before giving up.
+    #[arg(long, default_value_t = 5)]
+    handshake_attempts: u32,
+    /// rc stream rate.
+    #[arg(long, default_value_t = 10.0)]
+    rc_rate_hz: f64,
+    /// rc units per m/s.
+    #[arg(long, default_value_t = 100.0)]
+    rc_per_mps: f64,
+    /// Speed cap per axis, m/s.
+    #[arg(long, default_value_t = 0.8)]
+    max_speed_mps: f64,
+    /// No descending below this time-of-flight height, m.
+    #[arg(long, default_value_t = 0.2)]
+    height_floor_m: f64,
+    /// No climbing above this height, m.
+    #[arg(long, default_value_t = 1.8)]
+    height_ceiling_m: f64,
+    /// Land when the battery falls below this, %.
+    #[arg(long, default_value_t = 15)]
+    low_battery_pct: u8,
+    /// Leave a flying drone in the air on exit (it will land by itself after 15 s).
+    #[arg(long)]
+    no_land_on_exit: bool,
+}
+
+fn positive(v: f64, flag: &str) -> anyhow::Result<f64> {
+    anyhow::ensure!(v.is_finite() && v > 0.0, "{flag} must be a positive number");
+    Ok(v)
 }
 
 #[tokio::main]
 async fn main() -> anyhow::Result<()> {
     init_tracing();
     let args = Args::parse();
+    let options = BridgeOptions {
+        tello: args.tello,
+        command_bind: args.command_bind,
+        state_bind: args.state_bind,
+        handshake: Retry {
+            timeout: Duration::from_secs_f64(positive(
+                args.handshake_timeout_s,
+                "--handshake-timeout-s",
+            )?),
+            attempts: args.handshake_attempts.max(1),
+        },
+        rc_period: Duration::from_secs_f64(1.0 / positive(args.rc_rate_hz, "--rc-rate-hz")?),
+        low_battery_pct: args.low_battery_pct,
+        envelope: Envelope {
+            max_speed_mps: positive(args.max_speed_mps, "--max-speed-mps")?,
+            height_floor_m: args.height_floor_m,
+            height_ceiling_m: positive(args.height_ceiling_m, "--height-ceiling-m")?,
+            rc_per_mps: positive(args.rc_per_mps, "--rc-per-mps")?,
+        },
+        land_on_exit: !args.no_land_on_exit,
+        ..BridgeOptions::default()
+    };
+    anyhow::ensure!(
+        options.envelope.height_floor_m < options.envelope.height_ceiling_m,
+        "--height-floor-m must be below --height-ceiling-m"
+    );
     let bus = Bus::open(&args.bus, "tello-bridge", ClockRole::Follower)
         .await
         .context("joining the bus")?;
-    skyhook_tello_bridge::run(bus, shutdown_signal()).await
+    skyhook_tello_bridge::run(bus, options, shutdown_signal()).await
 }

@@ -1,0 +1,257 @@
+//! The bridge's loop: bus commands → SDK, SDK state → bus telemetry, with the safety rules.
+//!
+//! - Velocity commands pass the [`CommandGate`]: a command past its time-to-live, or none for
+//!   `silence_hover_after`, becomes hover (`rc 0 0 0 0`). The current rc goes out every
+//!   `rc_period` whatever happens, which also keeps the drone's 15 s auto-land watchdog quiet.
+//! - Every rc passes the [`Envelope`] (speed cap, height floor and ceiling).
+//! - `takeoff` and `land` are sent without blocking the loop (their `ok` comes seconds later);
+//!   `emergency` goes out at once, three times, whatever else is pending.
+//! - No state string for `link_timeout`: the link is reported lost and `command` is retried
+//!   every second; when the drone answers again, hover is sent first.
+//! - Battery below `low_battery_pct` while flying: land.
+//! - On shutdown, a flying drone is landed before the bridge exits.
+
+use std::net::SocketAddr;
+use std::time::Duration;
+
+use anyhow::Context;
+use skyhook_bus::{Bus, CommandGate, Delivery};
+use skyhook_msgs::keys::{CMD_FLIGHT, CMD_VEL, TELEMETRY};
+use skyhook_msgs::{FlightAction, LinkState};
+use tokio::net::UdpSocket;
+use tokio::time::Instant;
+
+use crate::envelope::Envelope;
+use crate::sdk::{LinkError, Retry, SdkClient};
+use crate::state::{parse_state, TelloState};
+
+#[derive(Debug, Clone)]
+pub struct BridgeOptions {
+    /// The drone's command address (the Tello's own access point: 192.168.10.1:8889).
+    pub tello: SocketAddr,
+    /// Local address of the command socket.
+    pub command_bind: SocketAddr,
+    /// Local address the state string arrives on (the SDK's 8890).
+    pub state_bind: SocketAddr,
+    /// Entering SDK mode: per-attempt timeout and attempts.
+    pub handshake: Retry,
+    /// How long `takeoff` and `land` may take to be answered.
+    pub manoeuvre_timeout: Duration,
+    pub rc_period: Duration,
+    /// No command at all for this long: hover.
+    pub silence_hover_after: Duration,
+    /// No state string for this long: the link is lost.
+    pub link_timeout: Duration,
+    pub low_battery_pct: u8,
+    pub envelope: Envelope,
+    /// Land a flying drone before exiting.
+    pub land_on_exit: bool,
+}
+
+impl Default for BridgeOptions {
+    fn default() -> Self {
+        Self {
+            tello: "192.168.10.1:8889".parse().expect("valid"),
+            command_bind: "0.0.0.0:0".parse().expect("valid"),
+            state_bind: "0.0.0.0:8890".parse().expect("valid"),
+            handshake: Retry {
+                timeout: Duration::from_secs(1),
+                attempts: 5,
+            },
+            manoeuvre_timeout: Duration::from_secs(20),
+            rc_period: Duration::from_millis(100),
+            // Plus at most one rc period: hover within 0.5 s of the last command.
+            silence_hover_after: Duration::from_millis(400),
+            link_timeout: Duration::from_secs(1),
+            low_battery_pct: 15,
+            envelope: Envelope::default(),
+            land_on_exit: true,
+        }
+    }
+}
+
+/// A manoeuvre sent and not yet answered.
+struct Pending {
+    action: FlightAction,
+    deadline: Instant,
+}
+
+const HOVER: [i32; 4] = [0, 0, 0, 0];
+
+pub async fn run(
+    bus: Bus,
+    options: BridgeOptions,
+    shutdown: impl std::future::Future<Output = ()>,
+) -> anyhow::Result<()> {
+    let mut client = SdkClient::bind(options.command_bind, options.tello)
+        .await
+        .with_context(|| format!("binding the command socket on {}", options.command_bind))?;
+    let state_socket = UdpSocket::bind(options.state_bind)
+        .await
+        .with_context(|| format!("binding the state port {}", options.state_bind))?;
+    tracing::info!(tello = %options.tello, "entering SDK mode");
+    client.control("command", options.handshake).await?;
+    tracing::info!(tello = %options.tello, "connected");
+
+    let telemetry = bus.lossy_publisher(TELEMETRY).await?;
+    let mut velocities = bus.subscriber(CMD_VEL, Delivery::FIFO).await?;
+    let mut flights = bus.subscriber(CMD_FLIGHT, Delivery::FIFO).await?;
+    let clock = bus.clock().clone();
+    let mut gate = CommandGate::new();
+    let mut last_command_at = Instant::now();
+    let mut last_state_at = Instant::now();
+    let mut link = LinkState::Connected;
+    let mut latest_state: Option<TelloState> = None;
+    let mut flying = false;
+    let mut pending: Option<Pending> = None;
+    let mut malformed_states = 0u64;
+    let mut next_reconnect = Instant::now();
+    let mut rc_ticker = tokio::time::interval(options.rc_period);
+    rc_ticker.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
+    let mut state_buf = [0u8; 2048];
+    tokio::pin!(shutdown);
+
+    loop {
+        tokio::select! {
+            _ = &mut shutdown => break,
+            v = velocities.recv() => {
+                let Some(v) = v else { break };
+                last_command_at = Instant::now();
+                if let Err(e) = gate.offer(v.message, &clock) {
+                    tracing::warn!("velocity command refused: {e}");
+                }
+            }
+            f = flights.recv() => {
+                let Some(f) = f else { break };
+                let action = f.message.action;
+                match action {
+                    FlightAction::Emergency => {
+                        tracing::warn!("emergency stop");
+                        for _ in 0..3 {
+                            client.send("emergency").await?;
+                        }
+                        pending = None;
+                        flying = false;
+                        gate.clear();
+                    }
+                    FlightAction::Takeoff | FlightAction::Land => {
+                        let command = if action == FlightAction::Takeoff { "takeoff" } else { "land" };
+                        tracing::info!("sending {command}");
+                        gate.clear();
+                        client.drain();
+                        client.send(command).await?;
+                        pending = Some(Pending { action, deadline: Instant::now() + options.manoeuvre_timeout });
+                    }
+                    FlightAction::ReleasePayload => {
+                        tracing::warn!("a Tello has no payload release: ignored (the paper's detacher is external)");
+                    }
+                }
+            }
+            reply = client.next_reply() => {
+                let Some(reply) = reply else { break };
+                match pending.take() {
+                    Some(p) if reply.eq_ignore_ascii_case("ok") => {
+                        flying = p.action == FlightAction::Takeoff;
+                        tracing::info!(action = ?p.action, "done");
+                    }
+                    Some(p) => tracing::error!(action = ?p.action, "the Tello answered `{reply}`"),
+                    None if link == LinkState::Lost && reply.eq_ignore_ascii_case("ok") => {
+                        // The answer to a reconnection `command`: hover before anything else.
+                        tracing::info!("link restored; hovering");
+                        link = LinkState::Connected;
+                        last_state_at = Instant::now();
+                        gate.clear();
+                        client.rc(HOVER).await?;
+                    }
+                    None => tracing::debug!("unexpected reply `{reply}`"),
+                }
+            }
+            received = state_socket.recv_from(&mut state_buf) => {
+                let (n, _) = received.context("reading the state port")?;
+                match parse_state(&state_buf[..n]) {
+                    Ok(state) => {
+                        last_state_at = Instant::now();
+                        if link == LinkState::Lost {
+                            tracing::info!("state strings are back; hovering");
+                            link = LinkState::Connected;
+                            gate.clear();
+                            client.rc(HOVER).await?;
+                        }
+                        latest_state = Some(state);
+                        telemetry.publish(state.telemetry(link, flying)).await?;
+                        if flying && pending.is_none() && state.battery_pct < f64::from(options.low_battery_pct) {
+                            tracing::warn!(battery_pct = state.battery_pct, "battery low: landing");
+                            client.send("land").await?;
+                            pending = Some(Pending { action: FlightAction::Land, deadline: Instant::now() + options.manoeuvre_timeout });
+                        }
+                    }
+                    Err(e) => {
+                        malformed_states += 1;
+                        if malformed_states % 100 == 1 {
+                            tracing::warn!(malformed_states, "skipped a malformed state string: {e}");
+                        }
+                    }
+                }
+            }
+            _ = rc_ticker.tick() => {
+                let now = Instant::now();
+                if let Some(p) = &pending {
+                    if now > p.deadline {
+                        tracing::error!(action = ?p.action, "no answer within {:?}", options.manoeuvre_timeout);
+                        pending = None;
+                    }
+                }
+                if link == LinkState::Connected && now.duration_since(last_state_at) > options.link_timeout {
+                    tracing::warn!("no state string for {:?}: link lost", options.link_timeout);
+                    link = LinkState::Lost;
+                    let last = latest_state.unwrap_or_default();
+                    telemetry.publish(last.telemetry(LinkState::Lost, flying)).await?;
+                }
+                if link == LinkState::Lost {
+                    if now >= next_reconnect {
+                        next_reconnect = now + Duration::from_secs(1);
+                        client.send("command").await?;
+                        telemetry.publish(latest_state.unwrap_or_default().telemetry(LinkState::Lost, flying)).await?;
+                    }
+                    continue;
+                }
+                let velocity = if now.duration_since(last_command_at) > options.silence_hover_after {
+                    gate.clear();
+                    skyhook_msgs::Velocity3::ZERO
+                } else {
+                    gate.velocity(&clock)
+                };
+                let height = latest_state.map(|s| s.tof_cm / 100.0);
+                let rc = if pending.is_some() { HOVER } else { options.envelope.rc(velocity, height) };
+                client.rc(rc).await?;
+            }
+        }
+    }
+
+    if flying && options.land_on_exit {
+        tracing::info!("shutting down: landing first");
+        match client
+            .control(
+                "land",
+                Retry {
+                    timeout: options.manoeuvre_timeout,
+                    attempts: 1,
+                },
+            )
+            .await
+        {
+            Ok(()) => tracing::info!("landed"),
+            Err(LinkError::Refused { reply, .. }) => {
+                tracing::error!("the Tello refused to land: `{reply}`")
+            }
+            Err(e) => tracing::error!("landing on exit: {e}"),
+        }
+    }
+    tracing::info!(
+        commands_sent = client.sent,
+        malformed_states,
+        "bridge stopped"
+    );
+    bus.close().await;
+    Ok(())
+}

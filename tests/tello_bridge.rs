@@ -1,0 +1,567 @@
+//! tello-bridge against a scripted Tello on loopback UDP (to see exactly what it sends) and
+//! against the simulator's SDK peer (to see the drone fly).
+
+use std::net::SocketAddr;
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use skyhook_bus::{Bus, ClockMode, Delivery, Publisher};
+use skyhook_integration_tests::*;
+use skyhook_msgs::keys::{CMD_FLIGHT, CMD_VEL, SIM_TRUTH, TELEMETRY};
+use skyhook_msgs::*;
+use tokio::net::UdpSocket;
+
+const STATE: &str = "pitch:0;roll:0;yaw:0;vgx:0;vgy:0;vgz:0;templ:60;temph:62;tof:100;h:100;bat:80;baro:1.00;time:5;agx:0.00;agy:0.00;agz:-1000.00;\r\n";
+
+/// What the scripted Tello does with replies.
+#[derive(Clone, Copy)]
+enum Replies {
+    All,
+    /// Drop the first reply and every fifth after it (20 %).
+    DropFifth,
+    None,
+}
+
+/// A Tello that answers `ok` to everything but rc, and logs every datagram it receives.
+struct FakeTello {
+    addr: SocketAddr,
+    log: Arc<Mutex<Vec<(Instant, String)>>>,
+}
+
+impl FakeTello {
+    async fn start(replies: Replies) -> Self {
+        let socket = UdpSocket::bind("127.0.0.1:0").await.unwrap();
+        let addr = socket.local_addr().unwrap();
+        let log: Arc<Mutex<Vec<(Instant, String)>>> = Arc::default();
+        let writer = log.clone();
+        tokio::spawn(async move {
+            let mut buf = [0u8; 256];
+            let mut answered = 0u32;
+            while let Ok((n, from)) = socket.recv_from(&mut buf).await {
+                let text = String::from_utf8_lossy(&buf[..n]).into_owned();
+                writer.lock().unwrap().push((Instant::now(), text.clone()));
+                if text.starts_with("rc ") {
+                    continue;
+                }
+                answered += 1;
+                let drop = match replies {
+                    Replies::All => false,
+                    Replies::DropFifth => answered % 5 == 1,
+                    Replies::None => true,
+                };
+                if !drop {
+                    let _ = socket.send_to(b"ok", from).await;
+                }
+            }
+        });
+        Self { addr, log }
+    }
+
+    fn received(&self) -> Vec<(Instant, String)> {
+        self.log.lock().unwrap().clone()
+    }
+
+    fn rc_since(&self, since: Instant) -> Vec<(Instant, String)> {
+        self.received()
+            .into_iter()
+            .filter(|(t, s)| *t >= since && s.starts_with("rc "))
+            .collect()
+    }
+}
+
+/// Sends `text` to the bridge's state port every 100 ms until dropped.
+fn pump_state(port: u16, texts: Vec<String>) -> tokio::task::JoinHandle<()> {
+    tokio::spawn(async move {
+        let socket = UdpSocket::bind("127.0.0.1:0").await.unwrap();
+        for text in texts.iter().cycle() {
+            let _ = socket.send_to(text.as_bytes(), ("127.0.0.1", port)).await;
+            tokio::time::sleep(Duration::from_millis(100)).await;
+        }
+    })
+}
+
+fn free_udp_port() -> u16 {
+    std::net::UdpSocket::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port()
+}
+
+struct Rig {
+    hub: Hub,
+    bus: Bus,
+    bridge: NodeProcess,
+    tello: FakeTello,
+    state_port: u16,
+    velocity: Publisher<VelocityCommand>,
+    flight: Publisher<FlightCommand>,
+}
+
+async fn rig(replies: Replies, extra: &[&str]) -> Rig {
+    let hub = Hub::start().await;
+    let drone = unique_drone("bridge");
+    let bus = hub.join(&drone, ClockMode::Wall).await;
+    let tello = FakeTello::start(replies).await;
+    let state_port = free_udp_port();
+    let tello_arg = tello.addr.to_string();
+    let state_arg = format!("127.0.0.1:{state_port}");
+    let mut args = vec![
+        "--tello",
+        &tello_arg,
+        "--state-bind",
+        &state_arg,
+        "--command-bind",
+        "127.0.0.1:0",
+    ];
+    args.extend_from_slice(extra);
+    let bridge =
+        NodeProcess::start_logged("skyhook-tello-bridge", &args, &hub, &drone, ClockMode::Wall);
+    let velocity = bus.publisher(CMD_VEL).await.unwrap();
+    let flight = bus.publisher(CMD_FLIGHT).await.unwrap();
+    Rig {
+        hub,
+        bus,
+        bridge,
+        tello,
+        state_port,
+        velocity,
+        flight,
+    }
+}
+
+fn command(x: f64, y: f64, z: f64, ttl_ms: u32) -> VelocityCommand {
+    VelocityCommand {
+        header: Header::default(),
+        tick: 0,
+        velocity: Velocity3 {
+            x_mps: x,
+            y_mps: y,
+            z_mps: z,
+        },
+        yaw_rate_radps: 0.0,
+        ttl_ms,
+    }
+}
+
+async fn wait_connected(rig: &Rig) {
+    let drone = rig.bus.drone().clone();
+    wait_alive(&rig.bus, &drone, "tello-bridge", Duration::from_secs(15)).await;
+    assert!(
+        rig.velocity
+            .wait_for_subscribers(Duration::from_secs(10))
+            .await
+    );
+    assert!(
+        rig.flight
+            .wait_for_subscribers(Duration::from_secs(10))
+            .await
+    );
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn velocity_becomes_rc_at_the_control_rate_and_stale_or_silent_commands_hover() {
+    let rig = rig(Replies::All, &[]).await;
+    let _state = pump_state(rig.state_port, vec![STATE.to_owned()]);
+    wait_connected(&rig).await;
+    assert_eq!(rig.tello.received()[0].1, "command", "SDK mode first");
+
+    // A steady stream of commands: rc at 10 Hz with rc = 100 v.
+    let start = Instant::now();
+    while start.elapsed() < Duration::from_millis(1500) {
+        rig.velocity
+            .publish(command(0.3, -0.2, 0.1, 500))
+            .await
+            .unwrap();
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    let window = rig.tello.rc_since(start + Duration::from_millis(500));
+    let in_one_second: Vec<_> = window
+        .iter()
+        .filter(|(t, _)| *t < start + Duration::from_millis(1500))
+        .collect();
+    assert!(
+        (9..=11).contains(&in_one_second.len()),
+        "{} rc in 1 s",
+        in_one_second.len()
+    );
+    assert!(
+        in_one_second.iter().all(|(_, s)| s == "rc 30 -20 10 0"),
+        "{in_one_second:?}"
+    );
+
+    // Silence: hover within 0.5 s of the last command.
+    let last = Instant::now();
+    tokio::time::sleep(Duration::from_millis(900)).await;
+    let hover_at = rig
+        .tello
+        .rc_since(last)
+        .into_iter()
+        .find(|(_, s)| s == "rc 0 0 0 0")
+        .expect("hover")
+        .0;
+    assert!(
+        hover_at.duration_since(last) <= Duration::from_millis(500),
+        "hover after {:?}",
+        hover_at.duration_since(last)
+    );
+
+    // A command outliving its ttl: flown while alive, hover after.
+    let sent = Instant::now();
+    rig.velocity
+        .publish(command(0.5, 0.0, 0.0, 200))
+        .await
+        .unwrap();
+    tokio::time::sleep(Duration::from_millis(800)).await;
+    let after: Vec<_> = rig.tello.rc_since(sent);
+    let moving: Vec<_> = after.iter().filter(|(_, s)| s == "rc 50 0 0 0").collect();
+    assert!(!moving.is_empty(), "the command was flown while alive");
+    let last_moving = moving.last().unwrap().0;
+    assert!(
+        last_moving.duration_since(sent) <= Duration::from_millis(300),
+        "flown {:?} after a 200 ms ttl",
+        last_moving.duration_since(sent)
+    );
+    assert!(
+        after
+            .iter()
+            .any(|(t, s)| *t > last_moving && s == "rc 0 0 0 0"),
+        "hover after the ttl"
+    );
+
+    // A stale command is never flown.
+    let mut stale = command(0.7, 0.0, 0.0, 100);
+    let stamp = Stamp {
+        wall_time_ns: skyhook_bus::unix_time_ns() - 1_000_000_000,
+        sim_time_ns: 0,
+    };
+    stale.header.stamp = stamp;
+    let before = Instant::now();
+    rig.velocity.publish_stamped(stale, stamp).await.unwrap();
+    tokio::time::sleep(Duration::from_millis(400)).await;
+    assert!(
+        rig.tello
+            .rc_since(before)
+            .iter()
+            .all(|(_, s)| s != "rc 70 0 0 0"),
+        "a stale command reached the motors"
+    );
+
+    rig.bridge.interrupt();
+    let (status, _) = rig.bridge.finish(Duration::from_secs(10)).await;
+    assert!(status.success());
+    rig.bus.close().await;
+    rig.hub.close().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn connects_through_20_percent_reply_loss() {
+    let rig = rig(Replies::DropFifth, &["--handshake-timeout-s", "0.3"]).await;
+    let _state = pump_state(rig.state_port, vec![STATE.to_owned()]);
+    wait_connected(&rig).await;
+    let commands = rig
+        .tello
+        .received()
+        .iter()
+        .filter(|(_, s)| s == "command")
+        .count();
+    assert!(
+        commands >= 2,
+        "the dropped first reply was retried ({commands} attempts)"
+    );
+    rig.bridge.interrupt();
+    let (status, log) = rig.bridge.finish(Duration::from_secs(10)).await;
+    assert!(status.success(), "{log}");
+    rig.bus.close().await;
+    rig.hub.close().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn no_reply_at_all_is_a_clear_error_not_a_hang() {
+    let rig = rig(
+        Replies::None,
+        &["--handshake-timeout-s", "0.3", "--handshake-attempts", "3"],
+    )
+    .await;
+    let started = Instant::now();
+    let (status, log) = rig.bridge.finish(Duration::from_secs(10)).await;
+    assert!(!status.success());
+    assert!(log.contains("no reply from the Tello"), "{log}");
+    assert!(log.contains("3 attempts"), "{log}");
+    assert!(
+        started.elapsed() < Duration::from_secs(5),
+        "gave up after {:?}",
+        started.elapsed()
+    );
+    assert_eq!(rig.tello.received().len(), 3);
+    rig.bus.close().await;
+    rig.hub.close().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn malformed_state_strings_are_skipped_and_counted() {
+    let rig = rig(Replies::All, &[]).await;
+    let mut telemetry = rig.bus.subscriber(TELEMETRY, Delivery::FIFO).await.unwrap();
+    wait_connected(&rig).await;
+    let socket = UdpSocket::bind("127.0.0.1:0").await.unwrap();
+    let bad = [
+        "garbage",
+        "pitch:1;roll:2",
+        &STATE.replace("h:100", "h:NaN"),
+        &STATE.replace("bat:80", "bat:x"),
+    ];
+    for _ in 0..3 {
+        for b in bad {
+            socket
+                .send_to(b.as_bytes(), ("127.0.0.1", rig.state_port))
+                .await
+                .unwrap();
+        }
+        socket
+            .send_to(STATE.as_bytes(), ("127.0.0.1", rig.state_port))
+            .await
+            .unwrap();
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    let mut valid = 0;
+    while let Some(t) = telemetry.recv_timeout(Duration::from_millis(500)).await {
+        assert_eq!(t.message.link, LinkState::Connected);
+        assert_eq!(t.message.height_m, 1.0);
+        valid += 1;
+    }
+    assert_eq!(valid, 3, "telemetry for the valid strings only");
+    rig.bridge.interrupt();
+    let (status, log) = rig.bridge.finish(Duration::from_secs(10)).await;
+    assert!(status.success());
+    assert!(log.contains("malformed_states=12"), "{log}");
+    rig.bus.close().await;
+    rig.hub.close().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn ctrl_c_lands_a_flying_drone_before_exiting() {
+    let rig = rig(Replies::All, &[]).await;
+    let _state = pump_state(rig.state_port, vec![STATE.to_owned()]);
+    wait_connected(&rig).await;
+    rig.flight
+        .publish(FlightCommand {
+            header: Header::default(),
+            action: FlightAction::Takeoff,
+        })
+        .await
+        .unwrap();
+    let deadline = Instant::now() + Duration::from_secs(5);
+    while !rig.tello.received().iter().any(|(_, s)| s == "takeoff") {
+        assert!(Instant::now() < deadline, "takeoff never sent");
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    rig.bridge.interrupt();
+    let (status, log) = rig.bridge.finish(Duration::from_secs(15)).await;
+    assert!(status.success(), "{log}");
+    assert_eq!(
+        rig.tello.received().last().map(|(_, s)| s.as_str()),
+        Some("land"),
+        "landed last"
+    );
+    rig.bus.close().await;
+    rig.hub.close().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn bridge_flies_the_simulated_tello_end_to_end() {
+    let hub = Hub::start().await;
+    let drone = unique_drone("e2e");
+    // The sim is the drone, not a bus node of this drone: its own keys stay apart.
+    let sim_drone = DroneId::new(format!("{}-sim", drone.as_str())).unwrap();
+    let command_port = free_udp_port();
+    let state_port = free_udp_port();
+    let peer = format!("127.0.0.1:{command_port}");
+    let scenario = workspace_root().join("tests/scenarios/landed.toml");
+    let sim = NodeProcess::start(
+        "skyhook-sim",
+        &[
+            "--tello-peer",
+            "--tello-command-addr",
+            &peer,
+            "--tello-state-port",
+            &state_port.to_string(),
+            "--scenario",
+            scenario.to_str().unwrap(),
+        ],
+        &hub,
+        &sim_drone,
+        ClockMode::Wall,
+    );
+    let bus = hub.join(&drone, ClockMode::Wall).await;
+    wait_alive(&bus, &sim_drone, "sim", Duration::from_secs(10)).await;
+    let state_bind = format!("127.0.0.1:{state_port}");
+    let bridge = NodeProcess::start_logged(
+        "skyhook-tello-bridge",
+        &[
+            "--tello",
+            &peer,
+            "--state-bind",
+            &state_bind,
+            "--command-bind",
+            "127.0.0.1:0",
+        ],
+        &hub,
+        &drone,
+        ClockMode::Wall,
+    );
+    let sim_bus = hub.join(&sim_drone, ClockMode::Wall).await;
+    let truth = sim_bus
+        .subscriber(SIM_TRUTH, Delivery::Latest)
+        .await
+        .unwrap();
+    let mut telemetry = bus.subscriber(TELEMETRY, Delivery::Latest).await.unwrap();
+    let velocity = bus.publisher(CMD_VEL).await.unwrap();
+    let flight = bus.publisher(CMD_FLIGHT).await.unwrap();
+    wait_alive(&bus, &drone, "tello-bridge", Duration::from_secs(10)).await;
+    assert!(flight.wait_for_subscribers(Duration::from_secs(10)).await);
+
+    flight
+        .publish(FlightCommand {
+            header: Header::default(),
+            action: FlightAction::Takeoff,
+        })
+        .await
+        .unwrap();
+    let deadline = Instant::now() + Duration::from_secs(15);
+    loop {
+        let t = telemetry
+            .recv_timeout(Duration::from_secs(2))
+            .await
+            .expect("telemetry from the bridge")
+            .message;
+        if t.flying && t.height_m > 0.8 {
+            break;
+        }
+        assert!(Instant::now() < deadline, "never took off: {t:?}");
+    }
+    // Fly right at 0.3 m/s for 2 s.
+    let start = Instant::now();
+    while start.elapsed() < Duration::from_secs(2) {
+        velocity.publish(command(0.3, 0.0, 0.0, 500)).await.unwrap();
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    let v = truth
+        .latest()
+        .expect("sim truth")
+        .message
+        .drone_velocity_mps;
+    assert!(
+        (v[0] - 0.3).abs() < 0.06,
+        "drone velocity {v:?} for a 0.3 m/s command"
+    );
+    // Ctrl-C on the bridge lands the simulated drone.
+    bridge.interrupt();
+    let (status, log) = bridge.finish(Duration::from_secs(20)).await;
+    assert!(status.success(), "{log}");
+    assert!(log.contains("landed"), "{log}");
+    let z = truth.latest().unwrap().message.drone_position_m[2];
+    assert!(z < 0.05, "on the floor after landing: z = {z}");
+    sim.stop().await;
+    bus.close().await;
+    sim_bus.close().await;
+    hub.close().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn link_loss_is_reported_and_recovery_starts_with_hover() {
+    let rig = rig(Replies::All, &[]).await;
+    let mut telemetry = rig.bus.subscriber(TELEMETRY, Delivery::FIFO).await.unwrap();
+    let pump = pump_state(rig.state_port, vec![STATE.to_owned()]);
+    wait_connected(&rig).await;
+    let flying = tokio::spawn({
+        let velocity = rig.bus.publisher(CMD_VEL).await.unwrap();
+        async move {
+            for _ in 0..60 {
+                velocity.publish(command(0.2, 0.0, 0.0, 500)).await.unwrap();
+                tokio::time::sleep(Duration::from_millis(100)).await;
+            }
+        }
+    });
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    pump.abort();
+    let silent_since = Instant::now();
+    let mut lost_at = None;
+    while let Some(t) = telemetry.recv_timeout(Duration::from_secs(3)).await {
+        if t.message.link == LinkState::Lost {
+            lost_at = Some(Instant::now());
+            break;
+        }
+    }
+    let lost_at = lost_at.expect("link loss reported on the bus");
+    assert!(
+        silent_since.elapsed() < Duration::from_millis(1600),
+        "after {:?}",
+        silent_since.elapsed()
+    );
+    tokio::time::sleep(Duration::from_millis(1200)).await;
+    let reconnects = rig
+        .tello
+        .received()
+        .iter()
+        .filter(|(t, s)| *t > silent_since && s == "command")
+        .count();
+    assert!(reconnects >= 1, "reconnection attempted");
+    let _pump = pump_state(rig.state_port, vec![STATE.to_owned()]);
+    tokio::time::sleep(Duration::from_millis(600)).await;
+    assert!(lost_at > silent_since);
+    // The bridge stops streaming when the link is lost and sends `command` until the drone
+    // answers; the first rc after that is hover, though velocity commands never stopped.
+    let reconnect_at = rig
+        .tello
+        .received()
+        .into_iter()
+        .find(|(t, s)| *t > silent_since && s == "command")
+        .expect("a reconnection attempt")
+        .0;
+    let after_loss = rig.tello.rc_since(reconnect_at);
+    assert_eq!(
+        after_loss.first().map(|(_, s)| s.as_str()),
+        Some("rc 0 0 0 0"),
+        "hover first after the link comes back"
+    );
+    assert!(
+        after_loss.iter().any(|(_, s)| s == "rc 20 0 0 0"),
+        "then the commands are flown again"
+    );
+    flying.abort();
+    rig.bridge.interrupt();
+    let _ = rig.bridge.finish(Duration::from_secs(10)).await;
+    rig.bus.close().await;
+    rig.hub.close().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn low_battery_lands_the_drone() {
+    let rig = rig(Replies::All, &["--low-battery-pct", "20"]).await;
+    let pump = pump_state(rig.state_port, vec![STATE.to_owned()]);
+    wait_connected(&rig).await;
+    rig.flight
+        .publish(FlightCommand {
+            header: Header::default(),
+            action: FlightAction::Takeoff,
+        })
+        .await
+        .unwrap();
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    pump.abort();
+    let low = Instant::now();
+    let _low = pump_state(rig.state_port, vec![STATE.replace("bat:80", "bat:12")]);
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    assert!(
+        rig.tello
+            .received()
+            .iter()
+            .any(|(t, s)| *t > low && s == "land"),
+        "no land at 12 % battery"
+    );
+    rig.bridge.interrupt();
+    let _ = rig.bridge.finish(Duration::from_secs(15)).await;
+    rig.bus.close().await;
+    rig.hub.close().await;
+}
