@@ -16,7 +16,7 @@ use std::time::Duration;
 
 use anyhow::Context;
 use skyhook_bus::{Bus, CommandGate, Delivery};
-use skyhook_msgs::keys::{CMD_FLIGHT, CMD_VEL, TELEMETRY};
+use skyhook_msgs::keys::{CAMERA_FRAME, CMD_FLIGHT, CMD_VEL, TELEMETRY};
 use skyhook_msgs::{FlightAction, LinkState};
 use tokio::net::UdpSocket;
 use tokio::time::Instant;
@@ -46,6 +46,9 @@ pub struct BridgeOptions {
     pub envelope: Envelope,
     /// Land a flying drone before exiting.
     pub land_on_exit: bool,
+    /// Turn the drone's camera on and publish its frames on `camera/frame`, read from this
+    /// stream (the SDK sends H.264 to `udp://0.0.0.0:11111`).
+    pub video: Option<String>,
 }
 
 impl Default for BridgeOptions {
@@ -66,6 +69,7 @@ impl Default for BridgeOptions {
             low_battery_pct: 15,
             envelope: Envelope::default(),
             land_on_exit: true,
+            video: None,
         }
     }
 }
@@ -92,6 +96,21 @@ pub async fn run(
     tracing::info!(tello = %options.tello, "entering SDK mode");
     client.control("command", options.handshake).await?;
     tracing::info!(tello = %options.tello, "connected");
+    let video_stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let video = match &options.video {
+        Some(url) => {
+            client
+                .control("streamon", options.handshake)
+                .await
+                .context("turning the video stream on")?;
+            Some(spawn_video(
+                url.clone(),
+                bus.lossy_publisher(CAMERA_FRAME).await?,
+                video_stop.clone(),
+            ))
+        }
+        None => None,
+    };
 
     let telemetry = bus.lossy_publisher(TELEMETRY).await?;
     let mut velocities = bus.subscriber(CMD_VEL, Delivery::FIFO).await?;
@@ -247,6 +266,10 @@ pub async fn run(
             Err(e) => tracing::error!("landing on exit: {e}"),
         }
     }
+    video_stop.store(true, std::sync::atomic::Ordering::SeqCst);
+    if let Some(handle) = video {
+        let _ = handle.await;
+    }
     tracing::info!(
         commands_sent = client.sent,
         malformed_states,
@@ -254,4 +277,41 @@ pub async fn run(
     );
     bus.close().await;
     Ok(())
+}
+
+/// Decodes the drone's H.264 stream through OpenCV's FFmpeg backend on a blocking thread and
+/// publishes each frame, stamped when decoded. The stream is reopened with back-off when it
+/// drops (the first frames after `streamon` often fail to decode until a key frame arrives).
+fn spawn_video(
+    url: String,
+    frames: skyhook_bus::Publisher<skyhook_msgs::CameraFrame>,
+    stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
+) -> tokio::task::JoinHandle<()> {
+    use skyhook_vision::source::{mat_to_frame, CaptureSource, SourceSpec};
+    let runtime = tokio::runtime::Handle::current();
+    tokio::task::spawn_blocking(move || {
+        let mut source = CaptureSource::new(SourceSpec::Url(url));
+        let give_up = || stop.load(std::sync::atomic::Ordering::SeqCst);
+        let mut decoded = 0u64;
+        while !give_up() {
+            match source.next_frame(&give_up) {
+                Ok(mat) => match mat_to_frame(mat, 0) {
+                    Ok(frame) => {
+                        decoded += 1;
+                        if let Err(e) = runtime.block_on(frames.publish(frame)) {
+                            tracing::warn!("publishing a video frame: {e}");
+                        }
+                    }
+                    Err(e) => tracing::warn!("converting a video frame: {e}"),
+                },
+                Err(e) => {
+                    if !give_up() {
+                        tracing::error!("video stream: {e}");
+                    }
+                    break;
+                }
+            }
+        }
+        tracing::info!(decoded, "video stopped");
+    })
 }

@@ -54,6 +54,12 @@ struct Args {
     /// Leave a flying drone in the air on exit (it will land by itself after 15 s).
     #[arg(long)]
     no_land_on_exit: bool,
+    /// Turn the Tello's camera on and publish its frames on skyhook/<drone>/camera/frame.
+    #[arg(long)]
+    video: bool,
+    /// Where the Tello's H.264 stream arrives.
+    #[arg(long, default_value = "udp://0.0.0.0:11111")]
+    video_url: String,
 }
 
 fn positive(v: f64, flag: &str) -> anyhow::Result<f64> {
@@ -85,6 +91,7 @@ async fn main() -> anyhow::Result<()> {
             rc_per_mps: positive(args.rc_per_mps, "--rc-per-mps")?,
         },
         land_on_exit: !args.no_land_on_exit,
+        video: args.video.then(|| args.video_url.clone()),
         ..BridgeOptions::default()
     };
     anyhow::ensure!(
