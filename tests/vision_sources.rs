@@ -8,7 +8,6 @@ use rand::SeedableRng;
 use skyhook_bus::{ClockMode, Delivery};
 use skyhook_integration_tests::*;
 use skyhook_msgs::keys::{CAMERA_DEBUG, STATE};
-use skyhook_sim::camera::Renderer;
 use skyhook_sim::scenario::Scenario;
 use skyhook_sim::world::World;
 
@@ -18,13 +17,7 @@ fn write_flight_video(path: &std::path::Path) {
     let scenario = Scenario::default_scenario();
     let mut world = World::new(&scenario);
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(8);
-    let mut renderer = Renderer::new(
-        world.camera.clone(),
-        scenario.camera.noise_std,
-        0.0,
-        world.rng(),
-    )
-    .unwrap();
+    let mut renderer = world.renderer().unwrap();
     let fourcc = videoio::VideoWriter::fourcc('M', 'J', 'P', 'G').unwrap();
     let mut writer = videoio::VideoWriter::new(
         path.to_str().unwrap(),

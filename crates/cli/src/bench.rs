@@ -204,12 +204,7 @@ pub fn sim(seconds: f64, frames: usize) -> anyhow::Result<()> {
     figure("sim.physics.rate", 1.0 / world.dt_s(), "Hz");
 
     let mut rng = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(1);
-    let mut renderer = Renderer::new(
-        world.camera.clone(),
-        scenario.camera.noise_std,
-        0.0,
-        &mut rng,
-    )?;
+    let mut renderer = world.renderer()?;
     let scene = world.scene();
     let started = Instant::now();
     for _ in 0..frames {
@@ -219,7 +214,7 @@ pub fn sim(seconds: f64, frames: usize) -> anyhow::Result<()> {
     figure("sim.render.frames_per_second", per_s, "frames/s");
     let mut blurred = Renderer::new(
         world.camera.clone(),
-        scenario.camera.noise_std,
+        world.params.camera.noise_std.value(),
         0.02,
         &mut rng,
     )?;
@@ -241,7 +236,6 @@ pub fn sim(seconds: f64, frames: usize) -> anyhow::Result<()> {
 
 /// Time to track the payload in one 640x480 frame, on one thread and on all.
 pub fn vision(frames: usize) -> anyhow::Result<()> {
-    use skyhook_sim::camera::Renderer;
     use skyhook_sim::scenario::Scenario;
     use skyhook_sim::world::World;
     use skyhook_vision::tracker::{Tracker, TrackerConfig};
@@ -249,12 +243,7 @@ pub fn vision(frames: usize) -> anyhow::Result<()> {
     let scenario = Scenario::default_scenario();
     let mut world = World::new(&scenario);
     let mut rng = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(1);
-    let mut renderer = Renderer::new(
-        world.camera.clone(),
-        scenario.camera.noise_std,
-        0.0,
-        world.rng(),
-    )?;
+    let mut renderer = world.renderer()?;
     let frame = renderer.render(&world.scene(), 1.0, &mut rng)?.clone();
     let mut tracker = Tracker::new(TrackerConfig::default())?;
     anyhow::ensure!(

@@ -55,9 +55,11 @@ pub struct SphereImage {
 }
 
 impl PinholeCamera {
+    /// The camera a configuration describes, at its nominal values (draw the configuration
+    /// first, with [`CameraConfig::drawn`], for an episode's camera).
     pub fn from_config(c: &CameraConfig) -> Self {
-        let position = Vec3::from(c.position_m);
-        let forward = (Vec3::from(c.look_at_m) - position).normalize();
+        let position = Vec3::from(c.position_m.map(|p| p.value()));
+        let forward = (Vec3::from(c.look_at_m.map(|p| p.value())) - position).normalize();
         let world_up = Vec3::new(0.0, 0.0, 1.0);
         let right = forward.cross(&world_up).normalize();
         let down = forward.cross(&right);
@@ -66,11 +68,11 @@ impl PinholeCamera {
         let mut camera = Self {
             width_px: c.width_px,
             height_px: c.height_px,
-            fx_px: c.fx_px,
-            fy_px: c.fy_px,
-            cx_px: c.cx_px,
-            cy_px: c.cy_px,
-            distortion: c.distortion,
+            fx_px: c.fx_px.value(),
+            fy_px: c.fy_px.value(),
+            cx_px: c.cx_px.value(),
+            cy_px: c.cy_px.value(),
+            distortion: c.distortion.map(|k| k.value()),
             rotation,
             position_m: position,
             max_undistorted_radius: f64::INFINITY,

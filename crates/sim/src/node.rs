@@ -98,13 +98,7 @@ impl SimNode {
         options: SimNodeOptions,
     ) -> anyhow::Result<Self> {
         let mut world = World::new(scenario);
-        let renderer = Renderer::new(
-            world.camera.clone(),
-            scenario.camera.noise_std,
-            scenario.camera.exposure_time_s,
-            world.rng(),
-        )
-        .context("setting up the camera renderer")?;
+        let renderer = world.renderer().context("setting up the camera renderer")?;
         let lockstep = bus.clock().mode() == skyhook_bus::ClockMode::Sim;
         let frame = if lockstep {
             bus.publisher(CAMERA_FRAME).await?

@@ -27,6 +27,15 @@ impl Param {
         }
     }
 
+    /// The nominal value: the number itself, or a range's midpoint. On a scenario returned by
+    /// [`Scenario::drawn`] every parameter is fixed, so this is the episode's value.
+    pub fn value(&self) -> f64 {
+        match *self {
+            Param::Fixed(v) => v,
+            Param::Range { min, max } => 0.5 * (min + max),
+        }
+    }
+
     fn bounds(&self) -> (f64, f64) {
         match *self {
             Param::Fixed(v) => (v, v),
@@ -79,6 +88,27 @@ fn check(field: &str, param: &Param, lo: f64, hi: f64) -> Result<(), ScenarioErr
         ));
     }
     Ok(())
+}
+
+fn check3(field: &str, params: &[Param; 3], lo: f64, hi: f64) -> Result<(), ScenarioError> {
+    for (i, p) in params.iter().enumerate() {
+        check(&format!("{field}[{i}]"), p, lo, hi)?;
+    }
+    Ok(())
+}
+
+/// Three fixed coordinates.
+pub fn fixed3(v: [f64; 3]) -> [Param; 3] {
+    v.map(Param::Fixed)
+}
+
+/// Draws three coordinates.
+pub fn draw3(params: &[Param; 3], rng: &mut impl Rng) -> [f64; 3] {
+    [
+        params[0].draw(rng),
+        params[1].draw(rng),
+        params[2].draw(rng),
+    ]
 }
 
 fn describe(param: &Param) -> String {
@@ -153,7 +183,7 @@ pub struct DroneConfig {
     /// Linear aerodynamic drag of the body relative to the air.
     pub drag_n_per_mps: Param,
     /// Where the drone starts, metres in the world frame.
-    pub start_position_m: [f64; 3],
+    pub start_position_m: [Param; 3],
     /// Whether the drone starts flying (true) or sitting on the floor.
     pub start_flying: bool,
 }
@@ -172,7 +202,7 @@ impl Default for DroneConfig {
             drift_correlation_s: 2.0.into(),
             velocity_noise_std_mps: 0.01.into(),
             drag_n_per_mps: 0.0.into(),
-            start_position_m: [0.0, 0.9, 1.35],
+            start_position_m: fixed3([0.0, 0.9, 1.35]),
             start_flying: true,
         }
     }
@@ -187,7 +217,7 @@ pub struct CableConfig {
     /// Linear damping of the swing relative to the drone (air, string friction).
     pub swing_damping_n_per_mps: Param,
     /// Distance from the magnet within which a resting payload is picked up.
-    pub capture_radius_m: f64,
+    pub capture_radius_m: Param,
 }
 
 impl Default for CableConfig {
@@ -196,7 +226,7 @@ impl Default for CableConfig {
             length_m: 0.24.into(),
             magnet_mass_kg: 0.002.into(),
             swing_damping_n_per_mps: 0.002.into(),
-            capture_radius_m: 0.03,
+            capture_radius_m: 0.03.into(),
         }
     }
 }
@@ -206,12 +236,11 @@ impl Default for CableConfig {
 pub struct PayloadConfig {
     pub mass_kg: Param,
     /// Radius of the payload, drawn as a sphere.
-    pub radius_m: f64,
+    pub radius_m: Param,
     /// Hanging from the magnet at the start (true), or resting at `position_m`.
     pub attached: bool,
     /// Resting position (its centre), used when not attached.
-    #[serde(default)]
-    pub position_m: [f64; 3],
+    pub position_m: [Param; 3],
     /// Colour as blue, green, red.
     pub colour_bgr: [u8; 3],
 }
@@ -224,9 +253,9 @@ impl Default for PayloadConfig {
     fn default() -> Self {
         Self {
             mass_kg: 0.015.into(),
-            radius_m: 0.0125,
+            radius_m: 0.0125.into(),
             attached: true,
-            position_m: [0.0, 0.0, 0.0],
+            position_m: fixed3([0.0, 0.0, 0.0125]),
             colour_bgr: [30, 70, 220],
         }
     }
@@ -236,10 +265,10 @@ impl Default for PayloadConfig {
 #[serde(deny_unknown_fields, default)]
 pub struct WindConfig {
     /// Steady wind, m/s in the world frame.
-    pub mean_mps: [f64; 3],
+    pub mean_mps: [Param; 3],
     /// Standard deviation of the gust velocity per axis.
     pub gust_std_mps: Param,
-    pub gust_correlation_s: f64,
+    pub gust_correlation_s: Param,
     /// Drag of the payload relative to the air (per m/s).
     pub payload_drag_n_per_mps: Param,
 }
@@ -247,36 +276,36 @@ pub struct WindConfig {
 impl Default for WindConfig {
     fn default() -> Self {
         Self {
-            mean_mps: [0.0; 3],
+            mean_mps: fixed3([0.0; 3]),
             gust_std_mps: 0.0.into(),
-            gust_correlation_s: 1.0,
+            gust_correlation_s: 1.0.into(),
             payload_drag_n_per_mps: 0.0.into(),
         }
     }
 }
 
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct CameraConfig {
     pub width_px: u32,
     pub height_px: u32,
     pub frame_rate_hz: f64,
-    pub fx_px: f64,
-    pub fy_px: f64,
-    pub cx_px: f64,
-    pub cy_px: f64,
+    pub fx_px: Param,
+    pub fy_px: Param,
+    pub cx_px: Param,
+    pub cy_px: Param,
     /// OpenCV distortion coefficients k1, k2, p1, p2, k3.
-    pub distortion: [f64; 5],
+    pub distortion: [Param; 5],
     /// Camera centre in the world frame.
-    pub position_m: [f64; 3],
+    pub position_m: [Param; 3],
     /// A world point the optical axis passes through.
-    pub look_at_m: [f64; 3],
+    pub look_at_m: [Param; 3],
     /// Standard deviation of per-pixel sensor noise, grey levels.
-    pub noise_std: f64,
+    pub noise_std: Param,
     /// Exposure gain drawn per frame from this range (1 = nominal).
     pub exposure_gain: Param,
     /// Exposure time over which moving objects blur; 0 disables motion blur.
-    pub exposure_time_s: f64,
+    pub exposure_time_s: Param,
 }
 
 impl Default for CameraConfig {
@@ -285,16 +314,22 @@ impl Default for CameraConfig {
             width_px: 640,
             height_px: 480,
             frame_rate_hz: 30.0,
-            fx_px: 580.5,
-            fy_px: 576.6,
-            cx_px: 315.3,
-            cy_px: 247.5,
-            distortion: [0.134, -0.312, 0.0, 0.0, 0.0],
-            position_m: [0.0, 0.0, 1.0],
-            look_at_m: [0.0, 1.0, 1.0],
-            noise_std: 2.0,
+            fx_px: 580.5.into(),
+            fy_px: 576.6.into(),
+            cx_px: 315.3.into(),
+            cy_px: 247.5.into(),
+            distortion: [
+                0.134.into(),
+                (-0.312).into(),
+                0.0.into(),
+                0.0.into(),
+                0.0.into(),
+            ],
+            position_m: fixed3([0.0, 0.0, 1.0]),
+            look_at_m: fixed3([0.0, 1.0, 1.0]),
+            noise_std: 2.0.into(),
             exposure_gain: 1.0.into(),
-            exposure_time_s: 0.0,
+            exposure_time_s: 0.0.into(),
         }
     }
 }
@@ -303,9 +338,31 @@ impl Default for CameraConfig {
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct DistractorConfig {
-    pub position_m: [f64; 3],
-    pub radius_m: f64,
+    pub position_m: [Param; 3],
+    pub radius_m: Param,
     pub colour_bgr: [u8; 3],
+}
+
+impl CameraConfig {
+    /// This camera with every range drawn.
+    pub fn drawn(&self, rng: &mut impl Rng) -> Self {
+        let mut d = |p: &Param| Param::Fixed(p.draw(rng));
+        Self {
+            width_px: self.width_px,
+            height_px: self.height_px,
+            frame_rate_hz: self.frame_rate_hz,
+            fx_px: d(&self.fx_px),
+            fy_px: d(&self.fy_px),
+            cx_px: d(&self.cx_px),
+            cy_px: d(&self.cy_px),
+            distortion: self.distortion.map(|k| d(&k)),
+            position_m: self.position_m.map(|p| d(&p)),
+            look_at_m: self.look_at_m.map(|p| d(&p)),
+            noise_std: d(&self.noise_std),
+            exposure_gain: self.exposure_gain,
+            exposure_time_s: d(&self.exposure_time_s),
+        }
+    }
 }
 
 impl Scenario {
@@ -394,20 +451,14 @@ impl Scenario {
             1.0,
         )?;
         check("drone.drag_n_per_mps", &d.drag_n_per_mps, 0.0, 10.0)?;
-        for (i, v) in d.start_position_m.iter().enumerate() {
-            check(
-                &format!("drone.start_position_m[{i}]"),
-                &(*v).into(),
-                -100.0,
-                100.0,
-            )?;
-        }
-        if d.start_position_m[2] < 0.0 {
-            return Err(invalid(
-                "drone.start_position_m[2]",
-                "the drone cannot start below the floor",
-            ));
-        }
+        check3("drone.start_position_m", &d.start_position_m, -100.0, 100.0)?;
+        // The floor is z = 0.
+        check(
+            "drone.start_position_m[2]",
+            &d.start_position_m[2],
+            0.0,
+            100.0,
+        )?;
         let c = &self.cable;
         check("cable.length_m", &c.length_m, 0.01, 5.0)?;
         check("cable.magnet_mass_kg", &c.magnet_mass_kg, 0.0001, 1.0)?;
@@ -417,12 +468,7 @@ impl Scenario {
             0.0,
             10.0,
         )?;
-        check(
-            "cable.capture_radius_m",
-            &c.capture_radius_m.into(),
-            0.0,
-            1.0,
-        )?;
+        check("cable.capture_radius_m", &c.capture_radius_m, 0.0, 1.0)?;
         if self.payloads.len() > 8 {
             return Err(invalid(
                 "payloads",
@@ -437,29 +483,20 @@ impl Scenario {
         }
         for (i, pl) in self.payloads.iter().enumerate() {
             check(&format!("payloads[{i}].mass_kg"), &pl.mass_kg, 0.0001, 5.0)?;
-            check(
-                &format!("payloads[{i}].radius_m"),
-                &pl.radius_m.into(),
-                0.001,
-                0.5,
+            check(&format!("payloads[{i}].radius_m"), &pl.radius_m, 0.001, 0.5)?;
+            check3(
+                &format!("payloads[{i}].position_m"),
+                &pl.position_m,
+                -100.0,
+                100.0,
             )?;
-            for (j, v) in pl.position_m.iter().enumerate() {
-                check(
-                    &format!("payloads[{i}].position_m[{j}]"),
-                    &(*v).into(),
-                    -100.0,
-                    100.0,
-                )?;
-            }
         }
         let w = &self.wind;
-        for (i, v) in w.mean_mps.iter().enumerate() {
-            check(&format!("wind.mean_mps[{i}]"), &(*v).into(), -20.0, 20.0)?;
-        }
+        check3("wind.mean_mps", &w.mean_mps, -20.0, 20.0)?;
         check("wind.gust_std_mps", &w.gust_std_mps, 0.0, 20.0)?;
         check(
             "wind.gust_correlation_s",
-            &w.gust_correlation_s.into(),
+            &w.gust_correlation_s,
             0.01,
             1000.0,
         )?;
@@ -488,30 +525,18 @@ impl Scenario {
             1.0,
             1000.0,
         )?;
-        check("camera.fx_px", &cam.fx_px.into(), 1.0, 100_000.0)?;
-        check("camera.fy_px", &cam.fy_px.into(), 1.0, 100_000.0)?;
-        check(
-            "camera.cx_px",
-            &cam.cx_px.into(),
-            0.0,
-            f64::from(cam.width_px),
-        )?;
-        check(
-            "camera.cy_px",
-            &cam.cy_px.into(),
-            0.0,
-            f64::from(cam.height_px),
-        )?;
+        check("camera.fx_px", &cam.fx_px, 1.0, 100_000.0)?;
+        check("camera.fy_px", &cam.fy_px, 1.0, 100_000.0)?;
+        check("camera.cx_px", &cam.cx_px, 0.0, f64::from(cam.width_px))?;
+        check("camera.cy_px", &cam.cy_px, 0.0, f64::from(cam.height_px))?;
         for (i, k) in cam.distortion.iter().enumerate() {
-            check(
-                &format!("camera.distortion[{i}]"),
-                &(*k).into(),
-                -10.0,
-                10.0,
-            )?;
+            check(&format!("camera.distortion[{i}]"), k, -10.0, 10.0)?;
         }
+        check3("camera.position_m", &cam.position_m, -100.0, 100.0)?;
+        check3("camera.look_at_m", &cam.look_at_m, -100.0, 100.0)?;
+        // Checked on the nominal pose; ranges are expected to stay near it.
         let axis: Vec<f64> = (0..3)
-            .map(|i| cam.look_at_m[i] - cam.position_m[i])
+            .map(|i| cam.look_at_m[i].value() - cam.position_m[i].value())
             .collect();
         if axis.iter().map(|a| a * a).sum::<f64>().sqrt() < 1e-6 {
             return Err(invalid(
@@ -525,20 +550,21 @@ impl Scenario {
                 "a camera looking straight up or down is not supported",
             ));
         }
-        check("camera.noise_std", &cam.noise_std.into(), 0.0, 100.0)?;
+        check("camera.noise_std", &cam.noise_std, 0.0, 100.0)?;
         check("camera.exposure_gain", &cam.exposure_gain, 0.05, 20.0)?;
-        check(
-            "camera.exposure_time_s",
-            &cam.exposure_time_s.into(),
-            0.0,
-            0.5,
-        )?;
+        check("camera.exposure_time_s", &cam.exposure_time_s, 0.0, 0.5)?;
         for (i, dist) in self.distractors.iter().enumerate() {
             check(
                 &format!("distractors[{i}].radius_m"),
-                &dist.radius_m.into(),
+                &dist.radius_m,
                 0.001,
                 1.0,
+            )?;
+            check3(
+                &format!("distractors[{i}].position_m"),
+                &dist.position_m,
+                -100.0,
+                100.0,
             )?;
         }
         Ok(())

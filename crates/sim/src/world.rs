@@ -8,7 +8,7 @@ use skyhook_msgs::{FlightAction, PayloadProjection, PayloadState};
 use crate::camera::{PinholeCamera, Scene, SphereSprite};
 use crate::dynamics::{BodyParams, CableSystem, DroneDrive, Wind};
 use crate::inner_loop::{InnerLoop, InnerLoopParams};
-use crate::scenario::Scenario;
+use crate::scenario::{draw3, CameraConfig, Scenario};
 use crate::Vec3;
 
 /// Height the drone climbs to on `takeoff`, metres above the floor (the Tello's is about 0.8–1 m).
@@ -65,6 +65,8 @@ pub struct EpisodeParams {
     pub inner_loop: InnerLoopParams,
     pub payload_masses_kg: Vec<f64>,
     pub exposure_gain_range: (f64, f64),
+    /// The episode's camera, every range drawn.
+    pub camera: CameraConfig,
 }
 
 pub struct World {
@@ -116,16 +118,18 @@ impl World {
             .map(|p| p.mass_kg.draw(&mut draws))
             .collect();
         let wind = Wind::new(
-            Vec3::from(scenario.wind.mean_mps),
+            Vec3::from(draw3(&scenario.wind.mean_mps, &mut draws)),
             scenario.wind.gust_std_mps.draw(&mut draws),
-            scenario.wind.gust_correlation_s,
+            scenario.wind.gust_correlation_s.draw(&mut draws),
         );
+        let camera = scenario.camera.drawn(&mut draws);
+        let capture_radius_m = scenario.cable.capture_radius_m.draw(&mut draws);
         let exposure_gain_range = match scenario.camera.exposure_gain {
             crate::scenario::Param::Fixed(g) => (g, g),
             crate::scenario::Param::Range { min, max } => (min, max),
         };
 
-        let start = Vec3::from(d.start_position_m);
+        let start = Vec3::from(draw3(&d.start_position_m, &mut draws));
         let flight = if d.start_flying && start.z > 0.0 {
             FlightState::Flying
         } else {
@@ -147,9 +151,9 @@ impl World {
             };
             payloads.push(PayloadBody {
                 mass_kg: *mass_kg,
-                radius_m: cfg.radius_m,
+                radius_m: cfg.radius_m.draw(&mut draws),
                 colour_bgr: cfg.colour_bgr,
-                position_m: Vec3::from(cfg.position_m),
+                position_m: Vec3::from(draw3(&cfg.position_m, &mut draws)),
                 velocity_mps: Vec3::zeros(),
                 place,
             });
@@ -187,8 +191,8 @@ impl World {
             .distractors
             .iter()
             .map(|d| SphereSprite {
-                centre_m: Vec3::from(d.position_m),
-                radius_m: d.radius_m,
+                centre_m: Vec3::from(draw3(&d.position_m, &mut draws)),
+                radius_m: d.radius_m.draw(&mut draws),
                 colour_bgr: d.colour_bgr,
                 velocity_mps: Vec3::zeros(),
             })
@@ -200,15 +204,16 @@ impl World {
                 inner_loop,
                 payload_masses_kg,
                 exposure_gain_range,
+                camera: camera.clone(),
             },
-            camera: PinholeCamera::from_config(&scenario.camera),
+            camera: PinholeCamera::from_config(&camera),
             system,
             payloads,
             distractors,
             flight,
             time_s: 0.0,
             dt_s: 1.0 / scenario.physics.rate_hz,
-            capture_radius_m: scenario.cable.capture_radius_m,
+            capture_radius_m,
             rng,
         };
         world.sync_drive();
@@ -243,6 +248,14 @@ impl World {
             self.flight,
             FlightState::Flying | FlightState::TakingOff | FlightState::Landing
         )
+    }
+
+    /// A renderer for this episode's camera, noise and exposure.
+    pub fn renderer(&mut self) -> opencv::Result<crate::camera::Renderer> {
+        let c = &self.params.camera;
+        let (noise, exposure) = (c.noise_std.value(), c.exposure_time_s.value());
+        let camera = self.camera.clone();
+        crate::camera::Renderer::new(camera, noise, exposure, &mut self.rng)
     }
 
     /// A velocity command from the bus (m/s, rc = 100 v). Ignored unless flying.

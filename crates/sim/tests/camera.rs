@@ -6,7 +6,7 @@ use opencv::prelude::*;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use skyhook_sim::camera::{PinholeCamera, Renderer};
-use skyhook_sim::scenario::{CameraConfig, Scenario};
+use skyhook_sim::scenario::{fixed3, CameraConfig, Param, Scenario};
 use skyhook_sim::world::World;
 use skyhook_sim::Vec3;
 
@@ -68,9 +68,9 @@ fn projection_matches_opencv_project_points() {
             [0.05, -0.1, 0.002, -0.001, 0.01],
         ),
     ] {
-        config.position_m = position;
-        config.look_at_m = look_at;
-        config.distortion = distortion;
+        config.position_m = fixed3(position);
+        config.look_at_m = fixed3(look_at);
+        config.distortion = distortion.map(Param::Fixed);
         let camera = PinholeCamera::from_config(&config);
         let mut rng = ChaCha8Rng::seed_from_u64(11);
         let points: Vec<Vec3> = (0..200)
@@ -97,7 +97,7 @@ fn projection_matches_opencv_project_points() {
 #[test]
 fn sphere_area_follows_the_inverse_square_of_depth() {
     let config = CameraConfig {
-        distortion: [0.0; 5],
+        distortion: [Param::Fixed(0.0); 5],
         ..CameraConfig::default()
     };
     let camera = PinholeCamera::from_config(&config);
@@ -108,13 +108,13 @@ fn sphere_area_follows_the_inverse_square_of_depth() {
             .unwrap();
         // On the axis, the silhouette is a circle of image radius f R / sqrt(Z² − R²); the
         // 48-gon's area is (48/2π) sin(2π/48) of the circle's.
-        let r_px = config.fx_px * radius / (depth * depth - radius * radius).sqrt();
+        let r_px = config.fx_px.value() * radius / (depth * depth - radius * radius).sqrt();
         let n = 48.0;
         let polygon_factor =
             n / (2.0 * std::f64::consts::PI) * (2.0 * std::f64::consts::PI / n).sin();
         let expected = std::f64::consts::PI * r_px * r_px * polygon_factor;
         // fx and fy differ slightly, so the disc is a slight ellipse.
-        let aspect = config.fy_px / config.fx_px;
+        let aspect = config.fy_px.value() / config.fx_px.value();
         let expected = expected * aspect;
         assert!(
             (image.area_px2 - expected).abs() / expected < 1e-3,
@@ -127,15 +127,9 @@ fn sphere_area_follows_the_inverse_square_of_depth() {
 #[test]
 fn rendered_payload_is_orange_where_the_ground_truth_says() {
     let scenario = Scenario::default_scenario();
-    let world = World::new(&scenario);
+    let mut world = World::new(&scenario);
     let mut rng = ChaCha8Rng::seed_from_u64(5);
-    let mut renderer = Renderer::new(
-        world.camera.clone(),
-        scenario.camera.noise_std,
-        0.0,
-        &mut rng,
-    )
-    .unwrap();
+    let mut renderer = world.renderer().unwrap();
     let truth = world.payload_projection();
     assert!(truth.in_view);
     let frame = renderer.render(&world.scene(), 1.0, &mut rng).unwrap();

@@ -386,3 +386,45 @@ fn steady_wind_tilts_the_payload_to_the_drag_over_weight_angle() {
     let expected = (0.01 * wind_mps / (BOB_KG * G)).atan();
     assert_within(angle, expected, 0.02, "wind angle");
 }
+
+#[test]
+fn every_range_is_drawn_per_episode_from_the_seed() {
+    let text = |seed: u64| {
+        format!(
+            "seed = {seed}
+             [camera]
+             fx_px = {{ min = 500.0, max = 600.0 }}
+             position_m = [{{ min = -0.1, max = 0.1 }}, 0.0, 1.0]
+             [cable]
+             length_m = {{ min = 0.18, max = 0.30 }}
+             [[payloads]]
+             attached = false
+             position_m = [{{ min = -0.2, max = 0.2 }}, 0.9, 0.0125]"
+        )
+    };
+    let draw = |seed| {
+        let w = World::new(&Scenario::parse(&text(seed), "ranges").unwrap());
+        (
+            w.params.camera.fx_px.value(),
+            w.camera.position_m.x,
+            w.params.bodies.cable_length_m,
+            w.payloads()[0].position_m.x,
+        )
+    };
+    let a = draw(1);
+    assert_eq!(a, draw(1), "the same seed draws the same episode");
+    assert!(
+        (500.0..=600.0).contains(&a.0)
+            && (-0.1..=0.1).contains(&a.1)
+            && (0.18..=0.30).contains(&a.2)
+            && (-0.2..=0.2).contains(&a.3),
+        "{a:?}"
+    );
+    let others: Vec<_> = (2..6).map(draw).collect();
+    assert!(
+        others
+            .iter()
+            .all(|o| o.0 != a.0 && o.2 != a.2 && o.3 != a.3),
+        "other seeds draw other values"
+    );
+}

@@ -2,7 +2,6 @@
 
 use criterion::{criterion_group, criterion_main, Criterion};
 use rand::SeedableRng;
-use skyhook_sim::camera::Renderer;
 use skyhook_sim::scenario::Scenario;
 use skyhook_sim::world::World;
 use skyhook_vision::tracker::{Tracker, TrackerConfig};
@@ -11,13 +10,7 @@ fn tracker(c: &mut Criterion) {
     let scenario = Scenario::default_scenario();
     let mut world = World::new(&scenario);
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
-    let mut renderer = Renderer::new(
-        world.camera.clone(),
-        scenario.camera.noise_std,
-        0.0,
-        world.rng(),
-    )
-    .unwrap();
+    let mut renderer = world.renderer().unwrap();
     let frame = renderer
         .render(&world.scene(), 1.0, &mut rng)
         .unwrap()

@@ -14,11 +14,8 @@ use skyhook_vision::gating::{Gated, GatingConfig, StableTrack};
 use skyhook_vision::source::{CaptureSource, SourceSpec};
 use skyhook_vision::tracker::{TrackError, Tracker, TrackerConfig};
 
-fn renderer(world: &mut World, scenario: &Scenario) -> Renderer {
-    let noise = scenario.camera.noise_std;
-    let blur = scenario.camera.exposure_time_s;
-    let camera = world.camera.clone();
-    Renderer::new(camera, noise, blur, world.rng()).unwrap()
+fn renderer(world: &mut World, _scenario: &Scenario) -> Renderer {
+    world.renderer().unwrap()
 }
 
 /// A flight of `seconds` with smooth commands; yields each frame and the truth beside it.
