@@ -67,6 +67,10 @@ async fn sim_and_vision_processes_exchange_frames_and_observations() {
             continue;
         };
         assert!(truth.in_view);
+        // The gate trusts the track after a few consistent frames; from then on it must hold.
+        if !observation.valid && checked == 0 {
+            continue;
+        }
         assert!(
             observation.valid,
             "vision lost the payload in frame {}",

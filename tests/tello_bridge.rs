@@ -11,6 +11,10 @@ use skyhook_msgs::keys::{CMD_FLIGHT, CMD_VEL, SIM_TRUTH, TELEMETRY};
 use skyhook_msgs::*;
 use tokio::net::UdpSocket;
 
+/// These tests check timing (rates, time to hover); they run one at a time so that
+/// parallel tests on a small machine do not skew each other.
+static SERIAL: tokio::sync::Mutex<()> = tokio::sync::Mutex::const_new(());
+
 const STATE: &str = "pitch:0;roll:0;yaw:0;vgx:0;vgy:0;vgz:0;templ:60;temph:62;tof:100;h:100;bat:80;baro:1.00;time:5;agx:0.00;agy:0.00;agz:-1000.00;\r\n";
 
 /// What the scripted Tello does with replies.
@@ -161,6 +165,7 @@ async fn wait_connected(rig: &Rig) {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn velocity_becomes_rc_at_the_control_rate_and_stale_or_silent_commands_hover() {
+    let _serial = SERIAL.lock().await;
     let rig = rig(Replies::All, &[]).await;
     let _state = pump_state(rig.state_port, vec![STATE.to_owned()]);
     wait_connected(&rig).await;
@@ -256,6 +261,7 @@ async fn velocity_becomes_rc_at_the_control_rate_and_stale_or_silent_commands_ho
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn connects_through_20_percent_reply_loss() {
+    let _serial = SERIAL.lock().await;
     let rig = rig(Replies::DropFifth, &["--handshake-timeout-s", "0.3"]).await;
     let _state = pump_state(rig.state_port, vec![STATE.to_owned()]);
     wait_connected(&rig).await;
@@ -278,6 +284,7 @@ async fn connects_through_20_percent_reply_loss() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn no_reply_at_all_is_a_clear_error_not_a_hang() {
+    let _serial = SERIAL.lock().await;
     let rig = rig(
         Replies::None,
         &["--handshake-timeout-s", "0.3", "--handshake-attempts", "3"],
@@ -300,6 +307,7 @@ async fn no_reply_at_all_is_a_clear_error_not_a_hang() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn malformed_state_strings_are_skipped_and_counted() {
+    let _serial = SERIAL.lock().await;
     let rig = rig(Replies::All, &[]).await;
     let mut telemetry = rig.bus.subscriber(TELEMETRY, Delivery::FIFO).await.unwrap();
     wait_connected(&rig).await;
@@ -340,6 +348,7 @@ async fn malformed_state_strings_are_skipped_and_counted() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn ctrl_c_lands_a_flying_drone_before_exiting() {
+    let _serial = SERIAL.lock().await;
     let rig = rig(Replies::All, &[]).await;
     let _state = pump_state(rig.state_port, vec![STATE.to_owned()]);
     wait_connected(&rig).await;
@@ -370,6 +379,7 @@ async fn ctrl_c_lands_a_flying_drone_before_exiting() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn bridge_flies_the_simulated_tello_end_to_end() {
+    let _serial = SERIAL.lock().await;
     let hub = Hub::start().await;
     let drone = unique_drone("e2e");
     // The sim is the drone, not a bus node of this drone: its own keys stay apart.
@@ -470,6 +480,7 @@ async fn bridge_flies_the_simulated_tello_end_to_end() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn link_loss_is_reported_and_recovery_starts_with_hover() {
+    let _serial = SERIAL.lock().await;
     let rig = rig(Replies::All, &[]).await;
     let mut telemetry = rig.bus.subscriber(TELEMETRY, Delivery::FIFO).await.unwrap();
     let pump = pump_state(rig.state_port, vec![STATE.to_owned()]);
@@ -538,6 +549,7 @@ async fn link_loss_is_reported_and_recovery_starts_with_hover() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn low_battery_lands_the_drone() {
+    let _serial = SERIAL.lock().await;
     let rig = rig(Replies::All, &["--low-battery-pct", "20"]).await;
     let pump = pump_state(rig.state_port, vec![STATE.to_owned()]);
     wait_connected(&rig).await;

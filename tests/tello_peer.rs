@@ -7,6 +7,10 @@ use skyhook_bus::ClockMode;
 use skyhook_integration_tests::*;
 use tokio::net::UdpSocket;
 
+/// These tests check timing; they run one at a time so that parallel tests on a small
+/// machine do not skew each other.
+static SERIAL: tokio::sync::Mutex<()> = tokio::sync::Mutex::const_new(());
+
 fn free_udp_port() -> u16 {
     std::net::UdpSocket::bind("127.0.0.1:0")
         .unwrap()
@@ -116,6 +120,7 @@ async fn start(extra: &[&str], handshake: bool) -> (Hub, NodeProcess, Client) {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn peer_speaks_the_sdk_flies_rc_and_lands_on_its_watchdog() {
+    let _serial = SERIAL.lock().await;
     let (hub, sim, c) = start(&["--tello-watchdog-s", "2"], true).await;
     assert_eq!(
         c.ask("command", Duration::from_secs(1)).await.as_deref(),
@@ -176,6 +181,7 @@ async fn peer_speaks_the_sdk_flies_rc_and_lands_on_its_watchdog() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn peer_ignores_commands_before_sdk_mode() {
+    let _serial = SERIAL.lock().await;
     let (hub, sim, c) = start(&[], false).await;
     assert_eq!(
         c.ask("takeoff", Duration::from_millis(500)).await,
@@ -197,6 +203,7 @@ async fn peer_ignores_commands_before_sdk_mode() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn peer_can_drop_every_reply() {
+    let _serial = SERIAL.lock().await;
     let (hub, sim, c) = start(&["--tello-reply-loss", "1.0"], false).await;
     for _ in 0..5 {
         assert_eq!(

@@ -266,10 +266,10 @@ pub async fn run(
             Err(e) => tracing::error!("landing on exit: {e}"),
         }
     }
+    // The video thread may be blocked inside FFmpeg waiting for a stream that stopped; it is
+    // told to stop and left to end with the process rather than waited for.
     video_stop.store(true, std::sync::atomic::Ordering::SeqCst);
-    if let Some(handle) = video {
-        let _ = handle.await;
-    }
+    drop(video);
     tracing::info!(
         commands_sent = client.sent,
         malformed_states,
