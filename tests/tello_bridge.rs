@@ -84,14 +84,6 @@ fn pump_state(port: u16, texts: Vec<String>) -> tokio::task::JoinHandle<()> {
     })
 }
 
-fn free_udp_port() -> u16 {
-    std::net::UdpSocket::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port()
-}
-
 struct Rig {
     hub: Hub,
     bus: Bus,
@@ -145,6 +137,17 @@ fn command(x: f64, y: f64, z: f64, ttl_ms: u32) -> VelocityCommand {
         },
         yaw_rate_radps: 0.0,
         ttl_ms,
+    }
+}
+
+impl Rig {
+    /// Ctrl-C on the bridge; its exit status and log.
+    async fn shut_down(self) -> (std::process::ExitStatus, String) {
+        self.bridge.interrupt();
+        let finished = self.bridge.finish(Duration::from_secs(15)).await;
+        self.bus.close().await;
+        self.hub.close().await;
+        finished
     }
 }
 
@@ -252,11 +255,8 @@ async fn velocity_becomes_rc_at_the_control_rate_and_stale_or_silent_commands_ho
         "a stale command reached the motors"
     );
 
-    rig.bridge.interrupt();
-    let (status, _) = rig.bridge.finish(Duration::from_secs(10)).await;
+    let (status, _) = rig.shut_down().await;
     assert!(status.success());
-    rig.bus.close().await;
-    rig.hub.close().await;
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -275,11 +275,8 @@ async fn connects_through_20_percent_reply_loss() {
         commands >= 2,
         "the dropped first reply was retried ({commands} attempts)"
     );
-    rig.bridge.interrupt();
-    let (status, log) = rig.bridge.finish(Duration::from_secs(10)).await;
+    let (status, log) = rig.shut_down().await;
     assert!(status.success(), "{log}");
-    rig.bus.close().await;
-    rig.hub.close().await;
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -338,12 +335,9 @@ async fn malformed_state_strings_are_skipped_and_counted() {
         valid += 1;
     }
     assert_eq!(valid, 3, "telemetry for the valid strings only");
-    rig.bridge.interrupt();
-    let (status, log) = rig.bridge.finish(Duration::from_secs(10)).await;
+    let (status, log) = rig.shut_down().await;
     assert!(status.success());
     assert!(log.contains("malformed_states=12"), "{log}");
-    rig.bus.close().await;
-    rig.hub.close().await;
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -541,10 +535,7 @@ async fn link_loss_is_reported_and_recovery_starts_with_hover() {
         "then the commands are flown again"
     );
     flying.abort();
-    rig.bridge.interrupt();
-    let _ = rig.bridge.finish(Duration::from_secs(10)).await;
-    rig.bus.close().await;
-    rig.hub.close().await;
+    rig.shut_down().await;
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -572,8 +563,5 @@ async fn low_battery_lands_the_drone() {
             .any(|(t, s)| *t > low && s == "land"),
         "no land at 12 % battery"
     );
-    rig.bridge.interrupt();
-    let _ = rig.bridge.finish(Duration::from_secs(15)).await;
-    rig.bus.close().await;
-    rig.hub.close().await;
+    rig.shut_down().await;
 }

@@ -11,14 +11,6 @@ use tokio::net::UdpSocket;
 /// machine do not skew each other.
 static SERIAL: tokio::sync::Mutex<()> = tokio::sync::Mutex::const_new(());
 
-fn free_udp_port() -> u16 {
-    std::net::UdpSocket::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port()
-}
-
 struct Client {
     socket: UdpSocket,
     drone: SocketAddr,

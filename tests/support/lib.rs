@@ -40,6 +40,15 @@ pub fn free_port() -> u16 {
         .port()
 }
 
+/// A free UDP port on loopback (for SDK command and state ports).
+pub fn free_udp_port() -> u16 {
+    std::net::UdpSocket::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port()
+}
+
 /// A unique drone id per test in this process.
 pub fn unique_drone(prefix: &str) -> DroneId {
     static COUNTER: AtomicU32 = AtomicU32::new(0);

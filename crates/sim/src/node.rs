@@ -506,21 +506,10 @@ impl SimNode {
             .renderer
             .render(&scene, gain, &mut rng)
             .context("rendering a frame")?;
-        use opencv::prelude::*;
-        let data = mat
-            .data_bytes()
-            .context("reading the rendered frame")?
-            .to_vec();
+        let frame =
+            skyhook_frames::mat_to_frame(mat, tick).context("reading the rendered frame")?;
         self.frames_rendered += 1;
-        Ok(CameraFrame {
-            header: Header::default(),
-            tick,
-            width: mat.cols() as u32,
-            height: mat.rows() as u32,
-            encoding: PixelEncoding::Bgr8,
-            stride_bytes: mat.cols() as u32 * 3,
-            data,
-        })
+        Ok(frame)
     }
 
     /// Ground truth of this instant; `frame_seq` is filled in when its frame is sent.

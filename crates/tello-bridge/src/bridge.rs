@@ -287,7 +287,8 @@ fn spawn_video(
     frames: skyhook_bus::Publisher<skyhook_msgs::CameraFrame>,
     stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
 ) -> tokio::task::JoinHandle<()> {
-    use skyhook_vision::source::{mat_to_frame, CaptureSource, SourceSpec};
+    use skyhook_frames::mat_to_frame;
+    use skyhook_vision::source::{CaptureSource, SourceSpec};
     let runtime = tokio::runtime::Handle::current();
     tokio::task::spawn_blocking(move || {
         let mut source = CaptureSource::new(SourceSpec::Url(url));

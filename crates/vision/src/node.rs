@@ -2,31 +2,19 @@
 
 use anyhow::Context;
 use opencv::core::Mat;
-use opencv::prelude::*;
 use skyhook_bus::{Bus, Delivery};
 use skyhook_msgs::keys::{CAMERA_DEBUG, CAMERA_FRAME, STATE};
-use skyhook_msgs::{CameraFrame, Header, PayloadObservation, PayloadState, PixelEncoding};
+use skyhook_msgs::{CameraFrame, Header, PayloadObservation, PayloadState};
 
 use crate::annotate::annotate;
 use crate::gating::{Gated, GatingConfig, StableTrack};
-use crate::source::{mat_to_frame, CaptureSource, SourceError, SourceSpec};
+use crate::source::{CaptureSource, SourceError, SourceSpec};
 use crate::tracker::{Blob, TrackError, Tracker};
+use skyhook_frames::mat_to_frame;
 
-/// Views a frame's bytes as an OpenCV matrix (BGR only) without copying.
+/// An OpenCV copy of a bus frame, as the tracker takes it.
 pub fn frame_as_mat(frame: &CameraFrame) -> Result<Mat, TrackError> {
-    if frame.encoding != PixelEncoding::Bgr8 {
-        return Err(TrackError::WrongType(opencv::core::CV_8UC1));
-    }
-    // Rows of `stride_bytes` bytes, seen as 3-channel pixels, cropped to the image width.
-    let bytes =
-        Mat::new_rows_cols_with_data(frame.height as i32, frame.stride_bytes as i32, &frame.data)
-            .map_err(TrackError::OpenCv)?;
-    let mat = bytes
-        .reshape(3, frame.height as i32)
-        .map_err(TrackError::OpenCv)?;
-    let cols = opencv::core::Range::new(0, frame.width as i32).map_err(TrackError::OpenCv)?;
-    let view = mat.col_range(&cols).map_err(TrackError::OpenCv)?;
-    view.try_clone().map_err(TrackError::OpenCv)
+    Ok(skyhook_frames::frame_to_mat(frame)?)
 }
 
 /// The observation of one frame: the blob if there is one, invalid otherwise.

@@ -7,7 +7,6 @@ use std::time::Duration;
 use opencv::core::Mat;
 use opencv::prelude::*;
 use opencv::videoio::{self, VideoCapture};
-use skyhook_msgs::{CameraFrame, Header, PixelEncoding};
 
 /// A frame source, as given on the command line.
 #[derive(Debug, Clone, PartialEq)]
@@ -149,25 +148,6 @@ impl CaptureSource {
         self.backoff = (self.backoff * 2).min(MAX_REOPEN_BACKOFF);
         Ok(())
     }
-}
-
-/// Copies a BGR OpenCV image into a bus frame.
-pub fn mat_to_frame(mat: &Mat, tick: u64) -> Result<CameraFrame, opencv::Error> {
-    let continuous = if mat.is_continuous() {
-        mat.try_clone()?
-    } else {
-        mat.clone()
-    };
-    let bytes = continuous.data_bytes()?.to_vec();
-    Ok(CameraFrame {
-        header: Header::default(),
-        tick,
-        width: mat.cols() as u32,
-        height: mat.rows() as u32,
-        encoding: PixelEncoding::Bgr8,
-        stride_bytes: mat.cols() as u32 * 3,
-        data: bytes,
-    })
 }
 
 #[cfg(test)]

@@ -63,6 +63,8 @@ pub enum TrackError {
     #[error("expected an 8-bit 3-channel BGR frame, got OpenCV type {0}")]
     WrongType(i32),
     #[error(transparent)]
+    Frame(#[from] skyhook_frames::FrameError),
+    #[error(transparent)]
     OpenCv(#[from] opencv::Error),
 }
 
