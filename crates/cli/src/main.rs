@@ -42,6 +42,20 @@ enum Command {
         #[arg(long)]
         duration_s: Option<f64>,
     },
+    /// Save the next camera frame from the bus as an image (PNG, JPEG, ... by extension).
+    Snapshot {
+        #[command(flatten)]
+        bus: BusArgs,
+        /// Where to write it.
+        #[arg(long, default_value = "frame.png")]
+        out: PathBuf,
+        /// The vision node's annotated frame (camera/debug) instead of the camera's.
+        #[arg(long)]
+        debug: bool,
+        /// Give up after this many seconds.
+        #[arg(long, default_value_t = 10.0)]
+        timeout_s: f64,
+    },
     /// Print HSV colour ranges that select a region of an image (a new payload's colour).
     Calibrate {
         /// Image file (PNG, JPEG, ...).
@@ -137,6 +151,12 @@ async fn main() -> anyhow::Result<()> {
             device,
             region,
         } => calibrate(image, device, &region),
+        Command::Snapshot {
+            bus,
+            out,
+            debug,
+            timeout_s,
+        } => snapshot(&bus, &out, debug, seconds(timeout_s, "--timeout-s")?).await,
         Command::Bench { part } => match part {
             BenchPart::Bus {
                 state_count,
@@ -190,5 +210,48 @@ fn calibrate(image: Option<PathBuf>, device: Option<i32>, region: &str) -> anyho
     if c.image_selected_frac > 0.01 {
         println!("# warning: this colour covers much of the scene; the tracker may pick up other objects");
     }
+    Ok(())
+}
+
+async fn snapshot(
+    bus: &BusArgs,
+    out: &std::path::Path,
+    debug: bool,
+    timeout: Duration,
+) -> anyhow::Result<()> {
+    let session = Bus::open(bus, "snapshot", ClockRole::Owner)
+        .await
+        .context("joining the bus")?;
+    let topic = if debug {
+        skyhook_msgs::keys::CAMERA_DEBUG
+    } else {
+        skyhook_msgs::keys::CAMERA_FRAME
+    };
+    let mut frames = session
+        .subscriber(topic, skyhook_bus::Delivery::Latest)
+        .await?;
+    let frame = frames
+        .recv_timeout(timeout)
+        .await
+        .with_context(|| {
+            format!(
+                "no frame on {} within {timeout:?}",
+                topic.key(session.drone())
+            )
+        })?
+        .message;
+    let mat = skyhook_frames::frame_to_mat(&frame)?;
+    let written = opencv::imgcodecs::imwrite(out, &mat, &opencv::core::Vector::new())?;
+    anyhow::ensure!(written, "OpenCV could not write {}", out.display());
+    println!(
+        "wrote {} ({}x{}, tick {}, frame {})",
+        out.display(),
+        frame.width,
+        frame.height,
+        frame.tick,
+        frame.header.seq
+    );
+    drop(frames);
+    session.close().await;
     Ok(())
 }
