@@ -621,3 +621,24 @@ mod tests {
 
     use rand::SeedableRng;
 }
+
+#[cfg(test)]
+mod fuzz {
+    use super::*;
+    use proptest::prelude::*;
+
+    proptest! {
+        #[test]
+        fn arbitrary_text_never_panics(text in "\\PC{0,300}") {
+            let _ = Scenario::parse(&text, "fuzz");
+        }
+
+        #[test]
+        fn any_cable_length_is_accepted_or_refused_by_name(length in -10.0f64..10.0) {
+            match Scenario::parse(&format!("seed = 1\n[cable]\nlength_m = {length}\n"), "fuzz") {
+                Ok(s) => prop_assert!((0.01..=5.0).contains(&s.cable.length_m.value())),
+                Err(e) => prop_assert!(e.to_string().contains("cable.length_m")),
+            }
+        }
+    }
+}

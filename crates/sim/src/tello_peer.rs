@@ -371,3 +371,26 @@ mod tests {
         assert!(s.ends_with(";\r\n"));
     }
 }
+
+#[cfg(test)]
+mod fuzz {
+    use super::*;
+    use proptest::prelude::*;
+
+    proptest! {
+        #[test]
+        fn arbitrary_bytes_never_panic(bytes in prop::collection::vec(any::<u8>(), 0..300)) {
+            let _ = SdkCommand::parse(&bytes);
+        }
+
+        #[test]
+        fn rc_within_range_parses_and_outside_is_refused(a in -200i32..200, b in -200i32..200) {
+            let parsed = SdkCommand::parse(format!("rc {a} {b} 0 0").as_bytes());
+            if (-100..=100).contains(&a) && (-100..=100).contains(&b) {
+                prop_assert_eq!(parsed, Ok(SdkCommand::Rc([a, b, 0, 0])));
+            } else {
+                prop_assert!(parsed.is_err());
+            }
+        }
+    }
+}

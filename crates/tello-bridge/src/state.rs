@@ -148,3 +148,29 @@ mod tests {
         assert_eq!(parse_state(&[b'a'; 2000]), Err(StateParseError::TooLong));
     }
 }
+
+#[cfg(test)]
+mod fuzz {
+    use super::*;
+    use proptest::prelude::*;
+
+    proptest! {
+        #[test]
+        fn arbitrary_bytes_never_panic(bytes in prop::collection::vec(any::<u8>(), 0..2048)) {
+            let _ = parse_state(&bytes);
+        }
+
+        #[test]
+        fn arbitrary_text_never_panics(text in "[a-z0-9:;.,\\-\\r\\n ]{0,400}") {
+            let _ = parse_state(text.as_bytes());
+        }
+
+        #[test]
+        fn a_parsed_state_is_always_finite(h in -1000i32..1000, bat in 0i32..=100, vgx in -500i32..500) {
+            let text = format!("pitch:0;roll:0;yaw:0;vgx:{vgx};vgy:0;vgz:0;templ:60;temph:62;tof:{h};h:{h};bat:{bat};baro:1.0;time:3;");
+            let s = parse_state(text.as_bytes()).unwrap();
+            let t = s.telemetry(LinkState::Connected, true);
+            prop_assert!(t.height_m.is_finite() && t.velocity.y_mps == f64::from(vgx) / 100.0);
+        }
+    }
+}
