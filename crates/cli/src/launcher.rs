@@ -120,7 +120,13 @@ const HEALTHY_RUN: Duration = Duration::from_secs(10);
 const STOP_GRACE: Duration = Duration::from_secs(5);
 
 fn say(line: &str) {
-    println!("[launcher] {line}");
+    print_line(&format!("[launcher] {line}"));
+}
+
+/// Writes one line to stdout; a closed stdout (`just up | head`) must not stop the launcher.
+fn print_line(line: &str) {
+    use std::io::Write;
+    let _ = writeln!(std::io::stdout().lock(), "{line}");
 }
 
 struct Supervised {
@@ -358,7 +364,7 @@ fn forward_output(child: &mut Child, prefix: &str) {
         tokio::spawn(async move {
             let mut lines = BufReader::new(out).lines();
             while let Ok(Some(line)) = lines.next_line().await {
-                println!("{prefix} {line}");
+                print_line(&format!("{prefix} {line}"));
             }
         });
     }
@@ -367,7 +373,7 @@ fn forward_output(child: &mut Child, prefix: &str) {
         tokio::spawn(async move {
             let mut lines = BufReader::new(err).lines();
             while let Ok(Some(line)) = lines.next_line().await {
-                println!("{prefix} {line}");
+                print_line(&format!("{prefix} {line}"));
             }
         });
     }

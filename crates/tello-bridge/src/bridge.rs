@@ -74,6 +74,20 @@ impl Default for BridgeOptions {
     }
 }
 
+/// Notes a failed send (no route to the drone, Wi-Fi gone) without stopping the bridge: the
+/// link monitor reports the loss and reconnects, and the drone lands by itself if it stays gone.
+fn sent(result: Result<(), LinkError>, failures: &mut u64) {
+    if let Err(e) = result {
+        *failures += 1;
+        if *failures % 100 == 1 {
+            tracing::warn!(
+                send_failures = *failures,
+                "sending to the Tello failed: {e}"
+            );
+        }
+    }
+}
+
 /// A manoeuvre sent and not yet answered.
 struct Pending {
     action: FlightAction,
@@ -124,6 +138,7 @@ pub async fn run(
     let mut flying = false;
     let mut pending: Option<Pending> = None;
     let mut malformed_states = 0u64;
+    let mut send_failures = 0u64;
     let mut next_reconnect = Instant::now();
     let mut rc_ticker = tokio::time::interval(options.rc_period);
     rc_ticker.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
@@ -147,7 +162,7 @@ pub async fn run(
                     FlightAction::Emergency => {
                         tracing::warn!("emergency stop");
                         for _ in 0..3 {
-                            client.send("emergency").await?;
+                            sent(client.send("emergency").await, &mut send_failures);
                         }
                         pending = None;
                         flying = false;
@@ -158,7 +173,7 @@ pub async fn run(
                         tracing::info!("sending {command}");
                         gate.clear();
                         client.drain();
-                        client.send(command).await?;
+                        sent(client.send(command).await, &mut send_failures);
                         pending = Some(Pending { action, deadline: Instant::now() + options.manoeuvre_timeout });
                     }
                     FlightAction::ReleasePayload => {
@@ -180,7 +195,7 @@ pub async fn run(
                         link = LinkState::Connected;
                         last_state_at = Instant::now();
                         gate.clear();
-                        client.rc(HOVER).await?;
+                        sent(client.rc(HOVER).await, &mut send_failures);
                     }
                     None => tracing::debug!("unexpected reply `{reply}`"),
                 }
@@ -194,13 +209,15 @@ pub async fn run(
                             tracing::info!("state strings are back; hovering");
                             link = LinkState::Connected;
                             gate.clear();
-                            client.rc(HOVER).await?;
+                            sent(client.rc(HOVER).await, &mut send_failures);
                         }
                         latest_state = Some(state);
-                        telemetry.publish(state.telemetry(link, flying)).await?;
+                        if let Err(e) = telemetry.publish(state.telemetry(link, flying)).await {
+                            tracing::warn!("publishing telemetry: {e}");
+                        }
                         if flying && pending.is_none() && state.battery_pct < f64::from(options.low_battery_pct) {
                             tracing::warn!(battery_pct = state.battery_pct, "battery low: landing");
-                            client.send("land").await?;
+                            sent(client.send("land").await, &mut send_failures);
                             pending = Some(Pending { action: FlightAction::Land, deadline: Instant::now() + options.manoeuvre_timeout });
                         }
                     }
@@ -224,13 +241,17 @@ pub async fn run(
                     tracing::warn!("no state string for {:?}: link lost", options.link_timeout);
                     link = LinkState::Lost;
                     let last = latest_state.unwrap_or_default();
-                    telemetry.publish(last.telemetry(LinkState::Lost, flying)).await?;
+                    if let Err(e) = telemetry.publish(last.telemetry(LinkState::Lost, flying)).await {
+                            tracing::warn!("publishing telemetry: {e}");
+                        }
                 }
                 if link == LinkState::Lost {
                     if now >= next_reconnect {
                         next_reconnect = now + Duration::from_secs(1);
-                        client.send("command").await?;
-                        telemetry.publish(latest_state.unwrap_or_default().telemetry(LinkState::Lost, flying)).await?;
+                        sent(client.send("command").await, &mut send_failures);
+                        if let Err(e) = telemetry.publish(latest_state.unwrap_or_default().telemetry(LinkState::Lost, flying)).await {
+                            tracing::warn!("publishing telemetry: {e}");
+                        }
                     }
                     continue;
                 }
@@ -242,7 +263,7 @@ pub async fn run(
                 };
                 let height = latest_state.map(|s| s.tof_cm / 100.0);
                 let rc = if pending.is_some() { HOVER } else { options.envelope.rc(velocity, height) };
-                client.rc(rc).await?;
+                sent(client.rc(rc).await, &mut send_failures);
             }
         }
     }
@@ -272,6 +293,7 @@ pub async fn run(
     drop(video);
     tracing::info!(
         commands_sent = client.sent,
+        send_failures,
         malformed_states,
         "bridge stopped"
     );
