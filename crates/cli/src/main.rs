@@ -10,6 +10,7 @@ use skyhook_bus::{init_tracing, Bus, BusArgs, ClockRole};
 mod bench;
 mod launcher;
 mod monitor;
+mod teleop;
 
 /// Skyhook: adaptive flight with suspended payloads.
 #[derive(Parser, Debug)]
@@ -41,6 +42,22 @@ enum Command {
         /// Stop after this many seconds.
         #[arg(long)]
         duration_s: Option<f64>,
+    },
+    /// Fly a drone from the keyboard through the bus (a/d w/s ↑/↓, t takeoff, l land,
+    /// e emergency, q quit), with the authors' step noise on idle axes when --noise is given.
+    /// Recording the flight to a training data set is not implemented yet.
+    Teleop {
+        #[command(flatten)]
+        bus: BusArgs,
+        /// Speed of a key press, m/s (the authors' joystick scale: 0.8).
+        #[arg(long, default_value_t = 0.4)]
+        speed_mps: f64,
+        /// Add the authors' step noise on the axes left idle.
+        #[arg(long)]
+        noise: bool,
+        /// Seed of the noise.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
     },
     /// Save the next camera frame from the bus as an image (PNG, JPEG, ... by extension).
     Snapshot {
@@ -151,6 +168,21 @@ async fn main() -> anyhow::Result<()> {
             device,
             region,
         } => calibrate(image, device, &region),
+        Command::Teleop {
+            bus,
+            speed_mps,
+            noise,
+            seed,
+        } => {
+            anyhow::ensure!(
+                speed_mps.is_finite() && (0.0..=1.0).contains(&speed_mps),
+                "--speed-mps must be within 0..=1"
+            );
+            let session = Bus::open(&bus, "teleop", ClockRole::Owner)
+                .await
+                .context("joining the bus")?;
+            teleop::run(session, speed_mps, noise, seed).await
+        }
         Command::Snapshot {
             bus,
             out,

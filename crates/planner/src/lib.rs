@@ -5,7 +5,9 @@
 //! - [`pid`]: the PID baseline controller (the only controller so far; the model-predictive
 //!   controllers arrive with the learned model).
 //! - [`node`]: the bus loop in wall-clock and simulation time, with the hover safety rules.
+//! - [`step_noise`]: the authors' step noise on idle axes, for collecting training data.
 
 pub mod node;
 pub mod pid;
 pub mod reference;
+pub mod step_noise;

@@ -1,0 +1,199 @@
+//! `skyhook teleop`: fly a drone from the keyboard through the bus, with the authors' step
+//! noise on the axes left idle (how their training flights were flown).
+//!
+//! Keys: a/d left/right, w/s forward/back (away from / toward the camera), ↑/↓ up/down,
+//! space stop, t take off, l land, e EMERGENCY (motors off), n noise on/off, q or Esc quit.
+//! A key moves its axis for `HOLD` after each press (terminals repeat held keys), so releasing
+//! a key stops that axis within a fraction of a second.
+
+use std::io::Write;
+use std::time::{Duration, Instant};
+
+use anyhow::Context;
+use crossterm::event::{Event, KeyCode, KeyEvent, KeyEventKind, KeyModifiers};
+use rand::SeedableRng;
+use skyhook_bus::Bus;
+use skyhook_msgs::keys::{CMD_FLIGHT, CMD_VEL};
+use skyhook_msgs::{FlightAction, FlightCommand, Header, Velocity3, VelocityCommand};
+use skyhook_planner::step_noise::StepNoise;
+
+/// How long one key press moves its axis.
+const HOLD: Duration = Duration::from_millis(350);
+const CONTROL_PERIOD: Duration = Duration::from_millis(250);
+const COMMAND_TTL_MS: u32 = 500;
+
+/// Puts the terminal back however teleop ends.
+struct RawMode;
+
+impl RawMode {
+    fn enter() -> anyhow::Result<Self> {
+        crossterm::terminal::enable_raw_mode().context("teleop needs a terminal (raw mode)")?;
+        Ok(Self)
+    }
+}
+
+impl Drop for RawMode {
+    fn drop(&mut self) {
+        let _ = crossterm::terminal::disable_raw_mode();
+        println!();
+    }
+}
+
+/// What a key asks for.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Intent {
+    Move { axis: usize, sign: f64 },
+    Stop,
+    Flight(FlightAction),
+    ToggleNoise,
+    Quit,
+}
+
+pub fn intent(key: &KeyEvent) -> Option<Intent> {
+    if key.kind == KeyEventKind::Release {
+        return None;
+    }
+    Some(match key.code {
+        KeyCode::Char('c') if key.modifiers.contains(KeyModifiers::CONTROL) => Intent::Quit,
+        KeyCode::Char('a') => Intent::Move {
+            axis: 0,
+            sign: -1.0,
+        },
+        KeyCode::Char('d') => Intent::Move { axis: 0, sign: 1.0 },
+        KeyCode::Char('w') => Intent::Move { axis: 1, sign: 1.0 },
+        KeyCode::Char('s') => Intent::Move {
+            axis: 1,
+            sign: -1.0,
+        },
+        KeyCode::Up => Intent::Move { axis: 2, sign: 1.0 },
+        KeyCode::Down => Intent::Move {
+            axis: 2,
+            sign: -1.0,
+        },
+        KeyCode::Char(' ') => Intent::Stop,
+        KeyCode::Char('t') => Intent::Flight(FlightAction::Takeoff),
+        KeyCode::Char('l') => Intent::Flight(FlightAction::Land),
+        KeyCode::Char('e') => Intent::Flight(FlightAction::Emergency),
+        KeyCode::Char('n') => Intent::ToggleNoise,
+        KeyCode::Char('q') | KeyCode::Esc => Intent::Quit,
+        _ => return None,
+    })
+}
+
+pub async fn run(bus: Bus, speed_mps: f64, mut noise_on: bool, seed: u64) -> anyhow::Result<()> {
+    let velocity = bus.publisher(CMD_VEL).await?;
+    let flight = bus.publisher(CMD_FLIGHT).await?;
+    let (keys_tx, mut keys) = tokio::sync::mpsc::unbounded_channel();
+    let raw = RawMode::enter()?;
+    std::thread::spawn(move || {
+        while let Ok(event) = crossterm::event::read() {
+            if let Event::Key(key) = event {
+                if keys_tx.send(key).is_err() {
+                    break;
+                }
+            }
+        }
+    });
+    print!("skyhook teleop on {}: a/d w/s ↑/↓ move, space stop, t takeoff, l land, e EMERGENCY, n noise, q quit\r\n", bus.drone());
+    let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
+    let mut noise = StepNoise::authors();
+    let mut held: [Option<(f64, Instant)>; 3] = [None; 3];
+    let mut ticker = tokio::time::interval(CONTROL_PERIOD);
+    let mut tick = 0u64;
+    loop {
+        tokio::select! {
+            key = keys.recv() => {
+                let Some(key) = key else { break };
+                match intent(&key) {
+                    Some(Intent::Move { axis, sign }) => held[axis] = Some((sign * speed_mps, Instant::now() + HOLD)),
+                    Some(Intent::Stop) => held = [None; 3],
+                    Some(Intent::Flight(action)) => {
+                        flight.publish(FlightCommand { header: Header::default(), action }).await?;
+                        print!("\r\n{action:?} sent\r\n");
+                    }
+                    Some(Intent::ToggleNoise) => noise_on = !noise_on,
+                    Some(Intent::Quit) => break,
+                    None => {}
+                }
+            }
+            _ = ticker.tick() => {
+                let now = Instant::now();
+                let mut pilot = [0.0; 3];
+                let mut idle = [true; 3];
+                for (i, h) in held.iter_mut().enumerate() {
+                    match *h {
+                        Some((v, until)) if until > now => {
+                            pilot[i] = v;
+                            idle[i] = false;
+                        }
+                        _ => *h = None,
+                    }
+                }
+                let pilot = Velocity3::from_array(pilot);
+                let command = if noise_on { noise.apply(pilot, idle, &mut rng) } else { pilot };
+                velocity
+                    .publish(VelocityCommand { header: Header::default(), tick, velocity: command, yaw_rate_radps: 0.0, ttl_ms: COMMAND_TTL_MS })
+                    .await?;
+                tick += 1;
+                print!(
+                    "\r  v = ({:+.2}, {:+.2}, {:+.2}) m/s   noise {}   ",
+                    command.x_mps,
+                    command.y_mps,
+                    command.z_mps,
+                    if noise_on { "on " } else { "off" }
+                );
+                let _ = std::io::stdout().flush();
+            }
+        }
+    }
+    // Leave the drone hovering: the bridge keeps it there until its own silence rule.
+    velocity
+        .publish(VelocityCommand {
+            header: Header::default(),
+            tick,
+            velocity: Velocity3::ZERO,
+            yaw_rate_radps: 0.0,
+            ttl_ms: COMMAND_TTL_MS,
+        })
+        .await?;
+    drop(raw);
+    bus.close().await;
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn press(code: KeyCode) -> KeyEvent {
+        KeyEvent::new(code, KeyModifiers::NONE)
+    }
+
+    #[test]
+    fn keys_map_to_the_camera_frame_axes() {
+        assert_eq!(
+            intent(&press(KeyCode::Char('d'))),
+            Some(Intent::Move { axis: 0, sign: 1.0 })
+        );
+        assert_eq!(
+            intent(&press(KeyCode::Char('w'))),
+            Some(Intent::Move { axis: 1, sign: 1.0 })
+        );
+        assert_eq!(
+            intent(&press(KeyCode::Down)),
+            Some(Intent::Move {
+                axis: 2,
+                sign: -1.0
+            })
+        );
+        assert_eq!(
+            intent(&press(KeyCode::Char('e'))),
+            Some(Intent::Flight(FlightAction::Emergency))
+        );
+        assert_eq!(
+            intent(&KeyEvent::new(KeyCode::Char('c'), KeyModifiers::CONTROL)),
+            Some(Intent::Quit)
+        );
+        assert_eq!(intent(&press(KeyCode::Char('x'))), None);
+    }
+}
