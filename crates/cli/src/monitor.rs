@@ -214,8 +214,10 @@ fn print_table(
             out.push_str(&format!("{:<32} last rejection: {e}\n", ""));
         }
     }
-    print!("{out}");
     if !tty {
-        println!();
+        out.push('\n');
     }
+    // A closed stdout (`skyhook monitor | head`) ends nothing but the output.
+    use std::io::Write;
+    let _ = std::io::stdout().lock().write_all(out.as_bytes());
 }
