@@ -18,6 +18,19 @@ fn renderer(world: &mut World, _scenario: &Scenario) -> Renderer {
     world.renderer().unwrap()
 }
 
+/// The first frame of a scenario's episode, with its ground truth.
+fn first_frame(scenario: &Scenario, seed: u64) -> (Mat, skyhook_msgs::PayloadProjection) {
+    let mut world = World::new(scenario);
+    let mut renderer = world.renderer().unwrap();
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let frame = renderer
+        .render(&world.scene(), 1.0, &mut rng)
+        .unwrap()
+        .try_clone()
+        .unwrap();
+    (frame, world.payload_projection())
+}
+
 /// A flight of `seconds` with smooth commands; yields each frame and the truth beside it.
 fn fly(
     scenario: &Scenario,
@@ -204,15 +217,7 @@ fn distractors_of_other_colours_are_ignored() {
         radius_m = 0.025
         colour_bgr = [200, 80, 30]";
     let scenario = Scenario::parse(text, "distractors").unwrap();
-    let mut world = World::new(&scenario);
-    let mut renderer = renderer(&mut world, &scenario);
-    let mut rng = ChaCha8Rng::seed_from_u64(3);
-    let truth = world.payload_projection();
-    let frame = renderer
-        .render(&world.scene(), 1.0, &mut rng)
-        .unwrap()
-        .try_clone()
-        .unwrap();
+    let (frame, truth) = first_frame(&scenario, 3);
     let blob = Tracker::new(TrackerConfig::default())
         .unwrap()
         .detect(&frame)
@@ -300,15 +305,7 @@ fn bad_frames_are_errors_not_crashes() {
 #[test]
 fn calibration_picks_a_range_that_selects_the_payload_and_little_else() {
     let scenario = Scenario::default_scenario();
-    let mut world = World::new(&scenario);
-    let mut renderer = renderer(&mut world, &scenario);
-    let mut rng = ChaCha8Rng::seed_from_u64(4);
-    let truth = world.payload_projection();
-    let frame = renderer
-        .render(&world.scene(), 1.0, &mut rng)
-        .unwrap()
-        .try_clone()
-        .unwrap();
+    let (frame, truth) = first_frame(&scenario, 4);
     let (u, v) = (truth.u_px.round() as i32, truth.v_px.round() as i32);
     let calibration = calibrate(&frame, Rect::new(u - 3, v - 3, 7, 7)).unwrap();
     assert!(calibration.region_selected_frac > 0.95, "{calibration:?}");
