@@ -141,6 +141,20 @@ fn command(x: f64, y: f64, z: f64, ttl_ms: u32) -> VelocityCommand {
 }
 
 impl Rig {
+    /// Asks for take-off on the bus and waits until the Tello has been sent `takeoff`.
+    async fn take_off(&self) {
+        let takeoff = FlightCommand {
+            header: Header::default(),
+            action: FlightAction::Takeoff,
+        };
+        self.flight.publish(takeoff).await.unwrap();
+        let deadline = Instant::now() + Duration::from_secs(5);
+        while !self.tello.received().iter().any(|(_, s)| s == "takeoff") {
+            assert!(Instant::now() < deadline, "takeoff never sent");
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
+    }
+
     /// Ctrl-C on the bridge; its exit status and log.
     async fn shut_down(self) -> (std::process::ExitStatus, String) {
         self.bridge.interrupt();
@@ -346,18 +360,7 @@ async fn ctrl_c_lands_a_flying_drone_before_exiting() {
     let rig = rig(Replies::All, &[]).await;
     let _state = pump_state(rig.state_port, vec![STATE.to_owned()]);
     wait_connected(&rig).await;
-    rig.flight
-        .publish(FlightCommand {
-            header: Header::default(),
-            action: FlightAction::Takeoff,
-        })
-        .await
-        .unwrap();
-    let deadline = Instant::now() + Duration::from_secs(5);
-    while !rig.tello.received().iter().any(|(_, s)| s == "takeoff") {
-        assert!(Instant::now() < deadline, "takeoff never sent");
-        tokio::time::sleep(Duration::from_millis(20)).await;
-    }
+    rig.take_off().await;
     tokio::time::sleep(Duration::from_millis(300)).await;
     rig.bridge.interrupt();
     let (status, log) = rig.bridge.finish(Duration::from_secs(15)).await;
@@ -544,13 +547,7 @@ async fn low_battery_lands_the_drone() {
     let rig = rig(Replies::All, &["--low-battery-pct", "20"]).await;
     let pump = pump_state(rig.state_port, vec![STATE.to_owned()]);
     wait_connected(&rig).await;
-    rig.flight
-        .publish(FlightCommand {
-            header: Header::default(),
-            action: FlightAction::Takeoff,
-        })
-        .await
-        .unwrap();
+    rig.take_off().await;
     tokio::time::sleep(Duration::from_millis(500)).await;
     pump.abort();
     let low = Instant::now();

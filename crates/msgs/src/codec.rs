@@ -76,24 +76,6 @@ pub enum AnyMessage {
     Clock(Clock),
 }
 
-impl AnyMessage {
-    pub fn header(&self) -> &Header {
-        match self {
-            AnyMessage::CameraFrame(m) => &m.header,
-            AnyMessage::PayloadObservation(m) => &m.header,
-            AnyMessage::Transition(m) => &m.header,
-            AnyMessage::LatentPosterior(m) => &m.header,
-            AnyMessage::VelocityCommand(m) => &m.header,
-            AnyMessage::FlightCommand(m) => &m.header,
-            AnyMessage::Reference(m) => &m.header,
-            AnyMessage::PhaseEvent(m) => &m.header,
-            AnyMessage::Telemetry(m) => &m.header,
-            AnyMessage::SimGroundTruth(m) => &m.header,
-            AnyMessage::Clock(m) => &m.header,
-        }
-    }
-}
-
 /// Decodes a payload received on `skyhook/<drone>/<suffix>` by the message its topic carries.
 pub fn decode_any(suffix: &str, bytes: &[u8]) -> Result<AnyMessage, DecodeError> {
     use keys::*;

@@ -168,10 +168,6 @@ impl SimNode {
         })
     }
 
-    pub fn world(&self) -> &World {
-        &self.world
-    }
-
     fn tick_of(&self, t_s: f64) -> u64 {
         (t_s / self.control_period_s + 1e-9).floor() as u64
     }

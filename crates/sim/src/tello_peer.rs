@@ -205,7 +205,6 @@ pub struct TelloPeer {
     requests: mpsc::Receiver<PeerRequest>,
     /// Client that entered SDK mode; the state string goes to its host.
     client: Option<SocketAddr>,
-    malformed: std::sync::Arc<std::sync::atomic::AtomicU64>,
 }
 
 impl TelloPeer {
@@ -217,8 +216,6 @@ impl TelloPeer {
         let reply_socket = socket.clone();
         let delay = config.reply_delay;
         let loss = config.reply_loss;
-        let malformed = std::sync::Arc::new(std::sync::atomic::AtomicU64::new(0));
-        let counter = malformed.clone();
         tokio::spawn(async move {
             let mut buf = [0u8; 1024];
             loop {
@@ -232,7 +229,6 @@ impl TelloPeer {
                         }
                     }
                     Err(e) => {
-                        counter.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
                         tracing::warn!(%from, "SDK peer refused a command: {e}");
                         send_reply(&reply_socket, from, "error".into(), loss, delay);
                     }
@@ -245,13 +241,7 @@ impl TelloPeer {
             config,
             requests: rx,
             client: None,
-            malformed,
         })
-    }
-
-    /// Commands refused as unparseable so far.
-    pub fn malformed(&self) -> u64 {
-        self.malformed.load(std::sync::atomic::Ordering::Relaxed)
     }
 
     pub fn local_addr(&self) -> std::io::Result<SocketAddr> {

@@ -84,11 +84,14 @@ impl Pipeline {
     pub fn process(
         &mut self,
         frame: &CameraFrame,
-        mat: Result<Mat, TrackError>,
-    ) -> (PayloadObservation, Gated, Option<TrackError>) {
-        let (detection, error) = match mat.and_then(|m| self.tracker.detect(&m)) {
-            Ok(d) => (d, None),
-            Err(e) => (None, Some(e)),
+        mat: Result<&Mat, &TrackError>,
+    ) -> (PayloadObservation, Gated, Option<String>) {
+        let (detection, error) = match mat {
+            Ok(m) => match self.tracker.detect(m) {
+                Ok(d) => (d, None),
+                Err(e) => (None, Some(e.to_string())),
+            },
+            Err(e) => (None, Some(e.to_string())),
         };
         let gated = self.gate.update(detection);
         (observe(frame, gated.blob()), gated, error)
@@ -153,7 +156,7 @@ pub async fn run(
             _ = &mut shutdown => break,
         };
         let mat = frame_as_mat(&frame);
-        let (observation, gated, error) = pipeline.process(&frame, mat);
+        let (observation, gated, error) = pipeline.process(&frame, mat.as_ref());
         if let Some(e) = error {
             untrackable += 1;
             // The first, then every 100th: a broken source must not flood the log.
@@ -175,15 +178,11 @@ pub async fn run(
             skyhook_bus::ClockMode::Wall => clock.stamp(),
         };
         state.publish_stamped(observation, stamp).await?;
-        if let Some(debug) = &debug {
-            if let Ok(annotated) = frame_as_mat(&frame)
-                .map_err(anyhow::Error::from)
-                .and_then(|m| Ok(annotate(&m, &gated)?))
-            {
-                let mut out = mat_to_frame(&annotated, frame.tick)?;
-                out.header.stamp = frame.header.stamp;
-                debug.publish_stamped(out, frame.header.stamp).await?;
-            }
+        if let (Some(debug), Ok(mat)) = (&debug, &mat) {
+            let annotated = annotate(mat, &gated)?;
+            debug
+                .publish_stamped(mat_to_frame(&annotated, frame.tick)?, frame.header.stamp)
+                .await?;
         }
         tracked += 1;
         if tracked.is_multiple_of(300) {

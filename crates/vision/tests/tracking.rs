@@ -5,7 +5,6 @@ use opencv::prelude::*;
 use opencv::videoio;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
-use skyhook_sim::camera::Renderer;
 use skyhook_sim::scenario::Scenario;
 use skyhook_sim::world::World;
 use skyhook_sim::Vec3;
@@ -13,10 +12,6 @@ use skyhook_vision::calibrate::calibrate;
 use skyhook_vision::gating::{Gated, GatingConfig, StableTrack};
 use skyhook_vision::source::{CaptureSource, SourceSpec};
 use skyhook_vision::tracker::{TrackError, Tracker, TrackerConfig};
-
-fn renderer(world: &mut World, _scenario: &Scenario) -> Renderer {
-    world.renderer().unwrap()
-}
 
 /// The first frame of a scenario's episode, with its ground truth.
 fn first_frame(scenario: &Scenario, seed: u64) -> (Mat, skyhook_msgs::PayloadProjection) {
@@ -38,7 +33,7 @@ fn fly(
     mut each: impl FnMut(&Mat, &skyhook_msgs::PayloadProjection),
 ) {
     let mut world = World::new(scenario);
-    let mut renderer = renderer(&mut world, scenario);
+    let mut renderer = world.renderer().unwrap();
     let mut rng = ChaCha8Rng::seed_from_u64(9);
     let frames = (seconds * 30.0) as usize;
     for i in 0..frames {
@@ -132,7 +127,7 @@ fn motion_blurred_frames_are_still_tracked() {
 fn missing_payload_goes_invalid_within_the_gating_window() {
     let scenario = Scenario::default_scenario();
     let mut world = World::new(&scenario);
-    let mut renderer = renderer(&mut world, &scenario);
+    let mut renderer = world.renderer().unwrap();
     let mut rng = ChaCha8Rng::seed_from_u64(1);
     let config = GatingConfig::default();
     let mut tracker = Tracker::new(TrackerConfig::default()).unwrap();
@@ -172,7 +167,7 @@ fn payload_leaving_the_image_goes_invalid() {
     let mut tracker = Tracker::new(TrackerConfig::default()).unwrap();
     let mut gate = StableTrack::new(GatingConfig::default());
     let mut world = World::new(&scenario);
-    let mut renderer = renderer(&mut world, &scenario);
+    let mut renderer = world.renderer().unwrap();
     let mut rng = ChaCha8Rng::seed_from_u64(2);
     // Fly right until well out of the picture.
     world.command_velocity(Vec3::new(0.8, 0.0, 0.0));
