@@ -6,8 +6,10 @@
 //!   controllers arrive with the learned model).
 //! - [`node`]: the bus loop in wall-clock and simulation time, with the hover safety rules.
 //! - [`step_noise`]: the authors' step noise on idle axes, for collecting training data.
+//! - [`random_pilot`]: step noise on every axis, kept in view: the data-collection pilot.
 
 pub mod node;
 pub mod pid;
+pub mod random_pilot;
 pub mod reference;
 pub mod step_noise;

@@ -13,6 +13,7 @@ pub mod camera;
 pub mod dynamics;
 pub mod inner_loop;
 pub mod node;
+pub mod offline;
 pub mod scenario;
 pub mod tello_peer;
 pub mod world;

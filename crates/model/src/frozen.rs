@@ -1,0 +1,461 @@
+//! The trained ensemble with θ frozen, on plain f32 matrices: forward passes for prediction
+//! and planning, and the gradient of the Gaussian NLL with respect to chosen input columns
+//! (the latent z) for test-time inference. Weights are exported once from the burn module;
+//! a test checks this path against burn's forward and autodiff to 1e-5.
+//!
+//! Why not burn here: per-op overhead dominates these small batched products (a 5 × 4×200
+//! forward of 250 rows took 9 ms in burn's `flex` backend against ~1.5 ms here), and test-time
+//! inference runs many small steps. Products go through the `gemm` crate, one member per
+//! rayon task.
+
+use gemm::{gemm, Parallelism};
+use rayon::prelude::*;
+
+use crate::net::EnsembleNet;
+
+/// Rows per work item.
+const CHUNK_ROWS: usize = 128;
+
+#[derive(Debug, Clone)]
+struct Layer {
+    d_in: usize,
+    d_out: usize,
+    /// `[members][d_in][d_out]`, row-major.
+    weight: Vec<f32>,
+    /// `[members][d_out]`.
+    bias: Vec<f32>,
+}
+
+#[derive(Debug, Clone)]
+pub struct FrozenEnsemble {
+    members: usize,
+    layers: Vec<Layer>,
+    output_dim: usize,
+    /// `[members][output_dim]`.
+    max_logvar: Vec<f32>,
+    min_logvar: Vec<f32>,
+}
+
+/// `dst[m×n] = lhs[m×k] · rhs[k×n]` (row-major), or with `rhs` transposed when `rhs_t`
+/// (then `rhs` is stored `[n][k]`).
+fn matmul(dst: &mut [f32], lhs: &[f32], rhs: &[f32], m: usize, k: usize, n: usize, rhs_t: bool) {
+    debug_assert!(dst.len() >= m * n && lhs.len() >= m * k && rhs.len() >= k * n);
+    if m == 0 || n == 0 {
+        return;
+    }
+    let (rhs_cs, rhs_rs) = if rhs_t {
+        (k as isize, 1)
+    } else {
+        (1, n as isize)
+    };
+    // SAFETY: the pointers cover m×n, m×k and k×n elements with the strides given (checked
+    // above), and dst does not alias the inputs (distinct slices).
+    unsafe {
+        gemm(
+            m,
+            n,
+            k,
+            dst.as_mut_ptr(),
+            1,
+            n as isize,
+            false,
+            lhs.as_ptr(),
+            1,
+            k as isize,
+            rhs.as_ptr(),
+            rhs_cs,
+            rhs_rs,
+            0.0,
+            1.0,
+            false,
+            false,
+            false,
+            Parallelism::None,
+        );
+    }
+}
+
+#[inline]
+fn sigmoid(x: f32) -> f32 {
+    1.0 / (1.0 + (-x).exp())
+}
+
+/// e^x for x in f32 range, branch-free so loops over slices vectorise: Cephes' `expf`
+/// (range reduction by ln 2 to |r| ≤ ln 2 / 2, degree-5 polynomial, about 1 ulp) with the exponent built from
+/// bits. Inputs are clamped to ±87 (e^±87 is near f32's limits).
+#[inline(always)]
+fn exp_approx(x: f32) -> f32 {
+    let x = x.clamp(-87.0, 87.0);
+    // Round to nearest by the 1.5·2²³ trick (no `floor` call, which baseline x86-64 lacks as
+    // an instruction and would stop the loop vectorising).
+    const ROUND: f32 = 12_582_912.0;
+    let n = (x * std::f32::consts::LOG2_E + ROUND) - ROUND;
+    let r = x - n * 0.693_359_4 + n * 2.121_944_4e-4;
+    let p = ((((1.987_569_1e-4 * r + 1.398_199_9e-3) * r + 8.333_452e-3) * r + 4.166_579_6e-2) * r
+        + 1.666_666_5e-1)
+        * r
+        + 0.5;
+    let y = p * r * r + r + 1.0;
+    y * f32::from_bits(((n as i32).wrapping_add(127) as u32) << 23)
+}
+
+/// σ(a) for every element, vectorisable.
+fn sigmoid_slice(a: &[f32], out: &mut [f32]) {
+    for (o, x) in out.iter_mut().zip(a) {
+        *o = 1.0 / (1.0 + exp_approx(-*x));
+    }
+}
+
+#[inline]
+fn softplus(x: f32) -> f32 {
+    // Stable: log(1 + e^x) = max(x, 0) + log(1 + e^-|x|).
+    x.max(0.0) + (-x.abs()).exp().ln_1p()
+}
+
+/// Activations kept for one member's backward pass.
+#[derive(Default)]
+struct MemberScratch {
+    /// Pre-activations of each hidden layer, `[rows][width]`.
+    pre: Vec<Vec<f32>>,
+    /// σ of those pre-activations.
+    sig: Vec<Vec<f32>>,
+    /// SiLU output of the current layer.
+    act: Vec<f32>,
+    out: Vec<f32>,
+    delta: Vec<f32>,
+    delta_prev: Vec<f32>,
+}
+
+impl FrozenEnsemble {
+    /// Exports the weights of a burn ensemble.
+    pub fn from_net(net: &EnsembleNet) -> Self {
+        let members = net.members();
+        let layers = net
+            .layers
+            .iter()
+            .map(|l| {
+                let [_, d_in, d_out] = l.weight.dims();
+                Layer {
+                    d_in,
+                    d_out,
+                    weight: l.weight.val().into_data().iter::<f32>().collect(),
+                    bias: l.bias.val().into_data().iter::<f32>().collect(),
+                }
+            })
+            .collect();
+        let output_dim = net.max_logvar.dims()[2];
+        Self {
+            members,
+            layers,
+            output_dim,
+            max_logvar: net.max_logvar.val().into_data().iter::<f32>().collect(),
+            min_logvar: net.min_logvar.val().into_data().iter::<f32>().collect(),
+        }
+    }
+
+    pub fn members(&self) -> usize {
+        self.members
+    }
+
+    pub fn input_dim(&self) -> usize {
+        self.layers[0].d_in
+    }
+
+    pub fn output_dim(&self) -> usize {
+        self.output_dim
+    }
+
+    /// Multiply-adds of one row through one member (for throughput figures).
+    pub fn flops_per_row(&self) -> usize {
+        self.layers.iter().map(|l| 2 * l.d_in * l.d_out).sum()
+    }
+
+    /// Runs member `m` on `x` (`[rows][input_dim]`), leaving pre-activations and the raw
+    /// output in `s`.
+    fn forward_member(&self, m: usize, x: &[f32], rows: usize, s: &mut MemberScratch) {
+        let hidden = self.layers.len() - 1;
+        s.pre.resize_with(hidden, Vec::new);
+        s.sig.resize_with(hidden, Vec::new);
+        for (l, layer) in self.layers.iter().enumerate() {
+            let w = &layer.weight[m * layer.d_in * layer.d_out..(m + 1) * layer.d_in * layer.d_out];
+            let b = &layer.bias[m * layer.d_out..(m + 1) * layer.d_out];
+            let mut dst = if l < hidden {
+                std::mem::take(&mut s.pre[l])
+            } else {
+                std::mem::take(&mut s.out)
+            };
+            dst.resize(rows * layer.d_out, 0.0);
+            let lhs: &[f32] = if l == 0 { x } else { &s.act };
+            matmul(&mut dst, lhs, w, rows, layer.d_in, layer.d_out, false);
+            for row in dst.chunks_exact_mut(layer.d_out) {
+                row.iter_mut().zip(b).for_each(|(v, bb)| *v += bb);
+            }
+            if l < hidden {
+                let mut sig = std::mem::take(&mut s.sig[l]);
+                sig.resize(dst.len(), 0.0);
+                sigmoid_slice(&dst, &mut sig);
+                s.act.resize(dst.len(), 0.0);
+                for ((o, a), g) in s.act.iter_mut().zip(&dst).zip(&sig) {
+                    *o = a * g;
+                }
+                s.pre[l] = dst;
+                s.sig[l] = sig;
+            } else {
+                s.out = dst;
+            }
+        }
+    }
+
+    /// Bounded log-variance and its derivative with respect to the raw output.
+    #[inline]
+    fn logvar(&self, m: usize, d: usize, raw: f32) -> (f32, f32) {
+        let max = self.max_logvar[m * self.output_dim + d];
+        let min = self.min_logvar[m * self.output_dim + d];
+        let lv1 = max - softplus(max - raw);
+        let lv = min + softplus(lv1 - min);
+        (lv, sigmoid(max - raw) * sigmoid(lv1 - min))
+    }
+
+    /// Work items: (member, first row, rows), at most [`CHUNK_ROWS`] rows each, in the
+    /// member-major order of the outputs. Small items balance the two cores (five members do
+    /// not split evenly) and keep activations in cache.
+    fn chunks(&self, rows: usize) -> Vec<(usize, usize, usize)> {
+        let mut out = Vec::new();
+        for m in 0..self.members {
+            let mut r = 0;
+            while r < rows {
+                let n = CHUNK_ROWS.min(rows - r);
+                out.push((m, r, n));
+                r += n;
+            }
+        }
+        out
+    }
+
+    /// Forward pass: `x` is `[members][rows][input_dim]`; returns (mean, log-variance), each
+    /// `[members][rows][output_dim]`.
+    pub fn forward(&self, x: &[f32], rows: usize) -> (Vec<f32>, Vec<f32>) {
+        let (d_in, d) = (self.input_dim(), self.output_dim);
+        assert_eq!(
+            x.len(),
+            self.members * rows * d_in,
+            "input of the wrong size"
+        );
+        let parts: Vec<(Vec<f32>, Vec<f32>)> = self
+            .chunks(rows)
+            .into_par_iter()
+            .map_init(MemberScratch::default, |s, (m, r0, n)| {
+                let start = (m * rows + r0) * d_in;
+                self.forward_member(m, &x[start..start + n * d_in], n, s);
+                let mut mean = Vec::with_capacity(n * d);
+                let mut logvar = Vec::with_capacity(n * d);
+                for row in s.out.chunks_exact(2 * d) {
+                    mean.extend_from_slice(&row[..d]);
+                    for (j, raw) in row[d..].iter().enumerate() {
+                        logvar.push(self.logvar(m, j, *raw).0);
+                    }
+                }
+                (mean, logvar)
+            })
+            .collect();
+        let mut mean = Vec::with_capacity(self.members * rows * d);
+        let mut logvar = Vec::with_capacity(self.members * rows * d);
+        for (mu, lv) in parts {
+            mean.extend(mu);
+            logvar.extend(lv);
+        }
+        (mean, logvar)
+    }
+
+    /// The mean over members and rows of ½ Σ_d [(μ − y)² e^{−lv} + lv], and its gradient with
+    /// respect to input columns `grad_from..input_dim` of every row, `[members][rows][cols]`.
+    /// `targets` is `[rows][output_dim]`, the same for every member.
+    pub fn nll_with_input_grad(
+        &self,
+        x: &[f32],
+        rows: usize,
+        targets: &[f32],
+        grad_from: usize,
+    ) -> (f64, Vec<f32>) {
+        let (d_in, d) = (self.input_dim(), self.output_dim);
+        assert_eq!(
+            x.len(),
+            self.members * rows * d_in,
+            "input of the wrong size"
+        );
+        assert_eq!(targets.len(), rows * d, "targets of the wrong size");
+        let cols = d_in - grad_from;
+        let scale = 1.0 / (self.members * rows) as f32;
+        let parts: Vec<(f64, Vec<f32>)> = self
+            .chunks(rows)
+            .into_par_iter()
+            .map_init(MemberScratch::default, |s, (m, r0, n)| {
+                let start = (m * rows + r0) * d_in;
+                self.forward_member(m, &x[start..start + n * d_in], n, s);
+                let targets = &targets[r0 * d..(r0 + n) * d];
+                let rows = n;
+                // Loss and its gradient with respect to the raw output.
+                let mut nll = 0.0f64;
+                s.delta.resize(rows * 2 * d, 0.0);
+                for r in 0..rows {
+                    for j in 0..d {
+                        let mu = s.out[r * 2 * d + j];
+                        let (lv, dlv) = self.logvar(m, j, s.out[r * 2 * d + d + j]);
+                        let err = mu - targets[r * d + j];
+                        let inv_var = (-lv).exp();
+                        nll += 0.5 * f64::from(err * err * inv_var + lv);
+                        s.delta[r * 2 * d + j] = scale * err * inv_var;
+                        s.delta[r * 2 * d + d + j] =
+                            scale * 0.5 * (1.0 - err * err * inv_var) * dlv;
+                    }
+                }
+                // Back through the layers, down to the first layer's input.
+                for l in (0..self.layers.len()).rev() {
+                    let layer = &self.layers[l];
+                    let w = &layer.weight
+                        [m * layer.d_in * layer.d_out..(m + 1) * layer.d_in * layer.d_out];
+                    if l == 0 {
+                        // Only the requested input columns: rows grad_from.. of W₁.
+                        let mut g = vec![0.0; rows * cols];
+                        matmul(
+                            &mut g,
+                            &s.delta,
+                            &w[grad_from * layer.d_out..],
+                            rows,
+                            layer.d_out,
+                            cols,
+                            true,
+                        );
+                        return (nll, g);
+                    }
+                    s.delta_prev.resize(rows * layer.d_in, 0.0);
+                    matmul(
+                        &mut s.delta_prev,
+                        &s.delta,
+                        w,
+                        rows,
+                        layer.d_out,
+                        layer.d_in,
+                        true,
+                    );
+                    // Through SiLU: d/da [a σ(a)] = σ(a) (1 + a (1 − σ(a))).
+                    for ((g, a), sg) in s
+                        .delta_prev
+                        .iter_mut()
+                        .zip(&s.pre[l - 1])
+                        .zip(&s.sig[l - 1])
+                    {
+                        *g *= sg * (1.0 + a * (1.0 - sg));
+                    }
+                    std::mem::swap(&mut s.delta, &mut s.delta_prev);
+                }
+                unreachable!("the loop returns at the first layer")
+            })
+            .collect();
+        let mut total = 0.0;
+        let mut grad = Vec::with_capacity(self.members * rows * cols);
+        for (nll, g) in parts {
+            total += nll;
+            grad.extend(g);
+        }
+        (total / (self.members * rows) as f64, grad)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::net::gaussian_nll;
+    use crate::spec::{ModelConfig, Variant};
+    use burn::prelude::*;
+    use burn::tensor::TensorData;
+    use rand::{Rng, SeedableRng};
+
+    fn net(device: &Device) -> EnsembleNet {
+        let config = ModelConfig {
+            members: 3,
+            hidden_width: 24,
+            hidden_layers: 3,
+            ..ModelConfig::paper(Variant::Latent)
+        };
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+        EnsembleNet::new(&config, 8, 3, &mut rng, device)
+    }
+
+    fn random(n: usize, scale: f32, seed: u64) -> Vec<f32> {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        (0..n).map(|_| rng.random_range(-scale..scale)).collect()
+    }
+
+    fn close(a: &[f32], b: &[f32], what: &str) {
+        assert_eq!(a.len(), b.len());
+        for (i, (x, y)) in a.iter().zip(b).enumerate() {
+            let tol = 1e-5 * (1.0 + x.abs().max(y.abs()));
+            assert!((x - y).abs() <= tol, "{what}[{i}]: {x} vs burn {y}");
+        }
+    }
+
+    #[test]
+    fn exp_approx_is_within_two_ulps_over_the_range_used() {
+        for i in -8700..=8700 {
+            let x = i as f32 * 0.01;
+            let (got, want) = (exp_approx(x), x.exp());
+            assert!(
+                (got - want).abs() <= 2.5e-7 * want,
+                "exp({x}) = {got}, want {want}"
+            );
+        }
+    }
+
+    #[test]
+    fn the_forward_pass_agrees_with_burn() {
+        let device = Device::flex();
+        let net = net(&device);
+        let frozen = FrozenEnsemble::from_net(&net);
+        // 300 rows: more than two chunks per member.
+        let rows = 300;
+        let x = random(3 * rows * 8, 2.0, 1);
+        let (mean, logvar) = frozen.forward(&x, rows);
+        let (bm, blv) = net.forward(Tensor::from_data(TensorData::new(x, [3, rows, 8]), &device));
+        close(
+            &mean,
+            &bm.into_data().iter::<f32>().collect::<Vec<_>>(),
+            "mean",
+        );
+        close(
+            &logvar,
+            &blv.into_data().iter::<f32>().collect::<Vec<_>>(),
+            "logvar",
+        );
+    }
+
+    #[test]
+    fn the_input_gradient_agrees_with_burn_autodiff() {
+        let device = Device::flex().autodiff();
+        let net = net(&device).no_grad();
+        let frozen = FrozenEnsemble::from_net(&net);
+        let rows = 150;
+        let x = random(3 * rows * 8, 2.0, 2);
+        let y = random(rows * 3, 1.0, 3);
+        let (nll, grad) = frozen.nll_with_input_grad(&x, rows, &y, 6);
+
+        let xt = Tensor::<3>::from_data(TensorData::new(x, [3, rows, 8]), &device).require_grad();
+        let yt = Tensor::<2>::from_data(TensorData::new(y, [rows, 3]), &device)
+            .unsqueeze_dim::<3>(0)
+            .expand([3, rows, 3]);
+        let (m, lv) = net.forward(xt.clone());
+        let loss = gaussian_nll(m, lv, yt).mean();
+        let burn_nll = loss.clone().into_data().iter::<f32>().next().unwrap();
+        let grads = loss.backward();
+        let gx: Vec<f32> = xt.grad(&grads).unwrap().into_data().iter::<f32>().collect();
+        let burn_grad: Vec<f32> = gx
+            .chunks_exact(8)
+            .flat_map(|row| row[6..].to_vec())
+            .collect();
+        assert!(
+            (nll as f32 - burn_nll).abs() <= 1e-5 * (1.0 + burn_nll.abs()),
+            "{nll} vs {burn_nll}"
+        );
+        close(&grad, &burn_grad, "dnll/dz");
+    }
+}

@@ -1,0 +1,48 @@
+//! `skyhook-model`: the learned dynamics of the paper, "Model-Based Meta-Reinforcement
+//! Learning for Flight with Suspended Payloads" (Belkhale et al., RA-L 2021), on burn.
+//!
+//! - [`spec`]: the variants (plain MBRL, history, known and latent dynamics variable) and the
+//!   one input layout they share;
+//! - [`net`]: the probabilistic ensemble as batched matrix products (burn, for training);
+//! - [`frozen`]: the trained ensemble on plain f32 matrices, for prediction and inference;
+//! - [`train`]: maximum likelihood and the meta-training ELBO;
+//! - [`inference`]: test-time inference of q(z) with θ frozen, by steps or until a deadline;
+//! - [`checkpoint`]: saved models with their variant, normalisation and training summary;
+//! - [`dataset`], [`npz`]: per-task recordings of (s, a, s') as `.npz` files;
+//! - [`eval`]: one- and multi-step prediction error.
+
+pub mod checkpoint;
+pub mod dataset;
+pub mod eval;
+pub mod features;
+pub mod frozen;
+pub mod inference;
+pub mod model;
+pub mod net;
+pub mod normalize;
+pub mod npz;
+pub mod spec;
+pub mod train;
+
+pub use dataset::{Dataset, Recording, RecordingWriter, Step, TaskLabel};
+pub use model::{DynamicsModel, Posterior, Prediction};
+pub use spec::{ModelConfig, Variant};
+pub use train::{train, EpochReport, TrainConfig};
+
+#[derive(Debug, thiserror::Error)]
+pub enum ModelError {
+    #[error("bad model configuration: {0}")]
+    Config(String),
+    #[error("bad training data: {0}")]
+    Data(String),
+    #[error(transparent)]
+    Dataset(#[from] dataset::DatasetError),
+    #[error("shape mismatch: {0}")]
+    Shape(String),
+    #[error("training diverged: {0}")]
+    Diverged(String),
+    #[error("tensor backend: {0}")]
+    Backend(String),
+    #[error(transparent)]
+    Checkpoint(#[from] checkpoint::CheckpointError),
+}

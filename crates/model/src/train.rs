@@ -1,0 +1,415 @@
+//! Meta-training: maximum likelihood for the plain, history and known variants, the ELBO
+//! (the paper's eq. elbo) for the latent variant, with θ and every task's q_φk optimised
+//! jointly by Adam. 95/5 train/holdout split; the model kept is the one with the best
+//! holdout loss; training stops when the holdout loss has not improved for `patience` epochs.
+
+use std::time::{Duration, Instant};
+
+use burn::module::{Module, Param};
+use burn::optim::{AdamConfig, GradientsParams};
+use burn::prelude::*;
+use burn::tensor::{Int, TensorData};
+use rand::seq::SliceRandom;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rand_distr::StandardNormal;
+use serde::{Deserialize, Serialize};
+
+use crate::dataset::{Dataset, STATE_DIM};
+use crate::features::{design, Design};
+use crate::model::{DynamicsModel, Posterior, TaskSummary, TrainingSummary};
+use crate::net::{gaussian_nll, EnsembleNet};
+use crate::normalize::Standardizer;
+use crate::spec::{ModelConfig, Variant};
+use crate::ModelError;
+
+#[derive(Serialize, Deserialize, Debug, Clone, PartialEq)]
+pub struct TrainConfig {
+    /// Rows per member per step (each member draws its own bootstrap batch).
+    pub batch_size: usize,
+    pub learning_rate: f64,
+    /// Adam step size for the per-task variational parameters.
+    pub latent_learning_rate: f64,
+    /// Weight of KL(q_φk || N(0, I)) against the data term (1 = the paper's ELBO).
+    pub kl_weight: f64,
+    pub holdout_fraction: f64,
+    pub max_epochs: usize,
+    /// Epochs without a relative holdout improvement of `min_improvement` before stopping.
+    pub patience: usize,
+    pub min_improvement: f64,
+    /// PETS' per-layer L2 weights, input to output (the last repeats for deeper nets).
+    pub weight_decays: Vec<f64>,
+    /// Steps per epoch; `None` = one pass's worth (train rows / batch size).
+    pub steps_per_epoch: Option<usize>,
+    pub seed: u64,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        Self {
+            batch_size: 256,
+            learning_rate: 1e-3,
+            latent_learning_rate: 1e-3,
+            kl_weight: 1.0,
+            holdout_fraction: 0.05,
+            max_epochs: 300,
+            patience: 12,
+            min_improvement: 0.01,
+            weight_decays: vec![2.5e-5, 5e-5, 7.5e-5, 7.5e-5, 1e-4],
+            steps_per_epoch: None,
+            seed: 0,
+        }
+    }
+}
+
+/// One line of progress.
+#[derive(Debug, Clone)]
+pub struct EpochReport {
+    pub epoch: usize,
+    pub max_epochs: usize,
+    /// Mean training loss over the epoch's steps (negative ELBO per transition for latent).
+    pub train_loss: f64,
+    /// Holdout NLL per transition (latent: at each task's posterior mean).
+    pub holdout_nll: f64,
+    pub best_holdout_nll: f64,
+    pub improved: bool,
+    pub elapsed: Duration,
+    pub transitions_per_s: f64,
+}
+
+/// Per-task variational parameters q_φk = N(mu_k, diag(exp(log_sigma_k))²).
+#[derive(Module, Debug)]
+pub struct TaskPosteriors {
+    pub mu: Param<Tensor<2>>,
+    pub log_sigma: Param<Tensor<2>>,
+}
+
+impl TaskPosteriors {
+    fn new(tasks: usize, dim: usize, device: &Device) -> Self {
+        Self {
+            mu: Param::from_tensor(Tensor::zeros([tasks, dim], device)),
+            log_sigma: Param::from_tensor(Tensor::zeros([tasks, dim], device)),
+        }
+    }
+
+    /// Σ_k KL(q_k || N(0, I)).
+    fn kl(&self) -> Tensor<1> {
+        kl_to_standard_normal(self.mu.val(), self.log_sigma.val())
+    }
+
+    fn posteriors(&self) -> Vec<Posterior> {
+        let [k, d] = self.mu.dims();
+        let mu: Vec<f32> = self.mu.val().into_data().iter::<f32>().collect();
+        let ls: Vec<f32> = self.log_sigma.val().into_data().iter::<f32>().collect();
+        (0..k)
+            .map(|i| Posterior {
+                mean: mu[i * d..(i + 1) * d].iter().map(|v| *v as f64).collect(),
+                std: ls[i * d..(i + 1) * d]
+                    .iter()
+                    .map(|v| (*v as f64).exp())
+                    .collect(),
+            })
+            .collect()
+    }
+}
+
+/// Σ KL(N(mu, e^{2 ls}) || N(0, 1)) over every entry.
+pub(crate) fn kl_to_standard_normal<const D: usize>(
+    mu: Tensor<D>,
+    log_sigma: Tensor<D>,
+) -> Tensor<1> {
+    let var = (log_sigma.clone() * 2.0).exp();
+    ((var + mu.powi_scalar(2) - 1.0) * 0.5 - log_sigma).sum()
+}
+
+/// Standardised design tensors on one device.
+pub(crate) struct Tensors {
+    pub observed: Tensor<2>,
+    pub targets: Tensor<2>,
+    pub task: Tensor<1, Int>,
+    pub rows: usize,
+}
+
+pub(crate) fn to_tensors(
+    d: &Design,
+    input: &Standardizer,
+    target: &Standardizer,
+    device: &Device,
+) -> Tensors {
+    let rows = d.rows();
+    let mut obs = Vec::with_capacity(rows * d.observed_dim);
+    let mut tgt = Vec::with_capacity(rows * STATE_DIM);
+    for i in 0..rows {
+        input.apply(d.observed_row(i), &mut obs);
+        target.apply(d.delta_row(i), &mut tgt);
+    }
+    Tensors {
+        observed: Tensor::from_data(TensorData::new(obs, [rows, d.observed_dim]), device),
+        targets: Tensor::from_data(TensorData::new(tgt, [rows, STATE_DIM]), device),
+        task: Tensor::from_data(
+            TensorData::new(d.task.iter().map(|t| *t as i64).collect::<Vec<_>>(), [rows]),
+            device,
+        ),
+        rows,
+    }
+}
+
+fn standard_normal(n: usize, shape: [usize; 2], rng: &mut impl Rng, device: &Device) -> Tensor<2> {
+    let eps: Vec<f32> = (0..n)
+        .map(|_| rng.sample::<f32, _>(StandardNormal))
+        .collect();
+    Tensor::from_data(TensorData::new(eps, shape), device)
+}
+
+/// Rows of the network input for `idx` (member-major, `members × per_member` entries):
+/// standardised observed columns, then a reparameterised latent sample from each row's task
+/// posterior when `posteriors` is given, or its mean when `sample` is false.
+fn batch_input(
+    t: &Tensors,
+    idx: Tensor<1, Int>,
+    members: usize,
+    per_member: usize,
+    posteriors: Option<(&TaskPosteriors, bool)>,
+    rng: &mut impl Rng,
+    device: &Device,
+) -> (Tensor<3>, Tensor<3>) {
+    let n = members * per_member;
+    let obs = t.observed.clone().select(0, idx.clone());
+    let od = obs.dims()[1];
+    let y = t
+        .targets
+        .clone()
+        .select(0, idx.clone())
+        .reshape([members, per_member, STATE_DIM]);
+    let x = match posteriors {
+        None => obs.reshape([members, per_member, od]),
+        Some((q, sample)) => {
+            let task = t.task.clone().select(0, idx);
+            let mu = q.mu.val().select(0, task.clone());
+            let dz = mu.dims()[1];
+            let z = if sample {
+                let sigma = q.log_sigma.val().select(0, task).exp();
+                mu + sigma * standard_normal(n * dz, [n, dz], rng, device)
+            } else {
+                mu
+            };
+            Tensor::cat(vec![obs, z], 1).reshape([members, per_member, od + dz])
+        }
+    };
+    (x, y)
+}
+
+fn index_tensor(idx: &[usize], device: &Device) -> Tensor<1, Int> {
+    Tensor::from_data(
+        TensorData::new(
+            idx.iter().map(|i| *i as i64).collect::<Vec<_>>(),
+            [idx.len()],
+        ),
+        device,
+    )
+}
+
+fn scalar(t: Tensor<1>) -> f64 {
+    t.into_data().iter::<f32>().next().unwrap_or(f32::NAN) as f64
+}
+
+/// Holdout NLL per transition, averaged over members (latent: z at each task's mean).
+fn holdout_nll(
+    net: &EnsembleNet,
+    posteriors: Option<&TaskPosteriors>,
+    holdout: &Tensors,
+    rng: &mut impl Rng,
+    device: &Device,
+) -> f64 {
+    let m = net.members();
+    let all: Vec<usize> = (0..m).flat_map(|_| 0..holdout.rows).collect();
+    let (x, y) = batch_input(
+        holdout,
+        index_tensor(&all, device),
+        m,
+        holdout.rows,
+        posteriors.map(|q| (q, false)),
+        rng,
+        device,
+    );
+    let (mean, logvar) = net.forward(x);
+    scalar(gaussian_nll(mean, logvar, y).mean())
+}
+
+/// Splits each task's rows 95/5 (at least one holdout row per task with 2+ rows).
+fn split(d: &Design, holdout_fraction: f64, rng: &mut impl Rng) -> (Vec<usize>, Vec<usize>) {
+    let tasks = d.task.iter().max().map(|t| t + 1).unwrap_or(0);
+    let (mut train, mut hold) = (Vec::new(), Vec::new());
+    for k in 0..tasks {
+        let mut rows: Vec<usize> = (0..d.rows()).filter(|i| d.task[*i] == k).collect();
+        rows.shuffle(rng);
+        let n_hold = if rows.len() >= 2 {
+            ((rows.len() as f64 * holdout_fraction).round() as usize).clamp(1, rows.len() - 1)
+        } else {
+            0
+        };
+        hold.extend_from_slice(&rows[..n_hold]);
+        train.extend_from_slice(&rows[n_hold..]);
+    }
+    (train, hold)
+}
+
+/// Trains a model of `config` on `dataset`, calling `on_epoch` after every epoch.
+pub fn train(
+    dataset: &Dataset,
+    config: &ModelConfig,
+    options: &TrainConfig,
+    mut on_epoch: impl FnMut(&EpochReport),
+) -> Result<DynamicsModel, ModelError> {
+    config.check().map_err(ModelError::Config)?;
+    if options.batch_size == 0 || options.max_epochs == 0 {
+        return Err(ModelError::Config(
+            "batch size and max epochs must be positive".into(),
+        ));
+    }
+    if !(0.0..0.5).contains(&options.holdout_fraction) {
+        return Err(ModelError::Config(
+            "holdout fraction must be within [0, 0.5)".into(),
+        ));
+    }
+    if dataset.tasks.is_empty() {
+        return Err(ModelError::Data("the dataset has no tasks".into()));
+    }
+    if let Some(t) = dataset.tasks.iter().find(|t| t.steps.is_empty()) {
+        return Err(ModelError::Data(format!(
+            "task {:?} has no transitions",
+            t.label.name
+        )));
+    }
+    let layout = config.layout();
+    let design = design(dataset, &layout)?;
+    let mut rng = ChaCha8Rng::seed_from_u64(options.seed);
+    let (train_rows, hold_rows) = split(&design, options.holdout_fraction, &mut rng);
+    let train_design = design.subset(&train_rows);
+    let hold_design = design.subset(&hold_rows);
+    let input_norm = Standardizer::fit(&train_design.observed, layout.observed_dim());
+    let target_norm = Standardizer::fit(&train_design.deltas, STATE_DIM);
+
+    let device = Device::flex().autodiff();
+    let train_t = to_tensors(&train_design, &input_norm, &target_norm, &device);
+    let hold_t = (hold_design.rows() > 0)
+        .then(|| to_tensors(&hold_design, &input_norm, &target_norm, &device));
+
+    let mut net = EnsembleNet::new(config, layout.input_dim(), STATE_DIM, &mut rng, &device);
+    let latent = config.variant == Variant::Latent;
+    let mut posteriors =
+        latent.then(|| TaskPosteriors::new(dataset.tasks.len(), layout.latent_dim, &device));
+    let mut net_opt = AdamConfig::new().init();
+    let mut q_opt = AdamConfig::new().init();
+
+    let m = config.members;
+    let b = options.batch_size;
+    let n_train = train_t.rows;
+    let steps = options.steps_per_epoch.unwrap_or((n_train / b).max(1));
+    let mut best: Option<(f64, usize, EnsembleNet, Option<TaskPosteriors>)> = None;
+    let mut since_improvement = 0;
+    let mut epochs_run = 0;
+    let started = Instant::now();
+    for epoch in 1..=options.max_epochs {
+        let epoch_start = Instant::now();
+        let mut loss_sum = 0.0;
+        for _ in 0..steps {
+            // Each member its own bootstrap draw.
+            let idx: Vec<usize> = (0..m * b).map(|_| rng.random_range(0..n_train)).collect();
+            let (x, y) = batch_input(
+                &train_t,
+                index_tensor(&idx, &device),
+                m,
+                b,
+                posteriors.as_ref().map(|q| (q, true)),
+                &mut rng,
+                &device,
+            );
+            let (mean, logvar) = net.forward(x);
+            let mut loss = gaussian_nll(mean, logvar, y).mean();
+            if let Some(q) = &posteriors {
+                loss = loss + q.kl() * (options.kl_weight / n_train as f64);
+            }
+            let mut objective = loss.clone();
+            if let Some(wd) = net.weight_decay(&options.weight_decays) {
+                objective = objective + wd;
+            }
+            if config.learn_logvar_bounds {
+                objective = objective + net.bound_penalty();
+            }
+            let loss_value = scalar(loss);
+            if !loss_value.is_finite() {
+                return Err(ModelError::Diverged(format!(
+                    "training loss became {loss_value} in epoch {epoch}; try a lower learning rate"
+                )));
+            }
+            loss_sum += loss_value;
+            let mut grads = objective.backward();
+            let net_grads = GradientsParams::from_module(&mut grads, &net);
+            if let Some(q) = posteriors.take() {
+                let q_grads = GradientsParams::from_module(&mut grads, &q);
+                posteriors = Some(q_opt.step(options.latent_learning_rate, q, q_grads));
+            }
+            net = net_opt.step(options.learning_rate, net, net_grads);
+        }
+        epochs_run = epoch;
+        let train_loss = loss_sum / steps as f64;
+        let hold = match &hold_t {
+            Some(h) => holdout_nll(&net, posteriors.as_ref(), h, &mut rng, &device),
+            None => train_loss,
+        };
+        let best_so_far = best.as_ref().map(|b| b.0).unwrap_or(f64::INFINITY);
+        let improved = hold < best_so_far - options.min_improvement * best_so_far.abs().max(1e-3);
+        if hold < best_so_far {
+            best = Some((hold, epoch, net.clone(), posteriors.clone()));
+        }
+        if improved {
+            since_improvement = 0;
+        } else {
+            since_improvement += 1;
+        }
+        let elapsed = epoch_start.elapsed();
+        on_epoch(&EpochReport {
+            epoch,
+            max_epochs: options.max_epochs,
+            train_loss,
+            holdout_nll: hold,
+            best_holdout_nll: hold.min(best_so_far),
+            improved,
+            elapsed: started.elapsed(),
+            transitions_per_s: (steps * m * b) as f64 / elapsed.as_secs_f64(),
+        });
+        if since_improvement >= options.patience {
+            break;
+        }
+    }
+    let (best_nll, best_epoch, best_net, best_q) = best.expect("at least one epoch ran");
+    let task_posteriors = best_q.map(|q| q.valid().posteriors());
+    let tasks = dataset
+        .tasks
+        .iter()
+        .enumerate()
+        .map(|(k, t)| TaskSummary {
+            name: t.label.name.clone(),
+            cable_length_m: t.label.cable_length_m,
+            transitions: t.steps.len(),
+            posterior: task_posteriors.as_ref().map(|p| p[k].clone()),
+        })
+        .collect();
+    Ok(DynamicsModel::from_parts(
+        config.clone(),
+        input_norm,
+        target_norm,
+        tasks,
+        TrainingSummary {
+            train_transitions: train_rows.len(),
+            holdout_transitions: hold_rows.len(),
+            epochs_run,
+            best_epoch,
+            best_holdout_nll: best_nll,
+            seed: options.seed,
+        },
+        dataset.control_period_s,
+        best_net.valid(),
+    ))
+}

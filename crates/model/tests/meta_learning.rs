@@ -1,0 +1,194 @@
+//! The acceptance checks on simulated flights with 18 cm and 30 cm cables, with small
+//! models so they run in seconds: task posteriors separate, a known or latent dynamics
+//! variable predicts better than plain MBRL, test-time inference on a new flight lands near
+//! the right task, and θ is untouched by it.
+
+mod support;
+
+use std::sync::OnceLock;
+
+use skyhook_model::eval::LatentChoice;
+use skyhook_model::inference::{Budget, InferenceOptions, TestTransition};
+use skyhook_model::{train, Dataset, DynamicsModel, ModelConfig, Posterior, TrainConfig, Variant};
+
+fn small(variant: Variant) -> ModelConfig {
+    ModelConfig {
+        members: 3,
+        hidden_width: 64,
+        hidden_layers: 3,
+        ..ModelConfig::paper(variant)
+    }
+}
+
+fn options() -> TrainConfig {
+    TrainConfig {
+        batch_size: 64,
+        max_epochs: 100,
+        steps_per_epoch: Some(40),
+        ..TrainConfig::default()
+    }
+}
+
+/// Three minutes of random-pilot flight per cable (≈ 715 transitions each).
+fn data() -> &'static Dataset {
+    static DATA: OnceLock<Dataset> = OnceLock::new();
+    DATA.get_or_init(|| {
+        support::dataset(vec![
+            support::sim_recording(0.18, 3.0, 1),
+            support::sim_recording(0.30, 3.0, 2),
+        ])
+    })
+}
+
+fn trained(variant: Variant) -> DynamicsModel {
+    train(data(), &small(variant), &options(), |_| {}).expect("training succeeds")
+}
+
+fn five_step_errors(model: &DynamicsModel) -> Vec<f64> {
+    model
+        .prediction_error(data(), 5, &LatentChoice::TaskPosterior)
+        .unwrap()
+        .iter()
+        .map(|e| e.rmse_by_horizon[4])
+        .collect()
+}
+
+#[test]
+fn a_latent_model_separates_the_tasks_and_infers_a_new_flight() {
+    let model = trained(Variant::Latent);
+    let q: Vec<&Posterior> = model
+        .tasks
+        .iter()
+        .map(|t| t.posterior.as_ref().unwrap())
+        .collect();
+    let (q18, q30) = (q[0], q[1]);
+    assert_eq!(model.tasks[0].name, "cable-0.18m");
+    let gap = (q18.mean[0] - q30.mean[0]).abs();
+    assert!(
+        gap > 2.0 * (q18.std[0] + q30.std[0]),
+        "posteriors overlap: 18 cm {q18:?}, 30 cm {q30:?}"
+    );
+
+    // A new 30 cm flight (another seed, so another drift and noise), 20 transitions.
+    let flight = support::sim_recording(0.30, 0.5, 7);
+    let history = model.config.history_steps;
+    let test: Vec<TestTransition> = (10..30)
+        .map(|i| TestTransition::from_steps(&flight.steps, i, history))
+        .collect();
+    let d_test = model.test_time_data(&test).unwrap();
+    let before = model.parameters();
+    let outcome = model
+        .infer_posterior(
+            &d_test,
+            &Posterior::prior(1),
+            Budget::Steps(300),
+            &InferenceOptions::default(),
+        )
+        .unwrap();
+    assert_eq!(
+        before,
+        model.parameters(),
+        "θ changed during test-time inference"
+    );
+    assert_eq!(outcome.steps, 300);
+    let mu = outcome.posterior.mean[0];
+    assert!(
+        (mu - q30.mean[0]).abs() < (mu - q18.mean[0]).abs(),
+        "test-time μ {mu} is nearer the 18 cm task ({}) than the 30 cm one ({})",
+        q18.mean[0],
+        q30.mean[0]
+    );
+    // Twenty transitions tighten the posterior from the prior.
+    assert!(outcome.posterior.std[0] < 1.0, "{outcome:?}");
+}
+
+#[test]
+fn known_and_latent_dynamics_variables_predict_better_than_plain_mbrl() {
+    let mbrl = five_step_errors(&trained(Variant::Mbrl));
+    for variant in [Variant::Known, Variant::Latent] {
+        let errors = five_step_errors(&trained(variant));
+        for (task, (e, base)) in ["18 cm", "30 cm"].iter().zip(errors.iter().zip(&mbrl)) {
+            assert!(
+                e < base,
+                "{variant} on {task}: 5-step error {e:.3} σ, plain MBRL {base:.3} σ"
+            );
+        }
+    }
+}
+
+#[test]
+fn a_checkpoint_round_trips_and_refuses_the_wrong_variant_or_version() {
+    let model = trained(Variant::Known);
+    let dir = std::env::temp_dir().join(format!("skyhook-checkpoint-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join("known.skm");
+    model.save(&path).unwrap();
+
+    let loaded = DynamicsModel::load_expecting(&path, Variant::Known).unwrap();
+    assert_eq!(loaded.parameters(), model.parameters());
+    assert_eq!(loaded.input_norm, model.input_norm);
+    assert_eq!(loaded.tasks, model.tasks);
+    let (a, b) = (
+        model
+            .prediction_error(data(), 3, &LatentChoice::TaskPosterior)
+            .unwrap(),
+        loaded
+            .prediction_error(data(), 3, &LatentChoice::TaskPosterior)
+            .unwrap(),
+    );
+    assert_eq!(a[0].rmse_by_horizon, b[0].rmse_by_horizon);
+
+    let err = DynamicsModel::load_expecting(&path, Variant::Latent)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("`known` model") && err.contains("`latent`"),
+        "{err}"
+    );
+
+    let bytes = std::fs::read(&path).unwrap();
+    let text = String::from_utf8_lossy(&bytes).into_owned();
+    let at = text
+        .find("\"schema_version\": 1")
+        .expect("manifest has a version");
+    let mut other = bytes.clone();
+    other[at + "\"schema_version\": ".len()] = b'9';
+    let future = dir.join("future.skm");
+    std::fs::write(&future, &other).unwrap();
+    let err = DynamicsModel::load(&future).unwrap_err().to_string();
+    assert!(err.contains("schema version 9"), "{err}");
+
+    let cut = dir.join("cut.skm");
+    std::fs::write(&cut, &bytes[..bytes.len() / 2]).unwrap();
+    let err = DynamicsModel::load(&cut).unwrap_err().to_string();
+    assert!(err.contains("cut.skm"), "{err}");
+
+    let err = DynamicsModel::load(&dir.join("missing.skm"))
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("missing.skm"), "{err}");
+    std::fs::write(dir.join("junk.skm"), b"hello").unwrap();
+    let err = DynamicsModel::load(&dir.join("junk.skm"))
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("not a Skyhook model"), "{err}");
+}
+
+#[test]
+fn a_known_model_refuses_tasks_without_a_cable_length() {
+    let mut recording = support::sim_recording(0.18, 0.2, 3);
+    recording.task.cable_length_m = None;
+    recording.task.name = "unlabelled".into();
+    let err = train(
+        &support::dataset(vec![recording]),
+        &small(Variant::Known),
+        &options(),
+        |_| {},
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(
+        err.contains("unlabelled") && err.contains("cable length"),
+        "{err}"
+    );
+}

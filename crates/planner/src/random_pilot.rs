@@ -1,0 +1,159 @@
+//! The data-collection pilot: the authors' step noise on all three axes, the way their human
+//! pilot's joystick data looks with the sticks idle, kept away from the image edges and the
+//! floor the way the pilot (and the authors' capture script) kept the payload in view.
+//!
+//! The pilot sees only the payload's image state. Like a person holding the payload near the
+//! middle of the picture, it adds a gentle pull toward the middle (`centring_mps_per_frac` per
+//! unit of image offset) to the noise; an axis whose state has crossed its margin is steered
+//! back at `recovery_mps` until it is inside again: u (lateral, x), v (height: the payload low in the image means the drone is
+//! low, so the floor is near; z), and the blob area relative to the first one seen (depth, y:
+//! a bigger blob is nearer the camera).
+
+use rand::Rng;
+use serde::{Deserialize, Serialize};
+use skyhook_msgs::{PayloadState, Velocity3};
+
+use crate::step_noise::StepNoise;
+
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct PilotBounds {
+    /// u/width kept within [margin, 1 - margin].
+    pub edge_margin_frac: f64,
+    /// v/height above which the pilot climbs (the floor is below the image's bottom).
+    pub low_limit_frac: f64,
+    /// v/height below which the pilot descends.
+    pub high_limit_frac: f64,
+    /// Area relative to the first seen kept within [1/ratio, ratio].
+    pub area_ratio: f64,
+    /// Speed of a recovery manoeuvre.
+    pub recovery_mps: f64,
+    /// Pull toward the middle, m/s per unit of u or v offset (and per unit of ln area ratio).
+    pub centring_mps_per_frac: f64,
+    /// Every command is clamped to ±this per axis.
+    pub max_speed_mps: f64,
+}
+
+impl Default for PilotBounds {
+    fn default() -> Self {
+        Self {
+            edge_margin_frac: 0.2,
+            low_limit_frac: 0.75,
+            high_limit_frac: 0.25,
+            area_ratio: 1.6,
+            recovery_mps: 0.5,
+            centring_mps_per_frac: 1.0,
+            max_speed_mps: 0.8,
+        }
+    }
+}
+
+#[derive(Debug, Clone)]
+pub struct RandomPilot {
+    noise: StepNoise,
+    bounds: PilotBounds,
+    reference_area: Option<f64>,
+}
+
+impl RandomPilot {
+    pub fn new(bounds: PilotBounds) -> Self {
+        Self {
+            noise: StepNoise::authors(),
+            bounds,
+            reference_area: None,
+        }
+    }
+
+    /// The next command for the payload seen at `state`.
+    pub fn command(&mut self, state: &PayloadState, rng: &mut impl Rng) -> Velocity3 {
+        let b = self.bounds;
+        let reference_area = *self.reference_area.get_or_insert(state.area_frac.max(1e-9));
+        let ratio = state.area_frac / reference_area;
+        let pull = Velocity3 {
+            x_mps: b.centring_mps_per_frac * (0.5 - state.u_frac),
+            y_mps: b.centring_mps_per_frac * ratio.ln() * 0.5,
+            z_mps: b.centring_mps_per_frac * (state.v_frac - 0.5),
+        };
+        let noise = self.noise.apply(Velocity3::ZERO, [true; 3], rng);
+        let mut v = Velocity3 {
+            x_mps: noise.x_mps + pull.x_mps,
+            y_mps: noise.y_mps + pull.y_mps,
+            z_mps: noise.z_mps + pull.z_mps,
+        };
+        let toward = |too_low: bool, too_high: bool| -> Option<f64> {
+            match (too_low, too_high) {
+                (true, _) => Some(b.recovery_mps),
+                (_, true) => Some(-b.recovery_mps),
+                _ => None,
+            }
+        };
+        // u grows to the right (x); v grows downward, so a high v means climb (z up); a big
+        // area means the payload is near the camera, so move away (y up).
+        if let Some(x) = toward(
+            state.u_frac < b.edge_margin_frac,
+            state.u_frac > 1.0 - b.edge_margin_frac,
+        ) {
+            v.x_mps = x;
+        }
+        if let Some(z) = toward(
+            state.v_frac > b.low_limit_frac,
+            state.v_frac < b.high_limit_frac,
+        ) {
+            v.z_mps = z;
+        }
+        if let Some(y) = toward(ratio > b.area_ratio, ratio < 1.0 / b.area_ratio) {
+            v.y_mps = y;
+        }
+        let clamp = |x: f64| x.clamp(-b.max_speed_mps, b.max_speed_mps);
+        Velocity3 {
+            x_mps: clamp(v.x_mps),
+            y_mps: clamp(v.y_mps),
+            z_mps: clamp(v.z_mps),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::SeedableRng;
+
+    fn state(u: f64, v: f64, area: f64) -> PayloadState {
+        PayloadState {
+            u_frac: u,
+            v_frac: v,
+            area_frac: area,
+        }
+    }
+
+    #[test]
+    fn the_pilot_steers_back_from_every_edge() {
+        let mut rng = rand::rngs::StdRng::seed_from_u64(3);
+        let mut pilot = RandomPilot::new(PilotBounds::default());
+        pilot.command(&state(0.5, 0.5, 1e-3), &mut rng);
+        for _ in 0..50 {
+            assert!(pilot.command(&state(0.05, 0.5, 1e-3), &mut rng).x_mps > 0.0);
+            assert!(pilot.command(&state(0.95, 0.5, 1e-3), &mut rng).x_mps < 0.0);
+            assert!(pilot.command(&state(0.5, 0.9, 1e-3), &mut rng).z_mps > 0.0);
+            assert!(pilot.command(&state(0.5, 0.1, 1e-3), &mut rng).z_mps < 0.0);
+            assert!(pilot.command(&state(0.5, 0.5, 3e-3), &mut rng).y_mps > 0.0);
+            assert!(pilot.command(&state(0.5, 0.5, 0.3e-3), &mut rng).y_mps < 0.0);
+        }
+    }
+
+    #[test]
+    fn at_the_middle_the_commands_are_the_authors_step_noise() {
+        let mut rng = rand::rngs::StdRng::seed_from_u64(4);
+        let mut pilot = RandomPilot::new(PilotBounds::default());
+        let mut max = [0.0f64; 3];
+        for _ in 0..500 {
+            let v = pilot.command(&state(0.5, 0.5, 1e-3), &mut rng).to_array();
+            for i in 0..3 {
+                max[i] = max[i].max(v[i].abs());
+            }
+        }
+        // At the middle there is no pull: ±0.48 + 0.08 jitter horizontally, ±0.32 + 0.24
+        // vertically.
+        assert!(max[0] > 0.4 && max[0] <= 0.56 + 1e-12, "{max:?}");
+        assert!(max[2] > 0.3 && max[2] <= 0.56 + 1e-12, "{max:?}");
+    }
+}
