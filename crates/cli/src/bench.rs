@@ -277,3 +277,115 @@ pub fn vision(frames: usize) -> anyhow::Result<()> {
     opencv::core::set_num_threads(default_threads)?;
     Ok(())
 }
+
+/// Training throughput and time to the holdout plateau of the paper-size latent model on a
+/// `transitions`-row dataset of simulated 18 cm and 30 cm flights, and the time of one
+/// test-time gradient step for 50, 200 and 1,000 transitions.
+pub fn model(transitions: usize, max_epochs: usize, seed: u64) -> anyhow::Result<()> {
+    use skyhook_model::inference::{Budget, InferenceOptions, TestTransition};
+    use skyhook_model::{ModelConfig, Posterior, TrainConfig, Variant};
+
+    anyhow::ensure!(transitions >= 2000, "--transitions must be at least 2000");
+    let scenario = skyhook_sim::scenario::Scenario::default_scenario();
+    let per_task_minutes = transitions as f64 / 2.0 * 0.25 / 60.0;
+    let started = Instant::now();
+    let recordings: Vec<(std::path::PathBuf, skyhook_model::Recording)> = [0.18, 0.30]
+        .iter()
+        .enumerate()
+        .map(|(i, cable)| {
+            let r = skyhook_model::simulated::random_pilot_recording(
+                &scenario,
+                *cable,
+                per_task_minutes,
+                seed + i as u64,
+            );
+            (format!("bench-{i}.npz").into(), r)
+        })
+        .collect();
+    let dataset = skyhook_model::Dataset::from_recordings(recordings)?;
+    figure(
+        "model.data.transitions",
+        dataset.transitions() as f64,
+        "transitions",
+    );
+    figure(
+        "model.data.simulate_s",
+        started.elapsed().as_secs_f64(),
+        "s",
+    );
+
+    let config = ModelConfig::paper(Variant::Latent);
+    let options = TrainConfig {
+        max_epochs,
+        seed,
+        ..TrainConfig::default()
+    };
+    let bar = indicatif::ProgressBar::new(max_epochs as u64);
+    let mut rates = Vec::new();
+    let mut best_at = Duration::ZERO;
+    let model = skyhook_model::train(&dataset, &config, &options, |r| {
+        rates.push(r.transitions_per_s);
+        if r.holdout_nll <= r.best_holdout_nll {
+            best_at = r.elapsed;
+        }
+        bar.set_position(r.epoch as u64);
+        bar.set_message(format!("holdout {:.4}", r.holdout_nll));
+    })?;
+    let total = started.elapsed();
+    bar.finish_and_clear();
+    rates.sort_by(f64::total_cmp);
+    let steps_per_s = percentile(&rates, 50.0) / (config.members * options.batch_size) as f64;
+    figure(
+        "model.train.throughput_p50",
+        percentile(&rates, 50.0),
+        "member-rows/s (5 members x 256 rows per Adam step)",
+    );
+    figure("model.train.steps_per_s_p50", steps_per_s, "Adam steps/s");
+    figure(
+        "model.train.epochs",
+        model.training.epochs_run as f64,
+        "epochs",
+    );
+    figure(
+        "model.train.best_epoch",
+        model.training.best_epoch as f64,
+        "epoch",
+    );
+    figure("model.train.time_to_best_s", best_at.as_secs_f64(), "s");
+    figure(
+        "model.train.time_to_early_stop_s",
+        total.as_secs_f64(),
+        "s (incl. data generation)",
+    );
+
+    let task = &dataset.tasks[1];
+    for n in [50usize, 200, 1000] {
+        let test: Vec<TestTransition> = (0..n)
+            .map(|i| TestTransition::from_steps(&task.steps, i, config.history_steps))
+            .collect();
+        let data = model.test_time_data(&test)?;
+        let opts = InferenceOptions::default();
+        let mut per_step = Vec::new();
+        for rep in 0..7 {
+            let steps = if n >= 1000 { 10 } else { 40 };
+            let t = Instant::now();
+            model.infer_posterior(
+                &data,
+                &Posterior::prior(1),
+                Budget::Steps(steps),
+                &InferenceOptions {
+                    seed: rep,
+                    ..opts.clone()
+                },
+            )?;
+            per_step.push(t.elapsed().as_secs_f64() * 1e3 / steps as f64);
+        }
+        per_step.sort_by(f64::total_cmp);
+        figure(
+            &format!("model.test_time_step.{n}_p50"),
+            percentile(&per_step, 50.0),
+            "ms",
+        );
+    }
+    Ok(())
+}

@@ -138,6 +138,41 @@ struct Supervised {
 /// Runs the deployment until Ctrl-C/SIGTERM (or `stop_after`).
 pub async fn up(deployment_path: &Path, stop_after: Option<Duration>) -> anyhow::Result<()> {
     let deployment = Deployment::load(deployment_path)?;
+    let hub_config = match &deployment.hub_config {
+        Some(p) => deployment_path.parent().unwrap_or(Path::new(".")).join(p),
+        None => PathBuf::new(),
+    };
+    let stop = async move {
+        match stop_after {
+            Some(d) => {
+                tokio::select! {
+                    _ = skyhook_bus::shutdown_signal() => {}
+                    _ = tokio::time::sleep(d) => say(&format!("stopping after {d:?}")),
+                }
+            }
+            None => skyhook_bus::shutdown_signal().await,
+        }
+    };
+    run(deployment, &hub_config, stop).await
+}
+
+/// Runs `deployment` (its hub configured by `hub_config`, empty for the built-in one) until
+/// `stop` completes, then stops every node.
+pub async fn run(
+    deployment: Deployment,
+    hub_config: &Path,
+    stop: impl std::future::Future<Output = ()>,
+) -> anyhow::Result<()> {
+    let hub = open_hub(&deployment.hub, hub_config).await?;
+    run_with_hub(deployment, hub, stop).await
+}
+
+/// Like [`run`], with the hub already open (so a caller can join it before any node starts).
+pub async fn run_with_hub(
+    deployment: Deployment,
+    hub: zenoh::Session,
+    stop: impl std::future::Future<Output = ()>,
+) -> anyhow::Result<()> {
     let colour = std::io::stdout().is_terminal();
     let mut nodes = Vec::new();
     for (i, spec) in deployment.nodes.iter().enumerate() {
@@ -154,11 +189,6 @@ pub async fn up(deployment_path: &Path, stop_after: Option<Duration>) -> anyhow:
         });
     }
 
-    let hub_config = match &deployment.hub_config {
-        Some(p) => deployment_path.parent().unwrap_or(Path::new(".")).join(p),
-        None => PathBuf::new(),
-    };
-    let hub = open_hub(&deployment.hub, &hub_config).await?;
     say(&format!(
         "hub listening on {} for drone `{}` ({:?} clock); {} nodes",
         deployment.hub,
@@ -194,15 +224,7 @@ pub async fn up(deployment_path: &Path, stop_after: Option<Duration>) -> anyhow:
         }
     });
 
-    match stop_after {
-        Some(d) => {
-            tokio::select! {
-                _ = skyhook_bus::shutdown_signal() => {}
-                _ = tokio::time::sleep(d) => say(&format!("stopping after {d:?}")),
-            }
-        }
-        None => skyhook_bus::shutdown_signal().await,
-    }
+    stop.await;
     say("shutting down");
     stopping.store(true, Ordering::SeqCst);
     let pids: Vec<(String, u32)> = live

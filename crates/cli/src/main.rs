@@ -8,7 +8,9 @@ use clap::{Parser, Subcommand};
 use skyhook_bus::{init_tracing, Bus, BusArgs, ClockRole};
 
 mod bench;
+mod collect;
 mod launcher;
+mod learning;
 mod monitor;
 mod teleop;
 
@@ -85,6 +87,16 @@ enum Command {
         #[arg(long)]
         region: String,
     },
+    /// Train a dynamics model on a dataset directory and write its checkpoint.
+    Train(TrainArgs),
+    /// Inspect a trained model.
+    Model {
+        #[command(subcommand)]
+        command: ModelCommand,
+    },
+    /// Fly the simulator with the data-collection pilot through the real sim, vision and
+    /// planner processes, and record the flight's transitions as a dataset recording.
+    Collect(collect::CollectArgs),
     /// Performance figures, one `name: value unit` line each.
     Bench {
         #[command(subcommand)]
@@ -92,8 +104,77 @@ enum Command {
     },
 }
 
+#[derive(clap::Args, Debug)]
+struct TrainArgs {
+    /// Model variant: mbrl (s, a), history (+ past steps), known (+ cable length), latent (+ z).
+    #[arg(long)]
+    variant: skyhook_model::Variant,
+    /// Dataset directory (.npz recordings, see `skyhook collect`).
+    #[arg(long)]
+    data: PathBuf,
+    /// Checkpoint to write.
+    #[arg(long)]
+    out: PathBuf,
+    /// Ensemble members.
+    #[arg(long, default_value_t = 5)]
+    members: usize,
+    #[arg(long, default_value_t = 200)]
+    hidden_width: usize,
+    #[arg(long, default_value_t = 4)]
+    hidden_layers: usize,
+    /// Past steps in the input [default: 0 mbrl, 8 history, 2 known and latent].
+    #[arg(long)]
+    history_steps: Option<usize>,
+    /// Dimension of the latent z (latent variant).
+    #[arg(long, default_value_t = 1)]
+    latent_dim: usize,
+    /// Rows per member per step.
+    #[arg(long, default_value_t = 256)]
+    batch_size: usize,
+    #[arg(long, default_value_t = 1e-3)]
+    learning_rate: f64,
+    /// Weight of the KL term of the ELBO (1 = the paper's).
+    #[arg(long, default_value_t = 1.0)]
+    kl_weight: f64,
+    #[arg(long, default_value_t = 300)]
+    max_epochs: usize,
+    /// Stop after this many epochs without a 1 % holdout improvement.
+    #[arg(long, default_value_t = 12)]
+    patience: usize,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+}
+
+#[derive(Subcommand, Debug)]
+enum ModelCommand {
+    /// One-step and k-step prediction error per task, and each task's posterior.
+    Eval {
+        #[arg(long)]
+        model: PathBuf,
+        #[arg(long)]
+        data: PathBuf,
+        /// Steps ahead for the multi-step error.
+        #[arg(long, default_value_t = 5)]
+        horizon: usize,
+        /// For a task the model was not trained on: transitions to infer its posterior from.
+        #[arg(long, default_value_t = 20)]
+        adapt_transitions: usize,
+    },
+}
+
 #[derive(Subcommand, Debug)]
 enum BenchPart {
+    /// Training throughput and time to the holdout plateau of the paper-size latent model,
+    /// and the time of one test-time gradient step for 50, 200 and 1,000 transitions.
+    Model {
+        /// Dataset size (the paper's is 16,000), half 18 cm and half 30 cm flights.
+        #[arg(long, default_value_t = 16_000)]
+        transitions: usize,
+        #[arg(long, default_value_t = 300)]
+        max_epochs: usize,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+    },
     /// Publish-to-receive latency between two processes on loopback.
     Bus {
         #[arg(long, default_value_t = 1000)]
@@ -189,6 +270,37 @@ async fn main() -> anyhow::Result<()> {
             debug,
             timeout_s,
         } => snapshot(&bus, &out, debug, seconds(timeout_s, "--timeout-s")?).await,
+        Command::Train(a) => {
+            let mut config = skyhook_model::ModelConfig::paper(a.variant);
+            config.members = a.members;
+            config.hidden_width = a.hidden_width;
+            config.hidden_layers = a.hidden_layers;
+            config.latent_dim = a.latent_dim;
+            if let Some(h) = a.history_steps {
+                config.history_steps = h;
+            }
+            let options = skyhook_model::TrainConfig {
+                batch_size: a.batch_size,
+                learning_rate: a.learning_rate,
+                latent_learning_rate: a.learning_rate,
+                kl_weight: a.kl_weight,
+                max_epochs: a.max_epochs,
+                patience: a.patience,
+                seed: a.seed,
+                ..skyhook_model::TrainConfig::default()
+            };
+            learning::train(&a.data, &a.out, &config, &options)
+        }
+        Command::Model {
+            command:
+                ModelCommand::Eval {
+                    model,
+                    data,
+                    horizon,
+                    adapt_transitions,
+                },
+        } => learning::eval(&model, &data, horizon, adapt_transitions),
+        Command::Collect(args) => collect::run(args).await,
         Command::Bench { part } => match part {
             BenchPart::Bus {
                 state_count,
@@ -199,6 +311,11 @@ async fn main() -> anyhow::Result<()> {
                 frame_count,
             } => bench::bus_publisher(state_count, frame_count).await,
             BenchPart::Sim { seconds, frames } => bench::sim(seconds, frames),
+            BenchPart::Model {
+                transitions,
+                max_epochs,
+                seed,
+            } => bench::model(transitions, max_epochs, seed),
             BenchPart::Vision { frames } => bench::vision(frames),
         },
     }

@@ -21,6 +21,8 @@ pub mod model;
 pub mod net;
 pub mod normalize;
 pub mod npz;
+#[cfg(feature = "simulated-flights")]
+pub mod simulated;
 pub mod spec;
 pub mod train;
 

@@ -5,8 +5,9 @@ use std::time::Duration;
 use anyhow::Context;
 use clap::Parser;
 use skyhook_bus::{init_tracing, shutdown_signal, Bus, BusArgs, ClockRole};
-use skyhook_planner::node::PlannerOptions;
+use skyhook_planner::node::{Controller, PlannerOptions};
 use skyhook_planner::pid::PidConfig;
+use skyhook_planner::random_pilot::PilotBounds;
 use skyhook_planner::reference::PathShape;
 
 /// Flies the payload along a reference path: reads skyhook/<drone>/state, publishes velocity
@@ -18,6 +19,13 @@ use skyhook_planner::reference::PathShape;
 struct Args {
     #[command(flatten)]
     bus: BusArgs,
+    /// What flies: `pid` follows the reference path; `random` is the data-collection pilot
+    /// (the authors' step noise, kept in view), which ignores the path.
+    #[arg(long, value_enum, default_value_t = ControllerKind::Pid)]
+    controller: ControllerKind,
+    /// Seed of the random pilot (with the node's name).
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
     /// Reference path.
     #[arg(long, value_enum, default_value_t = PathShape::Circle)]
     path: PathShape,
@@ -36,6 +44,12 @@ struct Args {
     /// Hover when the newest observation is older than this, milliseconds.
     #[arg(long, default_value_t = 500)]
     stale_after_ms: u64,
+}
+
+#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+enum ControllerKind {
+    Pid,
+    Random,
 }
 
 #[tokio::main]
@@ -60,10 +74,17 @@ async fn main() -> anyhow::Result<()> {
         }
         None => PidConfig::default(),
     };
+    let controller = match args.controller {
+        ControllerKind::Pid => Controller::Pid(pid),
+        ControllerKind::Random => Controller::Random {
+            bounds: PilotBounds::default(),
+            seed: args.seed,
+        },
+    };
     let options = PlannerOptions {
+        controller,
         path: args.path,
         repeat: !args.once,
-        pid,
         control_period: Duration::from_secs_f64(1.0 / args.rate_hz),
         command_ttl_ms: args.ttl_ms,
         stale_after: Duration::from_millis(args.stale_after_ms),

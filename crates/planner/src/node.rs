@@ -17,15 +17,29 @@ use skyhook_bus::{unix_time_ns, Bus, ClockMode, Delivery, Publisher, TypedSubscr
 use skyhook_msgs::keys::{CLOCK, CMD_VEL, REFERENCE, STATE, TRANSITION};
 use skyhook_msgs::*;
 
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+
 use crate::pid::{PidConfig, PidController};
+use crate::random_pilot::{PilotBounds, RandomPilot};
 use crate::reference::{PathShape, ReferenceFollower};
+
+/// What decides the velocity from the state.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Controller {
+    /// PID toward the reference path.
+    Pid(PidConfig),
+    /// The data-collection pilot: step noise kept in view (the reference is ignored). The
+    /// seed and the node name seed its noise.
+    Random { bounds: PilotBounds, seed: u64 },
+}
 
 #[derive(Debug, Clone)]
 pub struct PlannerOptions {
+    pub controller: Controller,
     pub path: PathShape,
     /// Fly the path lap after lap.
     pub repeat: bool,
-    pub pid: PidConfig,
     pub control_period: Duration,
     /// Time-to-live stamped on every command.
     pub command_ttl_ms: u32,
@@ -38,9 +52,9 @@ pub struct PlannerOptions {
 impl Default for PlannerOptions {
     fn default() -> Self {
         Self {
+            controller: Controller::Pid(PidConfig::default()),
             path: PathShape::Circle,
             repeat: true,
-            pid: PidConfig::default(),
             control_period: Duration::from_millis(250),
             command_ttl_ms: 500,
             stale_after: Duration::from_millis(500),
@@ -61,9 +75,14 @@ struct Step {
     action: Velocity3,
 }
 
+enum Pilot {
+    Pid(PidController),
+    Random(Box<RandomPilot>, ChaCha8Rng),
+}
+
 pub struct Planner {
     options: PlannerOptions,
-    pid: PidController,
+    pilot: Pilot,
     follower: ReferenceFollower,
     previous: Option<Step>,
     history: VecDeque<HistoryStep>,
@@ -72,8 +91,20 @@ pub struct Planner {
 
 impl Planner {
     pub fn new(options: PlannerOptions) -> Self {
+        let pilot = match &options.controller {
+            Controller::Pid(gains) => Pilot::Pid(PidController::new(gains.clone())),
+            Controller::Random { bounds, seed } => {
+                // Seeded from the episode seed and the node's name, so the noise does not
+                // depend on which process started first.
+                let stream = seed ^ u64::from_le_bytes(*b"planner\0");
+                Pilot::Random(
+                    Box::new(RandomPilot::new(*bounds)),
+                    ChaCha8Rng::seed_from_u64(stream),
+                )
+            }
+        };
         Self {
-            pid: PidController::new(options.pid.clone()),
+            pilot,
             follower: ReferenceFollower::new(options.path.waypoints(), options.repeat),
             options,
             previous: None,
@@ -95,7 +126,9 @@ impl Planner {
                 tracing::warn!(tick, "no fresh valid observation: hovering");
             }
             self.hovering = true;
-            self.pid.reset();
+            if let Pilot::Pid(pid) = &mut self.pilot {
+                pid.reset();
+            }
             self.previous = None;
             self.history.clear();
             return (Velocity3::ZERO, None);
@@ -105,7 +138,10 @@ impl Planner {
             self.hovering = false;
         }
         let goal = self.follower.goal(0);
-        let action = self.pid.command(&state, &goal, dt);
+        let action = match &mut self.pilot {
+            Pilot::Pid(pid) => pid.command(&state, &goal, dt),
+            Pilot::Random(pilot, rng) => pilot.command(&state, rng),
+        };
         if tick.is_multiple_of(STATUS_EVERY_TICKS) {
             tracing::info!(
                 tick,

@@ -27,6 +27,9 @@ struct Args {
     /// Simulation time only: stop after this many control ticks.
     #[arg(long)]
     ticks: Option<u64>,
+    /// Cable length, metres, replacing the scenario's (the task of a data-collection flight).
+    #[arg(long)]
+    cable_length_m: Option<f64>,
     /// Simulation time only: fail if a tick's velocity command does not come within this many
     /// seconds of wall time.
     #[arg(long, default_value_t = 30.0)]
@@ -63,6 +66,13 @@ async fn main() -> anyhow::Result<()> {
     };
     if let Some(seed) = args.seed {
         scenario.seed = seed;
+    }
+    if let Some(length) = args.cable_length_m {
+        anyhow::ensure!(
+            length.is_finite() && (0.02..=2.0).contains(&length),
+            "--cable-length-m must be within 0.02..=2 m, got {length}"
+        );
+        scenario.cable.length_m = skyhook_sim::scenario::Param::Fixed(length);
     }
     anyhow::ensure!(
         args.command_timeout_s.is_finite() && args.command_timeout_s > 0.0,

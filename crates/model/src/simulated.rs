@@ -1,0 +1,40 @@
+//! Training data from the simulator in process (feature `simulated-flights`): the
+//! data-collection pilot flying [`skyhook_sim::offline::fly`], the camera's exact projection
+//! standing in for vision. Quick data for tests and benchmarks; `skyhook collect` flies the
+//! same pilot through the real processes.
+
+use rand::SeedableRng;
+use skyhook_planner::random_pilot::{PilotBounds, RandomPilot};
+use skyhook_sim::scenario::{Param, Scenario};
+
+use crate::dataset::{Recording, TaskLabel};
+
+/// `minutes` of random-pilot flight in `scenario` with a `cable_length_m` cable, from `seed`
+/// (which replaces the scenario's).
+pub fn random_pilot_recording(
+    scenario: &Scenario,
+    cable_length_m: f64,
+    minutes: f64,
+    seed: u64,
+) -> Recording {
+    let mut scenario = scenario.clone();
+    scenario.seed = seed;
+    scenario.cable.length_m = Param::Fixed(cable_length_m);
+    let period_s = 1.0 / scenario.physics.control_rate_hz;
+    let ticks = (minutes * 60.0 / period_s).round() as u64;
+    let mut pilot = RandomPilot::new(PilotBounds::default());
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0x5eed);
+    let flight = skyhook_sim::offline::fly(&scenario, ticks, |_, state| match state {
+        Some(s) => pilot.command(s, &mut rng),
+        None => skyhook_msgs::Velocity3::ZERO,
+    });
+    let mut recording = Recording::new(
+        TaskLabel::for_cable(cable_length_m),
+        period_s,
+        format!("offline sim flight, seed {seed}"),
+    );
+    for (tick, s, a, next) in skyhook_sim::offline::transitions(&flight) {
+        recording.push_transition(tick, s.to_array(), a.to_array(), next.to_array());
+    }
+    recording
+}

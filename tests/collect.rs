@@ -1,0 +1,108 @@
+//! `skyhook collect`: a data-collection flight through the real sim, vision and planner
+//! processes, recorded crash-safely as a dataset a model can train on.
+
+use std::path::{Path, PathBuf};
+use std::process::Stdio;
+use std::time::Duration;
+
+use skyhook_integration_tests::*;
+use skyhook_model::{Dataset, Recording};
+use tokio::process::Command;
+
+fn collect_command(dir: &Path, minutes: f64, seed: u64) -> Command {
+    let mut c = Command::new(bin_path("skyhook"));
+    c.args([
+        "collect",
+        "--cable",
+        "0.18",
+        "--minutes",
+        &minutes.to_string(),
+        "--seed",
+        &seed.to_string(),
+    ])
+    .arg("--out")
+    .arg(dir)
+    .args(["--drone", unique_drone("collect").as_str()])
+    .current_dir(workspace_root())
+    .env("RUST_LOG", "warn")
+    .stdin(Stdio::null())
+    .stdout(Stdio::null())
+    .kill_on_drop(true);
+    c
+}
+
+fn temp_dir(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("skyhook-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_collection_flight_through_the_nodes_writes_consistent_transitions() {
+    let dir = temp_dir("collect");
+    let status = tokio::time::timeout(
+        Duration::from_secs(120),
+        collect_command(&dir, 0.5, 3).status(),
+    )
+    .await
+    .expect("collect finished within 2 minutes")
+    .unwrap();
+    assert!(status.success(), "skyhook collect failed: {status}");
+
+    let recording = Recording::load(&dir.join("cable-0.18m-seed3.npz")).unwrap();
+    assert_eq!(recording.task.name, "cable-0.18m");
+    assert_eq!(recording.task.cable_length_m, Some(0.18));
+    assert_eq!(recording.control_period_s, 0.25);
+    // 30 s at 4 Hz is 120 ticks, 119 transitions at most; the pilot keeps the payload in view.
+    let n = recording.steps.len();
+    assert!((100..=119).contains(&n), "{n} transitions");
+    for w in recording.steps.windows(2) {
+        if w[0].segment == w[1].segment {
+            assert_eq!(w[0].tick + 1, w[1].tick);
+            // s_{t+1} of one transition is s_t of the next: one observation, two roles.
+            assert_eq!(w[0].next_state, w[1].state, "at tick {}", w[1].tick);
+        }
+    }
+    // The pilot flew: commands vary, within the ±0.8 m/s bound.
+    let speeds: Vec<f64> = recording.steps.iter().map(|s| s.action[0]).collect();
+    assert!(speeds.iter().all(|v| v.abs() <= 0.8));
+    let spread = speeds.iter().cloned().fold(f64::MIN, f64::max)
+        - speeds.iter().cloned().fold(f64::MAX, f64::min);
+    assert!(spread > 0.4, "lateral commands span only {spread} m/s");
+    assert_eq!(Dataset::load_dir(&dir).unwrap().transitions(), n);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_killed_collection_leaves_a_readable_recording() {
+    let dir = temp_dir("collect-killed");
+    let path = dir.join("cable-0.18m-seed4.npz");
+    let mut command = collect_command(&dir, 10.0, 4);
+    // Its own process group, so the kill takes the nodes it started too.
+    command.process_group(0);
+    let child = command.spawn().unwrap();
+    let group = nix::unistd::Pid::from_raw(-(child.id().unwrap() as i32));
+    let rows = |p: &Path| Recording::load(p).map(|r| r.steps.len()).unwrap_or(0);
+    let deadline = tokio::time::Instant::now() + Duration::from_secs(60);
+    let seen = loop {
+        let n = rows(&path);
+        if n >= 40 {
+            break n;
+        }
+        assert!(
+            tokio::time::Instant::now() < deadline,
+            "no 40 transitions within a minute"
+        );
+        tokio::time::sleep(Duration::from_millis(200)).await;
+    };
+    nix::sys::signal::kill(group, nix::sys::signal::Signal::SIGKILL).unwrap();
+    drop(child);
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    // Whatever instant the kill hit, the file is whole and holds at least what was seen.
+    let recording = Recording::load(&path).expect("a killed writer leaves a readable file");
+    assert!(recording.steps.len() >= seen);
+    assert_eq!(
+        Dataset::load_dir(&dir).unwrap().transitions(),
+        recording.steps.len()
+    );
+}
