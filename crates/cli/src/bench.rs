@@ -287,18 +287,21 @@ pub fn model(transitions: usize, max_epochs: usize, seed: u64) -> anyhow::Result
 
     anyhow::ensure!(transitions >= 2000, "--transitions must be at least 2000");
     let scenario = skyhook_sim::scenario::Scenario::default_scenario();
-    let per_task_minutes = transitions as f64 / 2.0 * 0.25 / 60.0;
+    // Fly a quarter longer than needed (out-of-view ticks give no transition), then trim.
+    let per_task = transitions / 2;
+    let per_task_minutes = 1.25 * per_task as f64 * 0.25 / 60.0;
     let started = Instant::now();
     let recordings: Vec<(std::path::PathBuf, skyhook_model::Recording)> = [0.18, 0.30]
         .iter()
         .enumerate()
         .map(|(i, cable)| {
-            let r = skyhook_model::simulated::random_pilot_recording(
+            let mut r = skyhook_model::simulated::random_pilot_recording(
                 &scenario,
                 *cable,
                 per_task_minutes,
                 seed + i as u64,
             );
+            r.steps.truncate(per_task);
             (format!("bench-{i}.npz").into(), r)
         })
         .collect();

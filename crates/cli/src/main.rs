@@ -9,6 +9,7 @@ use skyhook_bus::{init_tracing, Bus, BusArgs, ClockRole};
 
 mod bench;
 mod collect;
+mod flight_log;
 mod launcher;
 mod learning;
 mod monitor;
@@ -97,6 +98,36 @@ enum Command {
     /// Fly the simulator with the data-collection pilot through the real sim, vision and
     /// planner processes, and record the flight's transitions as a dataset recording.
     Collect(collect::CollectArgs),
+    /// Record every key of a drone to an MCAP file (crash-safe) until Ctrl-C.
+    Record {
+        #[command(flatten)]
+        bus: BusArgs,
+        #[arg(long)]
+        out: PathBuf,
+        /// Stop after this many seconds.
+        #[arg(long)]
+        duration_s: Option<f64>,
+    },
+    /// Play an MCAP recording back onto the bus, so a flight can be re-run through any node.
+    Replay {
+        #[command(flatten)]
+        bus: BusArgs,
+        file: PathBuf,
+        /// As fast as possible instead of at the recorded pace.
+        #[arg(long)]
+        fast: bool,
+        /// Speed factor at the recorded pace (2 = twice as fast).
+        #[arg(long, default_value_t = 1.0)]
+        speed: f64,
+        /// Publish on --drone's keys instead of the recorded drone's.
+        #[arg(long)]
+        retarget: bool,
+    },
+    /// Datasets: turn recordings into training data.
+    Dataset {
+        #[command(subcommand)]
+        command: DatasetCommand,
+    },
     /// Performance figures, one `name: value unit` line each.
     Bench {
         #[command(subcommand)]
@@ -138,11 +169,19 @@ struct TrainArgs {
     kl_weight: f64,
     #[arg(long, default_value_t = 300)]
     max_epochs: usize,
-    /// Stop after this many epochs without a 1 % holdout improvement.
+    /// Stop after this many epochs without a 0.005-nat holdout improvement.
     #[arg(long, default_value_t = 12)]
     patience: usize,
     #[arg(long, default_value_t = 0)]
     seed: u64,
+}
+
+#[derive(Subcommand, Debug)]
+enum DatasetCommand {
+    /// MCAP recordings (a sim flight, or a flight flown with `skyhook teleop`) to dataset
+    /// files: the planner's transitions when recorded, otherwise rebuilt at the control rate
+    /// from observations and commands.
+    Build(flight_log::DatasetBuildArgs),
 }
 
 #[derive(Subcommand, Debug)]
@@ -301,6 +340,32 @@ async fn main() -> anyhow::Result<()> {
                 },
         } => learning::eval(&model, &data, horizon, adapt_transitions),
         Command::Collect(args) => collect::run(args).await,
+        Command::Record {
+            bus,
+            out,
+            duration_s,
+        } => {
+            let duration = duration_s.map(|s| seconds(s, "--duration-s")).transpose()?;
+            flight_log::record(&bus, &out, duration).await
+        }
+        Command::Replay {
+            bus,
+            file,
+            fast,
+            speed,
+            retarget,
+        } => {
+            anyhow::ensure!(speed.is_finite() && speed > 0.0, "--speed must be positive");
+            let pace = if fast {
+                skyhook_record::replay::Pace::AsFastAsPossible
+            } else {
+                skyhook_record::replay::Pace::Recorded { speed }
+            };
+            flight_log::replay(&bus, &file, retarget, pace).await
+        }
+        Command::Dataset {
+            command: DatasetCommand::Build(args),
+        } => flight_log::dataset_build(&args),
         Command::Bench { part } => match part {
             BenchPart::Bus {
                 state_count,

@@ -34,9 +34,11 @@ pub struct TrainConfig {
     pub kl_weight: f64,
     pub holdout_fraction: f64,
     pub max_epochs: usize,
-    /// Epochs without a relative holdout improvement of `min_improvement` before stopping.
+    /// Epochs without a holdout improvement of `min_improvement_nats` before stopping.
     pub patience: usize,
-    pub min_improvement: f64,
+    /// Improvement of the holdout NLL (nats per transition) that resets the patience. An
+    /// absolute threshold: the NLL's sign and scale depend on the data's units.
+    pub min_improvement_nats: f64,
     /// PETS' per-layer L2 weights, input to output (the last repeats for deeper nets).
     pub weight_decays: Vec<f64>,
     /// Steps per epoch; `None` = one pass's worth (train rows / batch size).
@@ -54,7 +56,7 @@ impl Default for TrainConfig {
             holdout_fraction: 0.05,
             max_epochs: 300,
             patience: 12,
-            min_improvement: 0.01,
+            min_improvement_nats: 0.005,
             weight_decays: vec![2.5e-5, 5e-5, 7.5e-5, 7.5e-5, 1e-4],
             steps_per_epoch: None,
             seed: 0,
@@ -359,7 +361,7 @@ pub fn train(
             None => train_loss,
         };
         let best_so_far = best.as_ref().map(|b| b.0).unwrap_or(f64::INFINITY);
-        let improved = hold < best_so_far - options.min_improvement * best_so_far.abs().max(1e-3);
+        let improved = hold < best_so_far - options.min_improvement_nats;
         if hold < best_so_far {
             best = Some((hold, epoch, net.clone(), posteriors.clone()));
         }

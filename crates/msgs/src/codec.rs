@@ -60,6 +60,14 @@ pub fn decode<T: Message>(bytes: &[u8]) -> Result<T, DecodeError> {
     Ok(value)
 }
 
+/// The header at the front of any message's bytes, without decoding the rest (recorders
+/// read stamps this way). `None` if the bytes do not start with a header.
+pub fn peek_header(bytes: &[u8]) -> Option<Header> {
+    postcard::take_from_bytes::<Header>(bytes)
+        .ok()
+        .map(|(h, _)| h)
+}
+
 /// A decoded message of any Skyhook topic.
 #[derive(Debug, Clone, PartialEq)]
 pub enum AnyMessage {

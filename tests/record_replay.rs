@@ -1,0 +1,179 @@
+//! `skyhook record`, `skyhook replay` and `skyhook dataset build` against a real lockstep
+//! flight: the recording holds every key, replays bit for bit onto another drone's keys, and
+//! builds into the same transitions the planner published.
+
+use std::time::Duration;
+
+use skyhook_bus::{ClockMode, Delivery};
+use skyhook_integration_tests::*;
+use skyhook_model::Dataset;
+use skyhook_msgs::keys::TRANSITION;
+use tokio::process::Command;
+
+const TICKS: u64 = 40;
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_recorded_flight_replays_and_builds_into_the_planners_transitions() {
+    let dir = std::env::temp_dir().join(format!("skyhook-record-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let file = dir.join("flight.mcap");
+
+    let hub = Hub::start().await;
+    let drone = unique_drone("rec");
+    let bus = hub.join(&drone, ClockMode::Sim).await;
+    let mut seen = bus.subscriber(TRANSITION, Delivery::FIFO).await.unwrap();
+    let recorder = NodeProcess::start(
+        "skyhook",
+        &["record", "--out", file.to_str().unwrap()],
+        &hub,
+        &drone,
+        ClockMode::Sim,
+    );
+    wait_alive(&bus, &drone, "recorder", Duration::from_secs(10)).await;
+    let vision = NodeProcess::start("skyhook-vision", &[], &hub, &drone, ClockMode::Sim);
+    let planner = NodeProcess::start(
+        "skyhook-planner",
+        &["--controller", "random", "--seed", "5"],
+        &hub,
+        &drone,
+        ClockMode::Sim,
+    );
+    wait_alive(&bus, &drone, "vision", Duration::from_secs(10)).await;
+    wait_alive(&bus, &drone, "planner", Duration::from_secs(10)).await;
+    let ticks = TICKS.to_string();
+    let mut sim = NodeProcess::start(
+        "skyhook-sim",
+        &["--ticks", &ticks, "--seed", "5"],
+        &hub,
+        &drone,
+        ClockMode::Sim,
+    );
+    let status = tokio::time::timeout(Duration::from_secs(60), sim.child.wait())
+        .await
+        .unwrap()
+        .unwrap();
+    assert!(status.success());
+    let mut published = Vec::new();
+    while let Some(r) = seen.recv_timeout(Duration::from_millis(500)).await {
+        published.push(r.message);
+    }
+    assert!(
+        published.len() >= (TICKS - 5) as usize,
+        "{} transitions",
+        published.len()
+    );
+    recorder.interrupt();
+    let (status, _) = {
+        let r = recorder;
+        let mut child = r.child;
+        (
+            tokio::time::timeout(Duration::from_secs(10), child.wait())
+                .await
+                .unwrap()
+                .unwrap(),
+            (),
+        )
+    };
+    assert!(status.success(), "recorder exited with {status}");
+    vision.stop().await;
+    planner.stop().await;
+
+    // Every key of the flight is in the file, with a schema per message type.
+    let recording = skyhook_record::read(&file).unwrap();
+    assert_eq!(recording.truncated, None);
+    let suffixes: std::collections::BTreeSet<&str> =
+        recording.messages.iter().map(|m| m.suffix()).collect();
+    for key in [
+        "camera/frame",
+        "state",
+        "cmd/vel",
+        "transition",
+        "clock",
+        "sim/truth",
+    ] {
+        assert!(suffixes.contains(key), "no {key} in {suffixes:?}");
+    }
+
+    // The dataset built from it is what the planner published.
+    let out = dir.join("dataset");
+    let status = Command::new(bin_path("skyhook"))
+        .args([
+            "dataset",
+            "build",
+            file.to_str().unwrap(),
+            "--cable",
+            "0.24",
+            "--out",
+            out.to_str().unwrap(),
+        ])
+        .status()
+        .await
+        .unwrap();
+    assert!(status.success());
+    let dataset = Dataset::load_dir(&out).unwrap();
+    let steps = &dataset.tasks[0].steps;
+    assert_eq!(steps.len(), published.len());
+    for (step, t) in steps.iter().zip(&published) {
+        assert_eq!(step.tick, t.tick);
+        assert_eq!(step.state, t.state.to_array());
+        assert_eq!(step.action, t.action.to_array());
+        assert_eq!(step.next_state, t.next_state.to_array());
+    }
+
+    // Replayed as fast as possible onto another drone's keys: every message, byte for byte.
+    let other = unique_drone("replayed");
+    let listener = hub.join(&other, ClockMode::Wall).await;
+    let (tx, mut rx) = tokio::sync::mpsc::unbounded_channel();
+    let _sub = listener
+        .session()
+        .declare_subscriber(other.everything())
+        .callback(move |s| {
+            let _ = tx.send((
+                s.key_expr().as_str().to_owned(),
+                s.payload().to_bytes().into_owned(),
+            ));
+        })
+        .await
+        .unwrap();
+    let replay = NodeProcess::start_logged(
+        "skyhook",
+        &["replay", file.to_str().unwrap(), "--fast", "--retarget"],
+        &hub,
+        &other,
+        ClockMode::Wall,
+    );
+    let (status, log) = replay.finish(Duration::from_secs(60)).await;
+    assert!(status.success(), "{log}");
+    let mut received = Vec::new();
+    while let Ok(Some(m)) = tokio::time::timeout(Duration::from_millis(500), rx.recv()).await {
+        received.push(m);
+    }
+    let expected: Vec<(String, Vec<u8>)> = recording
+        .messages
+        .iter()
+        .map(|m| {
+            (
+                format!("skyhook/{}/{}", other.as_str(), m.suffix()),
+                m.data.clone(),
+            )
+        })
+        .collect();
+    let count = |v: &[(String, Vec<u8>)]| {
+        let mut c = std::collections::BTreeMap::new();
+        v.iter()
+            .for_each(|m| *c.entry(m.0.clone()).or_insert(0) += 1);
+        c
+    };
+    assert_eq!(count(&received), count(&expected));
+    // Per key, order is kept.
+    for key in suffixes {
+        let k = format!("skyhook/{}/{key}", other.as_str());
+        let a: Vec<_> = received.iter().filter(|m| m.0 == k).collect();
+        let b: Vec<_> = expected.iter().filter(|m| m.0 == k).collect();
+        assert!(a == b, "replay of {key} differs");
+    }
+    listener.close().await;
+    bus.close().await;
+    hub.close().await;
+}
