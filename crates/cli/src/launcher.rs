@@ -244,6 +244,11 @@ pub async fn run_with_hub(
         }
     }
     for (name, pid) in live.lock().unwrap_or_else(|p| p.into_inner()).iter() {
+        // The map may not have heard yet of a node that has just exited.
+        let gone = nix::sys::signal::kill(nix::unistd::Pid::from_raw(*pid as i32), None).is_err();
+        if gone {
+            continue;
+        }
         say(&format!(
             "{name} did not stop within {STOP_GRACE:?}: killing it"
         ));

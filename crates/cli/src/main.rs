@@ -48,7 +48,8 @@ enum Command {
     },
     /// Fly a drone from the keyboard through the bus (a/d w/s ↑/↓, t takeoff, l land,
     /// e emergency, q quit), with the authors' step noise on idle axes when --noise is given.
-    /// Recording the flight to a training data set is not implemented yet.
+    /// To train on the flight, record it (`skyhook record`) and build a dataset from the
+    /// recording (`skyhook dataset build`).
     Teleop {
         #[command(flatten)]
         bus: BusArgs,

@@ -140,9 +140,8 @@ impl Recording {
 
     fn to_arrays(&self) -> BTreeMap<String, Array> {
         let n = self.steps.len();
-        let flat = |f: &dyn Fn(&Step) -> [f64; 3]| -> Vec<f64> {
-            self.steps.iter().flat_map(|s| f(s)).collect()
-        };
+        let flat =
+            |f: &dyn Fn(&Step) -> [f64; 3]| -> Vec<f64> { self.steps.iter().flat_map(f).collect() };
         let mut a = BTreeMap::new();
         a.insert(
             "state".into(),

@@ -178,7 +178,7 @@ impl DynamicsModel {
     pub fn predict(&self, observed: &[f64], latent: &[f32]) -> Result<Prediction, ModelError> {
         let layout = self.layout();
         let od = layout.observed_dim();
-        if observed.len() % od != 0 {
+        if !observed.len().is_multiple_of(od) {
             return Err(ModelError::Shape(format!(
                 "{} observed values is not a whole number of {od}-column rows",
                 observed.len()

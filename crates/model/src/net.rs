@@ -123,9 +123,7 @@ impl EnsembleNet {
     pub fn weight_decay(&self, decays: &[f64]) -> Option<Tensor<1>> {
         let mut total: Option<Tensor<1>> = None;
         for (i, layer) in self.layers.iter().enumerate() {
-            let Some(&decay) = decays.get(i).or(decays.last()) else {
-                return None;
-            };
+            let &decay = decays.get(i).or(decays.last())?;
             if decay == 0.0 {
                 continue;
             }

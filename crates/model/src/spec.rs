@@ -131,7 +131,8 @@ impl ModelConfig {
                 skyhook_msgs::MAX_HISTORY_STEPS
             ));
         }
-        if !(self.min_logvar_init < self.max_logvar_init) {
+        if self.min_logvar_init.partial_cmp(&self.max_logvar_init) != Some(std::cmp::Ordering::Less)
+        {
             return Err("min_logvar_init must be below max_logvar_init".into());
         }
         Ok(())

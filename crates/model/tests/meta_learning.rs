@@ -100,6 +100,20 @@ fn a_latent_model_separates_the_tasks_and_infers_a_new_flight() {
     );
     // Twenty transitions tighten the posterior from the prior.
     assert!(outcome.posterior.std[0] < 1.0, "{outcome:?}");
+
+    // Anytime: until a deadline, at least one step, starting from the last posterior.
+    let deadline = std::time::Instant::now() + std::time::Duration::from_millis(20);
+    let more = model
+        .infer_posterior(
+            &d_test,
+            &outcome.posterior,
+            Budget::Until(deadline),
+            &InferenceOptions::default(),
+        )
+        .unwrap();
+    assert!(more.steps >= 1 && more.discarded_steps == 0, "{more:?}");
+    assert!(std::time::Instant::now() >= deadline);
+    assert_eq!(before, model.parameters());
 }
 
 #[test]

@@ -91,17 +91,16 @@ pub async fn replay(
     // hub has told it who subscribes (Zenoh's write-side filtering), which takes a round trip.
     let mut publishers: HashMap<String, zenoh::pubsub::Publisher<'static>> = HashMap::new();
     for m in messages {
-        let key = target(m);
-        if !publishers.contains_key(&key) {
+        if let std::collections::hash_map::Entry::Vacant(slot) = publishers.entry(target(m)) {
             let p = session
-                .declare_publisher(key.clone())
+                .declare_publisher(slot.key().clone())
                 .congestion_control(CongestionControl::Block)
                 // Unbatched, as the bus's own publishers: batched, the first camera frame of
                 // a fast replay was lost in 3 of 4 runs (record_replay test).
                 .express(true)
                 .await
-                .map_err(|e| RecordBusError::Bus(format!("declaring {key}: {e}")))?;
-            publishers.insert(key, p);
+                .map_err(|e| RecordBusError::Bus(format!("declaring {}: {e}", slot.key())))?;
+            slot.insert(p);
         }
     }
     tokio::time::sleep(PUBLISHER_SETTLE).await;

@@ -197,7 +197,7 @@ mod tests {
             let frame = (t - 1_000) / frame_ns;
             assert!((s[0] - 0.01 * frame as f64).abs() < 1e-12);
             assert!(next[0] > s[0]);
-            let live = t >= 1_000 + 400_000_000 && t <= 1_000 + 900_000_000;
+            let live = (1_000 + 400_000_000..=1_000 + 900_000_000).contains(&t);
             assert_eq!(a[0], if live { 0.3 } else { 0.0 }, "tick {k}");
         }
     }
