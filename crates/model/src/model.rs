@@ -76,7 +76,6 @@ pub struct DynamicsModel {
     pub control_period_s: f64,
     pub(crate) net: EnsembleNet,
     pub(crate) frozen: FrozenEnsemble,
-    pub(crate) device: Device,
 }
 
 impl std::fmt::Debug for DynamicsModel {
@@ -129,10 +128,6 @@ impl DynamicsModel {
         self.layout().latent_dim
     }
 
-    pub fn device(&self) -> &Device {
-        &self.device
-    }
-
     pub fn net(&self) -> &EnsembleNet {
         &self.net
     }
@@ -140,11 +135,6 @@ impl DynamicsModel {
     /// Every weight, for checking that nothing changed them.
     pub fn parameters(&self) -> Vec<f32> {
         self.net.flat_parameters()
-    }
-
-    /// The known dynamics variable for a cable length (the known variant's z column, raw).
-    pub fn known_z_for(&self, cable_length_m: f64) -> f64 {
-        cable_length_m
     }
 
     /// The frozen f32 copy of the network used for prediction and inference.
@@ -223,8 +213,7 @@ impl DynamicsModel {
         control_period_s: f64,
         net: EnsembleNet,
     ) -> Self {
-        let device = Device::flex();
-        let net = net.to_device(&device);
+        let net = net.to_device(&Device::flex());
         Self {
             config,
             input_norm,
@@ -234,7 +223,6 @@ impl DynamicsModel {
             control_period_s,
             frozen: FrozenEnsemble::from_net(&net),
             net,
-            device,
         }
     }
 }
