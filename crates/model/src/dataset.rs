@@ -23,7 +23,7 @@
 
 use std::collections::BTreeMap;
 use std::fs::File;
-use std::io::{BufWriter, Write};
+use std::io::BufWriter;
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
@@ -193,12 +193,10 @@ impl Recording {
         {
             let file = File::create(&tmp).map_err(io)?;
             let mut out = BufWriter::new(file);
-            let mut cursor = std::io::Cursor::new(Vec::new());
-            npz::write_npz(&mut cursor, &self.to_arrays()).map_err(|source| DatasetError::Npz {
+            npz::write_npz(&mut out, &self.to_arrays()).map_err(|source| DatasetError::Npz {
                 path: path.to_path_buf(),
                 source,
             })?;
-            out.write_all(cursor.get_ref()).map_err(io)?;
             let file = out.into_inner().map_err(|e| io(e.into_error()))?;
             file.sync_all().map_err(io)?;
         }
@@ -544,6 +542,7 @@ impl RecordingWriter {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use std::io::Write;
 
     fn step(i: u64) -> Step {
         let x = i as f64 * 0.01;
