@@ -165,11 +165,6 @@ impl FrozenEnsemble {
         self.output_dim
     }
 
-    /// Multiply-adds of one row through one member (for throughput figures).
-    pub fn flops_per_row(&self) -> usize {
-        self.layers.iter().map(|l| 2 * l.d_in * l.d_out).sum()
-    }
-
     /// Runs member `m` on `x` (`[rows][input_dim]`), leaving pre-activations and the raw
     /// output in `s`.
     fn forward_member(&self, m: usize, x: &[f32], rows: usize, s: &mut MemberScratch) {

@@ -128,18 +128,9 @@ impl DynamicsModel {
         self.layout().latent_dim
     }
 
-    pub fn net(&self) -> &EnsembleNet {
-        &self.net
-    }
-
     /// Every weight, for checking that nothing changed them.
     pub fn parameters(&self) -> Vec<f32> {
         self.net.flat_parameters()
-    }
-
-    /// The frozen f32 copy of the network used for prediction and inference.
-    pub fn frozen(&self) -> &FrozenEnsemble {
-        &self.frozen
     }
 
     /// The standardised network input, `[members][rows][input_dim]`, for observed rows and

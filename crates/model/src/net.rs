@@ -91,10 +91,6 @@ impl EnsembleNet {
         self.layers[0].weight.dims()[0]
     }
 
-    pub fn input_dim(&self) -> usize {
-        self.layers[0].weight.dims()[1]
-    }
-
     /// `x`: `[members, rows, input_dim]` → (mean, log-variance), each `[members, rows, out]`.
     pub fn forward(&self, x: Tensor<3>) -> (Tensor<3>, Tensor<3>) {
         let last = self.layers.len() - 1;

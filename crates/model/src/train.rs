@@ -116,10 +116,7 @@ impl TaskPosteriors {
 }
 
 /// Σ KL(N(mu, e^{2 ls}) || N(0, 1)) over every entry.
-pub(crate) fn kl_to_standard_normal<const D: usize>(
-    mu: Tensor<D>,
-    log_sigma: Tensor<D>,
-) -> Tensor<1> {
+fn kl_to_standard_normal(mu: Tensor<2>, log_sigma: Tensor<2>) -> Tensor<1> {
     let var = (log_sigma.clone() * 2.0).exp();
     ((var + mu.powi_scalar(2) - 1.0) * 0.5 - log_sigma).sum()
 }
