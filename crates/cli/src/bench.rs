@@ -289,7 +289,7 @@ pub fn model(transitions: usize, max_epochs: usize, seed: u64) -> anyhow::Result
     let scenario = skyhook_sim::scenario::Scenario::default_scenario();
     // Fly half again as long as needed (out-of-view ticks give no transition), then trim.
     let per_task = transitions / 2;
-    let per_task_minutes = 1.5 * per_task as f64 * 0.25 / 60.0;
+    let per_task_minutes = 1.5 * per_task as f64 / scenario.physics.control_rate_hz / 60.0;
     let started = Instant::now();
     let recordings: Vec<(std::path::PathBuf, skyhook_model::Recording)> = [0.18, 0.30]
         .iter()

@@ -39,8 +39,6 @@ pub struct CollectArgs {
     pub hub: Option<String>,
 }
 
-/// Simulated control period of the deployment (the scenario's 4 Hz).
-const CONTROL_PERIOD_S: f64 = 0.25;
 /// Give up when no transition arrives for this long (wall clock).
 const SILENCE_LIMIT: Duration = Duration::from_secs(60);
 
@@ -65,7 +63,14 @@ pub async fn run(args: CollectArgs) -> anyhow::Result<()> {
         "{} exists; choose another --seed or remove it",
         path.display()
     );
-    let ticks = (args.minutes * 60.0 / CONTROL_PERIOD_S).round() as u64;
+    // The scenario sets the control rate; read it (and refuse a bad file) before any node starts.
+    let scenario = match &args.scenario {
+        Some(p) => skyhook_sim::scenario::Scenario::load(p)
+            .with_context(|| format!("--scenario {}", p.display()))?,
+        None => skyhook_sim::scenario::Scenario::default_scenario(),
+    };
+    let control_period_s = 1.0 / scenario.physics.control_rate_hz;
+    let ticks = (args.minutes * 60.0 / control_period_s).round() as u64;
     let hub = match &args.hub {
         Some(h) => h.clone(),
         None => format!(
@@ -129,7 +134,7 @@ pub async fn run(args: CollectArgs) -> anyhow::Result<()> {
         &path,
         Recording::new(
             task,
-            CONTROL_PERIOD_S,
+            control_period_s,
             format!("skyhook collect --seed {}", args.seed),
         ),
     )?;
