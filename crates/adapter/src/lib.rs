@@ -1,25 +1,51 @@
-//! The `adapter` node: keeps the test-time data set D_test of the current flight and publishes
-//! the posterior over the dynamics variable z.
+//! The `adapter` node: keeps the test-time data set D_test of the current flight and infers the
+//! posterior q(z_test) over the dynamics variable from it, with θ frozen (the paper's eq.
+//! latent), publishing (μ, Σ) for the planner.
 //!
-//! Not yet implemented: test-time inference. The learned model (issue 5) and online inference
-//! (issue 6) are still to come, so this node publishes the prior N(0, I) with the size of
-//! D_test behind it. It already keeps D_test the way the inference will use it: transitions
-//! appended as they arrive, flushed on every phase event, optionally a sliding window.
+//! - Wall clock: an anytime loop. Each round takes in the transitions and phase events that
+//!   arrived, runs as many gradient steps as fit in one publishing period (minibatches of 16
+//!   by default, as the authors' online trainer does) from the current posterior, and
+//!   publishes the result, so the posterior goes out at the publishing rate (4 Hz by default)
+//!   whether or not the planner is listening.
+//! - Simulation time: after each transition, a fixed number of steps with a seed derived from
+//!   the tick, then a publication, so an episode is reproducible.
+//!
+//! A round whose posterior is not finite, strays beyond [`MAX_ABS_MEAN`] or lowers the ELBO
+//! by more than `divergence_nats` per transition (estimated for both posteriors on the same
+//! draws) is discarded and the last good posterior kept. A phase event flushes D_test and
+//! resets the posterior to the prior N(0, I). Without a model the node publishes the prior.
 
 use std::collections::VecDeque;
-use std::time::Duration;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
 
-use skyhook_bus::{Bus, ClockMode, Delivery};
+use skyhook_bus::{Bus, ClockMode, Delivery, Publisher};
+use skyhook_model::inference::{Budget, InferenceOptions, TestTransition};
+use skyhook_model::{DynamicsModel, Posterior};
 use skyhook_msgs::keys::{PHASE, POSTERIOR, TRANSITION};
-use skyhook_msgs::{Header, LatentPosterior, Transition};
+use skyhook_msgs::{Header, LatentPosterior, PhaseEvent, Transition};
+
+/// A posterior mean further than this from the prior's (in prior standard deviations) is
+/// taken for divergence: meta-training places tasks within a few units of the origin.
+pub const MAX_ABS_MEAN: f64 = 10.0;
+
+/// Transitions needed before inference starts (the authors' `train_min_buffer_size`).
+pub const MIN_TRANSITIONS: usize = 2;
 
 #[derive(Debug, Clone)]
 pub struct AdapterOptions {
+    /// Dimension of the prior published when there is no model.
     pub latent_dim: usize,
     /// Keep at most this many transitions (a sliding window); `None` keeps all since the last flush.
     pub window: Option<usize>,
-    /// Wall-clock mode: how often the posterior is published.
+    /// Wall-clock mode: length of one inference round, after which the posterior is published.
     pub publish_period: Duration,
+    /// Learning rate, KL weight, minibatch and seed of the gradient steps.
+    pub inference: InferenceOptions,
+    /// Simulation-time mode: gradient steps after each transition.
+    pub steps_per_transition: usize,
+    /// A round that lowers the ELBO by more than this (nats per transition) is discarded.
+    pub divergence_nats: f64,
 }
 
 impl Default for AdapterOptions {
@@ -28,6 +54,12 @@ impl Default for AdapterOptions {
             latent_dim: 1,
             window: None,
             publish_period: Duration::from_millis(250),
+            inference: InferenceOptions {
+                batch_size: Some(16),
+                ..InferenceOptions::default()
+            },
+            steps_per_transition: 20,
+            divergence_nats: 1.0,
         }
     }
 }
@@ -63,61 +95,260 @@ impl TestTimeData {
     pub fn is_empty(&self) -> bool {
         self.transitions.is_empty()
     }
-    pub fn newest_tick(&self) -> u64 {
-        self.transitions.back().map(|t| t.tick).unwrap_or(0)
+    pub fn iter(&self) -> impl Iterator<Item = &Transition> {
+        self.transitions.iter()
     }
 }
 
-/// The standard normal prior, reported with the data behind it.
-pub fn prior(dim: usize, data: &TestTimeData) -> LatentPosterior {
-    LatentPosterior {
-        header: Header::default(),
-        tick: data.newest_tick(),
-        mean: vec![0.0; dim],
-        variance: vec![1.0; dim],
-        transitions_used: data.len() as u32,
-        elbo: 0.0,
-        steps: 0,
+/// What one inference round did.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Round {
+    /// Fewer than [`MIN_TRANSITIONS`] transitions, or no model: nothing to do.
+    Idle,
+    Accepted {
+        steps: usize,
+        elbo: f64,
+    },
+    /// The round's posterior was discarded; the last good one stands.
+    Discarded {
+        reason: String,
+    },
+}
+
+/// Test-time inference over the current flight, independent of the bus.
+pub struct Adapter {
+    model: Option<Arc<DynamicsModel>>,
+    options: AdapterOptions,
+    data: TestTimeData,
+    posterior: Posterior,
+    elbo: f64,
+    steps_since_reset: u64,
+    /// Newest transition tick taken in (kept across flushes).
+    newest_tick: u64,
+    /// Transitions with a tick below this belong to a phase already flushed.
+    flushed_before: u64,
+    pub discarded_rounds: u64,
+}
+
+impl Adapter {
+    /// An adapter over `model` (latent or known variant), or publishing the prior without one.
+    pub fn new(model: Option<Arc<DynamicsModel>>, options: AdapterOptions) -> anyhow::Result<Self> {
+        let dim = match &model {
+            Some(m) => {
+                let dz = m.dynamics_variable_dim();
+                anyhow::ensure!(
+                    dz > 0,
+                    "the adapter needs a model with a dynamics variable (latent or known); this one is {}",
+                    m.variant()
+                );
+                dz
+            }
+            None => options.latent_dim,
+        };
+        Ok(Self {
+            model,
+            data: TestTimeData::new(options.window),
+            options,
+            posterior: Posterior::prior(dim),
+            elbo: 0.0,
+            steps_since_reset: 0,
+            newest_tick: 0,
+            flushed_before: 0,
+            discarded_rounds: 0,
+        })
+    }
+
+    pub fn posterior(&self) -> &Posterior {
+        &self.posterior
+    }
+
+    pub fn transitions(&self) -> usize {
+        self.data.len()
+    }
+
+    /// Takes in a transition; one from before the last flush is dropped.
+    pub fn push(&mut self, t: Transition) {
+        if t.tick < self.flushed_before {
+            tracing::debug!(tick = t.tick, "dropping a transition from before the flush");
+            return;
+        }
+        self.newest_tick = self.newest_tick.max(t.tick);
+        self.data.push(t);
+    }
+
+    /// A phase event: forget D_test and return to the prior.
+    pub fn flush(&mut self, event: &PhaseEvent) {
+        tracing::info!(phase = ?event.phase, tick = event.tick, dropped = self.data.len(), "flushing the test-time data, back to the prior");
+        self.data.flush();
+        self.flushed_before = event.tick;
+        self.posterior = Posterior::prior(self.posterior.dim());
+        self.elbo = 0.0;
+        self.steps_since_reset = 0;
+    }
+
+    /// One inference round from the current posterior.
+    pub fn round(&mut self, budget: Budget, seed: u64) -> anyhow::Result<Round> {
+        let Some(model) = &self.model else {
+            return Ok(Round::Idle);
+        };
+        if self.data.len() < MIN_TRANSITIONS {
+            return Ok(Round::Idle);
+        }
+        let transitions: Vec<TestTransition> = self.data.iter().map(TestTransition::from).collect();
+        let data = model.test_time_data(&transitions)?;
+        let options = InferenceOptions {
+            seed,
+            ..self.options.inference.clone()
+        };
+        let outcome = model.infer_posterior(&data, &self.posterior, budget, &options)?;
+        let candidate = outcome.posterior;
+        let check_seed = seed ^ 0xe1b0;
+        let before = model.test_time_elbo(&data, &self.posterior, 1, check_seed)?;
+        let after = model.test_time_elbo(&data, &candidate, 1, check_seed)?;
+        let reason = if !candidate
+            .mean
+            .iter()
+            .chain(&candidate.std)
+            .all(|v| v.is_finite())
+            || !after.is_finite()
+        {
+            Some("a non-finite posterior or ELBO".to_owned())
+        } else if let Some(m) = candidate.mean.iter().find(|m| m.abs() > MAX_ABS_MEAN) {
+            Some(format!("a mean of {m:.2}, beyond ±{MAX_ABS_MEAN}"))
+        } else if after < before - self.options.divergence_nats {
+            Some(format!(
+                "the ELBO fell from {before:.3} to {after:.3} nats per transition"
+            ))
+        } else {
+            None
+        };
+        if let Some(reason) = reason {
+            self.discarded_rounds += 1;
+            tracing::warn!(%reason, "discarding an inference round; keeping the last good posterior");
+            return Ok(Round::Discarded { reason });
+        }
+        self.posterior = candidate;
+        self.elbo = after;
+        self.steps_since_reset += outcome.steps as u64;
+        Ok(Round::Accepted {
+            steps: outcome.steps,
+            elbo: after,
+        })
+    }
+
+    /// The current posterior as it goes on the bus.
+    pub fn message(&self) -> LatentPosterior {
+        LatentPosterior {
+            header: Header::default(),
+            tick: self.newest_tick,
+            mean: self.posterior.mean.clone(),
+            variance: self.posterior.variance(),
+            transitions_used: self.data.len() as u32,
+            elbo: self.elbo,
+            steps: self.steps_since_reset,
+        }
     }
 }
 
 pub async fn run(
     bus: Bus,
+    model: Option<Arc<DynamicsModel>>,
     options: AdapterOptions,
     shutdown: impl std::future::Future<Output = ()>,
 ) -> anyhow::Result<()> {
-    let mut transitions = bus.subscriber(TRANSITION, Delivery::FIFO).await?;
+    let mut transitions = bus
+        .subscriber(TRANSITION, Delivery::Fifo { capacity: 4096 })
+        .await?;
     let mut phases = bus.subscriber(PHASE, Delivery::FIFO).await?;
-    let posterior = bus.publisher(POSTERIOR).await?;
-    let clock = bus.clock().clone();
-    let mut data = TestTimeData::new(options.window);
-    tracing::warn!("test-time inference is not implemented yet: publishing the prior N(0, I)");
+    let publisher = bus.publisher(POSTERIOR).await?;
+    let mode = bus.clock().mode();
+    let mut adapter = Adapter::new(model, options.clone())?;
+    if adapter.model.is_none() {
+        tracing::warn!("no model given (--model): publishing the prior N(0, I)");
+    }
+    publisher.publish(adapter.message()).await?;
     tokio::pin!(shutdown);
-    let mut ticker = tokio::time::interval(options.publish_period);
-    ticker.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
-    loop {
-        tokio::select! {
-            t = transitions.recv() => {
-                let Some(t) = t else { break };
-                data.push(t.message);
-                // In simulation time the posterior follows each transition, so episodes are
-                // reproducible; in wall-clock mode it goes out on the adapter's own schedule.
-                if clock.mode() == ClockMode::Sim {
-                    posterior.publish(prior(options.latent_dim, &data)).await?;
+    let result = match mode {
+        ClockMode::Sim => loop {
+            tokio::select! {
+                t = transitions.recv() => {
+                    let Some(t) = t else { break Ok(()) };
+                    let tick = t.message.tick;
+                    adapter.push(t.message);
+                    let seed = options.inference.seed ^ tick.wrapping_mul(0x9e37_79b9_7f4a_7c15);
+                    // Inference is CPU-bound: off the async threads.
+                    let steps = options.steps_per_transition;
+                    let (a, round) = tokio::task::spawn_blocking(move || {
+                        let round = adapter.round(Budget::Steps(steps), seed);
+                        (adapter, round)
+                    })
+                    .await?;
+                    adapter = a;
+                    report(&adapter, &round?);
+                    publish(&publisher, &adapter).await?;
+                }
+                p = phases.recv() => {
+                    let Some(p) = p else { break Ok(()) };
+                    adapter.flush(&p.message);
+                    publish(&publisher, &adapter).await?;
+                }
+                _ = &mut shutdown => break Ok(()),
+            }
+        },
+        ClockMode::Wall => loop {
+            let round_started = Instant::now();
+            while let Some(p) = phases.try_recv() {
+                adapter.flush(&p.message);
+            }
+            while let Some(t) = transitions.try_recv() {
+                adapter.push(t.message);
+            }
+            let deadline = round_started + options.publish_period;
+            let seed = options.inference.seed ^ adapter.steps_since_reset;
+            let work = tokio::task::spawn_blocking(move || {
+                let round = adapter.round(Budget::Until(deadline), seed);
+                (adapter, round)
+            });
+            let (a, round) = tokio::select! {
+                r = work => r?,
+                _ = &mut shutdown => break Ok(()),
+            };
+            adapter = a;
+            let round = round?;
+            report(&adapter, &round);
+            if round == Round::Idle {
+                // Nothing to infer: wait out the period, or for data.
+                tokio::select! {
+                    _ = tokio::time::sleep_until(deadline.into()) => {}
+                    _ = &mut shutdown => break Ok(()),
                 }
             }
-            p = phases.recv() => {
-                let Some(p) = p else { break };
-                tracing::info!(phase = ?p.message.phase, dropped = data.len(), "flushing the test-time data");
-                data.flush();
-                posterior.publish(prior(options.latent_dim, &data)).await?;
-            }
-            _ = ticker.tick(), if clock.mode() == ClockMode::Wall => {
-                posterior.publish(prior(options.latent_dim, &data)).await?;
-            }
-            _ = &mut shutdown => break,
+            publish(&publisher, &adapter).await?;
+        },
+    };
+    bus.close().await;
+    result
+}
+
+async fn publish(publisher: &Publisher<LatentPosterior>, adapter: &Adapter) -> anyhow::Result<()> {
+    publisher.publish(adapter.message()).await?;
+    Ok(())
+}
+
+/// Rounds between status lines in the log.
+const STATUS_EVERY_STEPS: u64 = 200;
+
+fn report(adapter: &Adapter, round: &Round) {
+    if let Round::Accepted { steps, elbo } = round {
+        let total = adapter.steps_since_reset;
+        if total / STATUS_EVERY_STEPS != (total - *steps as u64) / STATUS_EVERY_STEPS {
+            tracing::info!(
+                transitions = adapter.transitions(),
+                steps = total,
+                "z ~ N({:.3?}, σ {:.3?}), ELBO {elbo:.3} nats per transition",
+                adapter.posterior.mean,
+                adapter.posterior.std,
+            );
         }
     }
-    bus.close().await;
-    Ok(())
 }

@@ -295,7 +295,7 @@ pub fn model(transitions: usize, max_epochs: usize, seed: u64) -> anyhow::Result
         .iter()
         .enumerate()
         .map(|(i, cable)| {
-            let mut r = skyhook_model::simulated::random_pilot_recording(
+            let mut r = skyhook_planner::simulated::random_pilot_recording(
                 &scenario,
                 *cable,
                 per_task_minutes,

@@ -180,7 +180,9 @@ impl DynamicsModel {
             }
             observed_raw.clear();
             layout.observed_row(t.state, t.action, &t.history, None, &mut observed_raw);
-            self.input_norm.apply(&observed_raw, &mut observed);
+            // The known variant's z column (NaN here) is what inference infers.
+            observed_raw.truncate(self.conditioning_dim());
+            self.standardise_conditioning(&observed_raw, &mut observed);
             let delta: Vec<f64> = (0..STATE_DIM)
                 .map(|c| t.next_state[c] - t.state[c])
                 .collect();
@@ -189,7 +191,7 @@ impl DynamicsModel {
         Ok(TestTimeData {
             observed,
             targets,
-            observed_dim: layout.observed_dim(),
+            observed_dim: self.conditioning_dim(),
             rows: transitions.len(),
         })
     }
@@ -203,10 +205,10 @@ impl DynamicsModel {
         budget: Budget,
         options: &InferenceOptions,
     ) -> Result<InferenceOutcome, ModelError> {
-        let dz = self.latent_dim();
+        let dz = self.dynamics_variable_dim();
         if dz == 0 {
             return Err(ModelError::Config(format!(
-                "test-time inference needs a latent model; this one is {}",
+                "test-time inference needs a model with a dynamics variable (latent or known); this one is {}",
                 self.variant()
             )));
         }
@@ -221,7 +223,7 @@ impl DynamicsModel {
                 start.std
             )));
         }
-        if data.observed_dim != self.layout().observed_dim() {
+        if data.observed_dim != self.conditioning_dim() {
             return Err(ModelError::Shape(
                 "test-time data was prepared for another model".into(),
             ));
@@ -323,5 +325,55 @@ impl DynamicsModel {
             discarded_steps: discarded,
             elbo_per_transition: good.1,
         })
+    }
+
+    /// A Monte-Carlo estimate of the test-time ELBO per transition (nats) of `posterior` on
+    /// `data`: every member, every row, `samples` draws of z each, from `seed`. Forward passes
+    /// only; the same seed gives the same draws, so two posteriors compared with one seed are
+    /// compared on common random numbers.
+    pub fn test_time_elbo(
+        &self,
+        data: &TestTimeData,
+        posterior: &Posterior,
+        samples: usize,
+        seed: u64,
+    ) -> Result<f64, ModelError> {
+        let dz = self.dynamics_variable_dim();
+        if dz == 0 || posterior.dim() != dz || data.observed_dim != self.conditioning_dim() {
+            return Err(ModelError::Shape(format!(
+                "an ELBO needs a model with a dynamics variable, a posterior of its dimension ({dz}, got {}) and data prepared for it",
+                posterior.dim()
+            )));
+        }
+        if data.is_empty() || samples == 0 {
+            return Ok(0.0);
+        }
+        let (m, od, n) = (self.frozen.members(), data.observed_dim, data.rows);
+        let d_in = od + dz;
+        let rows = n * samples;
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let mut x = Vec::with_capacity(m * rows * d_in);
+        for _ in 0..m {
+            for _ in 0..samples {
+                for r in 0..n {
+                    x.extend_from_slice(&data.observed[r * od..(r + 1) * od]);
+                    for j in 0..dz {
+                        let e: f64 = rng.sample(StandardNormal);
+                        x.push((posterior.mean[j] + posterior.std[j] * e) as f32);
+                    }
+                }
+            }
+        }
+        let (mean, logvar) = self.frozen.forward(&x, rows);
+        let mut nll = 0.0f64;
+        for (i, (mu, lv)) in mean.iter().zip(&logvar).enumerate() {
+            let row = (i / STATE_DIM) % rows;
+            let target = data.targets[(row % n) * STATE_DIM + i % STATE_DIM];
+            let err = f64::from(mu - target);
+            let lv = f64::from(*lv);
+            nll += 0.5 * (err * err * (-lv).exp() + lv) + HALF_LN_2PI;
+        }
+        let nll_per_transition = nll / (m * rows) as f64;
+        Ok(-nll_per_transition - posterior.kl_to_prior() / n as f64)
     }
 }

@@ -21,8 +21,6 @@ pub mod model;
 pub mod net;
 pub mod normalize;
 pub mod npz;
-#[cfg(feature = "simulated-flights")]
-pub mod simulated;
 pub mod spec;
 pub mod train;
 

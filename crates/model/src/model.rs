@@ -103,6 +103,11 @@ impl Prediction {
         &self.mean[i..i + STATE_DIM]
     }
 
+    pub fn variance(&self, member: usize, row: usize) -> &[f64] {
+        let i = (member * self.rows + row) * STATE_DIM;
+        &self.variance[i..i + STATE_DIM]
+    }
+
     /// The members' average mean for `row` (the authors' rollout).
     pub fn ensemble_mean(&self, row: usize) -> [f64; STATE_DIM] {
         let mut out = [0.0; STATE_DIM];
@@ -126,6 +131,99 @@ impl DynamicsModel {
 
     pub fn latent_dim(&self) -> usize {
         self.layout().latent_dim
+    }
+
+    /// Dimension of the dynamics variable z the network conditions on: the latent's, 1 for the
+    /// known variant (its cable length, in standardised units, which test-time inference
+    /// infers the same way as a latent), 0 for plain MBRL and history.
+    pub fn dynamics_variable_dim(&self) -> usize {
+        match self.variant() {
+            Variant::Latent => self.config.latent_dim,
+            Variant::Known => 1,
+            Variant::Mbrl | Variant::History => 0,
+        }
+    }
+
+    /// Input columns in front of z: the state, action and history, standardised by the model.
+    pub fn conditioning_dim(&self) -> usize {
+        let layout = self.layout();
+        layout.observed_dim() - usize::from(layout.known_z)
+    }
+
+    /// The known variant's z for a cable length (metres): the standardised value it was trained
+    /// on. `None` for other variants.
+    pub fn known_z_for_cable(&self, cable_length_m: f64) -> Option<f64> {
+        let c = self.layout().observed_dim() - 1;
+        (self.variant() == Variant::Known)
+            .then(|| (cable_length_m - self.input_norm.mean[c]) / self.input_norm.std[c])
+    }
+
+    /// The cable length (metres) a known-variant z stands for. `None` for other variants.
+    pub fn cable_for_known_z(&self, z: f64) -> Option<f64> {
+        let c = self.layout().observed_dim() - 1;
+        (self.variant() == Variant::Known).then(|| self.input_norm.invert(c, z))
+    }
+
+    /// Standardises the conditioning columns of one row (`conditioning_dim` raw values).
+    pub(crate) fn standardise_conditioning(&self, row: &[f64], out: &mut Vec<f32>) {
+        debug_assert_eq!(row.len(), self.conditioning_dim());
+        // The standardiser's first columns are the conditioning ones; `apply` stops at the
+        // row's end.
+        self.input_norm.apply(row, out);
+    }
+
+    /// One step of every member on its own rows, as the planner propagates particles: member
+    /// `m`'s row `r` is conditioned on the raw columns
+    /// `conditioning[(m · rows + r) · conditioning_dim ..]` (state, action, history) and on
+    /// `z[(m · rows + r) · dynamics_variable_dim ..]` in model units. Returns the predicted
+    /// state change per member and row.
+    pub fn predict_per_member(
+        &self,
+        conditioning: &[f64],
+        z: &[f32],
+    ) -> Result<Prediction, ModelError> {
+        let (cd, dz, m) = (
+            self.conditioning_dim(),
+            self.dynamics_variable_dim(),
+            self.config.members,
+        );
+        if !conditioning.len().is_multiple_of(cd * m) {
+            return Err(ModelError::Shape(format!(
+                "{} conditioning values is not {m} members × whole {cd}-column rows",
+                conditioning.len()
+            )));
+        }
+        let rows = conditioning.len() / (cd * m);
+        if z.len() != m * rows * dz {
+            return Err(ModelError::Shape(format!(
+                "{} dynamics-variable values for {m} members × {rows} rows × {dz} dims",
+                z.len()
+            )));
+        }
+        let mut x = Vec::with_capacity(m * rows * (cd + dz));
+        for i in 0..m * rows {
+            self.standardise_conditioning(&conditioning[i * cd..(i + 1) * cd], &mut x);
+            x.extend_from_slice(&z[i * dz..(i + 1) * dz]);
+        }
+        let (mean, logvar) = self.frozen.forward(&x, rows);
+        Ok(self.prediction_in_state_units(rows, &mean, &logvar))
+    }
+
+    fn prediction_in_state_units(&self, rows: usize, mean: &[f32], logvar: &[f32]) -> Prediction {
+        let mut out_mean = Vec::with_capacity(mean.len());
+        let mut out_var = Vec::with_capacity(mean.len());
+        for (i, (mu, lv)) in mean.iter().zip(logvar).enumerate() {
+            let d = i % STATE_DIM;
+            let s = self.target_norm.std[d];
+            out_mean.push(self.target_norm.invert(d, *mu as f64));
+            out_var.push((*lv as f64).exp() * s * s);
+        }
+        Prediction {
+            members: self.config.members,
+            rows,
+            mean: out_mean,
+            variance: out_var,
+        }
     }
 
     /// Every weight, for checking that nothing changed them.
@@ -176,20 +274,7 @@ impl DynamicsModel {
         }
         let x = self.input_rows(observed, latent);
         let (mean, logvar) = self.frozen.forward(&x, rows);
-        let mut out_mean = Vec::with_capacity(mean.len());
-        let mut out_var = Vec::with_capacity(mean.len());
-        for (i, (mu, lv)) in mean.iter().zip(&logvar).enumerate() {
-            let d = i % STATE_DIM;
-            let s = self.target_norm.std[d];
-            out_mean.push(self.target_norm.invert(d, *mu as f64));
-            out_var.push((*lv as f64).exp() * s * s);
-        }
-        Ok(Prediction {
-            members: m,
-            rows,
-            mean: out_mean,
-            variance: out_var,
-        })
+        Ok(self.prediction_in_state_units(rows, &mean, &logvar))
     }
 }
 

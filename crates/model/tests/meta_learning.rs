@@ -206,3 +206,57 @@ fn a_known_model_refuses_tasks_without_a_cable_length() {
         "{err}"
     );
 }
+
+#[test]
+fn a_known_model_infers_the_cable_of_a_new_flight_like_a_latent_one() {
+    // The paper: z known at training time, unknown at test time, inferred the same way.
+    let model = trained(Variant::Known);
+    assert_eq!(model.dynamics_variable_dim(), 1);
+    let (z18, z30) = (
+        model.known_z_for_cable(0.18).unwrap(),
+        model.known_z_for_cable(0.30).unwrap(),
+    );
+    assert!((model.cable_for_known_z(z30).unwrap() - 0.30).abs() < 1e-12);
+    let flight = support::sim_recording(0.30, 0.5, 7);
+    let history = model.config.history_steps;
+    let test: Vec<TestTransition> = (10..30)
+        .map(|i| TestTransition::from_steps(&flight.steps, i, history))
+        .collect();
+    let d_test = model.test_time_data(&test).unwrap();
+    let outcome = model
+        .infer_posterior(
+            &d_test,
+            &Posterior::prior(1),
+            Budget::Steps(300),
+            &InferenceOptions::default(),
+        )
+        .unwrap();
+    let z = outcome.posterior.mean[0];
+    assert!(
+        (z - z30).abs() < (z - z18).abs(),
+        "inferred z {z:.2} (a {:.3} m cable) is nearer 18 cm (z {z18:.2}) than 30 cm (z {z30:.2})",
+        model.cable_for_known_z(z).unwrap()
+    );
+    // The ELBO estimate prefers the inferred posterior to the prior on this data.
+    let elbo_prior = model
+        .test_time_elbo(&d_test, &Posterior::prior(1), 4, 1)
+        .unwrap();
+    let elbo_inferred = model
+        .test_time_elbo(&d_test, &outcome.posterior, 4, 1)
+        .unwrap();
+    assert!(
+        elbo_inferred > elbo_prior,
+        "{elbo_inferred} vs {elbo_prior}"
+    );
+    // A model without a dynamics variable has nothing to infer.
+    let mbrl = trained(Variant::Mbrl);
+    let err = mbrl
+        .infer_posterior(
+            &mbrl.test_time_data(&test).unwrap(),
+            &Posterior::prior(1),
+            Budget::Steps(1),
+            &InferenceOptions::default(),
+        )
+        .unwrap_err();
+    assert!(err.to_string().contains("mbrl"), "{err}");
+}

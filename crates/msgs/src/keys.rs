@@ -124,8 +124,10 @@ pub const POSTERIOR: Topic<LatentPosterior> = Topic::new("posterior");
 pub const CMD_VEL: Topic<VelocityCommand> = Topic::new("cmd/vel");
 /// Take-off, land, emergency stop, payload release.
 pub const CMD_FLIGHT: Topic<FlightCommand> = Topic::new("cmd/flight");
-/// The path the payload should follow.
+/// The path the planner is following.
 pub const REFERENCE: Topic<Reference> = Topic::new("reference");
+/// A new reference for the planner, from an operator or a live target.
+pub const REFERENCE_SET: Topic<Reference> = Topic::new("reference/set");
 /// Payload attached / detached / flush events.
 pub const PHASE: Topic<PhaseEvent> = Topic::new("phase");
 /// What the drone reports about itself.
@@ -159,6 +161,7 @@ pub const ALL_TOPICS: &[TopicInfo] = &[
     info(CMD_VEL),
     info(CMD_FLIGHT),
     info(REFERENCE),
+    info(REFERENCE_SET),
     info(PHASE),
     info(TELEMETRY),
     info(SIM_TRUTH),

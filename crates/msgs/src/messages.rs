@@ -130,6 +130,14 @@ impl PayloadState {
     pub fn to_array(self) -> [f64; 3] {
         [self.u_frac, self.v_frac, self.area_frac]
     }
+
+    pub fn from_array([u_frac, v_frac, area_frac]: [f64; 3]) -> Self {
+        Self {
+            u_frac,
+            v_frac,
+            area_frac,
+        }
+    }
 }
 
 impl Validate for PayloadState {

@@ -1,40 +1,65 @@
 //! `skyhook-planner`: the control node.
 
+use std::path::PathBuf;
+use std::sync::Arc;
 use std::time::Duration;
 
 use anyhow::Context;
 use clap::Parser;
 use skyhook_bus::{init_tracing, shutdown_signal, Bus, BusArgs, ClockRole};
-use skyhook_planner::node::{Controller, PlannerOptions};
+use skyhook_model::{DynamicsModel, Posterior, Variant};
+use skyhook_planner::mpc::CemConfig;
+use skyhook_planner::node::{
+    Controller, LatentSource, ModelControl, PlannerOptions, ReferenceSpec,
+};
 use skyhook_planner::pid::PidConfig;
 use skyhook_planner::random_pilot::PilotBounds;
-use skyhook_planner::reference::PathShape;
+use skyhook_planner::reference::{PathShape, WaypointFile};
 
 /// Flies the payload along a reference path: reads skyhook/<drone>/state, publishes velocity
 /// commands on skyhook/<drone>/cmd/vel at the control rate (hovering whenever the state is
 /// stale or invalid), the reference on skyhook/<drone>/reference and (s, a, s') transitions on
-/// skyhook/<drone>/transition.
+/// skyhook/<drone>/transition. A Reference published on skyhook/<drone>/reference/set
+/// replaces the path while flying.
 #[derive(Parser, Debug)]
 #[command(version)]
 struct Args {
     #[command(flatten)]
     bus: BusArgs,
-    /// What flies: `pid` follows the reference path; `random` is the data-collection pilot
-    /// (the authors' step noise, kept in view), which ignores the path.
+    /// What flies: `latent`, `known`, `mbrl` and `history` plan with CEM over a learned model
+    /// (--model, of that variant); `pid` follows the path with three PID loops; `random` is
+    /// the data-collection pilot (the authors' step noise, kept in view), which ignores the path.
     #[arg(long, value_enum, default_value_t = ControllerKind::Pid)]
     controller: ControllerKind,
-    /// Seed of the random pilot (with the node's name).
+    /// Checkpoint of the learned model (`skyhook train --out`), for the model controllers.
+    #[arg(long, required_if_eq_any = [("controller", "latent"), ("controller", "known"), ("controller", "mbrl"), ("controller", "history")])]
+    model: Option<PathBuf>,
+    /// Where z comes from for `latent` and `known`: the adapter's posterior on the bus, or
+    /// the prior N(0, I) held fixed (to measure what adaptation brings).
+    #[arg(long, value_enum, default_value_t = PosteriorSource::Adapter)]
+    posterior: PosteriorSource,
+    /// `known` only: plan with the true cable length (metres) instead of an inferred z.
+    #[arg(long, conflicts_with = "posterior")]
+    known_cable_m: Option<f64>,
+    /// CEM settings (TOML: horizon, samples, elites, iterations, particles, action_bound_mps,
+    /// initial_std_mps, cost = { kind = "weighted_l1" | "pixels", ... }, sample_next_state).
+    #[arg(long)]
+    cem: Option<PathBuf>,
+    /// Seed of the random pilot and of CEM's sampling (with the node's name and the tick).
     #[arg(long, default_value_t = 0)]
     seed: u64,
     /// Reference path.
-    #[arg(long, value_enum, default_value_t = PathShape::Circle)]
+    #[arg(long, value_enum, default_value_t = PathShape::Circle, conflicts_with = "waypoints")]
     path: PathShape,
+    /// Reference from a waypoint file (TOML: name, repeat, waypoints = [[u, v, area], ...]).
+    #[arg(long)]
+    waypoints: Option<PathBuf>,
     /// Fly the path once instead of lap after lap.
     #[arg(long)]
     once: bool,
     /// PID gains (TOML with lateral/vertical/depth = { kp, ki, kd }, max_speed_mps, max_integral_mps).
     #[arg(long)]
-    pid: Option<std::path::PathBuf>,
+    pid: Option<PathBuf>,
     /// Control rate.
     #[arg(long, default_value_t = 4.0)]
     rate_hz: f64,
@@ -48,8 +73,61 @@ struct Args {
 
 #[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
 enum ControllerKind {
+    Latent,
+    Known,
+    Mbrl,
+    History,
     Pid,
     Random,
+}
+
+#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+enum PosteriorSource {
+    Adapter,
+    Prior,
+}
+
+fn read_toml<T: serde::de::DeserializeOwned>(
+    path: &std::path::Path,
+    what: &str,
+) -> anyhow::Result<T> {
+    let text = std::fs::read_to_string(path)
+        .with_context(|| format!("reading {what} {}", path.display()))?;
+    toml::from_str(&text).with_context(|| format!("parsing {what} {}", path.display()))
+}
+
+fn model_controller(args: &Args, variant: Variant) -> anyhow::Result<Controller> {
+    let path = args
+        .model
+        .as_ref()
+        .context("--model is required for this controller")?;
+    let model = DynamicsModel::load_expecting(path, variant)
+        .with_context(|| format!("loading the {variant} model"))?;
+    let cem: CemConfig = match &args.cem {
+        Some(p) => read_toml(p, "CEM settings")?,
+        None => CemConfig::default(),
+    };
+    let dz = model.dynamics_variable_dim();
+    let latent = match (args.known_cable_m, args.posterior) {
+        (Some(cable), _) => {
+            let z = model.known_z_for_cable(cable).with_context(|| {
+                format!("--known-cable-m needs a known-variable model; this one is {variant}")
+            })?;
+            // Known exactly: a point mass, as in training.
+            LatentSource::Fixed(Posterior {
+                mean: vec![z],
+                std: vec![1e-6],
+            })
+        }
+        (None, PosteriorSource::Prior) => LatentSource::Fixed(Posterior::prior(dz)),
+        (None, PosteriorSource::Adapter) => LatentSource::Adapter,
+    };
+    Ok(Controller::Model(ModelControl {
+        model: Arc::new(model),
+        cem,
+        latent,
+        seed: args.seed,
+    }))
 }
 
 #[tokio::main]
@@ -65,26 +143,34 @@ async fn main() -> anyhow::Result<()> {
         "--ttl-ms must be within 1..={}",
         skyhook_msgs::MAX_COMMAND_TTL_MS
     );
-    let pid: PidConfig = match &args.pid {
-        Some(path) => {
-            let text = std::fs::read_to_string(path)
-                .with_context(|| format!("reading {}", path.display()))?;
-            toml::from_str(&text)
-                .with_context(|| format!("parsing PID gains {}", path.display()))?
-        }
-        None => PidConfig::default(),
-    };
     let controller = match args.controller {
-        ControllerKind::Pid => Controller::Pid(pid),
+        ControllerKind::Pid => Controller::Pid(match &args.pid {
+            Some(path) => read_toml(path, "PID gains")?,
+            None => PidConfig::default(),
+        }),
         ControllerKind::Random => Controller::Random {
             bounds: PilotBounds::default(),
             seed: args.seed,
         },
+        ControllerKind::Latent => model_controller(&args, Variant::Latent)?,
+        ControllerKind::Known => model_controller(&args, Variant::Known)?,
+        ControllerKind::Mbrl => model_controller(&args, Variant::Mbrl)?,
+        ControllerKind::History => model_controller(&args, Variant::History)?,
+    };
+    let reference = match &args.waypoints {
+        Some(path) => {
+            let file = WaypointFile::load(path)?;
+            ReferenceSpec {
+                name: file.name,
+                waypoints: file.waypoints,
+                repeat: file.repeat && !args.once,
+            }
+        }
+        None => ReferenceSpec::path(args.path, !args.once),
     };
     let options = PlannerOptions {
         controller,
-        path: args.path,
-        repeat: !args.once,
+        reference,
         control_period: Duration::from_secs_f64(1.0 / args.rate_hz),
         command_ttl_ms: args.ttl_ms,
         stale_after: Duration::from_millis(args.stale_after_ms),

@@ -10,36 +10,95 @@
 //! stamped with t_k and tick k so the sim can proceed.
 
 use std::collections::VecDeque;
+use std::sync::Arc;
 use std::time::Duration;
 
 use anyhow::Context;
 use skyhook_bus::{unix_time_ns, Bus, ClockMode, Delivery, Publisher, TypedSubscriber};
-use skyhook_msgs::keys::{CLOCK, CMD_VEL, REFERENCE, STATE, TRANSITION};
+use skyhook_model::{DynamicsModel, Posterior};
+use skyhook_msgs::keys::{CLOCK, CMD_VEL, POSTERIOR, REFERENCE, REFERENCE_SET, STATE, TRANSITION};
 use skyhook_msgs::*;
 
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
+use crate::mpc::{CemConfig, CemPlanner};
 use crate::pid::{PidConfig, PidController};
 use crate::random_pilot::{PilotBounds, RandomPilot};
 use crate::reference::{PathShape, ReferenceFollower};
 
 /// What decides the velocity from the state.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone)]
 pub enum Controller {
     /// PID toward the reference path.
     Pid(PidConfig),
     /// The data-collection pilot: step noise kept in view (the reference is ignored). The
     /// seed and the node name seed its noise.
     Random { bounds: PilotBounds, seed: u64 },
+    /// CEM model-predictive control over a learned model (the `latent`, `known`, `mbrl` and
+    /// `history` controllers: which one is the model's variant).
+    Model(ModelControl),
+}
+
+/// Where a model controller's z comes from.
+#[derive(Debug, Clone, PartialEq)]
+pub enum LatentSource {
+    /// The adapter's posterior on the bus (the prior until one arrives).
+    Adapter,
+    /// A fixed distribution: the prior held for comparison, or a known cable length.
+    Fixed(Posterior),
+}
+
+#[derive(Clone)]
+pub struct ModelControl {
+    pub model: Arc<DynamicsModel>,
+    pub cem: CemConfig,
+    pub latent: LatentSource,
+    /// Seeds CEM's sampling (with the tick), so a simulation-time episode is reproducible.
+    pub seed: u64,
+}
+
+impl std::fmt::Debug for ModelControl {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("ModelControl")
+            .field("variant", &self.model.variant())
+            .field("cem", &self.cem)
+            .field("latent", &self.latent)
+            .field("seed", &self.seed)
+            .finish()
+    }
+}
+
+impl ModelControl {
+    /// Whether the controller follows the adapter's posterior.
+    pub fn uses_adapter(&self) -> bool {
+        self.latent == LatentSource::Adapter && self.model.dynamics_variable_dim() > 0
+    }
+}
+
+/// The path to follow at start-up (a message on `reference/set` replaces it).
+#[derive(Debug, Clone, PartialEq)]
+pub struct ReferenceSpec {
+    pub name: String,
+    pub waypoints: Vec<PayloadState>,
+    /// Fly the path lap after lap.
+    pub repeat: bool,
+}
+
+impl ReferenceSpec {
+    pub fn path(shape: PathShape, repeat: bool) -> Self {
+        Self {
+            name: shape.name().to_owned(),
+            waypoints: shape.waypoints(),
+            repeat,
+        }
+    }
 }
 
 #[derive(Debug, Clone)]
 pub struct PlannerOptions {
     pub controller: Controller,
-    pub path: PathShape,
-    /// Fly the path lap after lap.
-    pub repeat: bool,
+    pub reference: ReferenceSpec,
     pub control_period: Duration,
     /// Time-to-live stamped on every command.
     pub command_ttl_ms: u32,
@@ -53,8 +112,7 @@ impl Default for PlannerOptions {
     fn default() -> Self {
         Self {
             controller: Controller::Pid(PidConfig::default()),
-            path: PathShape::Circle,
-            repeat: true,
+            reference: ReferenceSpec::path(PathShape::Circle, true),
             control_period: Duration::from_millis(250),
             command_ttl_ms: 500,
             stale_after: Duration::from_millis(500),
@@ -78,19 +136,27 @@ struct Step {
 enum Pilot {
     Pid(PidController),
     Random(Box<RandomPilot>, ChaCha8Rng),
+    Model {
+        cem: Box<CemPlanner>,
+        latent: LatentSource,
+        seed: u64,
+    },
 }
 
 pub struct Planner {
     options: PlannerOptions,
     pilot: Pilot,
+    reference_name: String,
     follower: ReferenceFollower,
     previous: Option<Step>,
     history: VecDeque<HistoryStep>,
     hovering: bool,
+    /// The adapter's newest posterior and the tick of the newest transition behind it.
+    posterior: Option<(Posterior, u64)>,
 }
 
 impl Planner {
-    pub fn new(options: PlannerOptions) -> Self {
+    pub fn new(mut options: PlannerOptions) -> anyhow::Result<Self> {
         let pilot = match &options.controller {
             Controller::Pid(gains) => Pilot::Pid(PidController::new(gains.clone())),
             Controller::Random { bounds, seed } => {
@@ -102,14 +168,110 @@ impl Planner {
                     ChaCha8Rng::seed_from_u64(stream),
                 )
             }
+            Controller::Model(control) => {
+                let dz = control.model.dynamics_variable_dim();
+                if let LatentSource::Fixed(p) = &control.latent {
+                    anyhow::ensure!(
+                        dz == 0 || p.dim() == dz,
+                        "a fixed posterior of dimension {} for a model whose z has {dz}",
+                        p.dim()
+                    );
+                }
+                // Transitions carry at least the history the model conditions on.
+                options.history_steps = options
+                    .history_steps
+                    .max(control.model.config.history_steps);
+                Pilot::Model {
+                    cem: Box::new(
+                        CemPlanner::new(control.model.clone(), control.cem.clone())
+                            .context("setting up the CEM planner")?,
+                    ),
+                    latent: control.latent.clone(),
+                    seed: control.seed,
+                }
+            }
         };
-        Self {
+        anyhow::ensure!(
+            !options.reference.waypoints.is_empty(),
+            "the reference {:?} has no waypoints",
+            options.reference.name
+        );
+        Ok(Self {
             pilot,
-            follower: ReferenceFollower::new(options.path.waypoints(), options.repeat),
+            reference_name: options.reference.name.clone(),
+            follower: ReferenceFollower::new(
+                options.reference.waypoints.clone(),
+                options.reference.repeat,
+            ),
             options,
             previous: None,
             history: VecDeque::new(),
             hovering: false,
+            posterior: None,
+        })
+    }
+
+    /// Whether ticks should wait for the adapter's posterior (simulation time).
+    pub fn follows_adapter(&self) -> bool {
+        matches!(
+            &self.pilot,
+            Pilot::Model { cem, latent: LatentSource::Adapter, .. }
+                if cem.model().dynamics_variable_dim() > 0
+        )
+    }
+
+    /// Takes in the adapter's posterior; one of the wrong dimension is ignored with a warning.
+    pub fn set_posterior(&mut self, message: &LatentPosterior) {
+        if let Pilot::Model { cem, .. } = &self.pilot {
+            let dz = cem.model().dynamics_variable_dim();
+            if message.mean.len() != dz {
+                tracing::warn!(
+                    got = message.mean.len(),
+                    want = dz,
+                    "ignoring a posterior of the wrong dimension"
+                );
+                return;
+            }
+        }
+        let posterior = Posterior {
+            mean: message.mean.clone(),
+            std: message.variance.iter().map(|v| v.sqrt()).collect(),
+        };
+        self.posterior = Some((posterior, message.tick));
+    }
+
+    /// Tick of the newest transition behind the posterior in use.
+    pub fn posterior_tick(&self) -> Option<u64> {
+        self.posterior.as_ref().map(|p| p.1)
+    }
+
+    /// Replaces the reference with one from `reference/set`.
+    pub fn set_reference(&mut self, reference: &Reference, now_tick: u64) {
+        tracing::info!(
+            name = %reference.path_name,
+            waypoints = reference.waypoints.len(),
+            start_tick = reference.start_tick,
+            "new reference"
+        );
+        self.follower = ReferenceFollower::from_message(reference, now_tick);
+        self.reference_name = reference.path_name.clone();
+        if let Pilot::Model { cem, .. } = &mut self.pilot {
+            cem.reset();
+        }
+    }
+
+    /// The posterior the model controller plans with now.
+    fn current_posterior(&self, dz: usize) -> Posterior {
+        match &self.pilot {
+            Pilot::Model {
+                latent: LatentSource::Fixed(p),
+                ..
+            } => p.clone(),
+            _ => self
+                .posterior
+                .as_ref()
+                .map(|p| p.0.clone())
+                .unwrap_or_else(|| Posterior::prior(dz)),
         }
     }
 
@@ -126,8 +288,10 @@ impl Planner {
                 tracing::warn!(tick, "no fresh valid observation: hovering");
             }
             self.hovering = true;
-            if let Pilot::Pid(pid) = &mut self.pilot {
-                pid.reset();
+            match &mut self.pilot {
+                Pilot::Pid(pid) => pid.reset(),
+                Pilot::Model { cem, .. } => cem.reset(),
+                Pilot::Random(..) => {}
             }
             self.previous = None;
             self.history.clear();
@@ -137,30 +301,7 @@ impl Planner {
             tracing::info!(tick, "observations are back: resuming");
             self.hovering = false;
         }
-        let goal = self.follower.goal(0);
-        let action = match &mut self.pilot {
-            Pilot::Pid(pid) => pid.command(&state, &goal, dt),
-            Pilot::Random(pilot, rng) => pilot.command(&state, rng),
-        };
-        if tick.is_multiple_of(STATUS_EVERY_TICKS) {
-            tracing::info!(
-                tick,
-                "payload ({:.3}, {:.3}, {:.2e}), goal ({:.3}, {:.3}, {:.2e}), cost {:.2}, {}, command ({:+.2}, {:+.2}, {:+.2}) m/s",
-                state.u_frac,
-                state.v_frac,
-                state.area_frac,
-                goal.u_frac,
-                goal.v_frac,
-                goal.area_frac,
-                crate::reference::weighted_l1(&state, &goal),
-                if self.follower.started() { "on the path" } else { "going to the first waypoint" },
-                action.x_mps,
-                action.y_mps,
-                action.z_mps
-            );
-        }
-        self.follower.step(&state);
-
+        // The transition this observation completes, and the history for this step.
         let transition = match self.previous.take() {
             Some(prev) if prev.tick + 1 == tick => {
                 let t = Transition {
@@ -183,6 +324,63 @@ impl Planner {
                 None
             }
         };
+
+        let goal = self.follower.goal(0);
+        let dz = match &self.pilot {
+            Pilot::Model { cem, .. } => cem.model().dynamics_variable_dim(),
+            _ => 0,
+        };
+        let posterior = (dz > 0).then(|| self.current_posterior(dz));
+        let action = match &mut self.pilot {
+            Pilot::Pid(pid) => pid.command(&state, &goal, dt),
+            Pilot::Random(pilot, rng) => pilot.command(&state, rng),
+            Pilot::Model { cem, seed, .. } => {
+                let goals: Vec<PayloadState> = (0..cem.config().horizon)
+                    .map(|k| self.follower.goal(k))
+                    .collect();
+                let history: Vec<HistoryStep> = self.history.iter().copied().collect();
+                // One stream per tick: the same episode plans the same way.
+                let mut rng =
+                    ChaCha8Rng::seed_from_u64(*seed ^ tick.wrapping_mul(0x9e37_79b9_7f4a_7c15));
+                let prior = Posterior::prior(0);
+                match cem.plan(
+                    &state,
+                    &history,
+                    &goals,
+                    posterior.as_ref().unwrap_or(&prior),
+                    &mut rng,
+                ) {
+                    Ok(plan) => plan.action,
+                    Err(e) => {
+                        tracing::error!(tick, "planning failed, hovering: {e}");
+                        cem.reset();
+                        Velocity3::ZERO
+                    }
+                }
+            }
+        };
+        if tick.is_multiple_of(STATUS_EVERY_TICKS) {
+            let z = posterior
+                .as_ref()
+                .map(|p| format!(", z ~ N({:.2?}, σ {:.2?})", p.mean, p.std))
+                .unwrap_or_default();
+            tracing::info!(
+                tick,
+                "payload ({:.3}, {:.3}, {:.2e}), goal ({:.3}, {:.3}, {:.2e}), cost {:.2}, {}, command ({:+.2}, {:+.2}, {:+.2}) m/s{z}",
+                state.u_frac,
+                state.v_frac,
+                state.area_frac,
+                goal.u_frac,
+                goal.v_frac,
+                goal.area_frac,
+                crate::reference::weighted_l1(&state, &goal),
+                if self.follower.started() { "on the path" } else { "going to the first waypoint" },
+                action.x_mps,
+                action.y_mps,
+                action.z_mps
+            );
+        }
+        self.follower.step(&state);
         self.previous = Some(Step {
             tick,
             state,
@@ -194,9 +392,9 @@ impl Planner {
     pub fn reference_message(&self) -> Reference {
         Reference {
             header: Header::default(),
-            path_name: self.options.path.name().to_owned(),
+            path_name: self.reference_name.clone(),
             start_tick: 0,
-            waypoints: self.options.path.waypoints(),
+            waypoints: self.follower.waypoints().to_vec(),
         }
     }
 }
@@ -231,6 +429,67 @@ impl Io {
     }
 }
 
+/// What a tick reads besides the state: the adapter's posterior and new references.
+struct Inputs {
+    posteriors: Option<TypedSubscriber<LatentPosterior>>,
+    references: TypedSubscriber<Reference>,
+    /// False once a simulation-time tick waited for the adapter in vain; true again when it
+    /// publishes. While false, ticks fly on the last posterior without waiting.
+    adapter_answering: bool,
+}
+
+impl Inputs {
+    /// Takes in whatever arrived since the last tick. Returns true when the reference changed.
+    fn drain(&mut self, planner: &mut Planner, tick: u64) -> bool {
+        if let Some(posteriors) = &mut self.posteriors {
+            while let Some(p) = posteriors.try_recv() {
+                planner.set_posterior(&p.message);
+                self.adapter_answering = true;
+            }
+        }
+        let mut changed = false;
+        while let Some(r) = self.references.try_recv() {
+            planner.set_reference(&r.message, tick);
+            changed = true;
+        }
+        changed
+    }
+
+    /// Simulation time: waits (at most `POSTERIOR_WAIT` of wall time) for the posterior that
+    /// includes the transition sent at the previous tick, so an episode does not depend on
+    /// how fast the adapter ran. A silent adapter is waited for once, then flown without.
+    async fn await_posterior(&mut self, planner: &mut Planner, expected_tick: u64) {
+        let Some(posteriors) = &mut self.posteriors else {
+            return;
+        };
+        if !self.adapter_answering || planner.posterior_tick() >= Some(expected_tick) {
+            return;
+        }
+        let deadline = tokio::time::Instant::now() + POSTERIOR_WAIT;
+        loop {
+            match tokio::time::timeout_at(deadline, posteriors.recv()).await {
+                Ok(Some(p)) => {
+                    planner.set_posterior(&p.message);
+                    if p.message.tick >= expected_tick {
+                        return;
+                    }
+                }
+                _ => {
+                    tracing::warn!(
+                        expected_tick,
+                        "no posterior from the adapter: flying on the last one"
+                    );
+                    self.adapter_answering = false;
+                    return;
+                }
+            }
+        }
+    }
+}
+
+/// How long, in wall time, a simulation-time tick waits for the adapter's posterior.
+const POSTERIOR_WAIT: Duration = Duration::from_millis(1000);
+
 pub async fn run(
     bus: Bus,
     options: PlannerOptions,
@@ -241,15 +500,37 @@ pub async fn run(
         transitions: bus.publisher(TRANSITION).await?,
         reference: bus.publisher(REFERENCE).await?,
     };
-    let planner = Planner::new(options);
-    let result = match bus.clock().mode() {
+    let planner = Planner::new(options)?;
+    let mode = bus.clock().mode();
+    let posteriors = if planner.follows_adapter() {
+        let delivery = match mode {
+            ClockMode::Wall => Delivery::Latest,
+            ClockMode::Sim => Delivery::FIFO,
+        };
+        Some(
+            bus.subscriber(POSTERIOR, delivery)
+                .await
+                .context("subscribing to the posterior")?,
+        )
+    } else {
+        None
+    };
+    let inputs = Inputs {
+        posteriors,
+        references: bus
+            .subscriber(REFERENCE_SET, Delivery::FIFO)
+            .await
+            .context("subscribing to reference/set")?,
+        adapter_answering: true,
+    };
+    let result = match mode {
         ClockMode::Wall => {
             let states = bus
                 .subscriber(STATE, Delivery::Latest)
                 .await
                 .context("subscribing to the state")?;
             tokio::select! {
-                r = run_wall_clock(&bus, planner, states, &io) => r,
+                r = run_wall_clock(&bus, planner, states, inputs, &io) => r,
                 _ = shutdown => Ok(()),
             }
         }
@@ -263,7 +544,7 @@ pub async fn run(
                 .await
                 .context("subscribing to the clock")?;
             tokio::select! {
-                r = run_lockstep(planner, states, clock, &io) => r,
+                r = run_lockstep(planner, states, clock, inputs, &io) => r,
                 _ = shutdown => Ok(()),
             }
         }
@@ -276,6 +557,7 @@ async fn run_wall_clock(
     bus: &Bus,
     mut planner: Planner,
     states: TypedSubscriber<PayloadObservation>,
+    mut inputs: Inputs,
     io: &Io,
 ) -> anyhow::Result<()> {
     let clock = bus.clock().clone();
@@ -285,7 +567,8 @@ async fn run_wall_clock(
     let mut tick = 0u64;
     loop {
         clock.sleep_until_ns(tick * period_ns).await;
-        if tick.is_multiple_of(reference_every) {
+        let changed = inputs.drain(&mut planner, tick);
+        if changed || tick.is_multiple_of(reference_every) {
             io.reference.publish(planner.reference_message()).await?;
         }
         let fresh = states.latest().map(|r| r.message).filter(|o| {
@@ -314,10 +597,13 @@ async fn run_lockstep(
     mut planner: Planner,
     mut states: TypedSubscriber<PayloadObservation>,
     mut clock: TypedSubscriber<Clock>,
+    mut inputs: Inputs,
     io: &Io,
 ) -> anyhow::Result<()> {
     let mut answered: Option<(u64, Velocity3)> = None;
     let mut reference_sent = false;
+    // Tick of the newest transition sent, which the next plan's posterior should include.
+    let mut transition_sent: Option<u64> = None;
     while let Some(r) = clock.recv().await {
         let tick = r.message.tick;
         let t_k = r.message.header.stamp.sim_time_ns;
@@ -325,7 +611,8 @@ async fn run_lockstep(
             wall_time_ns: unix_time_ns(),
             sim_time_ns: t_k,
         };
-        if !reference_sent {
+        let changed = inputs.drain(&mut planner, tick);
+        if !reference_sent || changed {
             io.reference
                 .publish_stamped(planner.reference_message(), stamp)
                 .await?;
@@ -348,8 +635,14 @@ async fn run_lockstep(
                 break;
             }
         }
+        if let Some(expected) = transition_sent {
+            inputs.await_posterior(&mut planner, expected).await;
+        }
         let fresh = observation.filter(|o| o.valid).map(|o| o.state);
         let (velocity, transition) = planner.decide(tick, fresh);
+        if let Some(t) = &transition {
+            transition_sent = Some(t.tick);
+        }
         io.send(
             tick,
             velocity,

@@ -1,7 +1,10 @@
 //! Reference paths as the authors define them, in normalised image units (u/W, v/H, area/(W·H)),
 //! one waypoint per control step (`tello_pendulum_controller.py`, `mpc_utils.py`).
 
-use skyhook_msgs::PayloadState;
+use std::path::{Path, PathBuf};
+
+use serde::Deserialize;
+use skyhook_msgs::{PayloadState, Reference, Validate, MAX_REFERENCE_WAYPOINTS};
 
 /// The authors' normalisation statistics of the state (u, v, area fraction).
 pub const STATE_STD: [f64; 3] = [0.14432168, 0.13761707, 0.00088461];
@@ -92,6 +95,91 @@ fn figure8() -> Vec<PayloadState> {
         .collect()
 }
 
+/// A waypoint file that cannot be used.
+#[derive(Debug, thiserror::Error)]
+pub enum WaypointFileError {
+    #[error("reading waypoints {path}: {source}")]
+    Read {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    #[error("waypoints {path}: {reason}")]
+    Invalid { path: PathBuf, reason: String },
+}
+
+/// A reference read from a file.
+#[derive(Debug, Clone, PartialEq)]
+pub struct WaypointFile {
+    pub name: String,
+    pub repeat: bool,
+    pub waypoints: Vec<PayloadState>,
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct WaypointToml {
+    #[serde(default = "default_waypoint_name")]
+    name: String,
+    #[serde(default)]
+    repeat: bool,
+    waypoints: Vec<[f64; 3]>,
+}
+
+fn default_waypoint_name() -> String {
+    "waypoints".into()
+}
+
+impl WaypointFile {
+    /// Reads a TOML file: `name` (optional), `repeat` (optional, default false) and
+    /// `waypoints = [[u_frac, v_frac, area_frac], ...]`, one per control step, in the authors'
+    /// normalised image units (u, v within 0..1, area a positive fraction of the image).
+    pub fn load(path: &Path) -> Result<Self, WaypointFileError> {
+        let text = std::fs::read_to_string(path).map_err(|source| WaypointFileError::Read {
+            path: path.to_owned(),
+            source,
+        })?;
+        Self::parse(&text).map_err(|reason| WaypointFileError::Invalid {
+            path: path.to_owned(),
+            reason,
+        })
+    }
+
+    pub fn parse(text: &str) -> Result<Self, String> {
+        let file: WaypointToml = toml::from_str(text).map_err(|e| e.to_string())?;
+        if file.waypoints.is_empty() || file.waypoints.len() > MAX_REFERENCE_WAYPOINTS {
+            return Err(format!(
+                "{} waypoints; between 1 and {MAX_REFERENCE_WAYPOINTS} are allowed",
+                file.waypoints.len()
+            ));
+        }
+        let mut waypoints = Vec::with_capacity(file.waypoints.len());
+        for (i, w) in file.waypoints.iter().enumerate() {
+            let state = PayloadState::from_array(*w);
+            state
+                .validate()
+                .map_err(|e| format!("waypoints[{i}]: {e}"))?;
+            let in_image = (0.0..=1.0).contains(&state.u_frac)
+                && (0.0..=1.0).contains(&state.v_frac)
+                && state.area_frac > 0.0
+                && state.area_frac < 1.0;
+            if !in_image {
+                return Err(format!(
+                    "waypoints[{i}] = {w:?} is outside the image (u and v within 0..1, area within 0..1 exclusive)"
+                ));
+            }
+            waypoints.push(state);
+        }
+        if file.name.is_empty() || file.name.len() > 64 {
+            return Err("name must have 1 to 64 characters".into());
+        }
+        Ok(Self {
+            name: file.name,
+            repeat: file.repeat,
+            waypoints,
+        })
+    }
+}
+
 /// The authors' cost: L1 distance weighted by 1/std per axis.
 pub fn weighted_l1(a: &PayloadState, b: &PayloadState) -> f64 {
     let (a, b) = (a.to_array(), b.to_array());
@@ -122,6 +210,27 @@ impl ReferenceFollower {
         }
     }
 
+    /// Follows a reference message: with `start_tick` 0 the first waypoint is held until
+    /// reached; otherwise waypoint `i` applies at tick `start_tick + i` and the follower joins
+    /// at `now_tick` (a moving target sends one waypoint stamped with the current tick). The
+    /// last waypoint is held once the list runs out.
+    pub fn from_message(reference: &Reference, now_tick: u64) -> Self {
+        let mut follower = Self::new(reference.waypoints.clone(), false);
+        if reference.start_tick > 0 {
+            follower.started = true;
+            follower.index = now_tick.saturating_sub(reference.start_tick) as usize;
+        }
+        follower
+    }
+
+    pub fn waypoints(&self) -> &[PayloadState] {
+        &self.waypoints
+    }
+
+    pub fn repeats(&self) -> bool {
+        self.repeat
+    }
+
     pub fn started(&self) -> bool {
         self.started
     }
@@ -130,8 +239,12 @@ impl ReferenceFollower {
         !self.repeat && self.index >= self.waypoints.len()
     }
 
-    /// The waypoint `ahead` steps from now (0 = the current goal).
+    /// The waypoint `ahead` steps from now (0 = the current goal). Until the first waypoint
+    /// is reached every goal is the first waypoint: the path's clock has not started.
     pub fn goal(&self, ahead: usize) -> PayloadState {
+        if !self.started {
+            return self.waypoints[0];
+        }
         let n = self.waypoints.len();
         let i = self.index + ahead;
         if self.repeat {
@@ -161,6 +274,33 @@ impl ReferenceFollower {
     }
 }
 
+/// How a flight tracked a reference, as the planner saw it: the follower replayed over the
+/// state observed at each tick, each state compared with the goal the previous tick aimed at.
+/// Ticks before the path started, and ticks after a missing observation, are not scored.
+/// Returns `(tick, distance)` pairs in the units of `distance`.
+pub fn tracking_errors(
+    waypoints: Vec<PayloadState>,
+    repeat: bool,
+    states: &std::collections::BTreeMap<u64, PayloadState>,
+    distance: impl Fn(&PayloadState, &PayloadState) -> f64,
+) -> Vec<(u64, f64)> {
+    let mut follower = ReferenceFollower::new(waypoints, repeat);
+    let mut aimed: Option<(u64, PayloadState)> = None;
+    let mut out = Vec::new();
+    for (&tick, state) in states {
+        if let Some((t, goal)) = aimed.take() {
+            if t + 1 == tick {
+                out.push((tick, distance(state, &goal)));
+            }
+        }
+        if follower.started() && !follower.finished() {
+            aimed = Some((tick, follower.goal(0)));
+        }
+        follower.step(state);
+    }
+    out
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -179,6 +319,99 @@ mod tests {
             (lo * 307200.0 - 152.0).abs() < 2.0 && (hi * 307200.0 - 654.0).abs() < 2.0,
             "{lo} {hi}"
         );
+    }
+
+    #[test]
+    fn goals_ahead_wait_for_the_path_to_start() {
+        let mut f = ReferenceFollower::new(PathShape::Circle.waypoints(), true);
+        let w = PathShape::Circle.waypoints();
+        assert_eq!(
+            f.goal(3),
+            w[0],
+            "not started: every goal is the first waypoint"
+        );
+        f.step(&w[0]);
+        assert_eq!(f.goal(3), w[4]);
+    }
+
+    #[test]
+    fn waypoint_files_are_read_and_bad_ones_named() {
+        let f = WaypointFile::parse(
+            "name = \"line\"\nwaypoints = [[0.4, 0.5, 0.0007], [0.5, 0.5, 0.0007]]",
+        )
+        .unwrap();
+        assert_eq!(f.waypoints.len(), 2);
+        assert!(!f.repeat);
+        let err = WaypointFile::parse("waypoints = [[0.4, 0.5, 0.0007], [1.5, 0.5, 0.0007]]")
+            .unwrap_err();
+        assert!(err.contains("waypoints[1]"), "{err}");
+        let err = WaypointFile::parse("waypoints = []").unwrap_err();
+        assert!(err.contains("0 waypoints"), "{err}");
+        let err = WaypointFile::parse("waypoints = [[0.4, nan, 0.0007]]").unwrap_err();
+        assert!(err.contains("v_frac"), "{err}");
+        assert!(WaypointFile::parse("waypoint = [[0.4, 0.5, 0.0007]]").is_err());
+    }
+
+    #[test]
+    fn live_references_are_time_indexed_from_their_start_tick() {
+        let reference = Reference {
+            header: Default::default(),
+            path_name: "live".into(),
+            start_tick: 10,
+            waypoints: PathShape::Circle.waypoints()[..5].to_vec(),
+        };
+        let f = ReferenceFollower::from_message(&reference, 12);
+        assert!(f.started());
+        assert_eq!(f.goal(0), reference.waypoints[2]);
+        assert_eq!(
+            f.goal(10),
+            reference.waypoints[4],
+            "the last waypoint is held"
+        );
+        let held = ReferenceFollower::from_message(
+            &Reference {
+                start_tick: 0,
+                ..reference.clone()
+            },
+            12,
+        );
+        assert!(!held.started());
+    }
+
+    #[test]
+    fn tracking_errors_compare_each_state_with_the_goal_aimed_at() {
+        let w = PathShape::Circle.waypoints();
+        // Reaches waypoint 0 at tick 2; from then on each state is the goal the previous
+        // tick aimed at (waypoint k at tick k + 3), except at tick 5, 0.1 off in u. Tick 8 is
+        // missing: the planner hovers and the path's clock pauses, one tick later after it.
+        let mut states = std::collections::BTreeMap::new();
+        states.insert(0, state(0.1, 0.1, MEAN_AREA_FRAC));
+        states.insert(1, state(0.5, 0.1, MEAN_AREA_FRAC));
+        states.insert(2, w[0]);
+        states.insert(3, w[0]);
+        for tick in 4..12u64 {
+            let k = match tick {
+                8 => continue,
+                t if t < 8 => t - 3,
+                t => t - 4,
+            };
+            let mut s = w[k as usize];
+            if tick == 5 {
+                s.u_frac += 0.1;
+            }
+            states.insert(tick, s);
+        }
+        let errors = tracking_errors(w, true, &states, |a, b| (a.u_frac - b.u_frac).abs());
+        let ticks: Vec<u64> = errors.iter().map(|e| e.0).collect();
+        assert_eq!(
+            ticks,
+            vec![4, 5, 6, 7, 10, 11],
+            "scored once the path has started, never across the gap"
+        );
+        for (tick, e) in errors {
+            let want = if tick == 5 { 0.1 } else { 0.0 };
+            assert!((e - want).abs() < 1e-12, "tick {tick}: {e}");
+        }
     }
 
     #[test]

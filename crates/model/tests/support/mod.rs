@@ -5,7 +5,7 @@ use skyhook_sim::scenario::Scenario;
 
 /// `minutes` of random-pilot flight with a `cable_length_m` cable in the default scenario.
 pub fn sim_recording(cable_length_m: f64, minutes: f64, seed: u64) -> Recording {
-    skyhook_model::simulated::random_pilot_recording(
+    skyhook_planner::simulated::random_pilot_recording(
         &Scenario::default_scenario(),
         cable_length_m,
         minutes,

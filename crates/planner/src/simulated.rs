@@ -1,13 +1,13 @@
-//! Training data from the simulator in process (feature `simulated-flights`): the
+//! Training data from the simulator in process: the
 //! data-collection pilot flying [`skyhook_sim::offline::fly`], the camera's exact projection
 //! standing in for vision. Quick data for tests and benchmarks; `skyhook collect` flies the
 //! same pilot through the real processes.
 
 use rand::SeedableRng;
-use skyhook_planner::random_pilot::{PilotBounds, RandomPilot};
+use skyhook_model::{Recording, TaskLabel};
 use skyhook_sim::scenario::{Param, Scenario};
 
-use crate::dataset::{Recording, TaskLabel};
+use crate::random_pilot::{PilotBounds, RandomPilot};
 
 /// `minutes` of random-pilot flight in `scenario` with a `cable_length_m` cable, from `seed`
 /// (which replaces the scenario's).

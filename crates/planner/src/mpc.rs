@@ -1,0 +1,353 @@
+//! Model-predictive control with the cross-entropy method over the learned ensemble (the
+//! paper's eq. mpc, with PETS' trajectory sampling).
+//!
+//! Each control tick: candidate action sequences of `horizon` steps are drawn from a diagonal
+//! Gaussian (warm-started from the previous tick's solution shifted by one step), clipped to
+//! the action bounds, and scored by propagating `particles` particles per candidate through
+//! the ensemble. Particle `p` stays with member `p mod members` for the whole horizon (PETS'
+//! TS∞) and carries its own draw of z from the current posterior; the next state is sampled
+//! from that member's Gaussian. Particles' z and noise draws are shared by every candidate of
+//! a tick (common random numbers), so candidates are compared on the same futures. The cost
+//! of a candidate is the mean over its particles of the summed distance of the predicted
+//! payload state to the next `horizon` reference points. After each iteration the Gaussian is
+//! refitted to the `elites` best candidates; the command is the first step of the final mean.
+//!
+//! Where this follows PETS rather than the authors' code (which starts from uniform samples
+//! without a warm start, re-draws z at every model call, averages members and returns the best
+//! elite): warm start, TS∞ particles with z fixed per particle, and the elite mean, as the
+//! issue and PETS specify. docs/ARCHITECTURE.md lists the differences.
+
+use std::sync::Arc;
+
+use rand::Rng;
+use rand_distr::StandardNormal;
+use serde::{Deserialize, Serialize};
+use skyhook_model::{DynamicsModel, ModelError, Posterior};
+use skyhook_msgs::{HistoryStep, PayloadState, Velocity3};
+
+use crate::reference::weighted_l1;
+
+/// How far a predicted state is from a reference point.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case")]
+pub enum TrackingCost {
+    /// The authors' cost: L1 over (u, v, area) weighted by 1/std of their data.
+    WeightedL1,
+    /// Euclidean distance in the image, pixels (area ignored).
+    Pixels { width_px: f64, height_px: f64 },
+}
+
+impl TrackingCost {
+    pub fn of(&self, state: &PayloadState, goal: &PayloadState) -> f64 {
+        match *self {
+            TrackingCost::WeightedL1 => weighted_l1(state, goal),
+            TrackingCost::Pixels {
+                width_px,
+                height_px,
+            } => ((state.u_frac - goal.u_frac) * width_px)
+                .hypot((state.v_frac - goal.v_frac) * height_px),
+        }
+    }
+}
+
+/// The cross-entropy method's settings. Defaults are the paper's (horizon 5, 50 samples,
+/// 10 elites, 3 iterations) and PETS' (20 particles, initial std a quarter of the action
+/// range).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct CemConfig {
+    pub horizon: usize,
+    pub samples: usize,
+    pub elites: usize,
+    pub iterations: usize,
+    /// Particles per candidate; a multiple of the ensemble's members.
+    pub particles: usize,
+    /// Every axis of every command is clipped to ±this.
+    pub action_bound_mps: f64,
+    /// Standard deviation of the first iteration's samples, per axis.
+    pub initial_std_mps: f64,
+    pub cost: TrackingCost,
+    /// Sample each particle's next state from its member's Gaussian (PETS); off propagates
+    /// the member's mean.
+    pub sample_next_state: bool,
+}
+
+impl Default for CemConfig {
+    fn default() -> Self {
+        Self {
+            horizon: 5,
+            samples: 50,
+            elites: 10,
+            iterations: 3,
+            particles: 20,
+            action_bound_mps: 0.8,
+            initial_std_mps: 0.4,
+            cost: TrackingCost::WeightedL1,
+            sample_next_state: true,
+        }
+    }
+}
+
+impl CemConfig {
+    /// Checks the settings against an ensemble of `members`.
+    pub fn check(&self, members: usize) -> Result<(), String> {
+        if self.horizon == 0 || self.samples == 0 || self.iterations == 0 {
+            return Err("CEM horizon, samples and iterations must be at least 1".into());
+        }
+        if self.elites == 0 || self.elites > self.samples {
+            return Err(format!(
+                "CEM elites must be within 1..={} (the samples), got {}",
+                self.samples, self.elites
+            ));
+        }
+        if self.particles == 0 || !self.particles.is_multiple_of(members) {
+            return Err(format!(
+                "CEM particles ({}) must be a positive multiple of the ensemble's {members} members",
+                self.particles
+            ));
+        }
+        if !(self.action_bound_mps.is_finite() && self.action_bound_mps > 0.0) {
+            return Err(format!(
+                "the action bound must be positive, got {} m/s",
+                self.action_bound_mps
+            ));
+        }
+        if !(self.initial_std_mps.is_finite() && self.initial_std_mps > 0.0) {
+            return Err(format!(
+                "the initial std must be positive, got {} m/s",
+                self.initial_std_mps
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// One tick's solution.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Plan {
+    pub action: Velocity3,
+    /// The lowest mean predicted cost of any candidate scored, in the cost's units summed
+    /// over the horizon.
+    pub predicted_cost: f64,
+    /// The final mean, one `[x, y, z]` m/s per horizon step.
+    pub sequence: Vec<[f64; 3]>,
+}
+
+/// CEM over one learned model, keeping the warm start between ticks.
+pub struct CemPlanner {
+    model: Arc<DynamicsModel>,
+    config: CemConfig,
+    warm_start: Option<Vec<[f64; 3]>>,
+}
+
+const STATE: usize = 3;
+const ACTION: usize = 3;
+
+impl CemPlanner {
+    pub fn new(model: Arc<DynamicsModel>, config: CemConfig) -> Result<Self, ModelError> {
+        config
+            .check(model.config.members)
+            .map_err(ModelError::Config)?;
+        let expected = (STATE + ACTION) * (1 + model.config.history_steps);
+        if model.conditioning_dim() != expected {
+            return Err(ModelError::Shape(format!(
+                "the planner expects {expected} conditioning columns, the model has {}",
+                model.conditioning_dim()
+            )));
+        }
+        Ok(Self {
+            model,
+            config,
+            warm_start: None,
+        })
+    }
+
+    pub fn config(&self) -> &CemConfig {
+        &self.config
+    }
+
+    pub fn model(&self) -> &DynamicsModel {
+        &self.model
+    }
+
+    /// Starts the next plan from `sequence` shifted by one step, as if this planner had
+    /// produced it (e.g. another planner's solution).
+    pub fn warm_start_from(&mut self, sequence: &[[f64; 3]]) {
+        self.warm_start = Some(sequence.to_vec());
+    }
+
+    /// Forgets the warm start (after a hover, a new reference).
+    pub fn reset(&mut self) {
+        self.warm_start = None;
+    }
+
+    /// Plans from `state` with earlier steps `history` (most recent first) toward `goals`
+    /// (one per horizon step: the reference points the next states should reach), with z
+    /// drawn from `posterior` (ignored by models without a dynamics variable).
+    pub fn plan(
+        &mut self,
+        state: &PayloadState,
+        history: &[HistoryStep],
+        goals: &[PayloadState],
+        posterior: &Posterior,
+        rng: &mut impl Rng,
+    ) -> Result<Plan, ModelError> {
+        let c = &self.config;
+        let (h, n) = (c.horizon, c.samples);
+        if goals.len() != h {
+            return Err(ModelError::Shape(format!(
+                "{} goals for a horizon of {h}",
+                goals.len()
+            )));
+        }
+        let model = &*self.model;
+        let members = model.config.members;
+        let per_member = c.particles / members;
+        let rows = n * per_member;
+        let dz = model.dynamics_variable_dim();
+        if dz > 0 && posterior.dim() != dz {
+            return Err(ModelError::Shape(format!(
+                "a posterior of dimension {} for a model whose z has {dz}",
+                posterior.dim()
+            )));
+        }
+        let hist_steps = model.config.history_steps;
+        let cd = model.conditioning_dim();
+        let bound = c.action_bound_mps;
+
+        // Draws shared by every candidate: z per particle, state noise per particle and step.
+        let particle_z: Vec<f32> = (0..members * per_member * dz)
+            .map(|i| {
+                let j = i % dz;
+                let e: f64 = rng.sample(StandardNormal);
+                (posterior.mean[j] + posterior.std[j] * e) as f32
+            })
+            .collect();
+        let mut z = Vec::with_capacity(members * rows * dz);
+        for m in 0..members {
+            for _ in 0..n {
+                let at = m * per_member * dz;
+                z.extend_from_slice(&particle_z[at..at + per_member * dz]);
+            }
+        }
+        let noise: Vec<f64> = (0..members * per_member * h * STATE)
+            .map(|_| {
+                if c.sample_next_state {
+                    rng.sample(StandardNormal)
+                } else {
+                    0.0
+                }
+            })
+            .collect();
+
+        // The starting history, padded as in training (oldest state, zero action).
+        let mut start_row = Vec::with_capacity(cd);
+        let history: Vec<([f64; 3], [f64; 3])> = history
+            .iter()
+            .map(|s| (s.state.to_array(), s.action.to_array()))
+            .collect();
+        model.layout().observed_row(
+            state.to_array(),
+            [0.0; ACTION],
+            &history,
+            None,
+            &mut start_row,
+        );
+        start_row.truncate(cd);
+
+        let mut mean: Vec<[f64; 3]> = match self.warm_start.take() {
+            Some(prev) if prev.len() == h => {
+                let mut shifted: Vec<[f64; 3]> = prev[1..].to_vec();
+                shifted.push([0.0; 3]);
+                shifted
+            }
+            _ => vec![[0.0; 3]; h],
+        };
+        let mut std = vec![[c.initial_std_mps; 3]; h];
+        let mut candidates = vec![[0.0f64; 3]; n * h];
+        let mut conditioning = vec![0.0f64; members * rows * cd];
+        let mut cost = vec![0.0f64; n];
+        let mut best_cost = f64::INFINITY;
+        for _ in 0..c.iterations {
+            for (i, a) in candidates.iter_mut().enumerate() {
+                let t = i % h;
+                for k in 0..ACTION {
+                    let e: f64 = rng.sample(StandardNormal);
+                    a[k] = (mean[t][k] + std[t][k] * e).clamp(-bound, bound);
+                }
+            }
+            // Every (member, candidate, particle) row starts at the current state.
+            for row in conditioning.chunks_exact_mut(cd) {
+                row.copy_from_slice(&start_row);
+            }
+            cost.iter_mut().for_each(|v| *v = 0.0);
+            for (t, goal) in goals.iter().enumerate() {
+                for m in 0..members {
+                    for cand in 0..n {
+                        let a = candidates[cand * h + t];
+                        for k in 0..per_member {
+                            let at = ((m * n + cand) * per_member + k) * cd;
+                            conditioning[at + STATE..at + STATE + ACTION].copy_from_slice(&a);
+                        }
+                    }
+                }
+                let prediction = model.predict_per_member(&conditioning, &z)?;
+                for m in 0..members {
+                    for (cand, cand_cost) in cost.iter_mut().enumerate() {
+                        for k in 0..per_member {
+                            let r = cand * per_member + k;
+                            let at = (m * rows + r) * cd;
+                            let row = &mut conditioning[at..at + cd];
+                            let delta = prediction.mean(m, r);
+                            let var = prediction.variance(m, r);
+                            let eps = &noise[((m * per_member + k) * h + t) * STATE..][..STATE];
+                            let mut next = [0.0; STATE];
+                            for d in 0..STATE {
+                                next[d] = row[d] + delta[d] + var[d].sqrt() * eps[d];
+                            }
+                            // In the image (the authors clip to the observation limits).
+                            next[0] = next[0].clamp(0.0, 1.0);
+                            next[1] = next[1].clamp(0.0, 1.0);
+                            next[2] = next[2].max(0.0);
+                            *cand_cost += c.cost.of(&PayloadState::from_array(next), goal)
+                                / c.particles as f64;
+                            // Shift the history: (s_t, a_t) becomes the most recent step.
+                            if hist_steps > 0 {
+                                row.copy_within(0..(STATE + ACTION) * hist_steps, STATE + ACTION);
+                            }
+                            row[..STATE].copy_from_slice(&next);
+                        }
+                    }
+                }
+            }
+            let mut order: Vec<usize> = (0..n).collect();
+            order.sort_by(|a, b| cost[*a].total_cmp(&cost[*b]));
+            best_cost = best_cost.min(cost[order[0]]);
+            let elites = &order[..c.elites];
+            for t in 0..h {
+                for k in 0..ACTION {
+                    let values = elites.iter().map(|e| candidates[e * h + t][k]);
+                    let mu = values.clone().sum::<f64>() / c.elites as f64;
+                    let var = if c.elites > 1 {
+                        values.map(|v| (v - mu) * (v - mu)).sum::<f64>() / (c.elites - 1) as f64
+                    } else {
+                        0.0
+                    };
+                    mean[t][k] = mu;
+                    std[t][k] = var.sqrt();
+                }
+            }
+        }
+        let first = mean[0].map(|v| v.clamp(-bound, bound));
+        self.warm_start = Some(mean.clone());
+        Ok(Plan {
+            action: Velocity3 {
+                x_mps: first[0],
+                y_mps: first[1],
+                z_mps: first[2],
+            },
+            predicted_cost: best_cost,
+            sequence: mean,
+        })
+    }
+}

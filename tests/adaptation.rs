@@ -1,0 +1,369 @@
+//! Online adaptation through the real processes (issue 6): a small latent model trained on
+//! simulated 18 cm and 30 cm flights, then `sim` (30 cm cable), `vision`, `adapter` and
+//! `planner --controller latent` flying the circle over Zenoh in simulation time.
+//!
+//! - The posterior's mean leaves the prior toward the 30 cm task and settles, and the same
+//!   controller tracks better with it than with z held at the prior, on the same seeds.
+//! - Killing the adapter mid-flight leaves the planner flying on its last posterior; a new
+//!   adapter starts from the prior and adapts again.
+
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+use std::sync::OnceLock;
+use std::time::Duration;
+
+use skyhook_bus::{ClockMode, Delivery};
+use skyhook_integration_tests::*;
+use skyhook_model::{train, Dataset, ModelConfig, TrainConfig, Variant};
+use skyhook_msgs::keys::{CMD_VEL, POSTERIOR, TRANSITION};
+use skyhook_msgs::{LatentPosterior, PayloadState};
+use skyhook_planner::mpc::TrackingCost;
+use skyhook_planner::reference::{tracking_errors, PathShape};
+use skyhook_sim::scenario::Scenario;
+
+const TICKS: u64 = 200;
+const CABLE_M: f64 = 0.30;
+
+/// One flight at a time: they share two cores, and each is lockstep.
+static FLIGHTS: tokio::sync::Mutex<()> = tokio::sync::Mutex::const_new(());
+
+struct Trained {
+    path: PathBuf,
+    /// Meta-training posteriors' means of the 18 cm and 30 cm tasks.
+    mu18: f64,
+    mu30: f64,
+}
+
+/// Three minutes of random-pilot flight per cable, a small latent model, saved once per run.
+fn model() -> &'static Trained {
+    static MODEL: OnceLock<Trained> = OnceLock::new();
+    MODEL.get_or_init(|| {
+        let scenario = Scenario::default_scenario();
+        let recordings = [(0.18, 1), (0.30, 2)]
+            .iter()
+            .map(|&(cable, seed)| {
+                let r =
+                    skyhook_planner::simulated::random_pilot_recording(&scenario, cable, 3.0, seed);
+                (PathBuf::from(format!("cable-{cable}.npz")), r)
+            })
+            .collect();
+        let data = Dataset::from_recordings(recordings).unwrap();
+        let config = ModelConfig {
+            hidden_width: 64,
+            hidden_layers: 3,
+            ..ModelConfig::paper(Variant::Latent)
+        };
+        let options = TrainConfig {
+            batch_size: 64,
+            max_epochs: 100,
+            steps_per_epoch: Some(40),
+            ..TrainConfig::default()
+        };
+        let model = train(&data, &config, &options, |_| {}).unwrap();
+        let dir = std::env::temp_dir().join(format!("skyhook-adaptation-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("latent.skyhook");
+        model.save(&path).unwrap();
+        let mu = |i: usize| model.tasks[i].posterior.as_ref().unwrap().mean[0];
+        Trained {
+            path,
+            mu18: mu(0),
+            mu30: mu(1),
+        }
+    })
+}
+
+struct Flight {
+    /// The payload state at each tick, from the planner's transitions.
+    states: BTreeMap<u64, PayloadState>,
+    posteriors: Vec<LatentPosterior>,
+    commands: usize,
+    planner_log: String,
+}
+
+impl Flight {
+    /// Mean pixel distance to the reference, as the planner's follower saw it.
+    fn tracking_error_px(&self) -> f64 {
+        let px = TrackingCost::Pixels {
+            width_px: 640.0,
+            height_px: 480.0,
+        };
+        let errors = tracking_errors(PathShape::Circle.waypoints(), true, &self.states, |a, b| {
+            px.of(a, b)
+        });
+        assert!(
+            errors.len() > TICKS as usize / 2,
+            "only {} ticks scored: the path never started or the payload left the view",
+            errors.len()
+        );
+        errors.iter().map(|e| e.1).sum::<f64>() / errors.len() as f64
+    }
+}
+
+/// What happens to the adapter during a flight.
+#[derive(Clone, Copy, PartialEq)]
+enum AdapterFate {
+    Runs,
+    /// SIGKILLed once a posterior behind this tick arrives, restarted `ticks` later.
+    KilledAt {
+        tick: u64,
+        restart_after: u64,
+    },
+}
+
+async fn fly(seed: u64, planner_posterior: &str, fate: AdapterFate) -> Flight {
+    let _one_at_a_time = FLIGHTS.lock().await;
+    let model = model();
+    let model_path = model.path.to_str().unwrap();
+    let hub = Hub::start().await;
+    let drone = unique_drone("adapt");
+    let bus = hub.join(&drone, ClockMode::Sim).await;
+    let mut transitions = bus
+        .subscriber(TRANSITION, Delivery::Fifo { capacity: 4096 })
+        .await
+        .unwrap();
+    let mut posteriors = bus
+        .subscriber(POSTERIOR, Delivery::Fifo { capacity: 4096 })
+        .await
+        .unwrap();
+    let mut commands = bus
+        .subscriber(CMD_VEL, Delivery::Fifo { capacity: 4096 })
+        .await
+        .unwrap();
+    let adapter_args = ["--model", model_path, "--seed", "3"];
+    let vision = NodeProcess::start("skyhook-vision", &[], &hub, &drone, ClockMode::Sim);
+    let mut adapter = Some(NodeProcess::start(
+        "skyhook-adapter",
+        &adapter_args,
+        &hub,
+        &drone,
+        ClockMode::Sim,
+    ));
+    let seed_arg = seed.to_string();
+    let planner = NodeProcess::start_logged(
+        "skyhook-planner",
+        &[
+            "--controller",
+            "latent",
+            "--model",
+            model_path,
+            "--posterior",
+            planner_posterior,
+            "--seed",
+            &seed_arg,
+        ],
+        &hub,
+        &drone,
+        ClockMode::Sim,
+    );
+    for node in ["vision", "adapter", "planner"] {
+        wait_alive(&bus, &drone, node, Duration::from_secs(20)).await;
+    }
+    let ticks_arg = TICKS.to_string();
+    let cable_arg = CABLE_M.to_string();
+    let mut sim = NodeProcess::start(
+        "skyhook-sim",
+        &[
+            "--seed",
+            &seed_arg,
+            "--ticks",
+            &ticks_arg,
+            "--cable-length-m",
+            &cable_arg,
+            "--command-timeout-s",
+            "30",
+        ],
+        &hub,
+        &drone,
+        ClockMode::Sim,
+    );
+
+    let mut flight = Flight {
+        states: BTreeMap::new(),
+        posteriors: Vec::new(),
+        commands: 0,
+        planner_log: String::new(),
+    };
+    let mut restart_at = None;
+    let deadline = tokio::time::Instant::now() + Duration::from_secs(240);
+    loop {
+        tokio::select! {
+            status = sim.child.wait() => {
+                assert!(status.unwrap().success(), "the sim failed");
+                break;
+            }
+            Some(p) = posteriors.recv() => {
+                let p = p.message;
+                if let AdapterFate::KilledAt { tick, restart_after } = fate {
+                    if p.tick >= tick && restart_at.is_none() {
+                        if let Some(a) = adapter.take() {
+                            nix::sys::signal::kill(
+                                nix::unistd::Pid::from_raw(a.pid() as i32),
+                                nix::sys::signal::Signal::SIGKILL,
+                            )
+                            .unwrap();
+                            drop(a);
+                            restart_at = Some(tick + restart_after);
+                        }
+                    }
+                }
+                flight.posteriors.push(p);
+            }
+            Some(t) = transitions.recv() => {
+                let t = t.message;
+                flight.states.insert(t.tick, t.state);
+                flight.states.insert(t.tick + 1, t.next_state);
+                if restart_at.is_some_and(|at| t.tick >= at) && adapter.is_none() {
+                    restart_at = Some(u64::MAX);
+                    adapter = Some(NodeProcess::start(
+                        "skyhook-adapter",
+                        &adapter_args,
+                        &hub,
+                        &drone,
+                        ClockMode::Sim,
+                    ));
+                }
+            }
+            Some(_) = commands.recv() => flight.commands += 1,
+            _ = tokio::time::sleep_until(deadline) => panic!("the flight did not finish in 240 s"),
+        }
+    }
+    // What is still in flight on the bus.
+    while let Some(p) = posteriors.recv_timeout(Duration::from_millis(300)).await {
+        flight.posteriors.push(p.message);
+    }
+    while let Some(t) = transitions.recv_timeout(Duration::from_millis(100)).await {
+        flight.states.insert(t.message.tick, t.message.state);
+        flight
+            .states
+            .insert(t.message.tick + 1, t.message.next_state);
+    }
+    while commands.try_recv().is_some() {
+        flight.commands += 1;
+    }
+    planner.interrupt();
+    let (_, log) = planner.finish(Duration::from_secs(10)).await;
+    flight.planner_log = log;
+    if let Some(a) = adapter {
+        a.stop().await;
+    }
+    vision.stop().await;
+    bus.close().await;
+    hub.close().await;
+    flight
+}
+
+fn mean_of(posteriors: &[LatentPosterior]) -> Vec<f64> {
+    posteriors.iter().map(|p| p.mean[0]).collect()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn adapting_the_posterior_online_tracks_the_circle_better_than_the_prior() {
+    let m = model();
+    assert!(
+        (m.mu18 - m.mu30).abs() > 0.5,
+        "the trained tasks must separate for this test to mean anything: μ18 {:.2}, μ30 {:.2}",
+        m.mu18,
+        m.mu30
+    );
+    let (mut adapted_px, mut prior_px) = (0.0, 0.0);
+    for seed in [11u64, 12] {
+        let adapted = fly(seed, "adapter", AdapterFate::Runs).await;
+        let held = fly(seed, "prior", AdapterFate::Runs).await;
+
+        let (a, p) = (adapted.tracking_error_px(), held.tracking_error_px());
+        eprintln!("seed {seed}: tracking error {a:.1} px adapted, {p:.1} px at the prior");
+        // The posterior leaves the prior toward the 30 cm task and settles.
+        let mu = mean_of(&adapted.posteriors);
+        let last = adapted
+            .posteriors
+            .last()
+            .expect("posteriors were published");
+        let final_mu = last.mean[0];
+        let final_sigma = last.variance[0].sqrt();
+        assert!(
+            final_mu.abs() > 2.0 * final_sigma,
+            "seed {seed}: the posterior N({final_mu:.2}, {final_sigma:.2}²) still covers the prior's mean"
+        );
+        assert!(
+            (final_mu - m.mu30).abs() < (final_mu - m.mu18).abs(),
+            "seed {seed}: μ = {final_mu:.2} is nearer the 18 cm task ({:.2}) than the 30 cm one ({:.2})",
+            m.mu18,
+            m.mu30
+        );
+        eprintln!(
+            "seed {seed}: tasks μ18 {:.2} μ30 {:.2}; μ every 20th posterior: {:.2?}",
+            m.mu18,
+            m.mu30,
+            mu.iter().step_by(20).collect::<Vec<_>>()
+        );
+        let tail = &mu[mu.len() * 3 / 4..];
+        let (lo, hi) = tail
+            .iter()
+            .fold((f64::MAX, f64::MIN), |(lo, hi), v| (lo.min(*v), hi.max(*v)));
+        // Settled: over the last quarter of the flight μ stays within a quarter of the
+        // distance it travelled from the prior.
+        assert!(
+            hi - lo < 0.25 * final_mu.abs(),
+            "seed {seed}: μ has not settled over the last quarter of the flight: {lo:.2}..{hi:.2}, final {final_mu:.2}"
+        );
+
+        adapted_px += a;
+        prior_px += p;
+    }
+    assert!(
+        adapted_px < prior_px,
+        "adaptation did not help: {:.1} px adapted against {:.1} px at the prior (mean over seeds)",
+        adapted_px / 2.0,
+        prior_px / 2.0
+    );
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_planner_flies_on_when_the_adapter_dies_and_a_new_one_re_adapts() {
+    let flight = fly(
+        13,
+        "adapter",
+        AdapterFate::KilledAt {
+            tick: 80,
+            restart_after: 20,
+        },
+    )
+    .await;
+    assert!(
+        flight.commands as u64 >= TICKS,
+        "a command for every tick: {} of {TICKS}",
+        flight.commands
+    );
+    assert!(
+        flight.planner_log.contains("flying on the last one"),
+        "the planner noticed the silent adapter"
+    );
+    // The new adapter's first posterior is the prior (its step count starts again), then it
+    // adapts again.
+    let restart = (1..flight.posteriors.len())
+        .find(|&i| flight.posteriors[i].steps < flight.posteriors[i - 1].steps)
+        .expect("the restarted adapter published");
+    let before = &flight.posteriors[..restart];
+    let after = &flight.posteriors[restart..];
+    assert!(
+        before.last().unwrap().mean[0].abs() > 0.3,
+        "the first adapter had adapted before it was killed"
+    );
+    assert_eq!(after[0].mean, vec![0.0]);
+    assert_eq!(after[0].variance, vec![1.0]);
+    let m = model();
+    let again = after.last().unwrap();
+    assert!(
+        after.len() > 20 && (again.mean[0] - m.mu30).abs() < (again.mean[0] - m.mu18).abs(),
+        "the new adapter re-adapted toward the 30 cm task: {} posteriors, last μ {:.2}",
+        after.len(),
+        again.mean[0]
+    );
+    // The payload stayed in view through it all: most ticks have a state.
+    assert!(
+        flight.states.len() as u64 > TICKS * 3 / 4,
+        "{} of {TICKS} ticks observed",
+        flight.states.len()
+    );
+}
