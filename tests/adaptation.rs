@@ -111,7 +111,18 @@ enum AdapterFate {
     },
 }
 
-async fn fly(seed: u64, planner_posterior: &str, fate: AdapterFate) -> Flight {
+/// The planner's controller for a flight.
+#[derive(Clone, Copy, PartialEq)]
+enum Pilot {
+    /// The latent controller with the adapter's posterior.
+    Adapted,
+    /// The latent controller with z held at the prior.
+    Prior,
+    /// CEM over the simulator itself.
+    Oracle,
+}
+
+async fn fly(seed: u64, pilot: Pilot, fate: AdapterFate) -> Flight {
     let _one_at_a_time = FLIGHTS.lock().await;
     let model = model();
     let model_path = model.path.to_str().unwrap();
@@ -140,18 +151,33 @@ async fn fly(seed: u64, planner_posterior: &str, fate: AdapterFate) -> Flight {
         ClockMode::Sim,
     ));
     let seed_arg = seed.to_string();
-    let planner = NodeProcess::start_logged(
-        "skyhook-planner",
-        &[
+    let cable_arg = CABLE_M.to_string();
+    let mut planner_args = vec!["--seed", &seed_arg];
+    match pilot {
+        Pilot::Adapted | Pilot::Prior => planner_args.extend([
             "--controller",
             "latent",
             "--model",
             model_path,
             "--posterior",
-            planner_posterior,
-            "--seed",
+            if pilot == Pilot::Adapted {
+                "adapter"
+            } else {
+                "prior"
+            },
+        ]),
+        Pilot::Oracle => planner_args.extend([
+            "--controller",
+            "oracle",
+            "--oracle-seed",
             &seed_arg,
-        ],
+            "--oracle-cable-length-m",
+            &cable_arg,
+        ]),
+    }
+    let planner = NodeProcess::start_logged(
+        "skyhook-planner",
+        &planner_args,
         &hub,
         &drone,
         ClockMode::Sim,
@@ -160,7 +186,6 @@ async fn fly(seed: u64, planner_posterior: &str, fate: AdapterFate) -> Flight {
         wait_alive(&bus, &drone, node, Duration::from_secs(20)).await;
     }
     let ticks_arg = TICKS.to_string();
-    let cable_arg = CABLE_M.to_string();
     let mut sim = NodeProcess::start(
         "skyhook-sim",
         &[
@@ -268,11 +293,20 @@ async fn adapting_the_posterior_online_tracks_the_circle_better_than_the_prior()
     );
     let (mut adapted_px, mut prior_px) = (0.0, 0.0);
     for seed in [11u64, 12] {
-        let adapted = fly(seed, "adapter", AdapterFate::Runs).await;
-        let held = fly(seed, "prior", AdapterFate::Runs).await;
+        let adapted = fly(seed, Pilot::Adapted, AdapterFate::Runs).await;
+        let held = fly(seed, Pilot::Prior, AdapterFate::Runs).await;
+        let oracle = fly(seed, Pilot::Oracle, AdapterFate::Runs).await;
 
-        let (a, p) = (adapted.tracking_error_px(), held.tracking_error_px());
-        eprintln!("seed {seed}: tracking error {a:.1} px adapted, {p:.1} px at the prior");
+        let (a, p, o) = (
+            adapted.tracking_error_px(),
+            held.tracking_error_px(),
+            oracle.tracking_error_px(),
+        );
+        eprintln!("seed {seed}: tracking error {a:.1} px adapted, {p:.1} px at the prior, {o:.1} px for the oracle");
+        assert!(
+            o < a,
+            "seed {seed}: the oracle ({o:.1} px) is the limit for the learned model ({a:.1} px)"
+        );
         // The posterior leaves the prior toward the 30 cm task and settles.
         let mu = mean_of(&adapted.posteriors);
         let last = adapted
@@ -323,7 +357,7 @@ async fn adapting_the_posterior_online_tracks_the_circle_better_than_the_prior()
 async fn the_planner_flies_on_when_the_adapter_dies_and_a_new_one_re_adapts() {
     let flight = fly(
         13,
-        "adapter",
+        Pilot::Adapted,
         AdapterFate::KilledAt {
             tick: 80,
             restart_after: 20,

@@ -5,6 +5,8 @@
 //!   and the time-indexed follower.
 //! - [`mpc`]: the cross-entropy method over the learned ensemble (the `latent`, `known`,
 //!   `mbrl` and `history` controllers).
+//! - [`oracle`]: the same CEM over the simulator's own physics and true parameters, the
+//!   limit a perfect model would reach (experiments only).
 //! - [`pid`]: the PID baseline controller.
 //! - [`node`]: the bus loop in wall-clock and simulation time, with the hover safety rules.
 //! - [`step_noise`]: the authors' step noise on idle axes, for collecting training data.
@@ -13,6 +15,7 @@
 
 pub mod mpc;
 pub mod node;
+pub mod oracle;
 pub mod pid;
 pub mod random_pilot;
 pub mod reference;

@@ -15,6 +15,7 @@ use skyhook_planner::node::{
 use skyhook_planner::pid::PidConfig;
 use skyhook_planner::random_pilot::PilotBounds;
 use skyhook_planner::reference::{PathShape, WaypointFile};
+use skyhook_sim::scenario::Scenario;
 
 /// Flies the payload along a reference path: reads skyhook/<drone>/state, publishes velocity
 /// commands on skyhook/<drone>/cmd/vel at the control rate (hovering whenever the state is
@@ -27,8 +28,10 @@ struct Args {
     #[command(flatten)]
     bus: BusArgs,
     /// What flies: `latent`, `known`, `mbrl` and `history` plan with CEM over a learned model
-    /// (--model, of that variant); `pid` follows the path with three PID loops; `random` is
-    /// the data-collection pilot (the authors' step noise, kept in view), which ignores the path.
+    /// (--model, of that variant); `pid` follows the path with three PID loops; `oracle` plans
+    /// with CEM over the simulator's own physics from its exact state (experiments only: give
+    /// it the sim's scenario, seed and cable); `random` is the data-collection pilot (the
+    /// authors' step noise, kept in view), which ignores the path.
     #[arg(long, value_enum, default_value_t = ControllerKind::Pid)]
     controller: ControllerKind,
     /// Checkpoint of the learned model (`skyhook train --out`), for the model controllers.
@@ -41,6 +44,15 @@ struct Args {
     /// `known` only: plan with the true cable length (metres) instead of an inferred z.
     #[arg(long, conflicts_with = "posterior")]
     known_cable_m: Option<f64>,
+    /// `oracle` only: the scenario file the sim flies (its built-in one when absent).
+    #[arg(long)]
+    oracle_scenario: Option<PathBuf>,
+    /// `oracle` only: the sim's --seed.
+    #[arg(long)]
+    oracle_seed: Option<u64>,
+    /// `oracle` only: the sim's --cable-length-m.
+    #[arg(long)]
+    oracle_cable_length_m: Option<f64>,
     /// CEM settings (TOML: horizon, samples, elites, iterations, particles, action_bound_mps,
     /// initial_std_mps, cost = { kind = "weighted_l1" | "pixels", ... }, sample_next_state).
     #[arg(long)]
@@ -78,6 +90,7 @@ enum ControllerKind {
     Mbrl,
     History,
     Pid,
+    Oracle,
     Random,
 }
 
@@ -96,6 +109,13 @@ fn read_toml<T: serde::de::DeserializeOwned>(
     toml::from_str(&text).with_context(|| format!("parsing {what} {}", path.display()))
 }
 
+fn read_cem(args: &Args) -> anyhow::Result<CemConfig> {
+    match &args.cem {
+        Some(p) => read_toml(p, "CEM settings"),
+        None => Ok(CemConfig::default()),
+    }
+}
+
 fn model_controller(args: &Args, variant: Variant) -> anyhow::Result<Controller> {
     let path = args
         .model
@@ -103,10 +123,7 @@ fn model_controller(args: &Args, variant: Variant) -> anyhow::Result<Controller>
         .context("--model is required for this controller")?;
     let model = DynamicsModel::load_expecting(path, variant)
         .with_context(|| format!("loading the {variant} model"))?;
-    let cem: CemConfig = match &args.cem {
-        Some(p) => read_toml(p, "CEM settings")?,
-        None => CemConfig::default(),
-    };
+    let cem = read_cem(args)?;
     let dz = model.dynamics_variable_dim();
     let latent = match (args.known_cable_m, args.posterior) {
         (Some(cable), _) => {
@@ -150,6 +167,15 @@ async fn main() -> anyhow::Result<()> {
         }),
         ControllerKind::Random => Controller::Random {
             bounds: PilotBounds::default(),
+            seed: args.seed,
+        },
+        ControllerKind::Oracle => Controller::Oracle {
+            scenario: Box::new(Scenario::for_episode(
+                args.oracle_scenario.as_deref(),
+                args.oracle_seed,
+                args.oracle_cable_length_m,
+            )?),
+            cem: read_cem(&args)?,
             seed: args.seed,
         },
         ControllerKind::Latent => model_controller(&args, Variant::Latent)?,

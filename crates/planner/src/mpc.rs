@@ -38,6 +38,18 @@ pub enum TrackingCost {
 }
 
 impl TrackingCost {
+    /// The cost of a step with the payload out of view: more than any in-view distance (the
+    /// weighted L1 across the whole image is about 14; the image diagonal 800 px).
+    pub fn out_of_view(&self) -> f64 {
+        match *self {
+            TrackingCost::WeightedL1 => 50.0,
+            TrackingCost::Pixels {
+                width_px,
+                height_px,
+            } => 2.0 * width_px.hypot(height_px),
+        }
+    }
+
     pub fn of(&self, state: &PayloadState, goal: &PayloadState) -> f64 {
         match *self {
             TrackingCost::WeightedL1 => weighted_l1(state, goal),
@@ -213,7 +225,6 @@ impl CemPlanner {
         }
         let hist_steps = model.config.history_steps;
         let cd = model.conditioning_dim();
-        let bound = c.action_bound_mps;
 
         // Draws shared by every candidate: z per particle, state noise per particle and step.
         let particle_z: Vec<f32> = (0..members * per_member * dz)
@@ -255,32 +266,12 @@ impl CemPlanner {
         );
         start_row.truncate(cd);
 
-        let mut mean: Vec<[f64; 3]> = match self.warm_start.take() {
-            Some(prev) if prev.len() == h => {
-                let mut shifted: Vec<[f64; 3]> = prev[1..].to_vec();
-                shifted.push([0.0; 3]);
-                shifted
-            }
-            _ => vec![[0.0; 3]; h],
-        };
-        let mut std = vec![[c.initial_std_mps; 3]; h];
-        let mut candidates = vec![[0.0f64; 3]; n * h];
         let mut conditioning = vec![0.0f64; members * rows * cd];
-        let mut cost = vec![0.0f64; n];
-        let mut best_cost = f64::INFINITY;
-        for _ in 0..c.iterations {
-            for (i, a) in candidates.iter_mut().enumerate() {
-                let t = i % h;
-                for k in 0..ACTION {
-                    let e: f64 = rng.sample(StandardNormal);
-                    a[k] = (mean[t][k] + std[t][k] * e).clamp(-bound, bound);
-                }
-            }
+        let score = |candidates: &[[f64; 3]], cost: &mut [f64]| -> Result<(), ModelError> {
             // Every (member, candidate, particle) row starts at the current state.
             for row in conditioning.chunks_exact_mut(cd) {
                 row.copy_from_slice(&start_row);
             }
-            cost.iter_mut().for_each(|v| *v = 0.0);
             for (t, goal) in goals.iter().enumerate() {
                 for m in 0..members {
                     for cand in 0..n {
@@ -320,34 +311,73 @@ impl CemPlanner {
                     }
                 }
             }
-            let mut order: Vec<usize> = (0..n).collect();
-            order.sort_by(|a, b| cost[*a].total_cmp(&cost[*b]));
-            best_cost = best_cost.min(cost[order[0]]);
-            let elites = &order[..c.elites];
-            for t in 0..h {
-                for k in 0..ACTION {
-                    let values = elites.iter().map(|e| candidates[e * h + t][k]);
-                    let mu = values.clone().sum::<f64>() / c.elites as f64;
-                    let var = if c.elites > 1 {
-                        values.map(|v| (v - mu) * (v - mu)).sum::<f64>() / (c.elites - 1) as f64
-                    } else {
-                        0.0
-                    };
-                    mean[t][k] = mu;
-                    std[t][k] = var.sqrt();
-                }
+            Ok(())
+        };
+        optimise(c, &mut self.warm_start, rng, score)
+    }
+}
+
+/// The cross-entropy method over action sequences, whatever scores them: `score` gets the
+/// candidates (`samples × horizon` steps, candidate-major) and adds each candidate's cost
+/// into its slot (zeroed before each call). `warm_start` holds the previous solution, which
+/// is shifted by one step to start this one, and receives this one.
+pub fn optimise<E>(
+    c: &CemConfig,
+    warm_start: &mut Option<Vec<[f64; 3]>>,
+    rng: &mut impl Rng,
+    mut score: impl FnMut(&[[f64; 3]], &mut [f64]) -> Result<(), E>,
+) -> Result<Plan, E> {
+    let (h, n) = (c.horizon, c.samples);
+    let bound = c.action_bound_mps;
+    let mut mean: Vec<[f64; 3]> = match warm_start.take() {
+        Some(prev) if prev.len() == h => {
+            let mut shifted: Vec<[f64; 3]> = prev[1..].to_vec();
+            shifted.push([0.0; 3]);
+            shifted
+        }
+        _ => vec![[0.0; 3]; h],
+    };
+    let mut std = vec![[c.initial_std_mps; 3]; h];
+    let mut candidates = vec![[0.0f64; 3]; n * h];
+    let mut cost = vec![0.0f64; n];
+    let mut best_cost = f64::INFINITY;
+    for _ in 0..c.iterations {
+        for (i, a) in candidates.iter_mut().enumerate() {
+            let t = i % h;
+            for k in 0..ACTION {
+                let e: f64 = rng.sample(StandardNormal);
+                a[k] = (mean[t][k] + std[t][k] * e).clamp(-bound, bound);
             }
         }
-        let first = mean[0].map(|v| v.clamp(-bound, bound));
-        self.warm_start = Some(mean.clone());
-        Ok(Plan {
-            action: Velocity3 {
-                x_mps: first[0],
-                y_mps: first[1],
-                z_mps: first[2],
-            },
-            predicted_cost: best_cost,
-            sequence: mean,
-        })
+        cost.iter_mut().for_each(|v| *v = 0.0);
+        score(&candidates, &mut cost)?;
+        let mut order: Vec<usize> = (0..n).collect();
+        order.sort_by(|a, b| cost[*a].total_cmp(&cost[*b]));
+        best_cost = best_cost.min(cost[order[0]]);
+        let elites = &order[..c.elites];
+        for t in 0..h {
+            for k in 0..ACTION {
+                let values = elites.iter().map(|e| candidates[e * h + t][k]);
+                let mu = values.clone().sum::<f64>() / c.elites as f64;
+                let var = if c.elites > 1 {
+                    values.map(|v| (v - mu) * (v - mu)).sum::<f64>() / (c.elites - 1) as f64
+                } else {
+                    0.0
+                };
+                mean[t][k] = mu;
+                std[t][k] = var.sqrt();
+            }
+        }
     }
+    let first = mean[0].map(|v| v.clamp(-bound, bound));
+    *warm_start = Some(mean.clone());
+    Ok(Plan {
+        action: Velocity3 {
+            x_mps: first[0],
+            y_mps: first[1],
+            z_mps: first[2],
+        },
+        predicted_cost: best_cost,
+        sequence: mean,
+    })
 }

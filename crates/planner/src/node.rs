@@ -16,13 +16,16 @@ use std::time::Duration;
 use anyhow::Context;
 use skyhook_bus::{unix_time_ns, Bus, ClockMode, Delivery, Publisher, TypedSubscriber};
 use skyhook_model::{DynamicsModel, Posterior};
-use skyhook_msgs::keys::{CLOCK, CMD_VEL, POSTERIOR, REFERENCE, REFERENCE_SET, STATE, TRANSITION};
+use skyhook_msgs::keys::{
+    CLOCK, CMD_VEL, POSTERIOR, REFERENCE, REFERENCE_SET, SIM_TRUTH, STATE, TRANSITION,
+};
 use skyhook_msgs::*;
 
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
 use crate::mpc::{CemConfig, CemPlanner};
+use crate::oracle::OraclePlanner;
 use crate::pid::{PidConfig, PidController};
 use crate::random_pilot::{PilotBounds, RandomPilot};
 use crate::reference::{PathShape, ReferenceFollower};
@@ -38,6 +41,13 @@ pub enum Controller {
     /// CEM model-predictive control over a learned model (the `latent`, `known`, `mbrl` and
     /// `history` controllers: which one is the model's variant).
     Model(ModelControl),
+    /// CEM over the simulator's own physics, from its exact state (`sim/truth`), with the
+    /// episode the scenario draws: experiments only.
+    Oracle {
+        scenario: Box<skyhook_sim::scenario::Scenario>,
+        cem: CemConfig,
+        seed: u64,
+    },
 }
 
 /// Where a model controller's z comes from.
@@ -141,6 +151,10 @@ enum Pilot {
         latent: LatentSource,
         seed: u64,
     },
+    Oracle {
+        planner: Box<OraclePlanner>,
+        seed: u64,
+    },
 }
 
 pub struct Planner {
@@ -153,6 +167,8 @@ pub struct Planner {
     hovering: bool,
     /// The adapter's newest posterior and the tick of the newest transition behind it.
     posterior: Option<(Posterior, u64)>,
+    /// The simulator's exact state at this tick (the oracle only).
+    truth: Option<SimGroundTruth>,
 }
 
 impl Planner {
@@ -190,6 +206,18 @@ impl Planner {
                     seed: control.seed,
                 }
             }
+            Controller::Oracle {
+                scenario,
+                cem,
+                seed,
+            } => Pilot::Oracle {
+                planner: Box::new(
+                    OraclePlanner::new(scenario, cem.clone())
+                        .map_err(anyhow::Error::msg)
+                        .context("setting up the oracle")?,
+                ),
+                seed: *seed,
+            },
         };
         anyhow::ensure!(
             !options.reference.waypoints.is_empty(),
@@ -208,7 +236,18 @@ impl Planner {
             history: VecDeque::new(),
             hovering: false,
             posterior: None,
+            truth: None,
         })
+    }
+
+    /// Whether ticks need the simulator's exact state.
+    pub fn needs_truth(&self) -> bool {
+        matches!(self.pilot, Pilot::Oracle { .. })
+    }
+
+    /// The simulator's exact state for the coming tick (the oracle plans from it).
+    pub fn set_truth(&mut self, truth: Option<SimGroundTruth>) {
+        self.truth = truth;
     }
 
     /// Whether ticks should wait for the adapter's posterior (simulation time).
@@ -255,8 +294,10 @@ impl Planner {
         );
         self.follower = ReferenceFollower::from_message(reference, now_tick);
         self.reference_name = reference.path_name.clone();
-        if let Pilot::Model { cem, .. } = &mut self.pilot {
-            cem.reset();
+        match &mut self.pilot {
+            Pilot::Model { cem, .. } => cem.reset(),
+            Pilot::Oracle { planner, .. } => planner.reset(),
+            _ => {}
         }
     }
 
@@ -291,6 +332,7 @@ impl Planner {
             match &mut self.pilot {
                 Pilot::Pid(pid) => pid.reset(),
                 Pilot::Model { cem, .. } => cem.reset(),
+                Pilot::Oracle { planner, .. } => planner.reset(),
                 Pilot::Random(..) => {}
             }
             self.previous = None;
@@ -335,13 +377,9 @@ impl Planner {
             Pilot::Pid(pid) => pid.command(&state, &goal, dt),
             Pilot::Random(pilot, rng) => pilot.command(&state, rng),
             Pilot::Model { cem, seed, .. } => {
-                let goals: Vec<PayloadState> = (0..cem.config().horizon)
-                    .map(|k| self.follower.goal(k))
-                    .collect();
+                let goals = goals_ahead(&self.follower, cem.config().horizon);
                 let history: Vec<HistoryStep> = self.history.iter().copied().collect();
-                // One stream per tick: the same episode plans the same way.
-                let mut rng =
-                    ChaCha8Rng::seed_from_u64(*seed ^ tick.wrapping_mul(0x9e37_79b9_7f4a_7c15));
+                let mut rng = tick_rng(*seed, tick);
                 let prior = Posterior::prior(0);
                 match cem.plan(
                     &state,
@@ -354,6 +392,22 @@ impl Planner {
                     Err(e) => {
                         tracing::error!(tick, "planning failed, hovering: {e}");
                         cem.reset();
+                        Velocity3::ZERO
+                    }
+                }
+            }
+            Pilot::Oracle { planner, seed } => {
+                let goals = goals_ahead(&self.follower, planner.config().horizon);
+                let mut rng = tick_rng(*seed, tick);
+                let plan = match &self.truth {
+                    Some(truth) => planner.plan(truth, &goals, &mut rng),
+                    None => Err("no simulator truth for this tick".to_owned()),
+                };
+                match plan {
+                    Ok(plan) => plan.action,
+                    Err(e) => {
+                        tracing::error!(tick, "oracle planning failed, hovering: {e}");
+                        planner.reset();
                         Velocity3::ZERO
                     }
                 }
@@ -399,6 +453,16 @@ impl Planner {
     }
 }
 
+/// The next `horizon` goals of the reference.
+fn goals_ahead(follower: &ReferenceFollower, horizon: usize) -> Vec<PayloadState> {
+    (0..horizon).map(|k| follower.goal(k)).collect()
+}
+
+/// One random stream per tick: the same episode plans the same way.
+fn tick_rng(seed: u64, tick: u64) -> ChaCha8Rng {
+    ChaCha8Rng::seed_from_u64(seed ^ tick.wrapping_mul(0x9e37_79b9_7f4a_7c15))
+}
+
 struct Io {
     commands: Publisher<VelocityCommand>,
     transitions: Publisher<Transition>,
@@ -432,6 +496,8 @@ impl Io {
 /// What a tick reads besides the state: the adapter's posterior and new references.
 struct Inputs {
     posteriors: Option<TypedSubscriber<LatentPosterior>>,
+    /// The simulator's exact state, for the oracle.
+    truths: Option<TypedSubscriber<SimGroundTruth>>,
     references: TypedSubscriber<Reference>,
     /// False once a simulation-time tick waited for the adapter in vain; true again when it
     /// publishes. While false, ticks fly on the last posterior without waiting.
@@ -487,6 +553,26 @@ impl Inputs {
     }
 }
 
+impl Inputs {
+    /// Simulation time: the simulator's exact state at `t_ns` (it publishes one per frame,
+    /// and frames fall on the tick grid), waiting until `deadline` at most.
+    async fn truth_at(
+        &mut self,
+        t_ns: u64,
+        deadline: tokio::time::Instant,
+    ) -> Option<SimGroundTruth> {
+        let truths = self.truths.as_mut()?;
+        while let Ok(Some(t)) = tokio::time::timeout_at(deadline, truths.recv()).await {
+            match t.message.header.stamp.sim_time_ns.cmp(&t_ns) {
+                std::cmp::Ordering::Less => continue,
+                std::cmp::Ordering::Equal => return Some(t.message),
+                std::cmp::Ordering::Greater => return None,
+            }
+        }
+        None
+    }
+}
+
 /// How long, in wall time, a simulation-time tick waits for the adapter's posterior.
 const POSTERIOR_WAIT: Duration = Duration::from_millis(1000);
 
@@ -515,8 +601,22 @@ pub async fn run(
     } else {
         None
     };
+    let truths = if planner.needs_truth() {
+        let delivery = match mode {
+            ClockMode::Wall => Delivery::Latest,
+            ClockMode::Sim => Delivery::Fifo { capacity: 4096 },
+        };
+        Some(
+            bus.subscriber(SIM_TRUTH, delivery)
+                .await
+                .context("subscribing to sim/truth")?,
+        )
+    } else {
+        None
+    };
     let inputs = Inputs {
         posteriors,
+        truths,
         references: bus
             .subscriber(REFERENCE_SET, Delivery::FIFO)
             .await
@@ -575,6 +675,9 @@ async fn run_wall_clock(
             let age_ns = i128::from(unix_time_ns()) - i128::from(o.frame_stamp.wall_time_ns);
             o.valid && age_ns <= stale_ns
         });
+        if let Some(truths) = &inputs.truths {
+            planner.set_truth(truths.latest().map(|r| r.message));
+        }
         let (velocity, transition) = planner.decide(tick, fresh.map(|o| o.state));
         io.send(
             tick,
@@ -637,6 +740,10 @@ async fn run_lockstep(
         }
         if let Some(expected) = transition_sent {
             inputs.await_posterior(&mut planner, expected).await;
+        }
+        if planner.needs_truth() {
+            let truth = inputs.truth_at(t_k, deadline).await;
+            planner.set_truth(truth);
         }
         let fresh = observation.filter(|o| o.valid).map(|o| o.state);
         let (velocity, transition) = planner.decide(tick, fresh);

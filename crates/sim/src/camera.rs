@@ -15,6 +15,8 @@ use opencv::prelude::*;
 use rand::Rng;
 use rand_distr::StandardNormal;
 
+use skyhook_msgs::{PayloadProjection, PayloadState};
+
 use crate::scenario::CameraConfig;
 use crate::Vec3;
 
@@ -128,6 +130,27 @@ impl PinholeCamera {
     }
 
     /// The image of a sphere of `radius_m` centred at `centre_m`.
+    /// A ball's image as the tracker reports it: centre and area, and the paper's state
+    /// (u/W, v/H, area/(W·H)); not in view when its centre is outside the image.
+    pub fn payload_projection(&self, centre_m: Vec3, radius_m: f64) -> PayloadProjection {
+        let w = f64::from(self.width_px);
+        let h = f64::from(self.height_px);
+        match self.project_sphere(centre_m, radius_m) {
+            Some(img) if self.contains(img.centre_px) => PayloadProjection {
+                in_view: true,
+                u_px: img.centre_px.0,
+                v_px: img.centre_px.1,
+                area_px2: img.area_px2,
+                state: PayloadState {
+                    u_frac: img.centre_px.0 / w,
+                    v_frac: img.centre_px.1 / h,
+                    area_frac: img.area_px2 / (w * h),
+                },
+            },
+            _ => PayloadProjection::default(),
+        }
+    }
+
     pub fn project_sphere(&self, centre_m: Vec3, radius_m: f64) -> Option<SphereImage> {
         let c = self.to_camera_frame(centre_m);
         let d = c.norm();

@@ -60,20 +60,7 @@ async fn main() -> anyhow::Result<()> {
     init_tracing();
     let args = Args::parse();
     // Everything is validated before the node joins the bus: nothing starts half-configured.
-    let mut scenario = match &args.scenario {
-        Some(path) => Scenario::load(path)?,
-        None => Scenario::default_scenario(),
-    };
-    if let Some(seed) = args.seed {
-        scenario.seed = seed;
-    }
-    if let Some(length) = args.cable_length_m {
-        anyhow::ensure!(
-            length.is_finite() && (0.02..=2.0).contains(&length),
-            "--cable-length-m must be within 0.02..=2 m, got {length}"
-        );
-        scenario.cable.length_m = skyhook_sim::scenario::Param::Fixed(length);
-    }
+    let scenario = Scenario::for_episode(args.scenario.as_deref(), args.seed, args.cable_length_m)?;
     anyhow::ensure!(
         args.command_timeout_s.is_finite() && args.command_timeout_s > 0.0,
         "--command-timeout-s must be a positive number of seconds"

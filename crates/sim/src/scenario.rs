@@ -385,6 +385,33 @@ impl Scenario {
         Ok(scenario)
     }
 
+    /// The episode a sim node flies: the scenario file (or the built-in one), with the seed
+    /// and a fixed cable length put in where given. Shared by the sim and by anything that
+    /// must reproduce its episode (the oracle).
+    pub fn for_episode(
+        path: Option<&Path>,
+        seed: Option<u64>,
+        cable_length_m: Option<f64>,
+    ) -> Result<Self, ScenarioError> {
+        let mut scenario = match path {
+            Some(path) => Self::load(path)?,
+            None => Self::default_scenario(),
+        };
+        if let Some(seed) = seed {
+            scenario.seed = seed;
+        }
+        if let Some(length) = cable_length_m {
+            if !(length.is_finite() && (0.02..=2.0).contains(&length)) {
+                return Err(invalid(
+                    "cable.length_m",
+                    format!("a cable of {length} m is outside 0.02..=2 m"),
+                ));
+            }
+            scenario.cable.length_m = Param::Fixed(length);
+        }
+        Ok(scenario)
+    }
+
     /// The built-in scenario: `deploy/scenarios/default.toml`.
     pub fn default_scenario() -> Self {
         Self::parse(

@@ -3,7 +3,7 @@
 
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
-use skyhook_msgs::{FlightAction, PayloadProjection, PayloadState};
+use skyhook_msgs::{FlightAction, PayloadProjection};
 
 use crate::camera::{PinholeCamera, Scene, SphereSprite};
 use crate::dynamics::{BodyParams, CableSystem, DroneDrive, Wind};
@@ -393,24 +393,9 @@ impl World {
 
     /// The tracked payload (the first in the scenario) as the camera sees it.
     pub fn payload_projection(&self) -> PayloadProjection {
-        let Some(p) = self.payloads.first() else {
-            return PayloadProjection::default();
-        };
-        let w = f64::from(self.camera.width_px);
-        let h = f64::from(self.camera.height_px);
-        match self.camera.project_sphere(p.position_m, p.radius_m) {
-            Some(img) if self.camera.contains(img.centre_px) => PayloadProjection {
-                in_view: true,
-                u_px: img.centre_px.0,
-                v_px: img.centre_px.1,
-                area_px2: img.area_px2,
-                state: PayloadState {
-                    u_frac: img.centre_px.0 / w,
-                    v_frac: img.centre_px.1 / h,
-                    area_frac: img.area_px2 / (w * h),
-                },
-            },
-            _ => PayloadProjection::default(),
+        match self.payloads.first() {
+            Some(p) => self.camera.payload_projection(p.position_m, p.radius_m),
+            None => PayloadProjection::default(),
         }
     }
 

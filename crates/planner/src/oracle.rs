@@ -1,0 +1,137 @@
+//! The oracle controller, for experiments only: the same CEM as the learned controllers, but
+//! candidates are scored by the simulator's own physics with the episode's true parameters
+//! (cable length, masses, inner loop), started from the simulator's exact state
+//! (`sim/truth`). It is the best this planner could do with a perfect model, and it needs
+//! what no real flight has: the scenario and seed of the simulator it flies.
+//!
+//! The copy is deterministic: the inner loop's drift and noise and the wind's gusts are
+//! switched off (a perfect model of the mean dynamics). The inner loop's delay line is
+//! rebuilt from the oracle's own last command, which the drone is tracking when a tick
+//! starts; its vertical integrator starts from the trim for the carried load.
+
+use rand::{Rng, SeedableRng};
+use skyhook_msgs::{PayloadState, SimGroundTruth};
+use skyhook_sim::camera::PinholeCamera;
+use skyhook_sim::dynamics::{CableSystem, Wind};
+use skyhook_sim::scenario::Scenario;
+use skyhook_sim::world::World;
+use skyhook_sim::Vec3;
+
+use crate::mpc::{optimise, CemConfig, Plan};
+
+pub struct OraclePlanner {
+    /// The episode's bodies and inner loop, noise off; its state is set from the truth.
+    template: CableSystem,
+    camera: PinholeCamera,
+    payload_radius_m: f64,
+    physics_dt_s: f64,
+    control_period_s: f64,
+    config: CemConfig,
+    warm_start: Option<Vec<[f64; 3]>>,
+    last_command_mps: Vec3,
+}
+
+impl OraclePlanner {
+    /// An oracle for the episode `scenario` draws (the sim's scenario, seed and cable).
+    pub fn new(scenario: &Scenario, config: CemConfig) -> Result<Self, String> {
+        config.check(1)?;
+        let world = World::new(scenario);
+        let mut template = world.system().clone();
+        template.inner_loop.params.drift_std_mps = 0.0;
+        template.inner_loop.params.velocity_noise_std_mps = 0.0;
+        template.wind = Wind::new(template.wind.mean_mps, 0.0, 1.0);
+        let payload_radius_m = world
+            .payloads()
+            .first()
+            .map(|p| p.radius_m)
+            .ok_or("the scenario has no payload for the oracle to track")?;
+        Ok(Self {
+            template,
+            camera: world.camera.clone(),
+            payload_radius_m,
+            physics_dt_s: world.dt_s(),
+            control_period_s: 1.0 / scenario.physics.control_rate_hz,
+            config,
+            warm_start: None,
+            last_command_mps: Vec3::zeros(),
+        })
+    }
+
+    pub fn config(&self) -> &CemConfig {
+        &self.config
+    }
+
+    pub fn reset(&mut self) {
+        self.warm_start = None;
+        self.last_command_mps = Vec3::zeros();
+    }
+
+    /// The payload states a sequence of commands leads to from `truth`, one per control step
+    /// (`None` where the payload leaves the view).
+    pub fn rollout(
+        &self,
+        truth: &SimGroundTruth,
+        actions: &[[f64; 3]],
+    ) -> Vec<Option<PayloadState>> {
+        let mut system = self.template.clone();
+        system.set_state(
+            Vec3::from(truth.drone_position_m),
+            Vec3::from(truth.drone_velocity_mps),
+            Vec3::from(truth.payload_position_m),
+            Vec3::from(truth.payload_velocity_mps),
+        );
+        system.inner_loop.hold(self.last_command_mps);
+        // Unused with the noise off; `step` wants one.
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
+        let substeps = (self.control_period_s / self.physics_dt_s).round().max(1.0) as usize;
+        let mut now_s = 0.0;
+        actions
+            .iter()
+            .map(|a| {
+                system.inner_loop.command(now_s, Vec3::from(*a));
+                for _ in 0..substeps {
+                    now_s += self.physics_dt_s;
+                    system.step(now_s, self.physics_dt_s, &mut rng);
+                }
+                let p = self
+                    .camera
+                    .payload_projection(system.bob_position_m(), self.payload_radius_m);
+                p.in_view.then_some(p.state)
+            })
+            .collect()
+    }
+
+    /// Plans from the simulator's exact state toward `goals` (one per horizon step).
+    pub fn plan(
+        &mut self,
+        truth: &SimGroundTruth,
+        goals: &[PayloadState],
+        rng: &mut impl Rng,
+    ) -> Result<Plan, String> {
+        let h = self.config.horizon;
+        if goals.len() != h {
+            return Err(format!("{} goals for a horizon of {h}", goals.len()));
+        }
+        let config = self.config.clone();
+        let mut warm_start = self.warm_start.take();
+        let this = &*self;
+        let plan = optimise(&config, &mut warm_start, rng, |candidates, cost| {
+            for (cand, c) in cost.iter_mut().enumerate() {
+                let states = this.rollout(truth, &candidates[cand * h..(cand + 1) * h]);
+                *c = states
+                    .iter()
+                    .zip(goals)
+                    .map(|(s, g)| match s {
+                        Some(s) => config.cost.of(s, g),
+                        None => config.cost.out_of_view(),
+                    })
+                    .sum();
+            }
+            Ok::<(), String>(())
+        })?;
+        self.warm_start = warm_start;
+        let a = plan.action;
+        self.last_command_mps = Vec3::new(a.x_mps, a.y_mps, a.z_mps);
+        Ok(plan)
+    }
+}

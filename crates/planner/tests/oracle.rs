@@ -1,0 +1,111 @@
+//! The oracle's model is the simulator itself: from the world's exact state its rollout must
+//! reproduce what the world does under the same commands, and its plan must head for the goal.
+
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use skyhook_msgs::{Header, PayloadState, SimGroundTruth};
+use skyhook_planner::mpc::CemConfig;
+use skyhook_planner::oracle::OraclePlanner;
+use skyhook_sim::scenario::{Param, Scenario};
+use skyhook_sim::world::World;
+use skyhook_sim::Vec3;
+
+/// The default episode with the inner loop's drift and noise off, which the oracle leaves out.
+fn quiet_scenario() -> Scenario {
+    let mut s = Scenario::default_scenario();
+    s.drone.drift_std_mps = Param::Fixed(0.0);
+    s.drone.velocity_noise_std_mps = Param::Fixed(0.0);
+    s.wind.gust_std_mps = Param::Fixed(0.0);
+    s.cable.length_m = Param::Fixed(0.30);
+    s
+}
+
+fn truth(world: &World) -> SimGroundTruth {
+    let sys = world.system();
+    let arr = |v: Vec3| [v.x, v.y, v.z];
+    SimGroundTruth {
+        header: Header::default(),
+        tick: 0,
+        frame_seq: 0,
+        drone_position_m: arr(sys.drone_position_m()),
+        drone_velocity_mps: arr(sys.drone_velocity_mps()),
+        payload_position_m: arr(sys.bob_position_m()),
+        payload_velocity_mps: arr(sys.bob_velocity_mps()),
+        cable_length_m: 0.30,
+        cable_taut: sys.is_taut(),
+        payload_attached: true,
+        projection: world.payload_projection(),
+    }
+}
+
+#[test]
+fn the_oracle_predicts_what_the_simulator_does() {
+    let scenario = quiet_scenario();
+    let mut world = World::new(&scenario);
+    let period = 1.0 / scenario.physics.control_rate_hz;
+    // Settle, then start from rest (the oracle assumes the drone tracks its last command,
+    // zero here).
+    let t0 = world.time_s() + 4.0;
+    world.advance_to(t0);
+    let oracle = OraclePlanner::new(&scenario, CemConfig::default()).unwrap();
+    let actions = [
+        [0.3, 0.0, 0.0],
+        [0.3, -0.2, 0.1],
+        [0.0, 0.0, 0.0],
+        [-0.4, 0.2, 0.0],
+    ];
+    let predicted = oracle.rollout(&truth(&world), &actions);
+    for (k, a) in actions.iter().enumerate() {
+        world.command_velocity(Vec3::from(*a));
+        world.advance_to(t0 + (k + 1) as f64 * period);
+        let actual = world.payload_projection();
+        let p = predicted[k].expect("in view");
+        assert!(actual.in_view);
+        // Within a pixel: the vertical integrator's state is the only thing the oracle
+        // does not see.
+        let du = (p.u_frac - actual.state.u_frac) * 640.0;
+        let dv = (p.v_frac - actual.state.v_frac) * 480.0;
+        assert!(
+            du.hypot(dv) < 1.0,
+            "step {k}: predicted {p:?}, the world {:?} ({du:.2}, {dv:.2}) px",
+            actual.state
+        );
+    }
+}
+
+#[test]
+fn the_oracle_plans_toward_the_goal() {
+    let scenario = quiet_scenario();
+    let mut world = World::new(&scenario);
+    world.advance_to(world.time_s() + 4.0);
+    let now = world.payload_projection().state;
+    let mut oracle = OraclePlanner::new(&scenario, CemConfig::default()).unwrap();
+    // A goal 0.1 of the image to the right of the payload, held for the horizon.
+    let goal = PayloadState {
+        u_frac: now.u_frac + 0.1,
+        ..now
+    };
+    let plan = oracle
+        .plan(
+            &truth(&world),
+            &[goal; 5],
+            &mut ChaCha8Rng::seed_from_u64(1),
+        )
+        .unwrap();
+    // Which world axis moves the image's u depends on the camera: check by flying the plan.
+    world.command_velocity(Vec3::new(
+        plan.action.x_mps,
+        plan.action.y_mps,
+        plan.action.z_mps,
+    ));
+    let t = world.time_s();
+    world.advance_to(t + 0.5);
+    let after = world.payload_projection().state;
+    assert!(
+        after.u_frac > now.u_frac + 0.01,
+        "the first command moved the payload toward the goal: u {:.3} → {:.3} ({:?})",
+        now.u_frac,
+        after.u_frac,
+        plan.action
+    );
+}
