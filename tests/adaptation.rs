@@ -185,22 +185,13 @@ async fn fly(seed: u64, pilot: Pilot, fate: AdapterFate) -> Flight {
     for node in ["vision", "adapter", "planner"] {
         wait_alive(&bus, &drone, node, Duration::from_secs(20)).await;
     }
-    let ticks_arg = TICKS.to_string();
-    let mut sim = NodeProcess::start(
-        "skyhook-sim",
-        &[
-            "--seed",
-            &seed_arg,
-            "--ticks",
-            &ticks_arg,
-            "--cable-length-m",
-            &cable_arg,
-            "--command-timeout-s",
-            "30",
-        ],
+    let mut sim = start_sim_episode(
         &hub,
         &drone,
-        ClockMode::Sim,
+        seed,
+        TICKS,
+        30,
+        &["--cable-length-m", &cable_arg],
     );
 
     let mut flight = Flight {

@@ -31,22 +31,7 @@ async fn fly(seed: u64) -> Episode {
     let planner = NodeProcess::start("skyhook-planner", &[], &hub, &drone, ClockMode::Sim);
     wait_alive(&bus, &drone, "vision", Duration::from_secs(10)).await;
     wait_alive(&bus, &drone, "planner", Duration::from_secs(10)).await;
-    let seed_arg = seed.to_string();
-    let ticks_arg = TICKS.to_string();
-    let mut sim = NodeProcess::start(
-        "skyhook-sim",
-        &[
-            "--seed",
-            &seed_arg,
-            "--ticks",
-            &ticks_arg,
-            "--command-timeout-s",
-            "20",
-        ],
-        &hub,
-        &drone,
-        ClockMode::Sim,
-    );
+    let mut sim = start_sim_episode(&hub, &drone, seed, TICKS, 20, &[]);
     let status = tokio::time::timeout(Duration::from_secs(60), sim.child.wait())
         .await
         .expect("the episode finishes")

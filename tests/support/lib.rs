@@ -211,6 +211,33 @@ impl NodeProcess {
     }
 }
 
+/// A simulation-time episode of `ticks` control ticks from `seed`, with `extra` sim options,
+/// failing if a command is missing for `command_timeout_s`.
+pub fn start_sim_episode(
+    hub: &Hub,
+    drone: &DroneId,
+    seed: u64,
+    ticks: u64,
+    command_timeout_s: u32,
+    extra: &[&str],
+) -> NodeProcess {
+    let (seed, ticks, timeout) = (
+        seed.to_string(),
+        ticks.to_string(),
+        command_timeout_s.to_string(),
+    );
+    let mut args = vec![
+        "--seed",
+        &seed,
+        "--ticks",
+        &ticks,
+        "--command-timeout-s",
+        &timeout,
+    ];
+    args.extend_from_slice(extra);
+    NodeProcess::start("skyhook-sim", &args, hub, drone, ClockMode::Sim)
+}
+
 /// Waits until `node`'s liveliness token for `drone` is visible, or panics after `timeout`.
 pub async fn wait_alive(bus: &Bus, drone: &DroneId, node: &str, timeout: Duration) {
     let key = drone.alive_key(node);

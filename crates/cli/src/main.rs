@@ -175,6 +175,9 @@ struct TrainArgs {
     patience: usize,
     #[arg(long, default_value_t = 0)]
     seed: u64,
+    /// Where to train: cpu, or cuda / cuda:N (a build with `--features skyhook-cli/cuda`).
+    #[arg(long, default_value = "cpu")]
+    device: skyhook_model::TrainDevice,
 }
 
 #[derive(Subcommand, Debug)]
@@ -327,6 +330,7 @@ async fn main() -> anyhow::Result<()> {
                 max_epochs: a.max_epochs,
                 patience: a.patience,
                 seed: a.seed,
+                device: a.device,
                 ..skyhook_model::TrainConfig::default()
             };
             learning::train(&a.data, &a.out, &config, &options)

@@ -16,6 +16,9 @@ use crate::net::EnsembleNet;
 /// Rows per work item.
 const CHUNK_ROWS: usize = 128;
 
+/// Backward deltas smaller than this are flushed to zero (see the SiLU step).
+const SUBNORMAL_FLUSH: f32 = 1e-30;
+
 #[derive(Debug, Clone)]
 struct Layer {
     d_in: usize,
@@ -211,15 +214,17 @@ impl FrozenEnsemble {
         (lv, sigmoid(max - raw) * sigmoid(lv1 - min))
     }
 
-    /// Work items: (member, first row, rows), at most [`CHUNK_ROWS`] rows each, in the
-    /// member-major order of the outputs. Small items balance the two cores (five members do
-    /// not split evenly) and keep activations in cache.
+    /// Work items: (member, first row, rows), at most [`CHUNK_ROWS`] rows each and of equal
+    /// size within a member, in the member-major order of the outputs. Small, even items
+    /// balance the two cores (five members do not split evenly) and keep activations in cache.
     fn chunks(&self, rows: usize) -> Vec<(usize, usize, usize)> {
+        let pieces = rows.div_ceil(CHUNK_ROWS).max(1);
+        let size = rows.div_ceil(pieces).max(1);
         let mut out = Vec::new();
         for m in 0..self.members {
             let mut r = 0;
             while r < rows {
-                let n = CHUNK_ROWS.min(rows - r);
+                let n = size.min(rows - r);
                 out.push((m, r, n));
                 r += n;
             }
@@ -333,14 +338,18 @@ impl FrozenEnsemble {
                         layer.d_in,
                         true,
                     );
-                    // Through SiLU: d/da [a σ(a)] = σ(a) (1 + a (1 − σ(a))).
+                    // Through SiLU: d/da [a σ(a)] = σ(a) (1 + a (1 − σ(a))). A saturated unit
+                    // (σ near 0) can push the product below f32's normal range, and subnormal
+                    // operands slow the next product's FMAs by ~70× (measured): flush them,
+                    // as FTZ would; they are 10⁻³⁰ of the gradient's scale.
                     for ((g, a), sg) in s
                         .delta_prev
                         .iter_mut()
                         .zip(&s.pre[l - 1])
                         .zip(&s.sig[l - 1])
                     {
-                        *g *= sg * (1.0 + a * (1.0 - sg));
+                        let v = *g * sg * (1.0 + a * (1.0 - sg));
+                        *g = if v.abs() < SUBNORMAL_FLUSH { 0.0 } else { v };
                     }
                     std::mem::swap(&mut s.delta, &mut s.delta_prev);
                 }

@@ -27,7 +27,7 @@ pub mod train;
 pub use dataset::{Dataset, Recording, RecordingWriter, Step, TaskLabel};
 pub use model::{DynamicsModel, Posterior, Prediction};
 pub use spec::{ModelConfig, Variant};
-pub use train::{train, EpochReport, TrainConfig};
+pub use train::{train, EpochReport, TrainConfig, TrainDevice};
 
 #[derive(Debug, thiserror::Error)]
 pub enum ModelError {

@@ -23,6 +23,56 @@ use crate::normalize::Standardizer;
 use crate::spec::{ModelConfig, Variant};
 use crate::ModelError;
 
+/// Where training runs. The trained model is always brought back to the CPU: prediction,
+/// inference and checkpoints do not depend on where it was trained.
+#[derive(Serialize, Deserialize, Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum TrainDevice {
+    /// burn's `flex` backend on the CPU's cores.
+    #[default]
+    Cpu,
+    /// A CUDA GPU by index; needs the cargo feature `cuda` (and CUDA at run time).
+    Cuda(usize),
+}
+
+impl TrainDevice {
+    pub fn device(self) -> Result<Device, ModelError> {
+        match self {
+            TrainDevice::Cpu => Ok(Device::flex()),
+            #[cfg(feature = "cuda")]
+            TrainDevice::Cuda(index) => Ok(Device::cuda(index)),
+            #[cfg(not(feature = "cuda"))]
+            TrainDevice::Cuda(_) => Err(ModelError::Config(
+                "this build has no CUDA backend: build with the cargo feature `cuda` (e.g. `cargo build --features skyhook-cli/cuda`)".into(),
+            )),
+        }
+    }
+}
+
+impl std::str::FromStr for TrainDevice {
+    type Err = String;
+    /// `cpu`, `cuda` (GPU 0) or `cuda:N`.
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "cpu" => Ok(TrainDevice::Cpu),
+            "cuda" => Ok(TrainDevice::Cuda(0)),
+            _ => s
+                .strip_prefix("cuda:")
+                .and_then(|i| i.parse().ok())
+                .map(TrainDevice::Cuda)
+                .ok_or_else(|| format!("unknown device {s:?}: expected cpu, cuda or cuda:N")),
+        }
+    }
+}
+
+impl std::fmt::Display for TrainDevice {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            TrainDevice::Cpu => f.write_str("cpu"),
+            TrainDevice::Cuda(i) => write!(f, "cuda:{i}"),
+        }
+    }
+}
+
 #[derive(Serialize, Deserialize, Debug, Clone, PartialEq)]
 pub struct TrainConfig {
     /// Rows per member per step (each member draws its own bootstrap batch).
@@ -44,6 +94,8 @@ pub struct TrainConfig {
     /// Steps per epoch; `None` = one pass's worth (train rows / batch size).
     pub steps_per_epoch: Option<usize>,
     pub seed: u64,
+    #[serde(default)]
+    pub device: TrainDevice,
 }
 
 impl Default for TrainConfig {
@@ -60,6 +112,7 @@ impl Default for TrainConfig {
             weight_decays: vec![2.5e-5, 5e-5, 7.5e-5, 7.5e-5, 1e-4],
             steps_per_epoch: None,
             seed: 0,
+            device: TrainDevice::Cpu,
         }
     }
 }
@@ -289,7 +342,7 @@ pub fn train(
     let input_norm = Standardizer::fit(&train_design.observed, layout.observed_dim());
     let target_norm = Standardizer::fit(&train_design.deltas, STATE_DIM);
 
-    let device = Device::flex().autodiff();
+    let device = options.device.device()?.autodiff();
     let train_t = to_tensors(&train_design, &input_norm, &target_norm, &device);
     let hold_t = (hold_design.rows() > 0)
         .then(|| to_tensors(&hold_design, &input_norm, &target_norm, &device));
@@ -411,4 +464,26 @@ pub fn train(
         dataset.control_period_s,
         best_net.valid(),
     ))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn devices_parse_and_a_build_without_cuda_says_so() {
+        assert_eq!("cpu".parse::<TrainDevice>(), Ok(TrainDevice::Cpu));
+        assert_eq!("cuda".parse::<TrainDevice>(), Ok(TrainDevice::Cuda(0)));
+        assert_eq!("cuda:1".parse::<TrainDevice>(), Ok(TrainDevice::Cuda(1)));
+        assert_eq!(TrainDevice::Cuda(1).to_string(), "cuda:1");
+        let err = "gpu".parse::<TrainDevice>().unwrap_err();
+        assert!(err.contains("\"gpu\""), "{err}");
+        assert!("cuda:x".parse::<TrainDevice>().is_err());
+        assert!(TrainDevice::Cpu.device().is_ok());
+        #[cfg(not(feature = "cuda"))]
+        {
+            let err = TrainDevice::Cuda(0).device().unwrap_err().to_string();
+            assert!(err.contains("feature `cuda`"), "{err}");
+        }
+    }
 }

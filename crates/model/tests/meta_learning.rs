@@ -53,6 +53,34 @@ fn five_step_errors(model: &DynamicsModel) -> Vec<f64> {
         .collect()
 }
 
+/// Twenty transitions of a new 30 cm flight (another seed, so another drift and noise).
+fn new_30cm_flight(model: &DynamicsModel) -> Vec<TestTransition> {
+    let flight = support::sim_recording(0.30, 0.5, 7);
+    let history = model.config.history_steps;
+    (10..30)
+        .map(|i| TestTransition::from_steps(&flight.steps, i, history))
+        .collect()
+}
+
+/// 300 test-time steps from the prior on [`new_30cm_flight`].
+fn infer_on_a_new_30cm_flight(
+    model: &DynamicsModel,
+) -> (
+    skyhook_model::inference::TestTimeData,
+    skyhook_model::inference::InferenceOutcome,
+) {
+    let d_test = model.test_time_data(&new_30cm_flight(model)).unwrap();
+    let outcome = model
+        .infer_posterior(
+            &d_test,
+            &Posterior::prior(1),
+            Budget::Steps(300),
+            &InferenceOptions::default(),
+        )
+        .unwrap();
+    (d_test, outcome)
+}
+
 #[test]
 fn a_latent_model_separates_the_tasks_and_infers_a_new_flight() {
     let model = trained(Variant::Latent);
@@ -69,22 +97,8 @@ fn a_latent_model_separates_the_tasks_and_infers_a_new_flight() {
         "posteriors overlap: 18 cm {q18:?}, 30 cm {q30:?}"
     );
 
-    // A new 30 cm flight (another seed, so another drift and noise), 20 transitions.
-    let flight = support::sim_recording(0.30, 0.5, 7);
-    let history = model.config.history_steps;
-    let test: Vec<TestTransition> = (10..30)
-        .map(|i| TestTransition::from_steps(&flight.steps, i, history))
-        .collect();
-    let d_test = model.test_time_data(&test).unwrap();
     let before = model.parameters();
-    let outcome = model
-        .infer_posterior(
-            &d_test,
-            &Posterior::prior(1),
-            Budget::Steps(300),
-            &InferenceOptions::default(),
-        )
-        .unwrap();
+    let (d_test, outcome) = infer_on_a_new_30cm_flight(&model);
     assert_eq!(
         before,
         model.parameters(),
@@ -217,20 +231,7 @@ fn a_known_model_infers_the_cable_of_a_new_flight_like_a_latent_one() {
         model.known_z_for_cable(0.30).unwrap(),
     );
     assert!((model.cable_for_known_z(z30).unwrap() - 0.30).abs() < 1e-12);
-    let flight = support::sim_recording(0.30, 0.5, 7);
-    let history = model.config.history_steps;
-    let test: Vec<TestTransition> = (10..30)
-        .map(|i| TestTransition::from_steps(&flight.steps, i, history))
-        .collect();
-    let d_test = model.test_time_data(&test).unwrap();
-    let outcome = model
-        .infer_posterior(
-            &d_test,
-            &Posterior::prior(1),
-            Budget::Steps(300),
-            &InferenceOptions::default(),
-        )
-        .unwrap();
+    let (d_test, outcome) = infer_on_a_new_30cm_flight(&model);
     let z = outcome.posterior.mean[0];
     assert!(
         (z - z30).abs() < (z - z18).abs(),
@@ -252,7 +253,7 @@ fn a_known_model_infers_the_cable_of_a_new_flight_like_a_latent_one() {
     let mbrl = trained(Variant::Mbrl);
     let err = mbrl
         .infer_posterior(
-            &mbrl.test_time_data(&test).unwrap(),
+            &mbrl.test_time_data(&new_30cm_flight(&mbrl)).unwrap(),
             &Posterior::prior(1),
             Budget::Steps(1),
             &InferenceOptions::default(),

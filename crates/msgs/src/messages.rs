@@ -276,7 +276,9 @@ pub const MAX_LATENT_DIM: usize = 64;
 #[derive(Serialize, Deserialize, Debug, Clone, PartialEq)]
 pub struct LatentPosterior {
     pub header: Header,
-    /// Tick of the newest transition included.
+    /// Tick of the newest transition the adapter has taken in (kept across a flush, so a
+    /// simulation-time planner can tell the posterior answering its last transition); 0
+    /// before any.
     pub tick: u64,
     pub mean: Vec<f64>,
     /// Diagonal of Σ; every entry > 0.

@@ -72,11 +72,7 @@ fn cem() -> CemConfig {
 }
 
 fn state(u: f64, v: f64, area: f64) -> PayloadState {
-    PayloadState {
-        u_frac: u,
-        v_frac: v,
-        area_frac: area,
-    }
+    PayloadState::from_array([u, v, area])
 }
 
 #[test]
@@ -175,30 +171,24 @@ fn the_same_seed_gives_the_same_plan_and_the_warm_start_carries_over() {
         },
     )
     .unwrap();
-    let cold = narrow
-        .plan(
+    let plan_from_seed_9 = |p: &mut CemPlanner| {
+        p.plan(
             &start,
             &[],
             &goals,
             &prior,
             &mut ChaCha8Rng::seed_from_u64(9),
         )
-        .unwrap();
+        .unwrap()
+    };
+    let cold = plan_from_seed_9(&mut narrow);
     assert!(
         cold.sequence.iter().flatten().all(|v| v.abs() < 1e-6),
         "no warm start: the zero sequence, {:?}",
         cold.sequence
     );
     narrow.warm_start_from(&first.sequence);
-    let warm = narrow
-        .plan(
-            &start,
-            &[],
-            &goals,
-            &prior,
-            &mut ChaCha8Rng::seed_from_u64(9),
-        )
-        .unwrap();
+    let warm = plan_from_seed_9(&mut narrow);
     for t in 0..4 {
         for k in 0..3 {
             assert!((warm.sequence[t][k] - first.sequence[t + 1][k]).abs() < 1e-6);
