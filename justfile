@@ -26,7 +26,7 @@ monitor *args: build
 test: build
     cargo test --workspace
 
-# Performance figures of one part: bus, sim, vision.
+# Performance figures of one part: bus, sim, vision, model, planner.
 bench part *args: build
     {{bin}}/skyhook bench {{part}} {{args}}
 

@@ -128,6 +128,7 @@ pub struct Adapter {
     /// Transitions with a tick below this belong to a phase already flushed.
     flushed_before: u64,
     pub discarded_rounds: u64,
+    pub accepted_rounds: u64,
 }
 
 impl Adapter {
@@ -155,6 +156,7 @@ impl Adapter {
             newest_tick: 0,
             flushed_before: 0,
             discarded_rounds: 0,
+            accepted_rounds: 0,
         })
     }
 
@@ -230,6 +232,7 @@ impl Adapter {
         self.posterior = candidate;
         self.elbo = after;
         self.steps_since_reset += outcome.steps as u64;
+        self.accepted_rounds += 1;
         Ok(Round::Accepted {
             steps: outcome.steps,
             elbo: after,
@@ -335,16 +338,17 @@ async fn publish(publisher: &Publisher<LatentPosterior>, adapter: &Adapter) -> a
     Ok(())
 }
 
-/// Rounds between status lines in the log.
-const STATUS_EVERY_STEPS: u64 = 200;
+/// Accepted rounds between status lines in the log: every 5 s on the wall clock, every 20
+/// transitions in simulation time.
+const STATUS_EVERY_ROUNDS: u64 = 20;
 
 fn report(adapter: &Adapter, round: &Round) {
     if let Round::Accepted { steps, elbo } = round {
-        let total = adapter.steps_since_reset;
-        if total / STATUS_EVERY_STEPS != (total - *steps as u64) / STATUS_EVERY_STEPS {
+        if adapter.accepted_rounds % STATUS_EVERY_ROUNDS == 1 {
             tracing::info!(
                 transitions = adapter.transitions(),
-                steps = total,
+                steps = adapter.steps_since_reset,
+                round_steps = steps,
                 "z ~ N({:.3?}, σ {:.3?}), ELBO {elbo:.3} nats per transition",
                 adapter.posterior.mean,
                 adapter.posterior.std,

@@ -392,3 +392,87 @@ pub fn model(transitions: usize, max_epochs: usize, seed: u64) -> anyhow::Result
     }
     Ok(())
 }
+
+/// Time of one CEM plan over the paper-size latent ensemble (5 members × 4×200; its weights
+/// after a short training on simulated flights: the time does not depend on them), and of
+/// one oracle plan over the simulator.
+pub fn planner(plans: usize) -> anyhow::Result<()> {
+    use skyhook_model::{ModelConfig, Posterior, TrainConfig, Variant};
+    use skyhook_planner::mpc::{CemConfig, CemPlanner};
+    use skyhook_planner::reference::PathShape;
+
+    anyhow::ensure!(plans >= 1, "--plans must be at least 1");
+    let scenario = skyhook_sim::scenario::Scenario::default_scenario();
+    let recording = skyhook_planner::simulated::random_pilot_recording(&scenario, 0.30, 2.0, 0);
+    let dataset = skyhook_model::Dataset::from_recordings(vec![("bench.npz".into(), recording)])?;
+    let options = TrainConfig {
+        max_epochs: 2,
+        ..TrainConfig::default()
+    };
+    let model = std::sync::Arc::new(skyhook_model::train(
+        &dataset,
+        &ModelConfig::paper(Variant::Latent),
+        &options,
+        |_| {},
+    )?);
+    let config = CemConfig::default();
+    let mut cem = CemPlanner::new(model, config.clone())?;
+    let steps = &dataset.tasks[0].steps;
+    let goals: Vec<_> = PathShape::Circle.waypoints()[..config.horizon].to_vec();
+    let posterior = Posterior {
+        mean: vec![0.5],
+        std: vec![0.2],
+    };
+    let mut rng = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(0);
+    let mut times = Vec::with_capacity(plans);
+    for i in 0..plans + 3 {
+        let s = &steps[(i * 7) % steps.len()];
+        let state = skyhook_msgs::PayloadState::from_array(s.state);
+        let t = Instant::now();
+        cem.plan(&state, &[], &goals, &posterior, &mut rng)?;
+        if i >= 3 {
+            times.push(t.elapsed().as_secs_f64() * 1e3);
+        }
+    }
+    times.sort_by(f64::total_cmp);
+    figure("planner.cem.plan_p50", percentile(&times, 50.0), "ms");
+    figure("planner.cem.plan_p99", percentile(&times, 99.0), "ms");
+    figure(
+        "planner.cem.rows_per_plan",
+        (config.samples * config.particles * config.horizon * config.iterations) as f64,
+        "member-rows",
+    );
+
+    let mut scenario = scenario;
+    scenario.cable.length_m = skyhook_sim::scenario::Param::Fixed(0.30);
+    let mut oracle = skyhook_planner::oracle::OraclePlanner::new(&scenario, config)
+        .map_err(anyhow::Error::msg)?;
+    let mut world = skyhook_sim::world::World::new(&scenario);
+    world.advance_to(2.0);
+    let sys = world.system();
+    let v = |x: skyhook_sim::Vec3| [x.x, x.y, x.z];
+    let truth = skyhook_msgs::SimGroundTruth {
+        header: Default::default(),
+        tick: 0,
+        frame_seq: 0,
+        drone_position_m: v(sys.drone_position_m()),
+        drone_velocity_mps: v(sys.drone_velocity_mps()),
+        payload_position_m: v(sys.bob_position_m()),
+        payload_velocity_mps: v(sys.bob_velocity_mps()),
+        cable_length_m: 0.30,
+        cable_taut: sys.is_taut(),
+        payload_attached: true,
+        projection: world.payload_projection(),
+    };
+    let mut times = Vec::with_capacity(plans);
+    for _ in 0..plans.min(20) {
+        let t = Instant::now();
+        oracle
+            .plan(&truth, &goals, &mut rng)
+            .map_err(anyhow::Error::msg)?;
+        times.push(t.elapsed().as_secs_f64() * 1e3);
+    }
+    times.sort_by(f64::total_cmp);
+    figure("planner.oracle.plan_p50", percentile(&times, 50.0), "ms");
+    Ok(())
+}

@@ -175,7 +175,7 @@ struct TrainArgs {
     patience: usize,
     #[arg(long, default_value_t = 0)]
     seed: u64,
-    /// Where to train: cpu, or cuda / cuda:N (a build with `--features skyhook-cli/cuda`).
+    /// Where to train: cpu, or gpu / gpu:N (a build with `--features skyhook-cli/gpu`).
     #[arg(long, default_value = "cpu")]
     device: skyhook_model::TrainDevice,
 }
@@ -217,6 +217,13 @@ enum BenchPart {
         max_epochs: usize,
         #[arg(long, default_value_t = 0)]
         seed: u64,
+    },
+    /// Time of one CEM plan (the paper's horizon 5, 50 samples, 10 elites, 3 iterations, 20
+    /// particles) over the paper-size latent ensemble, and of one oracle plan.
+    Planner {
+        /// Plans to time.
+        #[arg(long, default_value_t = 40)]
+        plans: usize,
     },
     /// Publish-to-receive latency between two processes on loopback.
     Bus {
@@ -387,6 +394,7 @@ async fn main() -> anyhow::Result<()> {
                 seed,
             } => bench::model(transitions, max_epochs, seed),
             BenchPart::Vision { frames } => bench::vision(frames),
+            BenchPart::Planner { plans } => bench::planner(plans),
         },
     }
 }

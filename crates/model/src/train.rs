@@ -30,19 +30,22 @@ pub enum TrainDevice {
     /// burn's `flex` backend on the CPU's cores.
     #[default]
     Cpu,
-    /// A CUDA GPU by index; needs the cargo feature `cuda` (and CUDA at run time).
-    Cuda(usize),
+    /// The n-th discrete GPU through burn's wgpu backend; needs the cargo feature `gpu` (and a
+    /// Vulkan, Metal or DX12 driver at run time).
+    Gpu(usize),
 }
 
 impl TrainDevice {
     pub fn device(self) -> Result<Device, ModelError> {
         match self {
             TrainDevice::Cpu => Ok(Device::flex()),
-            #[cfg(feature = "cuda")]
-            TrainDevice::Cuda(index) => Ok(Device::cuda(index)),
-            #[cfg(not(feature = "cuda"))]
-            TrainDevice::Cuda(_) => Err(ModelError::Config(
-                "this build has no CUDA backend: build with the cargo feature `cuda` (e.g. `cargo build --features skyhook-cli/cuda`)".into(),
+            #[cfg(feature = "gpu")]
+            TrainDevice::Gpu(index) => Ok(Device::wgpu(burn::tensor::DeviceKind::DiscreteGpu(
+                index,
+            ))),
+            #[cfg(not(feature = "gpu"))]
+            TrainDevice::Gpu(_) => Err(ModelError::Config(
+                "this build has no GPU backend: build with the cargo feature `gpu` (e.g. `cargo build --features skyhook-cli/gpu`)".into(),
             )),
         }
     }
@@ -50,16 +53,16 @@ impl TrainDevice {
 
 impl std::str::FromStr for TrainDevice {
     type Err = String;
-    /// `cpu`, `cuda` (GPU 0) or `cuda:N`.
+    /// `cpu`, `gpu` (the first discrete GPU) or `gpu:N`.
     fn from_str(s: &str) -> Result<Self, String> {
         match s {
             "cpu" => Ok(TrainDevice::Cpu),
-            "cuda" => Ok(TrainDevice::Cuda(0)),
+            "gpu" => Ok(TrainDevice::Gpu(0)),
             _ => s
-                .strip_prefix("cuda:")
+                .strip_prefix("gpu:")
                 .and_then(|i| i.parse().ok())
-                .map(TrainDevice::Cuda)
-                .ok_or_else(|| format!("unknown device {s:?}: expected cpu, cuda or cuda:N")),
+                .map(TrainDevice::Gpu)
+                .ok_or_else(|| format!("unknown device {s:?}: expected cpu, gpu or gpu:N")),
         }
     }
 }
@@ -68,7 +71,7 @@ impl std::fmt::Display for TrainDevice {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         match self {
             TrainDevice::Cpu => f.write_str("cpu"),
-            TrainDevice::Cuda(i) => write!(f, "cuda:{i}"),
+            TrainDevice::Gpu(i) => write!(f, "gpu:{i}"),
         }
     }
 }
@@ -473,17 +476,17 @@ mod tests {
     #[test]
     fn devices_parse_and_a_build_without_cuda_says_so() {
         assert_eq!("cpu".parse::<TrainDevice>(), Ok(TrainDevice::Cpu));
-        assert_eq!("cuda".parse::<TrainDevice>(), Ok(TrainDevice::Cuda(0)));
-        assert_eq!("cuda:1".parse::<TrainDevice>(), Ok(TrainDevice::Cuda(1)));
-        assert_eq!(TrainDevice::Cuda(1).to_string(), "cuda:1");
-        let err = "gpu".parse::<TrainDevice>().unwrap_err();
-        assert!(err.contains("\"gpu\""), "{err}");
-        assert!("cuda:x".parse::<TrainDevice>().is_err());
+        assert_eq!("gpu".parse::<TrainDevice>(), Ok(TrainDevice::Gpu(0)));
+        assert_eq!("gpu:1".parse::<TrainDevice>(), Ok(TrainDevice::Gpu(1)));
+        assert_eq!(TrainDevice::Gpu(1).to_string(), "gpu:1");
+        let err = "cuda".parse::<TrainDevice>().unwrap_err();
+        assert!(err.contains("\"cuda\""), "{err}");
+        assert!("gpu:x".parse::<TrainDevice>().is_err());
         assert!(TrainDevice::Cpu.device().is_ok());
-        #[cfg(not(feature = "cuda"))]
+        #[cfg(not(feature = "gpu"))]
         {
-            let err = TrainDevice::Cuda(0).device().unwrap_err().to_string();
-            assert!(err.contains("feature `cuda`"), "{err}");
+            let err = TrainDevice::Gpu(0).device().unwrap_err().to_string();
+            assert!(err.contains("feature `gpu`"), "{err}");
         }
     }
 }

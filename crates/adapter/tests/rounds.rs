@@ -1,0 +1,177 @@
+//! The adapter's inference rounds on a small latent model: it moves off the prior with data,
+//! resets on a flush, drops transitions from before the flush, and keeps the last good
+//! posterior when a round is discarded.
+
+use std::sync::{Arc, OnceLock};
+
+use skyhook_adapter::{Adapter, AdapterOptions, Round};
+use skyhook_model::inference::Budget;
+use skyhook_model::{train, Dataset, DynamicsModel, ModelConfig, TrainConfig, Variant};
+use skyhook_msgs::{Header, HistoryStep, Phase, PhaseEvent, Transition, Velocity3};
+use skyhook_sim::scenario::Scenario;
+
+fn model() -> Arc<DynamicsModel> {
+    static MODEL: OnceLock<Arc<DynamicsModel>> = OnceLock::new();
+    MODEL
+        .get_or_init(|| {
+            let scenario = Scenario::default_scenario();
+            let recordings = [(0.18, 1), (0.30, 2)]
+                .iter()
+                .map(|&(cable, seed)| {
+                    let r = skyhook_planner::simulated::random_pilot_recording(
+                        &scenario, cable, 2.0, seed,
+                    );
+                    (format!("cable-{cable}.npz").into(), r)
+                })
+                .collect();
+            let data = Dataset::from_recordings(recordings).unwrap();
+            let config = ModelConfig {
+                members: 2,
+                hidden_width: 32,
+                hidden_layers: 2,
+                ..ModelConfig::paper(Variant::Latent)
+            };
+            let options = TrainConfig {
+                batch_size: 64,
+                max_epochs: 30,
+                steps_per_epoch: Some(20),
+                ..TrainConfig::default()
+            };
+            Arc::new(train(&data, &config, &options, |_| {}).unwrap())
+        })
+        .clone()
+}
+
+/// Transitions of a 30 cm random-pilot flight, as the planner would publish them.
+fn flight(n: usize) -> Vec<Transition> {
+    let r = skyhook_planner::simulated::random_pilot_recording(
+        &Scenario::default_scenario(),
+        0.30,
+        1.0,
+        9,
+    );
+    let state = |s: [f64; 3]| skyhook_msgs::PayloadState::from_array(s);
+    (0..n)
+        .map(|i| {
+            let s = &r.steps[i];
+            Transition {
+                header: Header::default(),
+                tick: s.tick,
+                state: state(s.state),
+                action: Velocity3::from_array(s.action),
+                next_state: state(s.next_state),
+                history: skyhook_model::features::history_of(&r.steps, i, 2)
+                    .into_iter()
+                    .map(|(s, a)| HistoryStep {
+                        state: state(s),
+                        action: Velocity3::from_array(a),
+                    })
+                    .collect(),
+            }
+        })
+        .collect()
+}
+
+#[test]
+fn rounds_move_off_the_prior_and_a_flush_resets() {
+    let mut adapter = Adapter::new(Some(model()), AdapterOptions::default()).unwrap();
+    let data = flight(60);
+    adapter.push(data[0].clone());
+    assert_eq!(
+        adapter.round(Budget::Steps(10), 1).unwrap(),
+        Round::Idle,
+        "one transition is not enough"
+    );
+    for t in &data[1..] {
+        adapter.push(t.clone());
+    }
+    let round = adapter.round(Budget::Steps(300), 2).unwrap();
+    assert!(
+        matches!(round, Round::Accepted { steps: 300, .. }),
+        "{round:?}"
+    );
+    let p = adapter.posterior().clone();
+    assert!(p.std[0] < 0.9 && p.mean[0] != 0.0, "off the prior: {p:?}");
+    let message = adapter.message();
+    assert_eq!(message.transitions_used, 60);
+    assert_eq!(message.steps, 300);
+    assert_eq!(message.tick, data[59].tick);
+
+    let flush_tick = data[59].tick + 1;
+    adapter.flush(&PhaseEvent {
+        header: Header::default(),
+        tick: flush_tick,
+        phase: Phase::PayloadDetached,
+    });
+    let message = adapter.message();
+    assert_eq!(
+        (message.mean.clone(), message.variance.clone()),
+        (vec![0.0], vec![1.0])
+    );
+    assert_eq!((message.transitions_used, message.steps), (0, 0));
+    assert_eq!(
+        message.tick, data[59].tick,
+        "the newest tick seen survives the flush"
+    );
+    // A late transition from before the flush is not taken in.
+    adapter.push(data[10].clone());
+    assert_eq!(adapter.transitions(), 0);
+}
+
+#[test]
+fn a_discarded_round_keeps_the_last_good_posterior() {
+    // No round can pass a negative divergence allowance: every one is discarded.
+    let options = AdapterOptions {
+        divergence_nats: -1e9,
+        ..AdapterOptions::default()
+    };
+    let mut adapter = Adapter::new(Some(model()), options).unwrap();
+    for t in flight(30) {
+        adapter.push(t);
+    }
+    let round = adapter.round(Budget::Steps(50), 3).unwrap();
+    assert!(
+        matches!(round, Round::Discarded { ref reason } if reason.contains("ELBO fell")),
+        "{round:?}"
+    );
+    assert_eq!(adapter.posterior(), &skyhook_model::Posterior::prior(1));
+    assert_eq!(adapter.discarded_rounds, 1);
+    assert_eq!(adapter.message().steps, 0);
+}
+
+#[test]
+fn a_model_without_a_dynamics_variable_is_refused() {
+    let scenario = Scenario::default_scenario();
+    let r = skyhook_planner::simulated::random_pilot_recording(&scenario, 0.18, 0.5, 1);
+    let data = Dataset::from_recordings(vec![("a.npz".into(), r)]).unwrap();
+    let config = ModelConfig {
+        members: 1,
+        hidden_width: 8,
+        hidden_layers: 1,
+        ..ModelConfig::paper(Variant::Mbrl)
+    };
+    let options = TrainConfig {
+        max_epochs: 1,
+        steps_per_epoch: Some(1),
+        ..TrainConfig::default()
+    };
+    let mbrl = Arc::new(train(&data, &config, &options, |_| {}).unwrap());
+    let err = Adapter::new(Some(mbrl), AdapterOptions::default())
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(
+        err.contains("latent or known") && err.contains("mbrl"),
+        "{err}"
+    );
+    // Without a model it publishes the prior of the configured dimension.
+    let adapter = Adapter::new(
+        None,
+        AdapterOptions {
+            latent_dim: 3,
+            ..AdapterOptions::default()
+        },
+    )
+    .unwrap();
+    assert_eq!(adapter.message().mean, vec![0.0; 3]);
+}
