@@ -449,21 +449,7 @@ pub fn planner(plans: usize) -> anyhow::Result<()> {
         .map_err(anyhow::Error::msg)?;
     let mut world = skyhook_sim::world::World::new(&scenario);
     world.advance_to(2.0);
-    let sys = world.system();
-    let v = |x: skyhook_sim::Vec3| [x.x, x.y, x.z];
-    let truth = skyhook_msgs::SimGroundTruth {
-        header: Default::default(),
-        tick: 0,
-        frame_seq: 0,
-        drone_position_m: v(sys.drone_position_m()),
-        drone_velocity_mps: v(sys.drone_velocity_mps()),
-        payload_position_m: v(sys.bob_position_m()),
-        payload_velocity_mps: v(sys.bob_velocity_mps()),
-        cable_length_m: 0.30,
-        cable_taut: sys.is_taut(),
-        payload_attached: true,
-        projection: world.payload_projection(),
-    };
+    let truth = world.ground_truth(0);
     let mut times = Vec::with_capacity(plans);
     for _ in 0..plans.min(20) {
         let t = Instant::now();

@@ -3,7 +3,7 @@
 
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
-use skyhook_msgs::{Header, PayloadState, SimGroundTruth};
+use skyhook_msgs::{PayloadState, SimGroundTruth};
 use skyhook_planner::mpc::CemConfig;
 use skyhook_planner::oracle::OraclePlanner;
 use skyhook_sim::scenario::{Param, Scenario};
@@ -21,21 +21,7 @@ fn quiet_scenario() -> Scenario {
 }
 
 fn truth(world: &World) -> SimGroundTruth {
-    let sys = world.system();
-    let arr = |v: Vec3| [v.x, v.y, v.z];
-    SimGroundTruth {
-        header: Header::default(),
-        tick: 0,
-        frame_seq: 0,
-        drone_position_m: arr(sys.drone_position_m()),
-        drone_velocity_mps: arr(sys.drone_velocity_mps()),
-        payload_position_m: arr(sys.bob_position_m()),
-        payload_velocity_mps: arr(sys.bob_velocity_mps()),
-        cable_length_m: 0.30,
-        cable_taut: sys.is_taut(),
-        payload_attached: true,
-        projection: world.payload_projection(),
-    }
+    world.ground_truth(0)
 }
 
 #[test]

@@ -510,30 +510,7 @@ impl SimNode {
 
     /// Ground truth of this instant; `frame_seq` is filled in when its frame is sent.
     fn truth(&self, tick: u64) -> SimGroundTruth {
-        let s = self.world.system();
-        SimGroundTruth {
-            header: Header::default(),
-            tick,
-            frame_seq: 0,
-            drone_position_m: s.drone_position_m().into(),
-            drone_velocity_mps: s.drone_velocity_mps().into(),
-            payload_position_m: self
-                .world
-                .payloads()
-                .first()
-                .map(|p| p.position_m.into())
-                .unwrap_or([0.0; 3]),
-            payload_velocity_mps: self
-                .world
-                .payloads()
-                .first()
-                .map(|p| p.velocity_mps.into())
-                .unwrap_or([0.0; 3]),
-            cable_length_m: s.params.cable_length_m,
-            cable_taut: s.is_taut(),
-            payload_attached: self.world.attached_payload() == Some(0),
-            projection: self.world.payload_projection(),
-        }
+        self.world.ground_truth(tick)
     }
 
     async fn publish_frame(&mut self, tick: u64) -> anyhow::Result<()> {

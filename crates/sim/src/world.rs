@@ -3,7 +3,7 @@
 
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
-use skyhook_msgs::{FlightAction, PayloadProjection};
+use skyhook_msgs::{FlightAction, Header, PayloadProjection, SimGroundTruth};
 
 use crate::camera::{PinholeCamera, Scene, SphereSprite};
 use crate::dynamics::{BodyParams, CableSystem, DroneDrive, Wind};
@@ -396,6 +396,26 @@ impl World {
         match self.payloads.first() {
             Some(p) => self.camera.payload_projection(p.position_m, p.radius_m),
             None => PayloadProjection::default(),
+        }
+    }
+
+    /// Everything about this instant, as `sim/truth` carries it (`frame_seq` 0: the node
+    /// fills it in when the frame goes out). The payload is the tracked one (the first).
+    pub fn ground_truth(&self, tick: u64) -> SimGroundTruth {
+        let s = &self.system;
+        let tracked = self.payloads.first();
+        SimGroundTruth {
+            header: Header::default(),
+            tick,
+            frame_seq: 0,
+            drone_position_m: s.drone_position_m().into(),
+            drone_velocity_mps: s.drone_velocity_mps().into(),
+            payload_position_m: tracked.map(|p| p.position_m.into()).unwrap_or([0.0; 3]),
+            payload_velocity_mps: tracked.map(|p| p.velocity_mps.into()).unwrap_or([0.0; 3]),
+            cable_length_m: s.params.cable_length_m,
+            cable_taut: s.is_taut(),
+            payload_attached: self.attached_payload() == Some(0),
+            projection: self.payload_projection(),
         }
     }
 
