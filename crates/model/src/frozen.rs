@@ -340,8 +340,8 @@ impl FrozenEnsemble {
                     );
                     // Through SiLU: d/da [a σ(a)] = σ(a) (1 + a (1 − σ(a))). A saturated unit
                     // (σ near 0) can push the product below f32's normal range, and subnormal
-                    // operands slow the next product's FMAs by ~70× (measured): flush them,
-                    // as FTZ would; they are 10⁻³⁰ of the gradient's scale.
+                    // operands slow the next product's FMAs by ~70× (measured on a synthetic
+                    // product): flush them, as FTZ would; they are 10⁻³⁰ of the gradient's scale.
                     for ((g, a), sg) in s
                         .delta_prev
                         .iter_mut()
