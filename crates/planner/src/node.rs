@@ -79,13 +79,6 @@ impl std::fmt::Debug for ModelControl {
     }
 }
 
-impl ModelControl {
-    /// Whether the controller follows the adapter's posterior.
-    pub fn uses_adapter(&self) -> bool {
-        self.latent == LatentSource::Adapter && self.model.dynamics_variable_dim() > 0
-    }
-}
-
 /// The path to follow at start-up (a message on `reference/set` replaces it).
 #[derive(Debug, Clone, PartialEq)]
 pub struct ReferenceSpec {
@@ -551,9 +544,7 @@ impl Inputs {
             }
         }
     }
-}
 
-impl Inputs {
     /// Simulation time: the simulator's exact state at `t_ns` (it publishes one per frame,
     /// and frames fall on the tick grid), waiting until `deadline` at most.
     async fn truth_at(

@@ -227,10 +227,6 @@ impl ReferenceFollower {
         &self.waypoints
     }
 
-    pub fn repeats(&self) -> bool {
-        self.repeat
-    }
-
     pub fn started(&self) -> bool {
         self.started
     }
