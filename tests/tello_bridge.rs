@@ -562,3 +562,273 @@ async fn low_battery_lands_the_drone() {
     );
     rig.shut_down().await;
 }
+
+/// Bits of the picture index drawn on each frame.
+const INDEX_BITS: usize = 8;
+const INDEX_BLOCK_PX: i32 = 40;
+
+/// Frames of a coloured ball crossing a 640×480 view, as the Tello's camera would see one, with
+/// the picture's index drawn as a row of black and white blocks (readable after compression).
+fn moving_ball_frames(count: usize) -> Vec<opencv::core::Mat> {
+    use opencv::core::{Mat, Point, Rect, Scalar, CV_8UC3};
+    (0..count)
+        .map(|i| {
+            let mut frame = Mat::new_rows_cols_with_default(
+                480,
+                640,
+                CV_8UC3,
+                Scalar::new(90.0, 110.0, 100.0, 0.0),
+            )
+            .unwrap();
+            let centre = Point::new(60 + (i as i32 * 520) / count as i32, 240);
+            opencv::imgproc::circle(
+                &mut frame,
+                centre,
+                40,
+                Scalar::new(40.0, 200.0, 60.0, 0.0),
+                -1,
+                opencv::imgproc::LINE_8,
+                0,
+            )
+            .unwrap();
+            for bit in 0..INDEX_BITS {
+                let level = if i >> bit & 1 == 1 { 255.0 } else { 0.0 };
+                opencv::imgproc::rectangle(
+                    &mut frame,
+                    Rect::new(
+                        bit as i32 * INDEX_BLOCK_PX,
+                        0,
+                        INDEX_BLOCK_PX,
+                        INDEX_BLOCK_PX,
+                    ),
+                    Scalar::all(level),
+                    -1,
+                    opencv::imgproc::LINE_8,
+                    0,
+                )
+                .unwrap();
+            }
+            frame
+        })
+        .collect()
+}
+
+/// The picture index drawn by [`moving_ball_frames`], read from block centres.
+fn picture_index(frame: &opencv::core::Mat) -> usize {
+    use opencv::prelude::*;
+    (0..INDEX_BITS)
+        .map(|bit| {
+            let centre = *frame
+                .at_2d::<opencv::core::Vec3b>(
+                    INDEX_BLOCK_PX / 2,
+                    bit as i32 * INDEX_BLOCK_PX + INDEX_BLOCK_PX / 2,
+                )
+                .unwrap();
+            usize::from(centre[0] > 127) << bit
+        })
+        .sum()
+}
+
+/// `frames` encoded as a raw H.264 elementary stream (Annex B) by OpenCV's FFmpeg writer
+/// (libx264), with low-latency settings like the Tello's: no B-frames, a key frame every 12.
+fn h264_stream(frames: &[opencv::core::Mat]) -> Vec<u8> {
+    use opencv::prelude::*;
+    use opencv::videoio::{VideoWriter, CAP_FFMPEG};
+    let dir = std::env::temp_dir().join(format!("skyhook-h264-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join("stream.h264");
+    let fourcc = VideoWriter::fourcc('H', '2', '6', '4').unwrap();
+    let mut writer = VideoWriter::new_with_backend(
+        path.to_str().unwrap(),
+        CAP_FFMPEG,
+        fourcc,
+        30.0,
+        opencv::core::Size::new(640, 480),
+        true,
+    )
+    .unwrap();
+    assert!(
+        writer.is_opened().unwrap(),
+        "OpenCV's FFmpeg backend cannot write H.264 here (is libx264 installed?)"
+    );
+    for frame in frames {
+        writer.write(frame).unwrap();
+    }
+    writer.release().unwrap();
+    std::fs::read(&path).unwrap()
+}
+
+/// Splits an Annex-B stream into access units: a new one starts at a parameter set or at a
+/// picture's first slice, once the current unit holds a picture.
+fn access_units(stream: &[u8]) -> Vec<&[u8]> {
+    let mut starts = Vec::new();
+    let mut i = 0;
+    while i + 3 < stream.len() {
+        if stream[i..i + 3] == [0, 0, 1] {
+            let begin = if i > 0 && stream[i - 1] == 0 {
+                i - 1
+            } else {
+                i
+            };
+            starts.push((begin, stream[i + 3] & 0x1f, stream.get(i + 4).copied()));
+            i += 3;
+        } else {
+            i += 1;
+        }
+    }
+    let mut units = Vec::new();
+    let mut unit_start = 0;
+    let mut has_picture = false;
+    for &(begin, nal_type, next) in &starts {
+        let first_slice = matches!(nal_type, 1 | 5) && next.is_some_and(|b| b & 0x80 != 0);
+        if has_picture && (first_slice || matches!(nal_type, 7 | 8 | 9)) {
+            units.push(&stream[unit_start..begin]);
+            unit_start = begin;
+            has_picture = false;
+        }
+        has_picture |= first_slice;
+    }
+    units.push(&stream[unit_start..]);
+    units
+}
+
+fn mean_abs_difference(a: &opencv::core::Mat, b: &opencv::core::Mat) -> f64 {
+    let mut diff = opencv::core::Mat::default();
+    opencv::core::absdiff(a, b, &mut diff).unwrap();
+    let m = opencv::core::mean(&diff, &opencv::core::no_array()).unwrap();
+    (m[0] + m[1] + m[2]) / 3.0
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn tello_video_is_decoded_onto_the_bus_with_each_frames_latency() {
+    use skyhook_msgs::keys::{CAMERA_FRAME, CAMERA_LATENCY};
+    let _serial = SERIAL.lock().await;
+    const PICTURES: usize = 90;
+    const PASSES: usize = 3;
+    let source = moving_ball_frames(PICTURES);
+    let stream = h264_stream(&source);
+    let units = access_units(&stream);
+    assert_eq!(units.len(), PICTURES, "one access unit per picture");
+
+    let video_port = free_udp_port();
+    let video_bind = format!("127.0.0.1:{video_port}");
+    let rig = rig(Replies::All, &["--video", "--video-bind", &video_bind]).await;
+    let mut frames = rig
+        .bus
+        .subscriber(CAMERA_FRAME, Delivery::Fifo { capacity: 1024 })
+        .await
+        .unwrap();
+    let mut latencies = rig
+        .bus
+        .subscriber(CAMERA_LATENCY, Delivery::Fifo { capacity: 1024 })
+        .await
+        .unwrap();
+    let _state = pump_state(rig.state_port, vec![STATE.to_owned()]);
+    wait_connected(&rig).await;
+    assert!(
+        rig.tello.received().iter().any(|(_, s)| s == "streamon"),
+        "streamon sent"
+    );
+    // Frames are taken off the bus as they come, with the time each arrived.
+    let receiver = tokio::spawn(async move {
+        let mut got = Vec::new();
+        while let Some(frame) = frames.recv_timeout(Duration::from_secs(3)).await {
+            got.push((Instant::now(), frame.message));
+        }
+        got
+    });
+
+    // The Tello's way: each picture as a burst of datagrams of at most 1460 bytes, 30 a second.
+    // The stream is sent several times over, so the decoder's start-up is not all there is.
+    let sender = UdpSocket::bind("127.0.0.1:0").await.unwrap();
+    let mut ticker = tokio::time::interval(Duration::from_secs_f64(1.0 / 30.0));
+    let mut sent_at = Vec::new();
+    for _ in 0..PASSES {
+        for unit in &units {
+            ticker.tick().await;
+            sent_at.push(Instant::now());
+            for chunk in unit.chunks(1460) {
+                sender.send_to(chunk, &video_bind).await.unwrap();
+            }
+        }
+    }
+    let decoded = receiver.await.unwrap();
+    let mut measured = Vec::new();
+    while let Some(l) = latencies.try_recv() {
+        measured.push(l.message);
+    }
+    let (status, log) = rig.shut_down().await;
+    assert!(status.success(), "{log}");
+    assert!(
+        decoded.len() >= PICTURES * PASSES * 9 / 10,
+        "{} frames decoded of {} sent\n{log}",
+        decoded.len(),
+        PICTURES * PASSES
+    );
+
+    // Each decoded frame is its encoded picture up to compression, and they come in order.
+    let mut sent_index = Vec::new();
+    let mut pass = 0;
+    let mut previous = None;
+    for (_, frame) in &decoded {
+        assert_eq!((frame.width, frame.height), (640, 480));
+        let mat = skyhook_frames::frame_to_mat(frame).unwrap();
+        let index = picture_index(&mat);
+        assert!(index < PICTURES, "unreadable picture index {index}");
+        if previous.is_some_and(|p| index <= p) {
+            pass += 1;
+        }
+        previous = Some(index);
+        let difference = mean_abs_difference(&mat, &source[index]);
+        assert!(
+            difference < 4.0,
+            "decoded picture {index} differs from the encoded one by {difference:.1} grey levels"
+        );
+        sent_index.push(pass * PICTURES + index);
+    }
+    assert!(pass < PASSES, "frames out of order");
+
+    // The bridge's figure for each frame (first datagram in → frame published) cannot exceed
+    // what this test sees (first datagram sent → frame received), bar the moments between the
+    // bridge's publish returning and its clock read: a pairing off by one picture would be off
+    // by a whole frame period (33 ms).
+    assert!(
+        measured.len() + 12 >= decoded.len(),
+        "{} latencies for {} frames",
+        measured.len(),
+        decoded.len()
+    );
+    let mut bridge_ms = Vec::new();
+    let mut end_to_end_ms = Vec::new();
+    for latency in &measured {
+        let i = (latency.frame - 1) as usize;
+        assert!(latency.latency_ms.is_finite() && latency.latency_ms >= 0.0);
+        let Some((received_at, _)) = decoded.get(i) else {
+            continue;
+        };
+        let end_to_end = received_at
+            .duration_since(sent_at[sent_index[i]])
+            .as_secs_f64()
+            * 1e3;
+        assert!(
+            latency.latency_ms <= end_to_end + 10.0,
+            "frame {}: the bridge says {:.1} ms, but it reached this test {:.1} ms after it was sent",
+            latency.frame,
+            latency.latency_ms,
+            end_to_end
+        );
+        bridge_ms.push(latency.latency_ms);
+        end_to_end_ms.push(end_to_end);
+    }
+    let median = |v: &mut Vec<f64>| {
+        v.sort_by(f64::total_cmp);
+        v[v.len() / 2]
+    };
+    println!(
+        "video: {} frames decoded of {} sent; latency p50 {:.1} ms as the bridge measures it, {:.1} ms sender to subscriber",
+        decoded.len(),
+        PICTURES * PASSES,
+        median(&mut bridge_ms),
+        median(&mut end_to_end_ms),
+    );
+}

@@ -10,6 +10,7 @@ use skyhook_bus::{init_tracing, Bus, BusArgs, ClockRole};
 mod bench;
 mod collect;
 mod flight_log;
+mod gamepad;
 mod launcher;
 mod learning;
 mod monitor;
@@ -48,8 +49,8 @@ enum Command {
     },
     /// Fly a drone from the keyboard through the bus (a/d w/s ↑/↓, t takeoff, l land,
     /// e emergency, q quit), with the authors' step noise on idle axes when --noise is given.
-    /// To train on the flight, record it (`skyhook record`) and build a dataset from the
-    /// recording (`skyhook dataset build`).
+    /// With --record the flight is recorded meanwhile; `skyhook dataset build` turns the
+    /// recording into training data.
     Teleop {
         #[command(flatten)]
         bus: BusArgs,
@@ -62,6 +63,12 @@ enum Command {
         /// Seed of the noise.
         #[arg(long, default_value_t = 0)]
         seed: u64,
+        /// Record every key of the drone to this MCAP file while flying.
+        #[arg(long)]
+        record: Option<PathBuf>,
+        /// Linux joystick device of a gamepad [default: /dev/input/js0 when present].
+        #[arg(long)]
+        gamepad: Option<PathBuf>,
     },
     /// Save the next camera frame from the bus as an image (PNG, JPEG, ... by extension).
     Snapshot {
@@ -304,6 +311,8 @@ async fn main() -> anyhow::Result<()> {
             speed_mps,
             noise,
             seed,
+            record,
+            gamepad,
         } => {
             anyhow::ensure!(
                 speed_mps.is_finite() && (0.0..=1.0).contains(&speed_mps),
@@ -312,7 +321,15 @@ async fn main() -> anyhow::Result<()> {
             let session = Bus::open(&bus, "teleop", ClockRole::Owner)
                 .await
                 .context("joining the bus")?;
-            teleop::run(session, speed_mps, noise, seed).await
+            teleop::run(
+                session,
+                speed_mps,
+                noise,
+                seed,
+                record.as_deref(),
+                gamepad.as_deref(),
+            )
+            .await
         }
         Command::Snapshot {
             bus,

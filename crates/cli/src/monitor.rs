@@ -78,6 +78,10 @@ pub fn summarise(message: &AnyMessage) -> String {
         AnyMessage::FlightCommand(c) => format!("{:?}", c.action),
         AnyMessage::Reference(r) => format!("{} ({} waypoints)", r.path_name, r.waypoints.len()),
         AnyMessage::PhaseEvent(p) => format!("{:?} at tick {}", p.phase, p.tick),
+        AnyMessage::FrameLatency(l) => format!(
+            "frame {} {:.1} ms ({} resynchronised)",
+            l.frame, l.latency_ms, l.resynchronised
+        ),
         AnyMessage::Telemetry(t) => format!(
             "{:?} {} height {:.2} m, battery {}%, v ({:+.2}, {:+.2}, {:+.2})",
             t.link,

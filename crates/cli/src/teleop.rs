@@ -7,6 +7,7 @@
 //! a key stops that axis within a fraction of a second.
 
 use std::io::Write;
+use std::path::Path;
 use std::time::{Duration, Instant};
 
 use anyhow::Context;
@@ -16,6 +17,8 @@ use skyhook_bus::Bus;
 use skyhook_msgs::keys::{CMD_FLIGHT, CMD_VEL};
 use skyhook_msgs::{FlightAction, FlightCommand, Header, Velocity3, VelocityCommand};
 use skyhook_planner::step_noise::StepNoise;
+
+use crate::gamepad::{self, PadAction, PadState};
 
 /// How long one key press moves its axis.
 const HOLD: Duration = Duration::from_millis(350);
@@ -80,8 +83,72 @@ pub fn intent(key: &KeyEvent) -> Option<Intent> {
     })
 }
 
-pub async fn run(bus: Bus, speed_mps: f64, mut noise_on: bool, seed: u64) -> anyhow::Result<()> {
+/// Flies until the pilot quits; with `record`, every key of the drone goes to that MCAP file
+/// meanwhile (crash-safe, as `skyhook record`), ready for `skyhook dataset build`.
+pub async fn run(
+    bus: Bus,
+    speed_mps: f64,
+    noise_on: bool,
+    seed: u64,
+    record: Option<&Path>,
+    gamepad: Option<&Path>,
+) -> anyhow::Result<()> {
+    let recorder = record
+        .map(skyhook_record::Recorder::create)
+        .transpose()
+        .context("opening the recording")?;
+    let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
+    let recording = async {
+        match recorder {
+            Some(recorder) => {
+                let stop = async {
+                    let _ = stop_rx.await;
+                };
+                skyhook_record::replay::record_bus(bus.session(), bus.drone(), recorder, stop)
+                    .await
+                    .map(Some)
+            }
+            None => Ok(None),
+        }
+    };
+    let flying = async {
+        let flown = fly(&bus, speed_mps, noise_on, seed, gamepad).await;
+        let _ = stop_tx.send(());
+        flown
+    };
+    let (flown, recorded) = tokio::join!(flying, recording);
+    flown?;
+    if let (Some(path), Some(n)) = (record, recorded.context("recording the flight")?) {
+        println!("wrote {n} messages to {}", path.display());
+    }
+    bus.close().await;
+    Ok(())
+}
+
+async fn fly(
+    bus: &Bus,
+    speed_mps: f64,
+    mut noise_on: bool,
+    seed: u64,
+    gamepad: Option<&Path>,
+) -> anyhow::Result<()> {
     let velocity = bus.publisher(CMD_VEL).await?;
+    let (pad_tx, mut pad_events) = tokio::sync::mpsc::unbounded_channel();
+    let pad_name = match gamepad::find(gamepad) {
+        Some(path) => match gamepad::spawn_reader(path.clone(), pad_tx) {
+            Ok(()) => Some(path.display().to_string()),
+            // A named pad that cannot be opened is an error; the default one is optional.
+            Err(e) if gamepad.is_some() => {
+                return Err(e).with_context(|| format!("opening the gamepad {}", path.display()))
+            }
+            Err(e) => {
+                tracing::info!("no gamepad at {}: {e}", path.display());
+                None
+            }
+        },
+        None => None,
+    };
+    let mut pad = PadState::default();
     let flight = bus.publisher(CMD_FLIGHT).await?;
     let (keys_tx, mut keys) = tokio::sync::mpsc::unbounded_channel();
     let raw = RawMode::enter()?;
@@ -95,6 +162,9 @@ pub async fn run(bus: Bus, speed_mps: f64, mut noise_on: bool, seed: u64) -> any
         }
     });
     print!("skyhook teleop on {}: a/d w/s ↑/↓ move, space stop, t takeoff, l land, e EMERGENCY, n noise, q quit\r\n", bus.drone());
+    if let Some(name) = &pad_name {
+        print!("gamepad {name}: left stick move, right stick up/down, A takeoff, B land, Y stop, Back EMERGENCY\r\n");
+    }
     let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
     let mut noise = StepNoise::authors();
     let mut held: [Option<(f64, Instant)>; 3] = [None; 3];
@@ -116,6 +186,16 @@ pub async fn run(bus: Bus, speed_mps: f64, mut noise_on: bool, seed: u64) -> any
                     None => {}
                 }
             }
+            Some(event) = pad_events.recv() => {
+                match pad.apply(event) {
+                    Some(PadAction::Flight(action)) => {
+                        flight.publish(FlightCommand { header: Header::default(), action }).await?;
+                        print!("\r\n{action:?} sent\r\n");
+                    }
+                    Some(PadAction::Stop) => held = [None; 3],
+                    None => {}
+                }
+            }
             _ = ticker.tick() => {
                 let now = Instant::now();
                 let mut pilot = [0.0; 3];
@@ -127,6 +207,11 @@ pub async fn run(bus: Bus, speed_mps: f64, mut noise_on: bool, seed: u64) -> any
                             idle[i] = false;
                         }
                         _ => *h = None,
+                    }
+                    // A deflected stick overrides the key on its axis.
+                    if let Some(d) = pad.deflection(i) {
+                        pilot[i] = d * speed_mps;
+                        idle[i] = false;
                     }
                 }
                 let pilot = Velocity3::from_array(pilot);
@@ -157,7 +242,6 @@ pub async fn run(bus: Bus, speed_mps: f64, mut noise_on: bool, seed: u64) -> any
         })
         .await?;
     drop(raw);
-    bus.close().await;
     Ok(())
 }
 

@@ -114,6 +114,8 @@ impl<T: Message> fmt::Debug for Topic<T> {
 pub const CAMERA_FRAME: Topic<CameraFrame> = Topic::new("camera/frame");
 /// Annotated frames from the vision node, for people watching.
 pub const CAMERA_DEBUG: Topic<CameraFrame> = Topic::new("camera/debug");
+/// Latency of each decoded frame of the Tello's own camera (bridge with video only).
+pub const CAMERA_LATENCY: Topic<FrameLatency> = Topic::new("camera/latency");
 /// The payload's tracked state, one per frame.
 pub const STATE: Topic<PayloadObservation> = Topic::new("state");
 /// (s_t, a_t, s_{t+1}) once per control step, from the planner.
@@ -155,6 +157,7 @@ const fn info<T: Message>(topic: Topic<T>) -> TopicInfo {
 pub const ALL_TOPICS: &[TopicInfo] = &[
     info(CAMERA_FRAME),
     info(CAMERA_DEBUG),
+    info(CAMERA_LATENCY),
     info(STATE),
     info(TRANSITION),
     info(POSTERIOR),

@@ -423,6 +423,31 @@ impl Validate for PhaseEvent {
     }
 }
 
+/// How long one decoded video frame took to reach the bus (the Tello's own camera).
+#[derive(Serialize, Deserialize, Debug, Clone, Copy, PartialEq)]
+pub struct FrameLatency {
+    pub header: Header,
+    /// Frames decoded since the stream (re)opened, counting from 1.
+    pub frame: u64,
+    /// From the first datagram of the frame's picture reaching this host to its decoded image
+    /// being published.
+    pub latency_ms: f64,
+    /// Pictures given up on so far because the decoder fell behind or dropped them.
+    pub resynchronised: u64,
+}
+
+impl Validate for FrameLatency {
+    fn validate(&self) -> Result<(), InvalidField> {
+        if !(self.latency_ms.is_finite() && self.latency_ms >= 0.0) {
+            return Err(InvalidField::new(
+                "latency_ms",
+                format!("{} is not a finite, non-negative duration", self.latency_ms),
+            ));
+        }
+        Ok(())
+    }
+}
+
 /// State of the link to the drone.
 #[derive(Serialize, Deserialize, Debug, Clone, Copy, PartialEq, Eq)]
 pub enum LinkState {
@@ -571,6 +596,7 @@ impl_message!(
     Reference,
     PhaseEvent,
     Telemetry,
+    FrameLatency,
     SimGroundTruth,
     Clock,
 );

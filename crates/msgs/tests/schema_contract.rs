@@ -117,6 +117,7 @@ fn traced_registry() -> serde_reflection::Registry {
     tracer.trace_type::<FlightCommand>(&samples).unwrap();
     tracer.trace_type::<Reference>(&samples).unwrap();
     tracer.trace_type::<PhaseEvent>(&samples).unwrap();
+    tracer.trace_type::<FrameLatency>(&samples).unwrap();
     tracer.trace_type::<Telemetry>(&samples).unwrap();
     tracer.trace_type::<SimGroundTruth>(&samples).unwrap();
     tracer.trace_type::<Clock>(&samples).unwrap();
@@ -318,6 +319,15 @@ fn samples() -> Vec<(&'static str, AnyMessage)> {
             }),
         ),
         (
+            FrameLatency::NAME,
+            AnyMessage::FrameLatency(FrameLatency {
+                header: header(13),
+                frame: 42,
+                latency_ms: 38.5,
+                resynchronised: 1,
+            }),
+        ),
+        (
             Telemetry::NAME,
             AnyMessage::Telemetry(Telemetry {
                 header: header(9),
@@ -377,6 +387,7 @@ fn encode_any(message: &AnyMessage) -> Vec<u8> {
         AnyMessage::FlightCommand(m) => encode(m),
         AnyMessage::Reference(m) => encode(m),
         AnyMessage::PhaseEvent(m) => encode(m),
+        AnyMessage::FrameLatency(m) => encode(m),
         AnyMessage::Telemetry(m) => encode(m),
         AnyMessage::SimGroundTruth(m) => encode(m),
         AnyMessage::Clock(m) => encode(m),

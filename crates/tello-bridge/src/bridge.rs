@@ -16,7 +16,7 @@ use std::time::Duration;
 
 use anyhow::Context;
 use skyhook_bus::{Bus, CommandGate, Delivery};
-use skyhook_msgs::keys::{CAMERA_FRAME, CMD_FLIGHT, CMD_VEL, TELEMETRY};
+use skyhook_msgs::keys::{CAMERA_FRAME, CAMERA_LATENCY, CMD_FLIGHT, CMD_VEL, TELEMETRY};
 use skyhook_msgs::{FlightAction, LinkState};
 use tokio::net::UdpSocket;
 use tokio::time::Instant;
@@ -24,6 +24,7 @@ use tokio::time::Instant;
 use crate::envelope::Envelope;
 use crate::sdk::{LinkError, Retry, SdkClient};
 use crate::state::{parse_state, TelloState};
+use crate::video;
 
 #[derive(Debug, Clone)]
 pub struct BridgeOptions {
@@ -46,9 +47,10 @@ pub struct BridgeOptions {
     pub envelope: Envelope,
     /// Land a flying drone before exiting.
     pub land_on_exit: bool,
-    /// Turn the drone's camera on and publish its frames on `camera/frame`, read from this
-    /// stream (the SDK sends H.264 to `udp://0.0.0.0:11111`).
-    pub video: Option<String>,
+    /// Turn the drone's camera on and publish its frames on `camera/frame` (and each frame's
+    /// latency on `camera/latency`); the H.264 stream arrives on this address (the SDK sends
+    /// it to port 11111).
+    pub video: Option<SocketAddr>,
 }
 
 impl Default for BridgeOptions {
@@ -111,17 +113,25 @@ pub async fn run(
     client.control("command", options.handshake).await?;
     tracing::info!(tello = %options.tello, "connected");
     let video_stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
-    let video = match &options.video {
-        Some(url) => {
+    let video = match options.video {
+        Some(bind) => {
+            // Bound before `streamon` so that the first key frame is not missed.
+            let socket = UdpSocket::bind(bind)
+                .await
+                .with_context(|| format!("binding the video port {bind}"))?;
             client
                 .control("streamon", options.handshake)
                 .await
                 .context("turning the video stream on")?;
-            Some(spawn_video(
-                url.clone(),
-                bus.lossy_publisher(CAMERA_FRAME).await?,
-                video_stop.clone(),
-            ))
+            Some(
+                spawn_video(
+                    socket,
+                    bus.lossy_publisher(CAMERA_FRAME).await?,
+                    bus.lossy_publisher(CAMERA_LATENCY).await?,
+                    video_stop.clone(),
+                )
+                .context("starting the video relay")?,
+            )
         }
         None => None,
     };
@@ -290,7 +300,9 @@ pub async fn run(
     // The video thread may be blocked inside FFmpeg waiting for a stream that stopped; it is
     // told to stop and left to end with the process rather than waited for.
     video_stop.store(true, std::sync::atomic::Ordering::SeqCst);
-    drop(video);
+    if let Some((relay, _decoder)) = video {
+        relay.abort();
+    }
     tracing::info!(
         commands_sent = client.sent,
         send_failures,
@@ -301,32 +313,68 @@ pub async fn run(
     Ok(())
 }
 
-/// Decodes the drone's H.264 stream through OpenCV's FFmpeg backend on a blocking thread and
-/// publishes each frame, stamped when decoded. The stream is reopened with back-off when it
-/// drops (the first frames after `streamon` often fail to decode until a key frame arrives).
+/// Relays the drone's H.264 stream from `socket` to OpenCV's FFmpeg decoder on a loopback
+/// port (timestamping each datagram, see [`crate::video`]), and on a blocking thread decodes
+/// and publishes each frame and its latency. The decoder is reopened with back-off when the
+/// stream drops (the first pictures after `streamon` often fail until a key frame arrives).
 fn spawn_video(
-    url: String,
+    socket: UdpSocket,
     frames: skyhook_bus::Publisher<skyhook_msgs::CameraFrame>,
+    latencies: skyhook_bus::Publisher<skyhook_msgs::FrameLatency>,
     stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
-) -> tokio::task::JoinHandle<()> {
+) -> anyhow::Result<(tokio::task::JoinHandle<()>, std::thread::JoinHandle<()>)> {
     use skyhook_frames::mat_to_frame;
     use skyhook_vision::source::{CaptureSource, SourceSpec};
+    use std::sync::{Arc, Mutex};
+
+    let decoder_port = video::free_loopback_port().context("finding a port for the decoder")?;
+    let clock = Arc::new(Mutex::new(video::LatencyClock::new()));
+    let relay = tokio::spawn({
+        let clock = clock.clone();
+        let decoder = SocketAddr::from(([127, 0, 0, 1], decoder_port));
+        async move {
+            if let Err(e) = video::relay(socket, decoder, clock).await {
+                tracing::error!("video relay stopped: {e}");
+            }
+        }
+    });
     let runtime = tokio::runtime::Handle::current();
-    tokio::task::spawn_blocking(move || {
-        let mut source = CaptureSource::new(SourceSpec::Url(url));
+    // A plain thread, not the runtime's blocking pool: FFmpeg can sit in a read for a while
+    // after the stream stops, and the runtime would wait for it at exit.
+    let decode = std::thread::spawn(move || {
+        let mut source = CaptureSource::new(SourceSpec::Url(video::decoder_url(decoder_port)));
         let give_up = || stop.load(std::sync::atomic::Ordering::SeqCst);
         let mut decoded = 0u64;
         while !give_up() {
-            match source.next_frame(&give_up) {
-                Ok(mat) => match mat_to_frame(mat, 0) {
-                    Ok(frame) => {
-                        decoded += 1;
-                        if let Err(e) = runtime.block_on(frames.publish(frame)) {
-                            tracing::warn!("publishing a video frame: {e}");
+            if !source.is_open() {
+                // The decoder about to open starts at the next key frame: so does the pairing.
+                decoded = 0;
+                clock.lock().unwrap_or_else(|p| p.into_inner()).restart();
+            }
+            let frame = source.next_frame(&give_up).map(|mat| mat_to_frame(mat, 0));
+            match frame {
+                Ok(Ok(frame)) => {
+                    decoded += 1;
+                    if let Err(e) = runtime.block_on(frames.publish(frame)) {
+                        tracing::warn!("publishing a video frame: {e}");
+                    }
+                    let published = std::time::Instant::now();
+                    let mut clock = clock.lock().unwrap_or_else(|p| p.into_inner());
+                    let resynchronised = clock.resynchronised;
+                    if let Some(latency) = clock.decoded(published) {
+                        drop(clock);
+                        let message = skyhook_msgs::FrameLatency {
+                            header: skyhook_msgs::Header::default(),
+                            frame: decoded,
+                            latency_ms: latency.as_secs_f64() * 1e3,
+                            resynchronised,
+                        };
+                        if let Err(e) = runtime.block_on(latencies.publish(message)) {
+                            tracing::warn!("publishing a frame latency: {e}");
                         }
                     }
-                    Err(e) => tracing::warn!("converting a video frame: {e}"),
-                },
+                }
+                Ok(Err(e)) => tracing::warn!("converting a video frame: {e}"),
                 Err(e) => {
                     if !give_up() {
                         tracing::error!("video stream: {e}");
@@ -336,5 +384,6 @@ fn spawn_video(
             }
         }
         tracing::info!(decoded, "video stopped");
-    })
+    });
+    Ok((relay, decode))
 }

@@ -4,11 +4,13 @@
 //! - [`sdk`]: the UDP client, a timeout on every reply.
 //! - [`state`]: the state string parser.
 //! - [`envelope`]: speed cap, height floor and ceiling, m/s → rc.
+//! - [`video`]: the camera's H.264 stream, relayed to the decoder with per-frame latency.
 //! - [`bridge`]: the loop and its safety rules.
 
 pub mod bridge;
 pub mod envelope;
 pub mod sdk;
 pub mod state;
+pub mod video;
 
 pub use bridge::{run, BridgeOptions};

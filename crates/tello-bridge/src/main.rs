@@ -54,13 +54,17 @@ struct Args {
     /// Leave a flying drone in the air on exit (it will land by itself after 15 s).
     #[arg(long)]
     no_land_on_exit: bool,
-    /// Turn the Tello's camera on and publish its frames on skyhook/<drone>/camera/frame.
+    /// Turn the Tello's camera on and publish its frames on skyhook/<drone>/camera/frame, and
+    /// each frame's latency on skyhook/<drone>/camera/latency.
     #[arg(long)]
     video: bool,
-    /// Where the Tello's H.264 stream arrives.
-    #[arg(long, default_value = "udp://0.0.0.0:11111")]
-    video_url: String,
+    /// Where the Tello's H.264 stream arrives (the bridge relays it to the decoder).
+    #[arg(long, default_value = "0.0.0.0:11111")]
+    video_bind: SocketAddr,
 }
+
+/// OpenCV's variable for options of the FFmpeg input it opens (demuxer and protocol).
+const FFMPEG_OPTIONS: &str = "OPENCV_FFMPEG_CAPTURE_OPTIONS";
 
 fn positive(v: f64, flag: &str) -> anyhow::Result<f64> {
     anyhow::ensure!(v.is_finite() && v > 0.0, "{flag} must be a positive number");
@@ -71,6 +75,13 @@ fn positive(v: f64, flag: &str) -> anyhow::Result<f64> {
 async fn main() -> anyhow::Result<()> {
     init_tracing();
     let args = Args::parse();
+    if args.video && std::env::var_os(FFMPEG_OPTIONS).is_none() {
+        // Open the stream after 0.5 s of probing instead of 5 s (FFmpeg's default), so frames
+        // flow soon after `streamon`. (`fflags;nobuffer`, which Tello users often set, drops
+        // the probed pictures: 94 of 270 lost in the loopback test.) Set before any thread
+        // reads the environment.
+        std::env::set_var(FFMPEG_OPTIONS, "probesize;32768|analyzeduration;500000");
+    }
     let options = BridgeOptions {
         tello: args.tello,
         command_bind: args.command_bind,
@@ -91,7 +102,7 @@ async fn main() -> anyhow::Result<()> {
             rc_per_mps: positive(args.rc_per_mps, "--rc-per-mps")?,
         },
         land_on_exit: !args.no_land_on_exit,
-        video: args.video.then(|| args.video_url.clone()),
+        video: args.video.then_some(args.video_bind),
         ..BridgeOptions::default()
     };
     anyhow::ensure!(

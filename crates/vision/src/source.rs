@@ -102,6 +102,11 @@ impl CaptureSource {
         }
     }
 
+    /// Whether a capture is open now (the next [`Self::next_frame`] opens one if not).
+    pub fn is_open(&self) -> bool {
+        self.capture.is_some()
+    }
+
     /// The next frame, blocking. A file ends with [`SourceError::EndOfFile`]; a device or a
     /// stream that fails is reopened, waiting longer after each failure (up to 5 s), and
     /// `give_up` is asked between attempts.
