@@ -129,6 +129,41 @@ fn print_line(line: &str) {
     let _ = writeln!(std::io::stdout().lock(), "{line}");
 }
 
+/// Where the launcher's own lines and the nodes' output go.
+#[derive(Clone)]
+pub enum LogSink {
+    Stdout,
+    /// Appended to a file (experiments run many deployments; their logs are kept per flight).
+    File(Arc<std::sync::Mutex<std::fs::File>>),
+}
+
+impl LogSink {
+    pub fn file(path: &Path) -> anyhow::Result<Self> {
+        let file = std::fs::File::create(path)
+            .with_context(|| format!("creating the log {}", path.display()))?;
+        Ok(Self::File(Arc::new(std::sync::Mutex::new(file))))
+    }
+
+    fn line(&self, line: &str) {
+        match self {
+            LogSink::Stdout => print_line(line),
+            LogSink::File(file) => {
+                use std::io::Write;
+                let mut file = file.lock().unwrap_or_else(|p| p.into_inner());
+                let _ = writeln!(file, "{line}");
+            }
+        }
+    }
+
+    fn say(&self, line: &str) {
+        self.line(&format!("[launcher] {line}"));
+    }
+
+    fn is_terminal(&self) -> bool {
+        matches!(self, LogSink::Stdout) && std::io::stdout().is_terminal()
+    }
+}
+
 struct Supervised {
     spec: NodeSpec,
     program: PathBuf,
@@ -173,7 +208,17 @@ pub async fn run_with_hub(
     hub: zenoh::Session,
     stop: impl std::future::Future<Output = ()>,
 ) -> anyhow::Result<()> {
-    let colour = std::io::stdout().is_terminal();
+    run_logged(deployment, hub, stop, LogSink::Stdout).await
+}
+
+/// Like [`run_with_hub`], with the launcher's lines and the nodes' output going to `log`.
+pub async fn run_logged(
+    deployment: Deployment,
+    hub: zenoh::Session,
+    stop: impl std::future::Future<Output = ()>,
+    log: LogSink,
+) -> anyhow::Result<()> {
+    let colour = log.is_terminal();
     let mut nodes = Vec::new();
     for (i, spec) in deployment.nodes.iter().enumerate() {
         let program = resolve_program(&spec.program)?;
@@ -189,7 +234,7 @@ pub async fn run_with_hub(
         });
     }
 
-    say(&format!(
+    log.say(&format!(
         "hub listening on {} for drone `{}` ({:?} clock); {} nodes",
         deployment.hub,
         deployment.drone,
@@ -204,8 +249,9 @@ pub async fn run_with_hub(
         let stopping = stopping.clone();
         let deployment = deployment.clone();
         let children_tx = children_tx.clone();
+        let log = log.clone();
         tasks.push(tokio::spawn(async move {
-            supervise(node, deployment, stopping, children_tx).await
+            supervise(node, deployment, stopping, children_tx, log).await
         }));
     }
     drop(children_tx);
@@ -225,7 +271,7 @@ pub async fn run_with_hub(
     });
 
     stop.await;
-    say("shutting down");
+    log.say("shutting down");
     stopping.store(true, Ordering::SeqCst);
     let pids: Vec<(String, u32)> = live
         .lock()
@@ -249,13 +295,13 @@ pub async fn run_with_hub(
         if gone {
             continue;
         }
-        say(&format!(
+        log.say(&format!(
             "{name} did not stop within {STOP_GRACE:?}: killing it"
         ));
         signal(*pid, nix::sys::signal::Signal::SIGKILL, name);
     }
     let _ = hub.close().await;
-    say("all nodes stopped");
+    log.say("all nodes stopped");
     Ok(())
 }
 
@@ -289,6 +335,7 @@ async fn supervise(
     deployment: Deployment,
     stopping: Arc<AtomicBool>,
     children: tokio::sync::mpsc::UnboundedSender<(String, u32)>,
+    log: LogSink,
 ) {
     let mut backoff = FIRST_BACKOFF;
     let mut starts = 0u32;
@@ -297,7 +344,7 @@ async fn supervise(
         let mut child = match spawn(&node, &deployment) {
             Ok(c) => c,
             Err(e) => {
-                say(&format!("cannot start {}: {e:#}", node.spec.name));
+                log.say(&format!("cannot start {}: {e:#}", node.spec.name));
                 tokio::time::sleep(backoff).await;
                 backoff = (backoff * 2).min(MAX_BACKOFF);
                 continue;
@@ -306,7 +353,7 @@ async fn supervise(
         starts += 1;
         let pid = child.id().unwrap_or(0);
         let _ = children.send((node.spec.name.clone(), pid));
-        say(&format!(
+        log.say(&format!(
             "started {} (pid {pid}){}",
             node.spec.name,
             if starts > 1 {
@@ -315,7 +362,7 @@ async fn supervise(
                 String::new()
             }
         ));
-        forward_output(&mut child, &node.prefix);
+        forward_output(&mut child, &node.prefix, &log);
         let status = child.wait().await;
         let _ = children.send((node.spec.name.clone(), 0));
         let ran = started.elapsed();
@@ -325,7 +372,7 @@ async fn supervise(
             Err(e) => format!("could not be waited on: {e}"),
         };
         if stopping.load(Ordering::SeqCst) {
-            say(&format!("{} stopped ({how})", node.spec.name));
+            log.say(&format!("{} stopped ({how})", node.spec.name));
             break;
         }
         let restart = match node.spec.restart {
@@ -334,7 +381,7 @@ async fn supervise(
             Restart::Never => false,
         };
         if !restart {
-            say(&format!(
+            log.say(&format!(
                 "{} exited ({how}); not restarting",
                 node.spec.name
             ));
@@ -343,7 +390,7 @@ async fn supervise(
         if ran >= HEALTHY_RUN {
             backoff = FIRST_BACKOFF;
         }
-        say(&format!(
+        log.say(&format!(
             "{} exited ({how}) after {:.1} s; restarting in {backoff:?}",
             node.spec.name,
             ran.as_secs_f64()
@@ -385,22 +432,22 @@ fn spawn(node: &Supervised, deployment: &Deployment) -> anyhow::Result<Child> {
         .with_context(|| format!("spawning {}", node.program.display()))
 }
 
-fn forward_output(child: &mut Child, prefix: &str) {
+fn forward_output(child: &mut Child, prefix: &str, log: &LogSink) {
     if let Some(out) = child.stdout.take() {
-        let prefix = prefix.to_owned();
+        let (prefix, log) = (prefix.to_owned(), log.clone());
         tokio::spawn(async move {
             let mut lines = BufReader::new(out).lines();
             while let Ok(Some(line)) = lines.next_line().await {
-                print_line(&format!("{prefix} {line}"));
+                log.line(&format!("{prefix} {line}"));
             }
         });
     }
     if let Some(err) = child.stderr.take() {
-        let prefix = prefix.to_owned();
+        let (prefix, log) = (prefix.to_owned(), log.clone());
         tokio::spawn(async move {
             let mut lines = BufReader::new(err).lines();
             while let Ok(Some(line)) = lines.next_line().await {
-                print_line(&format!("{prefix} {line}"));
+                log.line(&format!("{prefix} {line}"));
             }
         });
     }

@@ -9,6 +9,7 @@ use skyhook_bus::{init_tracing, Bus, BusArgs, ClockRole};
 
 mod bench;
 mod collect;
+mod experiment;
 mod flight_log;
 mod gamepad;
 mod launcher;
@@ -135,6 +136,11 @@ enum Command {
     Dataset {
         #[command(subcommand)]
         command: DatasetCommand,
+    },
+    /// The paper's experiments in simulation, through the real processes: tables, figures.
+    Experiment {
+        #[command(subcommand)]
+        command: experiment::ExperimentCommand,
     },
     /// Performance figures, one `name: value unit` line each.
     Bench {
@@ -395,6 +401,7 @@ async fn main() -> anyhow::Result<()> {
         Command::Dataset {
             command: DatasetCommand::Build(args),
         } => flight_log::dataset_build(&args),
+        Command::Experiment { command } => experiment::run(command).await,
         Command::Bench { part } => match part {
             BenchPart::Bus {
                 state_count,

@@ -29,9 +29,8 @@ fn train_on_one_thread(data: &Dataset, seed: u64) -> (Vec<f64>, Vec<f64>, Vec<f6
         .build()
         .unwrap();
     let mut losses = Vec::new();
-    let model = pool.install(|| {
-        train(data, &config, &options, |r| losses.push(r.train_loss)).unwrap()
-    });
+    let model =
+        pool.install(|| train(data, &config, &options, |r| losses.push(r.train_loss)).unwrap());
     let posteriors = model
         .tasks
         .iter()

@@ -7,7 +7,7 @@
 //!   `mbrl` and `history` controllers).
 //! - [`oracle`]: the same CEM over the simulator's own physics and true parameters, the
 //!   limit a perfect model would reach (experiments only).
-//! - [`pid`]: the PID baseline controller.
+//! - [`pid`]: the PID baseline controller; [`pid_tuning`]: its gains, tuned on a held-out path.
 //! - [`node`]: the bus loop in wall-clock and simulation time, with the hover safety rules.
 //! - [`step_noise`]: the authors' step noise on idle axes, for collecting training data.
 //! - [`random_pilot`]: step noise on every axis, kept in view: the data-collection pilot.
@@ -17,6 +17,7 @@ pub mod mpc;
 pub mod node;
 pub mod oracle;
 pub mod pid;
+pub mod pid_tuning;
 pub mod random_pilot;
 pub mod reference;
 pub mod simulated;

@@ -4,10 +4,10 @@
 //! blob's area its distance from the camera (y: a larger blob means closer, so fly away).
 //! The area error is taken relative to the goal's area so one gain works at any size.
 
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
 use skyhook_msgs::{PayloadState, Velocity3};
 
-#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize, Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct PidGains {
     pub kp: f64,
@@ -15,7 +15,7 @@ pub struct PidGains {
     pub kd: f64,
 }
 
-#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct PidConfig {
     /// m/s per unit of u error (image widths).
@@ -30,23 +30,25 @@ pub struct PidConfig {
     pub max_integral_mps: f64,
 }
 
+/// The gains `skyhook experiment tune-pid` finds (coordinate search on a held-out path with a
+/// 24 cm cable, [`crate::pid_tuning`]); a test keeps them equal to what the search returns.
 impl Default for PidConfig {
     fn default() -> Self {
         Self {
             lateral: PidGains {
-                kp: 2.5,
-                ki: 0.3,
-                kd: 0.3,
-            },
-            vertical: PidGains {
                 kp: 2.0,
                 ki: 0.3,
                 kd: 0.2,
             },
+            vertical: PidGains {
+                kp: 1.5,
+                ki: 0.3,
+                kd: 0.4,
+            },
             depth: PidGains {
-                kp: 0.8,
+                kp: 1.0,
                 ki: 0.1,
-                kd: 0.1,
+                kd: 0.0,
             },
             max_speed_mps: 0.8,
             max_integral_mps: 0.2,

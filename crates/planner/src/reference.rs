@@ -13,7 +13,9 @@ pub const FIRST_WAYPOINT_TOLERANCE: [f64; 3] = [0.01, 0.01, 0.00009];
 /// Mean area fraction of the authors' data: the circle's and square's fixed size.
 pub const MEAN_AREA_FRAC: f64 = 0.0007459;
 
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, serde::Deserialize)]
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, serde::Deserialize, serde::Serialize,
+)]
 #[serde(rename_all = "lowercase")]
 pub enum PathShape {
     Circle,

@@ -1,0 +1,375 @@
+//! The result figures (PNG, plotters): the paths flown against the reference, the inferred
+//! latent and the tracking error over time.
+
+use std::path::Path;
+
+use anyhow::{anyhow, Context};
+use plotters::prelude::*;
+use skyhook_planner::reference::PathShape;
+
+use super::flight::{FlightRecord, Method};
+use super::report::{errors_over_time, IMAGE_HEIGHT_PX, IMAGE_WIDTH_PX};
+
+const FONT: &str = "sans-serif";
+/// Where the label font is looked for (Debian/Ubuntu `fonts-dejavu-core`, Fedora, Arch).
+const FONT_FILES: &[&str] = &[
+    "/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf",
+    "/usr/share/fonts/dejavu-sans-fonts/DejaVuSans.ttf",
+    "/usr/share/fonts/TTF/DejaVuSans.ttf",
+];
+
+/// Registers the label font once.
+fn font() -> anyhow::Result<()> {
+    static REGISTERED: std::sync::OnceLock<Result<(), String>> = std::sync::OnceLock::new();
+    REGISTERED
+        .get_or_init(|| {
+            let (path, bytes) = FONT_FILES
+                .iter()
+                .find_map(|p| std::fs::read(p).ok().map(|b| (*p, b)))
+                .ok_or_else(|| {
+                    format!(
+                        "no label font: install fonts-dejavu-core (looked for {})",
+                        FONT_FILES.join(", ")
+                    )
+                })?;
+            let bytes: &'static [u8] = Box::leak(bytes.into_boxed_slice());
+            plotters::style::register_font(FONT, FontStyle::Normal, bytes)
+                .map_err(|_| format!("{path} is not a usable font"))
+        })
+        .clone()
+        .map_err(|e| anyhow!(e))
+}
+
+fn colour(method: Method) -> RGBColor {
+    match method {
+        Method::Latent => RGBColor(214, 39, 40),
+        Method::Known => RGBColor(148, 103, 189),
+        Method::Mbrl => RGBColor(23, 190, 207),
+        Method::History => RGBColor(31, 119, 180),
+        Method::Pid => RGBColor(44, 160, 44),
+        Method::Oracle => RGBColor(90, 90, 90),
+    }
+}
+
+const REFERENCE: RGBColor = RGBColor(0, 0, 0);
+const PERIOD_S: f64 = 0.25;
+
+fn draw_err<E: std::fmt::Debug>(e: E) -> anyhow::Error {
+    anyhow!("drawing: {e:?}")
+}
+
+/// What the figure-8 is drawn in: it lies in the lateral-depth plane, so the blob's side
+/// (√area) stands for depth; the circle and square are drawn in the image plane.
+fn path_point(path: PathShape, u_px: f64, v_px: f64, area_px2: f64) -> (f64, f64) {
+    match path {
+        PathShape::Figure8 => (u_px, area_px2.max(0.0).sqrt()),
+        _ => (u_px, v_px),
+    }
+}
+
+fn reference_points(path: PathShape) -> Vec<(f64, f64)> {
+    let mut points: Vec<(f64, f64)> = path
+        .waypoints()
+        .iter()
+        .map(|w| {
+            path_point(
+                path,
+                w.u_frac * IMAGE_WIDTH_PX,
+                w.v_frac * IMAGE_HEIGHT_PX,
+                w.area_frac * IMAGE_WIDTH_PX * IMAGE_HEIGHT_PX,
+            )
+        })
+        .collect();
+    if let Some(&first) = points.first() {
+        points.push(first);
+    }
+    points
+}
+
+/// The payload as flown from the path's start, in the sim's exact projection.
+fn flown_points(record: &FlightRecord, path: PathShape) -> Vec<(f64, f64)> {
+    let from = record.started_at.unwrap_or(0);
+    record
+        .truth
+        .range(from..)
+        .filter(|(_, t)| t.in_view)
+        .map(|(_, t)| path_point(path, t.u_px, t.v_px, t.area_px2))
+        .collect()
+}
+
+fn panel_ranges(path: PathShape) -> (std::ops::Range<f64>, std::ops::Range<f64>, &'static str) {
+    match path {
+        // Image rows grow downwards: the axis is drawn reversed, as the camera sees it.
+        PathShape::Figure8 => (0.0..IMAGE_WIDTH_PX, 5.0..35.0, "blob side √area (px)"),
+        _ => (0.0..IMAGE_WIDTH_PX, IMAGE_HEIGHT_PX..0.0, "v (px)"),
+    }
+}
+
+/// The paper's figure of paths: for each path and cable, the reference and each method's
+/// first trial.
+pub fn paths(
+    out: &Path,
+    flights: &[FlightRecord],
+    shapes: &[PathShape],
+    cables_cm: &[u32],
+) -> anyhow::Result<()> {
+    font()?;
+    let size = (500 * shapes.len() as u32, 500 * cables_cm.len() as u32);
+    let root = BitMapBackend::new(out, size).into_drawing_area();
+    root.fill(&WHITE).map_err(draw_err)?;
+    let panels = root.split_evenly((cables_cm.len(), shapes.len()));
+    for (i, panel) in panels.iter().enumerate() {
+        let cable_cm = cables_cm[i / shapes.len()];
+        let path = shapes[i % shapes.len()];
+        let (x, y, y_label) = panel_ranges(path);
+        let mut chart = ChartBuilder::on(panel)
+            .caption(format!("{} — {cable_cm} cm cable", path.name()), (FONT, 22))
+            .margin(12)
+            .x_label_area_size(36)
+            .y_label_area_size(48)
+            .build_cartesian_2d(x, y)
+            .map_err(draw_err)?;
+        chart
+            .configure_mesh()
+            .x_desc("u (px)")
+            .y_desc(y_label)
+            .label_style((FONT, 14))
+            .draw()
+            .map_err(draw_err)?;
+        chart
+            .draw_series(LineSeries::new(
+                reference_points(path),
+                REFERENCE.stroke_width(3),
+            ))
+            .map_err(draw_err)?
+            .label("reference")
+            .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], REFERENCE));
+        let mut drawn = std::collections::BTreeSet::new();
+        for f in flights {
+            if f.path != path.name()
+                || (f.cable_length_m * 100.0).round() as u32 != cable_cm
+                || !drawn.insert(f.method)
+            {
+                continue;
+            }
+            let c = colour(f.method);
+            chart
+                .draw_series(LineSeries::new(flown_points(f, path), c.stroke_width(2)))
+                .map_err(draw_err)?
+                .label(f.method.name())
+                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], c));
+        }
+        chart
+            .configure_series_labels()
+            .label_font((FONT, 14))
+            .background_style(WHITE.mix(0.8))
+            .border_style(BLACK)
+            .draw()
+            .map_err(draw_err)?;
+    }
+    root.present()
+        .map_err(draw_err)
+        .with_context(|| format!("writing {}", out.display()))
+}
+
+/// μ ± σ of the first latent dimension over time (s), and the tracking error over time.
+fn latent_and_error_panels(
+    top: &DrawingArea<BitMapBackend, plotters::coord::Shift>,
+    bottom: &DrawingArea<BitMapBackend, plotters::coord::Shift>,
+    title: &str,
+    flights: &[&FlightRecord],
+    path: PathShape,
+) -> anyhow::Result<()> {
+    let mut lo: f64 = -1.0;
+    let mut hi: f64 = 1.0;
+    let mut t_max: f64 = 1.0;
+    for f in flights {
+        for (tick, mean, var) in &f.posteriors {
+            let (m, s) = (mean[0], var[0].max(0.0).sqrt());
+            lo = lo.min(m - s);
+            hi = hi.max(m + s);
+            t_max = t_max.max(*tick as f64 * PERIOD_S);
+        }
+        if let Some((&last, _)) = f.states.last_key_value() {
+            t_max = t_max.max(last as f64 * PERIOD_S);
+        }
+    }
+    let mut chart = ChartBuilder::on(top)
+        .caption(format!("{title}: inferred z (μ ± σ)"), (FONT, 20))
+        .margin(12)
+        .x_label_area_size(32)
+        .y_label_area_size(48)
+        .build_cartesian_2d(0.0..t_max, lo..hi)
+        .map_err(draw_err)?;
+    chart
+        .configure_mesh()
+        .x_desc("time (s)")
+        .y_desc("z")
+        .label_style((FONT, 14))
+        .draw()
+        .map_err(draw_err)?;
+    for f in flights {
+        let c = colour(f.method);
+        let band: Vec<(f64, f64)> = f
+            .posteriors
+            .iter()
+            .map(|(t, m, v)| (*t as f64 * PERIOD_S, m[0] + v[0].max(0.0).sqrt()))
+            .chain(
+                f.posteriors
+                    .iter()
+                    .rev()
+                    .map(|(t, m, v)| (*t as f64 * PERIOD_S, m[0] - v[0].max(0.0).sqrt())),
+            )
+            .collect();
+        chart
+            .draw_series(std::iter::once(Polygon::new(band, c.mix(0.2).filled())))
+            .map_err(draw_err)?;
+        chart
+            .draw_series(LineSeries::new(
+                f.posteriors
+                    .iter()
+                    .map(|(t, m, _)| (*t as f64 * PERIOD_S, m[0])),
+                c.stroke_width(2),
+            ))
+            .map_err(draw_err)?
+            .label(f.method.name())
+            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], c));
+        if let Some(start) = f.started_at {
+            let x = start as f64 * PERIOD_S;
+            chart
+                .draw_series(LineSeries::new([(x, lo), (x, hi)], c.mix(0.5)))
+                .map_err(draw_err)?;
+        }
+    }
+    chart
+        .configure_series_labels()
+        .label_font((FONT, 14))
+        .background_style(WHITE.mix(0.8))
+        .border_style(BLACK)
+        .draw()
+        .map_err(draw_err)?;
+
+    let errors: Vec<(Method, Vec<(u64, f64)>)> = flights
+        .iter()
+        .map(|f| (f.method, errors_over_time(f, path)))
+        .collect();
+    let e_max = errors
+        .iter()
+        .flat_map(|(_, e)| e.iter().map(|x| x.1))
+        .fold(10.0, f64::max);
+    let mut chart = ChartBuilder::on(bottom)
+        .caption(format!("{title}: tracking error"), (FONT, 20))
+        .margin(12)
+        .x_label_area_size(32)
+        .y_label_area_size(48)
+        .build_cartesian_2d(0.0..t_max, 0.0..e_max * 1.05)
+        .map_err(draw_err)?;
+    chart
+        .configure_mesh()
+        .x_desc("time (s)")
+        .y_desc("error (px)")
+        .label_style((FONT, 14))
+        .draw()
+        .map_err(draw_err)?;
+    for (method, e) in errors {
+        let c = colour(method);
+        chart
+            .draw_series(LineSeries::new(
+                e.iter().map(|(t, v)| (*t as f64 * PERIOD_S, *v)),
+                c.stroke_width(2),
+            ))
+            .map_err(draw_err)?
+            .label(method.name())
+            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], c));
+    }
+    chart
+        .configure_series_labels()
+        .label_font((FONT, 14))
+        .background_style(WHITE.mix(0.8))
+        .border_style(BLACK)
+        .draw()
+        .map_err(draw_err)?;
+    Ok(())
+}
+
+/// The paper's test-time figure: for each cable, the latent and known methods' inferred z and
+/// tracking error over one flight of `path`.
+pub fn test_time(
+    out: &Path,
+    flights: &[FlightRecord],
+    path: PathShape,
+    cables_cm: &[u32],
+) -> anyhow::Result<()> {
+    font()?;
+    let root = BitMapBackend::new(out, (800 * cables_cm.len() as u32, 900)).into_drawing_area();
+    root.fill(&WHITE).map_err(draw_err)?;
+    let columns = root.split_evenly((1, cables_cm.len()));
+    for (column, &cable_cm) in columns.iter().zip(cables_cm) {
+        let (top, bottom) = column.split_vertically(450);
+        let mut chosen = Vec::new();
+        for method in [Method::Latent, Method::Known] {
+            if let Some(f) = flights.iter().find(|f| {
+                f.method == method
+                    && f.path == path.name()
+                    && (f.cable_length_m * 100.0).round() as u32 == cable_cm
+            }) {
+                chosen.push(f);
+            }
+        }
+        latent_and_error_panels(
+            &top,
+            &bottom,
+            &format!("{} {cable_cm} cm", path.name()),
+            &chosen,
+            path,
+        )?;
+    }
+    root.present()
+        .map_err(draw_err)
+        .with_context(|| format!("writing {}", out.display()))
+}
+
+/// The thumbnail: one flight of the circle with its latent and error over time.
+pub fn thumbnail(out: &Path, flight: &FlightRecord) -> anyhow::Result<()> {
+    font()?;
+    let path = PathShape::Circle;
+    let root = BitMapBackend::new(out, (1500, 500)).into_drawing_area();
+    root.fill(&WHITE).map_err(draw_err)?;
+    let (left, right) = root.split_horizontally(520);
+    let (x, y, y_label) = panel_ranges(path);
+    let cable_cm = (flight.cable_length_m * 100.0).round();
+    let mut chart = ChartBuilder::on(&left)
+        .caption(
+            format!("{} on the circle, {cable_cm} cm", flight.method.label()),
+            (FONT, 20),
+        )
+        .margin(12)
+        .x_label_area_size(32)
+        .y_label_area_size(48)
+        .build_cartesian_2d(x, y)
+        .map_err(draw_err)?;
+    chart
+        .configure_mesh()
+        .x_desc("u (px)")
+        .y_desc(y_label)
+        .label_style((FONT, 14))
+        .draw()
+        .map_err(draw_err)?;
+    chart
+        .draw_series(LineSeries::new(
+            reference_points(path),
+            REFERENCE.stroke_width(3),
+        ))
+        .map_err(draw_err)?;
+    chart
+        .draw_series(LineSeries::new(
+            flown_points(flight, path),
+            colour(flight.method).stroke_width(2),
+        ))
+        .map_err(draw_err)?;
+    let (top, bottom) = right.split_vertically(250);
+    latent_and_error_panels(&top, &bottom, "flight", &[flight], path)?;
+    root.present()
+        .map_err(draw_err)
+        .with_context(|| format!("writing {}", out.display()))
+}

@@ -1,0 +1,331 @@
+//! One evaluation flight through the real processes: a hub, `sim` in simulation time,
+//! `vision`, the `planner` with the method's controller and, for the methods that infer the
+//! dynamics variable, the `adapter`. This process joins the bus, keeps what the nodes publish
+//! and stops the flight once the path is flown or the payload leaves the camera's view.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+use anyhow::Context;
+use serde::{Deserialize, Serialize};
+use skyhook_bus::{Bus, BusArgs, ClockMode, ClockRole, Delivery};
+use skyhook_msgs::keys::{POSTERIOR, SIM_TRUTH, TRANSITION};
+use skyhook_msgs::{DroneId, PayloadState};
+use skyhook_planner::reference::{PathShape, ReferenceFollower};
+
+use crate::launcher::{self, Deployment, LogSink, NodeSpec, Restart};
+
+/// The methods of the paper's Table I, and the oracle as the limit.
+#[derive(
+    Debug,
+    Clone,
+    Copy,
+    PartialEq,
+    Eq,
+    Hash,
+    PartialOrd,
+    Ord,
+    Serialize,
+    Deserialize,
+    clap::ValueEnum,
+)]
+#[serde(rename_all = "lowercase")]
+pub enum Method {
+    Latent,
+    Known,
+    Mbrl,
+    History,
+    Pid,
+    Oracle,
+}
+
+impl Method {
+    pub fn name(self) -> &'static str {
+        match self {
+            Method::Latent => "latent",
+            Method::Known => "known",
+            Method::Mbrl => "mbrl",
+            Method::History => "history",
+            Method::Pid => "pid",
+            Method::Oracle => "oracle",
+        }
+    }
+
+    /// The row label the paper uses.
+    pub fn label(self) -> &'static str {
+        match self {
+            Method::Latent => "Ours (unknown variable)",
+            Method::Known => "Ours (known variable)",
+            Method::Mbrl => "MBRL",
+            Method::History => "MBRL with history",
+            Method::Pid => "PID controller",
+            Method::Oracle => "Oracle (CEM on the simulator)",
+        }
+    }
+
+    /// The model variant it plans with, if it learns one.
+    pub fn variant(self) -> Option<skyhook_model::Variant> {
+        use skyhook_model::Variant;
+        match self {
+            Method::Latent => Some(Variant::Latent),
+            Method::Known => Some(Variant::Known),
+            Method::Mbrl => Some(Variant::Mbrl),
+            Method::History => Some(Variant::History),
+            Method::Pid | Method::Oracle => None,
+        }
+    }
+
+    /// Whether the adapter infers its dynamics variable during the flight.
+    pub fn adapts(self) -> bool {
+        matches!(self, Method::Latent | Method::Known)
+    }
+}
+
+/// What to fly.
+#[derive(Debug, Clone)]
+pub struct FlightSpec {
+    pub method: Method,
+    pub path: PathShape,
+    pub cable_length_m: f64,
+    /// Seed of the episode (initial state, drift, noise) and of the nodes' sampling.
+    pub seed: u64,
+    /// Checkpoint, for the learned methods.
+    pub model: Option<PathBuf>,
+    /// Control ticks allowed for reaching the path's first waypoint.
+    pub lead_in_ticks: u64,
+    /// Node logs go here.
+    pub log: PathBuf,
+}
+
+/// The sim's exact view of one control tick (its first frame).
+#[derive(Debug, Clone, Copy, Serialize, Deserialize)]
+pub struct TruthSample {
+    pub drone_position_m: [f64; 3],
+    pub u_px: f64,
+    pub v_px: f64,
+    pub area_px2: f64,
+    pub in_view: bool,
+}
+
+/// Everything kept from a flight.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct FlightRecord {
+    pub method: Method,
+    pub path: String,
+    pub cable_length_m: f64,
+    pub seed: u64,
+    /// The payload state the planner saw at each tick.
+    pub states: BTreeMap<u64, PayloadState>,
+    pub truth: BTreeMap<u64, TruthSample>,
+    /// (tick of the newest transition behind it, mean, variance) of each posterior published.
+    pub posteriors: Vec<(u64, Vec<f64>, Vec<f64>)>,
+    /// Tick at which the path's first waypoint was reached.
+    pub started_at: Option<u64>,
+    /// First tick with the payload's centre outside the image.
+    pub left_view_at: Option<u64>,
+    /// Whether the whole path was flown.
+    pub finished: bool,
+    pub wall_s: f64,
+}
+
+/// No transition for this long (wall clock) means a node is stuck: the flight is abandoned.
+const SILENCE_LIMIT: Duration = Duration::from_secs(60);
+
+fn free_hub_endpoint() -> anyhow::Result<String> {
+    let port = std::net::TcpListener::bind("127.0.0.1:0")?
+        .local_addr()?
+        .port();
+    Ok(format!("tcp/127.0.0.1:{port}"))
+}
+
+fn node(name: &str, program: &str, args: Vec<String>) -> NodeSpec {
+    NodeSpec {
+        name: name.into(),
+        program: program.into(),
+        args,
+        // One thread per node: two flights share the machine's cores, and one-thread
+        // arithmetic is reproducible.
+        env: [("RAYON_NUM_THREADS".to_string(), "1".to_string())].into(),
+        restart: Restart::Never,
+    }
+}
+
+fn deployment(spec: &FlightSpec, drone: &str, hub: &str) -> anyhow::Result<Deployment> {
+    let path_len = spec.path.waypoints().len() as u64;
+    // Lead-in, one lap, and the tick that closes the last transition.
+    let ticks = spec.lead_in_ticks + path_len + 2;
+    let seed = spec.seed.to_string();
+    let cable = spec.cable_length_m.to_string();
+    let model = || -> anyhow::Result<String> {
+        Ok(spec
+            .model
+            .as_ref()
+            .with_context(|| format!("{} needs a model", spec.method.name()))?
+            .display()
+            .to_string())
+    };
+    let mut planner: Vec<String> = vec![
+        "--controller".into(),
+        spec.method.name().into(),
+        "--path".into(),
+        spec.path.name().into(),
+        "--once".into(),
+        "--seed".into(),
+        seed.clone(),
+    ];
+    match spec.method {
+        Method::Latent | Method::Known | Method::Mbrl | Method::History => {
+            planner.extend(["--model".into(), model()?]);
+        }
+        Method::Oracle => planner.extend([
+            "--oracle-seed".into(),
+            seed.clone(),
+            "--oracle-cable-length-m".into(),
+            cable.clone(),
+        ]),
+        Method::Pid => {}
+    }
+    let mut nodes = vec![
+        node(
+            "sim",
+            "skyhook-sim",
+            vec![
+                "--seed".into(),
+                seed.clone(),
+                "--ticks".into(),
+                ticks.to_string(),
+                "--cable-length-m".into(),
+                cable,
+                "--command-timeout-s".into(),
+                "60".into(),
+            ],
+        ),
+        node("vision", "skyhook-vision", vec![]),
+        node("planner", "skyhook-planner", planner),
+    ];
+    if spec.method.adapts() {
+        nodes.push(node(
+            "adapter",
+            "skyhook-adapter",
+            vec!["--model".into(), model()?, "--seed".into(), seed],
+        ));
+    }
+    Ok(Deployment {
+        drone: drone.into(),
+        clock: ClockMode::Sim,
+        hub: hub.into(),
+        hub_config: None,
+        nodes,
+    })
+}
+
+/// Flies `spec` on drone id `drone` (unique among flights running at once).
+pub async fn fly(spec: &FlightSpec, drone: &str) -> anyhow::Result<FlightRecord> {
+    let started = Instant::now();
+    let hub = free_hub_endpoint()?;
+    let deployment = deployment(spec, drone, &hub)?;
+    let drone_id = DroneId::new(drone).context("drone id")?;
+    let hub_session = launcher::open_hub(&hub, Path::new("")).await?;
+    let bus = Bus::open(
+        &BusArgs::connecting_to(drone_id, &hub, ClockMode::Sim),
+        "experiment",
+        ClockRole::Follower,
+    )
+    .await
+    .context("joining the flight's bus")?;
+    let mut transitions = bus
+        .subscriber(TRANSITION, Delivery::Fifo { capacity: 4096 })
+        .await?;
+    let mut posteriors = bus
+        .subscriber(POSTERIOR, Delivery::Fifo { capacity: 4096 })
+        .await?;
+    let mut truths = bus
+        .subscriber(SIM_TRUTH, Delivery::Fifo { capacity: 16384 })
+        .await?;
+    let log = LogSink::file(&spec.log)?;
+    let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
+    let nodes = tokio::spawn(launcher::run_logged(
+        deployment,
+        hub_session,
+        async move {
+            let _ = stop_rx.await;
+        },
+        log,
+    ));
+
+    let mut record = FlightRecord {
+        method: spec.method,
+        path: spec.path.name().into(),
+        cable_length_m: spec.cable_length_m,
+        seed: spec.seed,
+        states: BTreeMap::new(),
+        truth: BTreeMap::new(),
+        posteriors: Vec::new(),
+        started_at: None,
+        left_view_at: None,
+        finished: false,
+        wall_s: 0.0,
+    };
+    let mut follower = ReferenceFollower::new(spec.path.waypoints(), false);
+    let last_tick = spec.lead_in_ticks + spec.path.waypoints().len() as u64;
+    let mut last_transition = Instant::now();
+    let outcome: anyhow::Result<()> = async {
+        loop {
+            tokio::select! {
+                t = transitions.recv_timeout(Duration::from_millis(500)) => match t {
+                    Some(t) => {
+                        let t = t.message;
+                        last_transition = Instant::now();
+                        record.states.insert(t.tick, t.state);
+                        record.states.insert(t.tick + 1, t.next_state);
+                        follower.step(&t.state);
+                        if follower.started() && record.started_at.is_none() {
+                            record.started_at = Some(t.tick);
+                        }
+                        if follower.finished() {
+                            record.finished = true;
+                            return Ok(());
+                        }
+                        if record.started_at.is_none() && t.tick >= spec.lead_in_ticks {
+                            return Ok(()); // never reached the start
+                        }
+                        if t.tick + 1 >= last_tick {
+                            return Ok(());
+                        }
+                    }
+                    None if last_transition.elapsed() > SILENCE_LIMIT => anyhow::bail!(
+                        "no transition for {SILENCE_LIMIT:?}; see {}", spec.log.display()
+                    ),
+                    None => {}
+                },
+                Some(p) = posteriors.recv() => {
+                    let p = p.message;
+                    record.posteriors.push((p.tick, p.mean.clone(), p.variance.clone()));
+                }
+                Some(g) = truths.recv() => {
+                    let g = g.message;
+                    let projection = g.projection;
+                    record.truth.entry(g.tick).or_insert(TruthSample {
+                        drone_position_m: g.drone_position_m,
+                        u_px: projection.u_px,
+                        v_px: projection.v_px,
+                        area_px2: projection.area_px2,
+                        in_view: projection.in_view,
+                    });
+                    if !projection.in_view && record.left_view_at.is_none() {
+                        record.left_view_at = Some(g.tick);
+                        return Ok(());
+                    }
+                }
+            }
+        }
+    }
+    .await;
+    let _ = stop_tx.send(());
+    let _ = nodes.await;
+    bus.close().await;
+    outcome?;
+    record.wall_s = started.elapsed().as_secs_f64();
+    Ok(record)
+}

@@ -1,0 +1,590 @@
+//! `skyhook experiment`: the paper's Tables I and II and its result figures, reproduced in
+//! simulation through the real system.
+//!
+//! Each run: training flights ([`training`]), the models trained on them, then every trial
+//! flown through the real processes in simulation time ([`flight`]), scored ([`report`]) and
+//! drawn ([`figures`]). Everything lands in the output directory: the data, the checkpoints,
+//! each flight's record (JSON) and node logs, `table.md`, `table.json` and the PNGs.
+
+pub mod figures;
+pub mod flight;
+pub mod report;
+pub mod training;
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::Context;
+use indicatif::{ProgressBar, ProgressStyle};
+use skyhook_planner::reference::PathShape;
+
+use flight::{FlightRecord, FlightSpec, Method};
+use report::{Cell, Column, PaperCell, Table};
+use training::{DataPlan, ModelJob};
+
+#[derive(clap::Subcommand, Debug)]
+pub enum ExperimentCommand {
+    /// Table I: latent, known, MBRL, MBRL with history, PID and the oracle on the circle,
+    /// square and figure-8 with 18 cm and 30 cm cables, trained on 16,000 transitions of 18 and
+    /// 30 cm flights; 5 trials per cell.
+    Table1(RunArgs),
+    /// Table II: generalisation. Trained on 18 and 30 cm plus a few minutes of 24 cm, latent
+    /// dimension 3; latent versus history on 21 cm and 27 cm cables.
+    Table2(RunArgs),
+    /// Tune the PID baseline as the paper did: on a path not used in the experiments, with
+    /// one payload (24 cm), a coordinate search over each axis' gains; prints the gains.
+    TunePid {
+        /// Episodes (seeds) each candidate is flown on.
+        #[arg(long, default_value_t = 3)]
+        seeds: u64,
+        /// Passes over the three axes.
+        #[arg(long, default_value_t = 2)]
+        rounds: usize,
+        /// Write the tuned gains here (TOML, for `skyhook-planner --pid`).
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
+}
+
+#[derive(clap::Args, Debug, Clone)]
+pub struct RunArgs {
+    /// A few minutes instead of most of an hour: 3 minutes of data per cable, small models,
+    /// the circle only, 2 trials, the methods whose ordering the paper claims; fails unless
+    /// that ordering holds.
+    #[arg(long)]
+    pub quick: bool,
+    /// Output directory [default: results/<table>, results/<table>-quick].
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// Seed of the training data, the training and the trials.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Trials per cell [default: 5; quick: 2].
+    #[arg(long)]
+    pub trials: Option<usize>,
+    /// Flights (and trainings) run at once.
+    #[arg(long, default_value_t = 2)]
+    pub jobs: usize,
+    /// Keep checkpoints an earlier run left in the output directory, when their settings match.
+    #[arg(long)]
+    pub reuse_models: bool,
+    /// Also copy the table and the figures here (docs/results/<table> for the results page).
+    #[arg(long)]
+    pub publish: Option<PathBuf>,
+    /// Only these methods (comma-separated: latent, known, mbrl, history, pid, oracle).
+    #[arg(long, value_delimiter = ',')]
+    pub methods: Option<Vec<Method>>,
+    /// Only these paths (comma-separated: circle, square, figure8).
+    #[arg(long, value_delimiter = ',')]
+    pub paths: Option<Vec<PathShape>>,
+}
+
+/// What one run does.
+struct Plan {
+    name: String,
+    title: String,
+    data: DataPlan,
+    small_models: bool,
+    latent_dim: usize,
+    methods: Vec<Method>,
+    paths: Vec<PathShape>,
+    test_cables_m: Vec<f64>,
+    trials: usize,
+    paper: fn(Method) -> Option<[PaperCell; 6]>,
+    /// The paper's two cable lengths of the table, cm.
+    paper_cables_cm: [u32; 2],
+    /// (better, worse) orderings the paper claims; a quick run fails unless they hold.
+    claims: Vec<(Method, Method)>,
+}
+
+/// Control ticks allowed for reaching a path's first waypoint (15 s).
+const LEAD_IN_TICKS: u64 = 60;
+/// Minutes of flight per cable for 8,000 transitions at 4 Hz (16,000 for two cables).
+const PAPER_MINUTES_PER_CABLE: f64 = 8000.0 * 0.25 / 60.0;
+
+/// The tables there are.
+#[derive(Debug, Clone, Copy)]
+enum TableKind {
+    One,
+    Two,
+}
+
+fn plan(which: TableKind, args: &RunArgs) -> Plan {
+    match which {
+        TableKind::One => {
+            let quick = args.quick;
+            let minutes = if quick { 3.0 } else { PAPER_MINUTES_PER_CABLE };
+            Plan {
+                name: if quick { "table1-quick" } else { "table1" }.into(),
+                title: "Table I: average pixel tracking error (simulation)".into(),
+                data: DataPlan {
+                    flights: vec![(0.18, minutes), (0.30, minutes)],
+                    seed: args.seed,
+                },
+                small_models: quick,
+                latent_dim: 1,
+                methods: if quick {
+                    vec![Method::Latent, Method::History, Method::Pid]
+                } else {
+                    vec![
+                        Method::Latent,
+                        Method::Known,
+                        Method::Mbrl,
+                        Method::History,
+                        Method::Pid,
+                        Method::Oracle,
+                    ]
+                },
+                paths: if quick {
+                    vec![PathShape::Circle]
+                } else {
+                    vec![PathShape::Circle, PathShape::Square, PathShape::Figure8]
+                },
+                test_cables_m: vec![0.18, 0.30],
+                trials: args.trials.unwrap_or(if quick { 2 } else { 5 }),
+                paper: report::paper_table1,
+                paper_cables_cm: [18, 30],
+                claims: vec![
+                    (Method::Latent, Method::History),
+                    (Method::History, Method::Pid),
+                ],
+            }
+        }
+        TableKind::Two => {
+            let quick = args.quick;
+            let (main, extra) = if quick {
+                (3.0, 1.0)
+            } else {
+                (PAPER_MINUTES_PER_CABLE, 5.0)
+            };
+            Plan {
+                name: if quick { "table2-quick" } else { "table2" }.into(),
+                title: "Table II: generalisation to 21 cm and 27 cm (simulation)".into(),
+                data: DataPlan {
+                    flights: vec![(0.18, main), (0.30, main), (0.24, extra)],
+                    seed: args.seed,
+                },
+                small_models: quick,
+                latent_dim: 3,
+                methods: vec![Method::Latent, Method::History],
+                paths: if quick {
+                    vec![PathShape::Circle]
+                } else {
+                    vec![PathShape::Circle, PathShape::Square, PathShape::Figure8]
+                },
+                test_cables_m: vec![0.21, 0.27],
+                trials: args.trials.unwrap_or(if quick { 2 } else { 5 }),
+                paper: report::paper_table2,
+                paper_cables_cm: [21, 27],
+                claims: vec![(Method::Latent, Method::History)],
+            }
+        }
+    }
+}
+
+fn cm(cable_m: f64) -> u32 {
+    (cable_m * 100.0).round() as u32
+}
+
+fn write_json(path: &Path, value: &impl serde::Serialize) -> anyhow::Result<()> {
+    let text = serde_json::to_string_pretty(value)?;
+    // Whole or not at all: a reader never sees half a file.
+    let partial = path.with_extension("json.partial");
+    std::fs::write(&partial, text).with_context(|| format!("writing {}", partial.display()))?;
+    std::fs::rename(&partial, path).with_context(|| format!("writing {}", path.display()))
+}
+
+/// Wall time of each stage, for the results page.
+#[derive(Debug, Default, serde::Serialize)]
+struct Timings {
+    data_s: f64,
+    training_s: f64,
+    flights_s: f64,
+    total_s: f64,
+    flights: usize,
+    jobs: usize,
+    machine: String,
+}
+
+fn machine() -> String {
+    let cores = std::thread::available_parallelism().map_or(0, |n| n.get());
+    let cpu = std::fs::read_to_string("/proc/cpuinfo")
+        .ok()
+        .and_then(|t| {
+            t.lines()
+                .find(|l| l.starts_with("model name"))
+                .and_then(|l| l.split(':').nth(1))
+                .map(|s| s.trim().to_owned())
+        })
+        .unwrap_or_else(|| "unknown CPU".into());
+    format!("{cores} cores, {cpu}")
+}
+
+fn tune_pid(seeds: u64, rounds: usize, out: Option<&Path>) -> anyhow::Result<()> {
+    use skyhook_planner::pid::PidConfig;
+    use skyhook_planner::pid_tuning;
+    anyhow::ensure!(seeds >= 1, "--seeds must be at least 1");
+    let seeds: Vec<u64> = (1..=seeds).collect();
+    let started = Instant::now();
+    let mut scenario = skyhook_sim::scenario::Scenario::default_scenario();
+    scenario.cable.length_m = skyhook_sim::scenario::Param::Fixed(pid_tuning::TUNING_CABLE_M);
+    let current = PidConfig::default();
+    println!(
+        "current gains: weighted L1 {:.3} on the tuning path",
+        pid_tuning::cost(&scenario, &current, &seeds)
+    );
+    let (tuned, cost) = pid_tuning::tune(current, &seeds, rounds);
+    let text = toml::to_string(&tuned)?;
+    println!(
+        "tuned in {:.0} s: weighted L1 {cost:.3}\n{text}",
+        started.elapsed().as_secs_f64()
+    );
+    if let Some(out) = out {
+        std::fs::write(out, &text).with_context(|| format!("writing {}", out.display()))?;
+        println!("wrote {}", out.display());
+    }
+    Ok(())
+}
+
+pub async fn run(command: ExperimentCommand) -> anyhow::Result<()> {
+    match command {
+        ExperimentCommand::Table1(args) => run_table(TableKind::One, &args).await,
+        ExperimentCommand::Table2(args) => run_table(TableKind::Two, &args).await,
+        ExperimentCommand::TunePid { seeds, rounds, out } => {
+            tokio::task::block_in_place(|| tune_pid(seeds, rounds, out.as_deref()))
+        }
+    }
+}
+
+async fn run_table(which: TableKind, args: &RunArgs) -> anyhow::Result<()> {
+    let started = Instant::now();
+    let mut plan = plan(which, args);
+    if let Some(methods) = &args.methods {
+        plan.methods = methods.clone();
+        plan.claims
+            .retain(|(a, b)| methods.contains(a) && methods.contains(b));
+    }
+    if let Some(paths) = &args.paths {
+        plan.paths = paths.clone();
+    }
+    anyhow::ensure!(plan.trials >= 1, "--trials must be at least 1");
+    let out = args
+        .out
+        .clone()
+        .unwrap_or_else(|| PathBuf::from("results").join(&plan.name));
+    let flights_dir = out.join("flights");
+    std::fs::create_dir_all(&flights_dir)
+        .with_context(|| format!("creating {}", flights_dir.display()))?;
+    let mut timings = Timings {
+        jobs: args.jobs.max(1),
+        machine: machine(),
+        ..Timings::default()
+    };
+
+    // 1. Training data.
+    let t = Instant::now();
+    let period_s = 1.0
+        / skyhook_sim::scenario::Scenario::default_scenario()
+            .physics
+            .control_rate_hz;
+    println!(
+        "{}: {} training transitions ({}), {} methods, {} paths x {} cables x {} trials",
+        plan.name,
+        plan.data.transitions(period_s),
+        plan.data
+            .flights
+            .iter()
+            .map(|(c, m)| format!("{} cm {m:.1} min", cm(*c)))
+            .collect::<Vec<_>>()
+            .join(", "),
+        plan.methods.len(),
+        plan.paths.len(),
+        plan.test_cables_m.len(),
+        plan.trials
+    );
+    let dataset = tokio::task::block_in_place(|| training::collect(&plan.data, &out.join("data")))?;
+    timings.data_s = t.elapsed().as_secs_f64();
+
+    // 2. Models.
+    let t = Instant::now();
+    let models_dir = out.join("models");
+    std::fs::create_dir_all(&models_dir)?;
+    let jobs: Vec<(Method, ModelJob)> = plan
+        .methods
+        .iter()
+        .filter_map(|&m| {
+            m.variant().map(|v| {
+                (
+                    m,
+                    ModelJob {
+                        config: training::model_config(v, plan.small_models, plan.latent_dim),
+                        options: training::train_config(plan.small_models, args.seed),
+                        out: models_dir.join(format!("{}.skm", m.name())),
+                    },
+                )
+            })
+        })
+        .collect();
+    let to_train: Vec<ModelJob> = jobs
+        .iter()
+        .filter(|(_, j)| !(args.reuse_models && training::reusable(j)))
+        .map(|(_, j)| j.clone())
+        .collect();
+    if !to_train.is_empty() {
+        println!(
+            "training {} models, {} at a time",
+            to_train.len(),
+            args.jobs.max(1)
+        );
+        tokio::task::block_in_place(|| training::train_all(&dataset, &to_train, args.jobs))?;
+    }
+    let model_of: BTreeMap<Method, PathBuf> = jobs.into_iter().map(|(m, j)| (m, j.out)).collect();
+    timings.training_s = t.elapsed().as_secs_f64();
+
+    // 3. Flights, the same seeds for every method.
+    let t = Instant::now();
+    let mut specs = Vec::new();
+    for &method in &plan.methods {
+        for &path in &plan.paths {
+            for &cable in &plan.test_cables_m {
+                for trial in 0..plan.trials {
+                    let seed = 1000 * args.seed + 100 + trial as u64;
+                    specs.push(FlightSpec {
+                        method,
+                        path,
+                        cable_length_m: cable,
+                        seed,
+                        model: model_of.get(&method).cloned(),
+                        lead_in_ticks: LEAD_IN_TICKS,
+                        log: flights_dir.join(format!(
+                            "{}-{}-{}cm-seed{seed}.log",
+                            method.name(),
+                            path.name(),
+                            cm(cable)
+                        )),
+                    });
+                }
+            }
+        }
+    }
+    timings.flights = specs.len();
+    let records = fly_all(&specs, args.jobs.max(1)).await?;
+    for (spec, record) in specs.iter().zip(&records) {
+        write_json(&spec.log.with_extension("json"), record)?;
+    }
+    timings.flights_s = t.elapsed().as_secs_f64();
+
+    // 4. The table, the figures.
+    let table = build_table(&plan, &specs, &records);
+    let markdown = table.markdown();
+    println!("\n{markdown}");
+    let mut claim_failures = Vec::new();
+    let mut claims_md = String::from("\nThe paper's orderings, column by column:\n\n");
+    for &(better, worse) in &plan.claims {
+        let failures = report::ordering_failures(&table, better, worse);
+        claims_md += &format!(
+            "- {} beats {}: {} of {} columns{}\n",
+            better.name(),
+            worse.name(),
+            table.columns.len() - failures.len(),
+            table.columns.len(),
+            if failures.is_empty() {
+                String::new()
+            } else {
+                format!(" (not: {})", failures.join("; "))
+            }
+        );
+        claim_failures.extend(failures);
+    }
+    println!("{claims_md}");
+    figures_for(&plan, &records, &out)?;
+    timings.total_s = started.elapsed().as_secs_f64();
+    let timing_md = format!(
+        "\nTook {:.1} min on {} ({} flights, {} at a time): data {:.0} s, training {:.0} s, flights {:.0} s.\n",
+        timings.total_s / 60.0,
+        timings.machine,
+        timings.flights,
+        timings.jobs,
+        timings.data_s,
+        timings.training_s,
+        timings.flights_s
+    );
+    println!("{timing_md}");
+    std::fs::write(
+        out.join("table.md"),
+        format!("{markdown}{claims_md}{timing_md}"),
+    )
+    .context("writing table.md")?;
+    #[derive(serde::Serialize)]
+    struct Summary<'a> {
+        table: &'a Table,
+        data: &'a DataPlan,
+        small_models: bool,
+        latent_dim: usize,
+        seed: u64,
+        claims_failed: &'a [String],
+        timings: &'a Timings,
+    }
+    write_json(
+        &out.join("table.json"),
+        &Summary {
+            table: &table,
+            data: &plan.data,
+            small_models: plan.small_models,
+            latent_dim: plan.latent_dim,
+            seed: args.seed,
+            claims_failed: &claim_failures,
+            timings: &timings,
+        },
+    )?;
+    if let Some(publish) = &args.publish {
+        std::fs::create_dir_all(publish)?;
+        for entry in std::fs::read_dir(&out)? {
+            let path = entry?.path();
+            if matches!(
+                path.extension().and_then(|e| e.to_str()),
+                Some("md" | "json" | "png")
+            ) {
+                std::fs::copy(&path, publish.join(path.file_name().expect("a file")))?;
+            }
+        }
+        println!("copied the table and figures to {}", publish.display());
+    }
+    println!("everything is in {}", out.display());
+    if args.quick && !claim_failures.is_empty() {
+        anyhow::bail!(
+            "the paper's ordering does not hold: {}",
+            claim_failures.join("; ")
+        );
+    }
+    Ok(())
+}
+
+async fn fly_all(specs: &[FlightSpec], jobs: usize) -> anyhow::Result<Vec<FlightRecord>> {
+    let bar = ProgressBar::new(specs.len() as u64);
+    bar.set_style(
+        ProgressStyle::with_template("{elapsed_precise} [{bar:30}] flight {pos}/{len} {msg}")
+            .expect("valid template")
+            .progress_chars("=> "),
+    );
+    let semaphore = std::sync::Arc::new(tokio::sync::Semaphore::new(jobs));
+    let mut tasks = tokio::task::JoinSet::new();
+    for (i, spec) in specs.iter().cloned().enumerate() {
+        let semaphore = semaphore.clone();
+        tasks.spawn(async move {
+            let _permit = semaphore.acquire_owned().await.expect("never closed");
+            let drone = format!("exp-{}-{i}", std::process::id());
+            (i, flight::fly(&spec, &drone).await)
+        });
+    }
+    let mut records: Vec<Option<FlightRecord>> = vec![None; specs.len()];
+    while let Some(done) = tasks.join_next().await {
+        let (i, record) = done.context("a flight task panicked")?;
+        let spec = &specs[i];
+        let record = record.with_context(|| {
+            format!(
+                "flight {} {} {} cm seed {}",
+                spec.method.name(),
+                spec.path.name(),
+                cm(spec.cable_length_m),
+                spec.seed
+            )
+        })?;
+        let how = match report::outcome(&record, spec.path) {
+            report::Outcome::Flown { pixel_error, .. } => format!("{pixel_error:.1} px"),
+            report::Outcome::LeftView => "left the view".into(),
+            report::Outcome::NeverStarted => "never reached the start".into(),
+        };
+        bar.inc(1);
+        bar.println(format!(
+            "{:>8} {:>8} {} cm seed {}: {how} ({:.0} s)",
+            spec.method.name(),
+            spec.path.name(),
+            cm(spec.cable_length_m),
+            spec.seed,
+            record.wall_s
+        ));
+        records[i] = Some(record);
+    }
+    bar.finish_and_clear();
+    Ok(records
+        .into_iter()
+        .map(|r| r.expect("every flight reported"))
+        .collect())
+}
+
+fn build_table(plan: &Plan, specs: &[FlightSpec], records: &[FlightRecord]) -> Table {
+    let columns: Vec<Column> = plan
+        .paths
+        .iter()
+        .flat_map(|&path| {
+            plan.test_cables_m.iter().map(move |&c| Column {
+                path,
+                cable_cm: cm(c),
+            })
+        })
+        .collect();
+    let mut outcomes: BTreeMap<(Method, String), Vec<report::Outcome>> = BTreeMap::new();
+    for (spec, record) in specs.iter().zip(records) {
+        let column = Column {
+            path: spec.path,
+            cable_cm: cm(spec.cable_length_m),
+        };
+        outcomes
+            .entry((spec.method, column.key()))
+            .or_default()
+            .push(report::outcome(record, spec.path));
+    }
+    let mut cells: BTreeMap<Method, BTreeMap<String, Cell>> = BTreeMap::new();
+    for ((method, key), o) in outcomes {
+        cells.entry(method).or_default().insert(key, Cell::of(o));
+    }
+    let mut paper = BTreeMap::new();
+    for &method in &plan.methods {
+        if let Some(row) = (plan.paper)(method) {
+            let mut by_key = BTreeMap::new();
+            for c in &columns {
+                if let Some(i) = report::paper_column_index(c, plan.paper_cables_cm) {
+                    by_key.insert(c.key(), row[i]);
+                }
+            }
+            paper.insert(method, by_key);
+        }
+    }
+    Table {
+        title: plan.title.clone(),
+        columns,
+        methods: plan.methods.clone(),
+        cells,
+        paper,
+    }
+}
+
+fn figures_for(plan: &Plan, records: &[FlightRecord], out: &Path) -> anyhow::Result<()> {
+    let cables: Vec<u32> = plan.test_cables_m.iter().map(|&c| cm(c)).collect();
+    // The first trial of each cell is the one drawn.
+    let first: Vec<FlightRecord> = {
+        let mut seen = std::collections::BTreeSet::new();
+        records
+            .iter()
+            .filter(|r| seen.insert((r.method, r.path.clone(), cm(r.cable_length_m))))
+            .cloned()
+            .collect()
+    };
+    figures::paths(&out.join("paths.png"), &first, &plan.paths, &cables)?;
+    figures::test_time(
+        &out.join("test-time.png"),
+        &first,
+        PathShape::Circle,
+        &cables,
+    )?;
+    if let Some(circle) = first.iter().find(|r| {
+        r.method == Method::Latent
+            && r.path == PathShape::Circle.name()
+            && cm(r.cable_length_m) == *cables.last().expect("cables")
+    }) {
+        figures::thumbnail(&out.join("circle-thumbnail.png"), circle)?;
+    }
+    Ok(())
+}

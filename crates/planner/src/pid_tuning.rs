@@ -1,0 +1,151 @@
+//! Tuning the PID baseline as the paper did: "manually tuned ... on a trajectory following
+//! path not used in our experiments for a single payload". Here the tuning is a coordinate
+//! search over each axis' (kp, kd) on a held-out path (a Lissajous curve, not the circle, square
+//! or figure-8) with one payload (a 24 cm cable, not a Table I length), scored by the authors'
+//! weighted-L1 cost over in-process simulated flights ([`skyhook_sim::offline::fly`]: the same
+//! physics as the sim node, the camera's exact projection standing in for vision).
+
+use skyhook_msgs::PayloadState;
+use skyhook_sim::scenario::{Param, Scenario};
+
+use crate::pid::{PidConfig, PidController, PidGains};
+use crate::reference::{tracking_errors, weighted_l1, ReferenceFollower, MEAN_AREA_FRAC};
+
+/// The held-out path: u = 0.5 + 0.2 sin θ, v = 0.45 + 0.1 sin 2θ, constant size, 60 points
+/// (15 s at 4 Hz).
+pub fn tuning_path() -> Vec<PayloadState> {
+    (0..60)
+        .map(|k| {
+            let theta = std::f64::consts::TAU * k as f64 / 60.0;
+            PayloadState {
+                u_frac: 0.5 + 0.2 * theta.sin(),
+                v_frac: 0.45 + 0.1 * (2.0 * theta).sin(),
+                area_frac: MEAN_AREA_FRAC,
+            }
+        })
+        .collect()
+}
+
+/// The tuning payload's cable, m.
+pub const TUNING_CABLE_M: f64 = 0.24;
+/// Ticks allowed for reaching the path's start.
+const LEAD_IN_TICKS: u64 = 40;
+
+/// Mean weighted-L1 cost of one flight of `path` with `config`, or ∞ if the payload left the
+/// view or never reached the start.
+pub fn flight_cost(
+    scenario: &Scenario,
+    config: &PidConfig,
+    path: &[PayloadState],
+    seed: u64,
+) -> f64 {
+    let mut scenario = scenario.clone();
+    scenario.seed = seed;
+    let period_s = 1.0 / scenario.physics.control_rate_hz;
+    let mut pid = PidController::new(config.clone());
+    let mut follower = ReferenceFollower::new(path.to_vec(), false);
+    let ticks = LEAD_IN_TICKS + path.len() as u64 + 2;
+    let mut lost = false;
+    let flight = skyhook_sim::offline::fly(&scenario, ticks, |_, state| match state {
+        Some(s) => {
+            follower.step(s);
+            pid.command(s, &follower.goal(0), period_s)
+        }
+        None => {
+            lost = true;
+            skyhook_msgs::Velocity3::ZERO
+        }
+    });
+    if lost {
+        return f64::INFINITY;
+    }
+    let states = flight
+        .iter()
+        .filter_map(|t| t.state.map(|s| (t.tick, s)))
+        .collect();
+    let errors = tracking_errors(path.to_vec(), false, &states, weighted_l1);
+    if errors.len() + 2 < path.len() {
+        return f64::INFINITY;
+    }
+    errors.iter().map(|e| e.1).sum::<f64>() / errors.len() as f64
+}
+
+/// Mean cost over `seeds`.
+pub fn cost(scenario: &Scenario, config: &PidConfig, seeds: &[u64]) -> f64 {
+    let path = tuning_path();
+    seeds
+        .iter()
+        .map(|&s| flight_cost(scenario, config, &path, s))
+        .sum::<f64>()
+        / seeds.len() as f64
+}
+
+/// The gains tried per axis.
+const KP: [f64; 8] = [0.25, 0.5, 0.75, 1.0, 1.5, 2.0, 2.5, 3.0];
+const KD: [f64; 5] = [0.0, 0.05, 0.1, 0.2, 0.4];
+
+fn axis(config: &mut PidConfig, which: usize) -> &mut PidGains {
+    match which {
+        0 => &mut config.lateral,
+        1 => &mut config.vertical,
+        _ => &mut config.depth,
+    }
+}
+
+/// Coordinate search from `start`: each axis' (kp, kd) over the grid with the others held,
+/// `rounds` times. Returns the best configuration and its cost.
+pub fn tune(start: PidConfig, seeds: &[u64], rounds: usize) -> (PidConfig, f64) {
+    let mut scenario = Scenario::default_scenario();
+    scenario.cable.length_m = Param::Fixed(TUNING_CABLE_M);
+    let mut best = start;
+    let mut best_cost = cost(&scenario, &best, seeds);
+    for _ in 0..rounds {
+        for which in 0..3 {
+            for kp in KP {
+                for kd in KD {
+                    let mut candidate = best.clone();
+                    let gains = axis(&mut candidate, which);
+                    gains.kp = kp;
+                    gains.kd = kd;
+                    let c = cost(&scenario, &candidate, seeds);
+                    if c < best_cost {
+                        best_cost = c;
+                        best = candidate;
+                    }
+                }
+            }
+        }
+    }
+    (best, best_cost)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_tuning_path_is_none_of_the_test_paths() {
+        let path = tuning_path();
+        for shape in [
+            crate::reference::PathShape::Circle,
+            crate::reference::PathShape::Square,
+            crate::reference::PathShape::Figure8,
+        ] {
+            assert_ne!(path, shape.waypoints());
+        }
+        assert!(path
+            .iter()
+            .all(|s| (0.1..0.9).contains(&s.u_frac) && (0.1..0.9).contains(&s.v_frac)));
+    }
+
+    #[test]
+    fn the_default_gains_are_what_the_tuning_finds() {
+        let (tuned, cost) = tune(PidConfig::default(), &[1, 2, 3], 2);
+        assert!(cost.is_finite());
+        assert_eq!(
+            tuned,
+            PidConfig::default(),
+            "re-tune: `skyhook experiment tune-pid` and put its gains in PidConfig::default"
+        );
+    }
+}

@@ -1,0 +1,107 @@
+//! `skyhook experiment table1 --quick`: Table I's machinery end to end (training flights,
+//! models, every trial through the real processes, the table and the figures), run twice on
+//! the same seeds to show the table is reproducible.
+//!
+//! The paper's ordering is checked by the command itself: it exits non-zero, naming the
+//! columns, when latent does not beat history or history does not beat PID. In this simulator
+//! history does not beat the tuned PID on the 18 cm circle (docs/RESULTS.md), so this test
+//! asserts that the verdict matches the table rather than that it is favourable.
+
+use std::path::{Path, PathBuf};
+use std::process::Stdio;
+use std::time::Duration;
+
+use skyhook_integration_tests::*;
+
+fn temp_dir(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("skyhook-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+/// Runs the quick Table I into `out`; its exit status and stdout.
+async fn quick_table1(out: &Path) -> (bool, String) {
+    let output = tokio::time::timeout(
+        Duration::from_secs(300),
+        tokio::process::Command::new(bin_path("skyhook"))
+            .args(["experiment", "table1", "--quick", "--trials", "1"])
+            .arg("--out")
+            .arg(out)
+            .current_dir(workspace_root())
+            .env("RUST_LOG", "warn")
+            .stdin(Stdio::null())
+            .kill_on_drop(true)
+            .output(),
+    )
+    .await
+    .expect("the quick Table I finished within 5 minutes")
+    .unwrap();
+    let text = format!(
+        "{}{}",
+        String::from_utf8_lossy(&output.stdout),
+        String::from_utf8_lossy(&output.stderr)
+    );
+    (output.status.success(), text)
+}
+
+fn cells(summary: &serde_json::Value) -> &serde_json::Value {
+    &summary["table"]["cells"]
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn quick_table1_is_complete_reproducible_and_its_verdict_matches_the_table() {
+    let first = temp_dir("table1-a");
+    let second = temp_dir("table1-b");
+    let (ok, log) = quick_table1(&first).await;
+    let read = |dir: &Path| -> serde_json::Value {
+        let text = std::fs::read_to_string(dir.join("table.json"))
+            .unwrap_or_else(|e| panic!("no table.json in {}: {e}\n{log}", dir.display()));
+        serde_json::from_str(&text).unwrap()
+    };
+    let summary = read(&first);
+    println!(
+        "{}",
+        std::fs::read_to_string(first.join("table.md")).unwrap()
+    );
+
+    // Every method on the circle with both cables, one trial each.
+    for method in ["latent", "history", "pid"] {
+        for column in ["circle-18cm", "circle-30cm"] {
+            let cell = &cells(&summary)[method][column];
+            assert_eq!(cell["trials"], 1, "{method} {column}: {cell}");
+            let outcome = &cell["outcomes"][0];
+            if let Some(px) = outcome["flown"]["pixel_error"].as_f64() {
+                // Between a perfect track and the image's diagonal.
+                assert!(px > 0.0 && px < 800.0, "{method} {column}: {px} px");
+            } else {
+                assert!(
+                    outcome == "left_view" || outcome == "never_started",
+                    "{outcome}"
+                );
+            }
+        }
+    }
+    // The command's verdict is the table's.
+    let failed = summary["claims_failed"].as_array().unwrap();
+    assert_eq!(
+        ok,
+        failed.is_empty(),
+        "exit status vs claims {failed:?}\n{log}"
+    );
+    for claim in failed {
+        assert!(
+            log.contains(claim.as_str().unwrap()),
+            "{claim} not reported\n{log}"
+        );
+    }
+    // The figures, as PNG.
+    for figure in ["paths.png", "test-time.png", "circle-thumbnail.png"] {
+        let bytes = std::fs::read(first.join(figure)).unwrap();
+        assert!(bytes.starts_with(b"\x89PNG"), "{figure} is not a PNG");
+    }
+
+    // The same seeds give the same table.
+    let _ = quick_table1(&second).await;
+    assert_eq!(cells(&read(&second)), cells(&summary), "not reproducible");
+}
