@@ -30,6 +30,10 @@ test: build
 bench part *args: build
     {{bin}}/skyhook bench {{part}} {{args}}
 
+# The paper's experiments in simulation (e.g. `just experiment table1`, `just experiment table1 --quick`).
+experiment which *args: build
+    {{bin}}/skyhook experiment {{which}} {{args}}
+
 # Criterion micro-benchmarks, in the same profile as everything else (no second build).
 criterion *args:
     cargo bench --profile dev --workspace {{args}}

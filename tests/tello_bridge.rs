@@ -681,7 +681,7 @@ fn access_units(stream: &[u8]) -> Vec<&[u8]> {
     let mut has_picture = false;
     for &(begin, nal_type, next) in &starts {
         let first_slice = matches!(nal_type, 1 | 5) && next.is_some_and(|b| b & 0x80 != 0);
-        if has_picture && (first_slice || matches!(nal_type, 7 | 8 | 9)) {
+        if has_picture && (first_slice || matches!(nal_type, 7..=9)) {
             units.push(&stream[unit_start..begin]);
             unit_start = begin;
             has_picture = false;

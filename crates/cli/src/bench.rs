@@ -396,7 +396,7 @@ pub fn model(transitions: usize, max_epochs: usize, seed: u64) -> anyhow::Result
 /// Time of one CEM plan over the paper-size latent ensemble (5 members × 4×200; its weights
 /// after a short training on simulated flights: the time does not depend on them), and of
 /// one oracle plan over the simulator.
-pub fn planner(plans: usize) -> anyhow::Result<()> {
+pub fn planner(plans: usize, cem_file: Option<&std::path::Path>) -> anyhow::Result<()> {
     use skyhook_model::{ModelConfig, Posterior, TrainConfig, Variant};
     use skyhook_planner::mpc::{CemConfig, CemPlanner};
     use skyhook_planner::reference::PathShape;
@@ -415,7 +415,13 @@ pub fn planner(plans: usize) -> anyhow::Result<()> {
         &options,
         |_| {},
     )?);
-    let config = CemConfig::default();
+    let config: CemConfig = match cem_file {
+        Some(p) => toml::from_str(
+            &std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?,
+        )
+        .with_context(|| format!("CEM settings {}", p.display()))?,
+        None => CemConfig::default(),
+    };
     let mut cem = CemPlanner::new(model, config.clone())?;
     let steps = &dataset.tasks[0].steps;
     let goals: Vec<_> = PathShape::Circle.waypoints()[..config.horizon].to_vec();

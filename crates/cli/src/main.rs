@@ -237,6 +237,9 @@ enum BenchPart {
         /// Plans to time.
         #[arg(long, default_value_t = 40)]
         plans: usize,
+        /// CEM settings instead of the paper's (TOML, as `skyhook-planner --cem`).
+        #[arg(long)]
+        cem: Option<PathBuf>,
     },
     /// Publish-to-receive latency between two processes on loopback.
     Bus {
@@ -418,7 +421,7 @@ async fn main() -> anyhow::Result<()> {
                 seed,
             } => bench::model(transitions, max_epochs, seed),
             BenchPart::Vision { frames } => bench::vision(frames),
-            BenchPart::Planner { plans } => bench::planner(plans),
+            BenchPart::Planner { plans, cem } => bench::planner(plans, cem.as_deref()),
         },
     }
 }

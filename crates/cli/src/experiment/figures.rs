@@ -5,9 +5,9 @@ use std::path::Path;
 
 use anyhow::{anyhow, Context};
 use plotters::prelude::*;
-use skyhook_planner::reference::PathShape;
+use skyhook_msgs::PayloadState;
 
-use super::flight::{FlightRecord, Method};
+use super::flight::{Course, FlightRecord, Method};
 use super::report::{errors_over_time, IMAGE_HEIGHT_PX, IMAGE_WIDTH_PX};
 
 const FONT: &str = "sans-serif";
@@ -58,51 +58,84 @@ fn draw_err<E: std::fmt::Debug>(e: E) -> anyhow::Error {
     anyhow!("drawing: {e:?}")
 }
 
-/// What the figure-8 is drawn in: it lies in the lateral-depth plane, so the blob's side
-/// (√area) stands for depth; the circle and square are drawn in the image plane.
-fn path_point(path: PathShape, u_px: f64, v_px: f64, area_px2: f64) -> (f64, f64) {
-    match path {
-        PathShape::Figure8 => (u_px, area_px2.max(0.0).sqrt()),
-        _ => (u_px, v_px),
+/// A course whose image height stays put (the figure-8, the obstacle) lies in the lateral-
+/// depth plane and is drawn with the blob's side (√area) for depth; others in the image plane.
+fn in_depth_plane(waypoints: &[PayloadState]) -> bool {
+    let (lo, hi) = waypoints.iter().fold((f64::MAX, f64::MIN), |(lo, hi), w| {
+        (lo.min(w.v_frac), hi.max(w.v_frac))
+    });
+    hi - lo < 0.02
+}
+
+fn path_point(depth: bool, u_px: f64, v_px: f64, area_px2: f64) -> (f64, f64) {
+    if depth {
+        (u_px, area_px2.max(0.0).sqrt())
+    } else {
+        (u_px, v_px)
     }
 }
 
-fn reference_points(path: PathShape) -> Vec<(f64, f64)> {
-    let mut points: Vec<(f64, f64)> = path
-        .waypoints()
+fn reference_points(waypoints: &[PayloadState], closed: bool) -> Vec<(f64, f64)> {
+    let depth = in_depth_plane(waypoints);
+    let mut points: Vec<(f64, f64)> = waypoints
         .iter()
         .map(|w| {
             path_point(
-                path,
+                depth,
                 w.u_frac * IMAGE_WIDTH_PX,
                 w.v_frac * IMAGE_HEIGHT_PX,
                 w.area_frac * IMAGE_WIDTH_PX * IMAGE_HEIGHT_PX,
             )
         })
         .collect();
-    if let Some(&first) = points.first() {
-        points.push(first);
+    if closed {
+        if let Some(&first) = points.first() {
+            points.push(first);
+        }
     }
     points
 }
 
 /// The payload as flown from the path's start, in the sim's exact projection.
-fn flown_points(record: &FlightRecord, path: PathShape) -> Vec<(f64, f64)> {
+fn flown_points(record: &FlightRecord) -> Vec<(f64, f64)> {
+    let depth = in_depth_plane(&record.waypoints);
     let from = record.started_at.unwrap_or(0);
     record
         .truth
         .range(from..)
         .filter(|(_, t)| t.in_view)
-        .map(|(_, t)| path_point(path, t.u_px, t.v_px, t.area_px2))
+        .map(|(_, t)| path_point(depth, t.u_px, t.v_px, t.area_px2))
         .collect()
 }
 
-fn panel_ranges(path: PathShape) -> (std::ops::Range<f64>, std::ops::Range<f64>, &'static str) {
-    match path {
+fn panel_ranges(
+    waypoints: &[PayloadState],
+) -> (std::ops::Range<f64>, std::ops::Range<f64>, &'static str) {
+    if in_depth_plane(waypoints) {
+        (0.0..IMAGE_WIDTH_PX, 5.0..45.0, "blob side √area (px)")
+    } else {
         // Image rows grow downwards: the axis is drawn reversed, as the camera sees it.
-        PathShape::Figure8 => (0.0..IMAGE_WIDTH_PX, 5.0..35.0, "blob side √area (px)"),
-        _ => (0.0..IMAGE_WIDTH_PX, IMAGE_HEIGHT_PX..0.0, "v (px)"),
+        (0.0..IMAGE_WIDTH_PX, IMAGE_HEIGHT_PX..0.0, "v (px)")
     }
+}
+
+/// The points inside a panel's ranges (either way round): plotters does not clip series.
+fn inside(
+    points: Vec<(f64, f64)>,
+    x: &std::ops::Range<f64>,
+    y: &std::ops::Range<f64>,
+) -> Vec<(f64, f64)> {
+    let within =
+        |v: f64, r: &std::ops::Range<f64>| v >= r.start.min(r.end) && v <= r.start.max(r.end);
+    points
+        .into_iter()
+        .filter(|&(px, py)| within(px, x) && within(py, y))
+        .collect()
+}
+
+/// Closed courses (the paper's paths) are drawn as loops.
+fn closed(course: &Course) -> bool {
+    course.shape().is_some()
 }
 
 /// The paper's figure of paths: for each path and cable, the reference and each method's
@@ -110,20 +143,25 @@ fn panel_ranges(path: PathShape) -> (std::ops::Range<f64>, std::ops::Range<f64>,
 pub fn paths(
     out: &Path,
     flights: &[FlightRecord],
-    shapes: &[PathShape],
+    courses: &[Course],
     cables_cm: &[u32],
 ) -> anyhow::Result<()> {
     font()?;
-    let size = (500 * shapes.len() as u32, 500 * cables_cm.len() as u32);
+    let size = (500 * courses.len() as u32, 500 * cables_cm.len() as u32);
     let root = BitMapBackend::new(out, size).into_drawing_area();
     root.fill(&WHITE).map_err(draw_err)?;
-    let panels = root.split_evenly((cables_cm.len(), shapes.len()));
+    let panels = root.split_evenly((cables_cm.len(), courses.len()));
     for (i, panel) in panels.iter().enumerate() {
-        let cable_cm = cables_cm[i / shapes.len()];
-        let path = shapes[i % shapes.len()];
-        let (x, y, y_label) = panel_ranges(path);
+        let cable_cm = cables_cm[i / courses.len()];
+        let course = &courses[i % courses.len()];
+        let waypoints = course.waypoints();
+        let (x, y, y_label) = panel_ranges(&waypoints);
+        let (x_range, y_range) = (x.clone(), y.clone());
         let mut chart = ChartBuilder::on(panel)
-            .caption(format!("{} — {cable_cm} cm cable", path.name()), (FONT, 22))
+            .caption(
+                format!("{} — {cable_cm} cm cable", course.name()),
+                (FONT, 22),
+            )
             .margin(12)
             .x_label_area_size(36)
             .y_label_area_size(48)
@@ -138,7 +176,7 @@ pub fn paths(
             .map_err(draw_err)?;
         chart
             .draw_series(LineSeries::new(
-                reference_points(path),
+                reference_points(&waypoints, closed(course)),
                 REFERENCE.stroke_width(3),
             ))
             .map_err(draw_err)?
@@ -146,7 +184,7 @@ pub fn paths(
             .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], REFERENCE));
         let mut drawn = std::collections::BTreeSet::new();
         for f in flights {
-            if f.path != path.name()
+            if f.path != course.name()
                 || (f.cable_length_m * 100.0).round() as u32 != cable_cm
                 || !drawn.insert(f.method)
             {
@@ -154,7 +192,10 @@ pub fn paths(
             }
             let c = colour(f.method);
             chart
-                .draw_series(LineSeries::new(flown_points(f, path), c.stroke_width(2)))
+                .draw_series(LineSeries::new(
+                    inside(flown_points(f), &x_range, &y_range),
+                    c.stroke_width(2),
+                ))
                 .map_err(draw_err)?
                 .label(f.method.name())
                 .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], c));
@@ -178,7 +219,6 @@ fn latent_and_error_panels(
     bottom: &DrawingArea<BitMapBackend, plotters::coord::Shift>,
     title: &str,
     flights: &[&FlightRecord],
-    path: PathShape,
 ) -> anyhow::Result<()> {
     let mut lo: f64 = -1.0;
     let mut hi: f64 = 1.0;
@@ -251,7 +291,7 @@ fn latent_and_error_panels(
 
     let errors: Vec<(Method, Vec<(u64, f64)>)> = flights
         .iter()
-        .map(|f| (f.method, errors_over_time(f, path)))
+        .map(|f| (f.method, errors_over_time(f)))
         .collect();
     let e_max = errors
         .iter()
@@ -297,7 +337,7 @@ fn latent_and_error_panels(
 pub fn test_time(
     out: &Path,
     flights: &[FlightRecord],
-    path: PathShape,
+    course: &str,
     cables_cm: &[u32],
 ) -> anyhow::Result<()> {
     font()?;
@@ -310,19 +350,13 @@ pub fn test_time(
         for method in [Method::Latent, Method::Known] {
             if let Some(f) = flights.iter().find(|f| {
                 f.method == method
-                    && f.path == path.name()
+                    && f.path == course
                     && (f.cable_length_m * 100.0).round() as u32 == cable_cm
             }) {
                 chosen.push(f);
             }
         }
-        latent_and_error_panels(
-            &top,
-            &bottom,
-            &format!("{} {cable_cm} cm", path.name()),
-            &chosen,
-            path,
-        )?;
+        latent_and_error_panels(&top, &bottom, &format!("{course} {cable_cm} cm"), &chosen)?;
     }
     root.present()
         .map_err(draw_err)
@@ -332,11 +366,11 @@ pub fn test_time(
 /// The thumbnail: one flight of the circle with its latent and error over time.
 pub fn thumbnail(out: &Path, flight: &FlightRecord) -> anyhow::Result<()> {
     font()?;
-    let path = PathShape::Circle;
     let root = BitMapBackend::new(out, (1500, 500)).into_drawing_area();
     root.fill(&WHITE).map_err(draw_err)?;
     let (left, right) = root.split_horizontally(520);
-    let (x, y, y_label) = panel_ranges(path);
+    let (x, y, y_label) = panel_ranges(&flight.waypoints);
+    let (x_range, y_range) = (x.clone(), y.clone());
     let cable_cm = (flight.cable_length_m * 100.0).round();
     let mut chart = ChartBuilder::on(&left)
         .caption(
@@ -357,18 +391,18 @@ pub fn thumbnail(out: &Path, flight: &FlightRecord) -> anyhow::Result<()> {
         .map_err(draw_err)?;
     chart
         .draw_series(LineSeries::new(
-            reference_points(path),
+            reference_points(&flight.waypoints, true),
             REFERENCE.stroke_width(3),
         ))
         .map_err(draw_err)?;
     chart
         .draw_series(LineSeries::new(
-            flown_points(flight, path),
+            inside(flown_points(flight), &x_range, &y_range),
             colour(flight.method).stroke_width(2),
         ))
         .map_err(draw_err)?;
     let (top, bottom) = right.split_vertically(250);
-    latent_and_error_panels(&top, &bottom, "flight", &[flight], path)?;
+    latent_and_error_panels(&top, &bottom, "flight", &[flight])?;
     root.present()
         .map_err(draw_err)
         .with_context(|| format!("writing {}", out.display()))

@@ -10,8 +10,8 @@ use std::time::{Duration, Instant};
 use anyhow::Context;
 use serde::{Deserialize, Serialize};
 use skyhook_bus::{Bus, BusArgs, ClockMode, ClockRole, Delivery};
-use skyhook_msgs::keys::{POSTERIOR, SIM_TRUTH, TRANSITION};
-use skyhook_msgs::{DroneId, PayloadState};
+use skyhook_msgs::keys::{CLOCK, POSTERIOR, REFERENCE_SET, SIM_TRUTH, TRANSITION};
+use skyhook_msgs::{DroneId, PayloadState, Reference};
 use skyhook_planner::reference::{PathShape, ReferenceFollower};
 
 use crate::launcher::{self, Deployment, LogSink, NodeSpec, Restart};
@@ -82,16 +82,62 @@ impl Method {
     }
 }
 
+/// What the payload is asked to follow.
+#[derive(Debug, Clone)]
+pub enum Course {
+    /// One of the paper's paths, flown once from the moment its first waypoint is reached.
+    Path(PathShape),
+    /// Waypoints one per control step, given to the planner as a waypoint file.
+    Waypoints {
+        name: String,
+        waypoints: Vec<PayloadState>,
+    },
+    /// A target that moves whatever the payload does: `positions[k]` at tick `k`, the last held
+    /// after. This process publishes where it is on `reference/set` every tick, so the planner
+    /// knows only where it is now, not where it will go.
+    MovingTarget {
+        name: String,
+        positions: Vec<PayloadState>,
+    },
+}
+
+impl Course {
+    pub fn name(&self) -> &str {
+        match self {
+            Course::Path(p) => p.name(),
+            Course::Waypoints { name, .. } | Course::MovingTarget { name, .. } => name,
+        }
+    }
+
+    pub fn waypoints(&self) -> Vec<PayloadState> {
+        match self {
+            Course::Path(p) => p.waypoints(),
+            Course::Waypoints { waypoints, .. } => waypoints.clone(),
+            Course::MovingTarget { positions, .. } => positions.clone(),
+        }
+    }
+
+    /// The paper's path this is, if it is one.
+    pub fn shape(&self) -> Option<PathShape> {
+        match self {
+            Course::Path(p) => Some(*p),
+            _ => None,
+        }
+    }
+}
+
 /// What to fly.
 #[derive(Debug, Clone)]
 pub struct FlightSpec {
     pub method: Method,
-    pub path: PathShape,
+    pub course: Course,
     pub cable_length_m: f64,
     /// Seed of the episode (initial state, drift, noise) and of the nodes' sampling.
     pub seed: u64,
     /// Checkpoint, for the learned methods.
     pub model: Option<PathBuf>,
+    /// CEM settings file for the planners that plan (the paper's when `None`).
+    pub cem: Option<PathBuf>,
     /// Control ticks allowed for reaching the path's first waypoint.
     pub lead_in_ticks: u64,
     /// Node logs go here.
@@ -127,6 +173,10 @@ pub struct FlightRecord {
     /// Whether the whole path was flown.
     pub finished: bool,
     pub wall_s: f64,
+    /// The waypoints followed (a path's, or the moving target's positions by tick).
+    pub waypoints: Vec<PayloadState>,
+    /// True for a moving target: waypoint k applies at tick k, whatever the payload does.
+    pub time_indexed_from_zero: bool,
 }
 
 /// No transition for this long (wall clock) means a node is stuck: the flight is abandoned.
@@ -151,8 +201,13 @@ fn node(name: &str, program: &str, args: Vec<String>) -> NodeSpec {
     }
 }
 
-fn deployment(spec: &FlightSpec, drone: &str, hub: &str) -> anyhow::Result<Deployment> {
-    let path_len = spec.path.waypoints().len() as u64;
+fn deployment(
+    spec: &FlightSpec,
+    drone: &str,
+    hub: &str,
+    waypoint_file: &Path,
+) -> anyhow::Result<Deployment> {
+    let path_len = spec.course.waypoints().len() as u64;
     // Lead-in, one lap, and the tick that closes the last transition.
     let ticks = spec.lead_in_ticks + path_len + 2;
     let seed = spec.seed.to_string();
@@ -168,12 +223,38 @@ fn deployment(spec: &FlightSpec, drone: &str, hub: &str) -> anyhow::Result<Deplo
     let mut planner: Vec<String> = vec![
         "--controller".into(),
         spec.method.name().into(),
-        "--path".into(),
-        spec.path.name().into(),
         "--once".into(),
         "--seed".into(),
         seed.clone(),
     ];
+    match &spec.course {
+        Course::Path(p) => planner.extend(["--path".into(), p.name().into()]),
+        Course::Waypoints { name, waypoints }
+        | Course::MovingTarget {
+            name,
+            positions: waypoints,
+        } => {
+            // A moving target starts from its first position; the live updates replace it.
+            let first = if matches!(spec.course, Course::MovingTarget { .. }) {
+                &waypoints[..1]
+            } else {
+                &waypoints[..]
+            };
+            let rows: Vec<String> = first
+                .iter()
+                .map(|w| format!("[{:e}, {:e}, {:e}]", w.u_frac, w.v_frac, w.area_frac))
+                .collect();
+            std::fs::write(
+                waypoint_file,
+                format!(
+                    "name = \"{name}\"\nwaypoints = [\n  {},\n]\n",
+                    rows.join(",\n  ")
+                ),
+            )
+            .with_context(|| format!("writing {}", waypoint_file.display()))?;
+            planner.extend(["--waypoints".into(), waypoint_file.display().to_string()]);
+        }
+    }
     match spec.method {
         Method::Latent | Method::Known | Method::Mbrl | Method::History => {
             planner.extend(["--model".into(), model()?]);
@@ -185,6 +266,9 @@ fn deployment(spec: &FlightSpec, drone: &str, hub: &str) -> anyhow::Result<Deplo
             cable.clone(),
         ]),
         Method::Pid => {}
+    }
+    if let (Some(cem), true) = (&spec.cem, spec.method != Method::Pid) {
+        planner.extend(["--cem".into(), cem.display().to_string()]);
     }
     let mut nodes = vec![
         node(
@@ -224,7 +308,8 @@ fn deployment(spec: &FlightSpec, drone: &str, hub: &str) -> anyhow::Result<Deplo
 pub async fn fly(spec: &FlightSpec, drone: &str) -> anyhow::Result<FlightRecord> {
     let started = Instant::now();
     let hub = free_hub_endpoint()?;
-    let deployment = deployment(spec, drone, &hub)?;
+    let waypoint_file = spec.log.with_extension("waypoints.toml");
+    let deployment = deployment(spec, drone, &hub, &waypoint_file)?;
     let drone_id = DroneId::new(drone).context("drone id")?;
     let hub_session = launcher::open_hub(&hub, Path::new("")).await?;
     let bus = Bus::open(
@@ -243,6 +328,14 @@ pub async fn fly(spec: &FlightSpec, drone: &str) -> anyhow::Result<FlightRecord>
     let mut truths = bus
         .subscriber(SIM_TRUTH, Delivery::Fifo { capacity: 16384 })
         .await?;
+    let moving = match &spec.course {
+        Course::MovingTarget { positions, .. } => Some(positions.clone()),
+        _ => None,
+    };
+    let mut clock = bus
+        .subscriber(CLOCK, Delivery::Fifo { capacity: 4096 })
+        .await?;
+    let target = bus.publisher(REFERENCE_SET).await?;
     let log = LogSink::file(&spec.log)?;
     let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
     let nodes = tokio::spawn(launcher::run_logged(
@@ -256,7 +349,7 @@ pub async fn fly(spec: &FlightSpec, drone: &str) -> anyhow::Result<FlightRecord>
 
     let mut record = FlightRecord {
         method: spec.method,
-        path: spec.path.name().into(),
+        path: spec.course.name().into(),
         cable_length_m: spec.cable_length_m,
         seed: spec.seed,
         states: BTreeMap::new(),
@@ -266,9 +359,11 @@ pub async fn fly(spec: &FlightSpec, drone: &str) -> anyhow::Result<FlightRecord>
         left_view_at: None,
         finished: false,
         wall_s: 0.0,
+        waypoints: spec.course.waypoints(),
+        time_indexed_from_zero: moving.is_some(),
     };
-    let mut follower = ReferenceFollower::new(spec.path.waypoints(), false);
-    let last_tick = spec.lead_in_ticks + spec.path.waypoints().len() as u64;
+    let mut follower = ReferenceFollower::new(spec.course.waypoints(), false);
+    let last_tick = spec.lead_in_ticks + spec.course.waypoints().len() as u64;
     let mut last_transition = Instant::now();
     let outcome: anyhow::Result<()> = async {
         loop {
@@ -279,16 +374,25 @@ pub async fn fly(spec: &FlightSpec, drone: &str) -> anyhow::Result<FlightRecord>
                         last_transition = Instant::now();
                         record.states.insert(t.tick, t.state);
                         record.states.insert(t.tick + 1, t.next_state);
-                        follower.step(&t.state);
-                        if follower.started() && record.started_at.is_none() {
-                            record.started_at = Some(t.tick);
-                        }
-                        if follower.finished() {
-                            record.finished = true;
-                            return Ok(());
-                        }
-                        if record.started_at.is_none() && t.tick >= spec.lead_in_ticks {
-                            return Ok(()); // never reached the start
+                        if let Some(positions) = &moving {
+                            // The target does not wait: it runs from tick 0.
+                            record.started_at = Some(0);
+                            if t.tick + 1 >= positions.len() as u64 {
+                                record.finished = true;
+                                return Ok(());
+                            }
+                        } else {
+                            follower.step(&t.state);
+                            if follower.started() && record.started_at.is_none() {
+                                record.started_at = Some(t.tick);
+                            }
+                            if follower.finished() {
+                                record.finished = true;
+                                return Ok(());
+                            }
+                            if record.started_at.is_none() && t.tick >= spec.lead_in_ticks {
+                                return Ok(()); // never reached the start
+                            }
                         }
                         if t.tick + 1 >= last_tick {
                             return Ok(());
@@ -299,6 +403,19 @@ pub async fn fly(spec: &FlightSpec, drone: &str) -> anyhow::Result<FlightRecord>
                     ),
                     None => {}
                 },
+                Some(c) = clock.recv(), if moving.is_some() => {
+                    let positions = moving.as_ref().expect("guarded");
+                    let tick = c.message.tick;
+                    let here = positions[(tick as usize).min(positions.len() - 1)];
+                    target
+                        .publish(Reference {
+                            header: Default::default(),
+                            path_name: "live".into(),
+                            start_tick: tick.max(1),
+                            waypoints: vec![here],
+                        })
+                        .await?;
+                }
                 Some(p) = posteriors.recv() => {
                     let p = p.message;
                     record.posteriors.push((p.tick, p.mean.clone(), p.variance.clone()));

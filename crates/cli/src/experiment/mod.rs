@@ -19,7 +19,7 @@ use anyhow::Context;
 use indicatif::{ProgressBar, ProgressStyle};
 use skyhook_planner::reference::PathShape;
 
-use flight::{FlightRecord, FlightSpec, Method};
+use flight::{Course, FlightRecord, FlightSpec, Method};
 use report::{Cell, Column, PaperCell, Table};
 use training::{DataPlan, ModelJob};
 
@@ -32,6 +32,10 @@ pub enum ExperimentCommand {
     /// Table II: generalisation. Trained on 18 and 30 cm plus a few minutes of 24 cm, latent
     /// dimension 3; latent versus history on 21 cm and 27 cm cables.
     Table2(RunArgs),
+    /// The paper's other use cases: following a moving target (known only where it is now),
+    /// and the authors' obstacle path (the payload brought toward the camera and back, around
+    /// an obstacle in depth); latent, history, PID and the oracle with 18 and 30 cm cables.
+    UseCases(RunArgs),
     /// Tune the PID baseline as the paper did: on a path not used in the experiments, with
     /// one payload (24 cm), a coordinate search over each axis' gains; prints the gains.
     TunePid {
@@ -78,6 +82,13 @@ pub struct RunArgs {
     /// Only these paths (comma-separated: circle, square, figure8).
     #[arg(long, value_delimiter = ',')]
     pub paths: Option<Vec<PathShape>>,
+    /// Past steps the known and latent models see, instead of their default (an ablation).
+    #[arg(long)]
+    pub dynamics_variable_history: Option<usize>,
+    /// CEM settings for every model-based planner and the oracle, instead of the paper's
+    /// (TOML, as `skyhook-planner --cem`; an ablation).
+    #[arg(long)]
+    pub cem: Option<PathBuf>,
 }
 
 /// What one run does.
@@ -88,7 +99,7 @@ struct Plan {
     small_models: bool,
     latent_dim: usize,
     methods: Vec<Method>,
-    paths: Vec<PathShape>,
+    courses: Vec<Course>,
     test_cables_m: Vec<f64>,
     trials: usize,
     paper: fn(Method) -> Option<[PaperCell; 6]>,
@@ -103,25 +114,114 @@ const LEAD_IN_TICKS: u64 = 60;
 /// Minutes of flight per cable for 8,000 transitions at 4 Hz (16,000 for two cables).
 const PAPER_MINUTES_PER_CABLE: f64 = 8000.0 * 0.25 / 60.0;
 
+/// The paper's three paths, or the circle alone for a quick run.
+fn paper_paths(quick: bool) -> Vec<Course> {
+    let shapes = if quick {
+        vec![PathShape::Circle]
+    } else {
+        vec![PathShape::Circle, PathShape::Square, PathShape::Figure8]
+    };
+    shapes.into_iter().map(Course::Path).collect()
+}
+
 /// The tables there are.
 #[derive(Debug, Clone, Copy)]
 enum TableKind {
     One,
     Two,
+    UseCases,
+}
+
+/// A target moving across the view for 25 s: held 3 s at (0.5, 0.4), then a Lissajous
+/// sweep (12 s across, 8 s up and down) at the mean size.
+fn moving_target() -> Course {
+    use skyhook_planner::reference::MEAN_AREA_FRAC;
+    let positions = (0..100)
+        .map(|k| {
+            let t = (k as f64 - 12.0).max(0.0) * 0.25;
+            let tau = std::f64::consts::TAU;
+            skyhook_msgs::PayloadState {
+                u_frac: 0.5 + 0.25 * (tau * t / 12.0).sin(),
+                v_frac: 0.4 + 0.1 * (tau * t / 8.0).sin(),
+                area_frac: MEAN_AREA_FRAC,
+            }
+        })
+        .collect();
+    Course::MovingTarget {
+        name: "moving-target".into(),
+        positions,
+    }
+}
+
+/// The authors' `obstacle` path: across the view at constant height while the blob grows from
+/// 0.0006 to 0.0017 of the image and back (the payload passes in front of an obstacle), 60
+/// waypoints (15 s).
+fn obstacle() -> Course {
+    let waypoints = (0..60)
+        .map(|k| {
+            let x = k as f64 / 59.0;
+            let bump = (std::f64::consts::PI * x).sin().powi(2);
+            skyhook_msgs::PayloadState {
+                u_frac: 0.3 + 0.4 * x,
+                v_frac: 0.5,
+                area_frac: 0.0006 + (0.0017 - 0.0006) * bump,
+            }
+        })
+        .collect();
+    Course::Waypoints {
+        name: "obstacle".into(),
+        waypoints,
+    }
+}
+
+/// Table I's training flights: 18 and 30 cm, 8,000 transitions each (3 minutes for a quick run).
+fn table1_data(args: &RunArgs) -> DataPlan {
+    let minutes = if args.quick {
+        3.0
+    } else {
+        PAPER_MINUTES_PER_CABLE
+    };
+    DataPlan {
+        flights: vec![(0.18, minutes), (0.30, minutes)],
+        seed: args.seed,
+    }
 }
 
 fn plan(which: TableKind, args: &RunArgs) -> Plan {
     match which {
+        TableKind::UseCases => {
+            let quick = args.quick;
+            Plan {
+                name: if quick {
+                    "use-cases-quick"
+                } else {
+                    "use-cases"
+                }
+                .into(),
+                title: "Use cases: a moving target and a path around an obstacle (simulation)"
+                    .into(),
+                data: table1_data(args),
+                small_models: quick,
+                latent_dim: 1,
+                methods: if quick {
+                    vec![Method::Latent, Method::Pid]
+                } else {
+                    vec![Method::Latent, Method::History, Method::Pid, Method::Oracle]
+                },
+                courses: vec![moving_target(), obstacle()],
+                test_cables_m: vec![0.18, 0.30],
+                trials: args.trials.unwrap_or(if quick { 1 } else { 3 }),
+                paper: |_| None,
+                paper_cables_cm: [18, 30],
+                claims: vec![],
+            }
+        }
         TableKind::One => {
             let quick = args.quick;
-            let minutes = if quick { 3.0 } else { PAPER_MINUTES_PER_CABLE };
             Plan {
                 name: if quick { "table1-quick" } else { "table1" }.into(),
                 title: "Table I: average pixel tracking error (simulation)".into(),
-                data: DataPlan {
-                    flights: vec![(0.18, minutes), (0.30, minutes)],
-                    seed: args.seed,
-                },
+                data: table1_data(args),
                 small_models: quick,
                 latent_dim: 1,
                 methods: if quick {
@@ -136,11 +236,7 @@ fn plan(which: TableKind, args: &RunArgs) -> Plan {
                         Method::Oracle,
                     ]
                 },
-                paths: if quick {
-                    vec![PathShape::Circle]
-                } else {
-                    vec![PathShape::Circle, PathShape::Square, PathShape::Figure8]
-                },
+                courses: paper_paths(quick),
                 test_cables_m: vec![0.18, 0.30],
                 trials: args.trials.unwrap_or(if quick { 2 } else { 5 }),
                 paper: report::paper_table1,
@@ -168,11 +264,7 @@ fn plan(which: TableKind, args: &RunArgs) -> Plan {
                 small_models: quick,
                 latent_dim: 3,
                 methods: vec![Method::Latent, Method::History],
-                paths: if quick {
-                    vec![PathShape::Circle]
-                } else {
-                    vec![PathShape::Circle, PathShape::Square, PathShape::Figure8]
-                },
+                courses: paper_paths(quick),
                 test_cables_m: vec![0.21, 0.27],
                 trials: args.trials.unwrap_or(if quick { 2 } else { 5 }),
                 paper: report::paper_table2,
@@ -251,6 +343,7 @@ pub async fn run(command: ExperimentCommand) -> anyhow::Result<()> {
     match command {
         ExperimentCommand::Table1(args) => run_table(TableKind::One, &args).await,
         ExperimentCommand::Table2(args) => run_table(TableKind::Two, &args).await,
+        ExperimentCommand::UseCases(args) => run_table(TableKind::UseCases, &args).await,
         ExperimentCommand::TunePid { seeds, rounds, out } => {
             tokio::task::block_in_place(|| tune_pid(seeds, rounds, out.as_deref()))
         }
@@ -266,7 +359,8 @@ async fn run_table(which: TableKind, args: &RunArgs) -> anyhow::Result<()> {
             .retain(|(a, b)| methods.contains(a) && methods.contains(b));
     }
     if let Some(paths) = &args.paths {
-        plan.paths = paths.clone();
+        plan.courses
+            .retain(|c| c.shape().is_some_and(|s| paths.contains(&s)));
     }
     anyhow::ensure!(plan.trials >= 1, "--trials must be at least 1");
     let out = args
@@ -299,7 +393,7 @@ async fn run_table(which: TableKind, args: &RunArgs) -> anyhow::Result<()> {
             .collect::<Vec<_>>()
             .join(", "),
         plan.methods.len(),
-        plan.paths.len(),
+        plan.courses.len(),
         plan.test_cables_m.len(),
         plan.trials
     );
@@ -318,7 +412,14 @@ async fn run_table(which: TableKind, args: &RunArgs) -> anyhow::Result<()> {
                 (
                     m,
                     ModelJob {
-                        config: training::model_config(v, plan.small_models, plan.latent_dim),
+                        config: {
+                            let mut c =
+                                training::model_config(v, plan.small_models, plan.latent_dim);
+                            if let (Some(h), true) = (args.dynamics_variable_history, m.adapts()) {
+                                c.history_steps = h;
+                            }
+                            c
+                        },
                         options: training::train_config(plan.small_models, args.seed),
                         out: models_dir.join(format!("{}.skm", m.name())),
                     },
@@ -346,21 +447,22 @@ async fn run_table(which: TableKind, args: &RunArgs) -> anyhow::Result<()> {
     let t = Instant::now();
     let mut specs = Vec::new();
     for &method in &plan.methods {
-        for &path in &plan.paths {
+        for course in &plan.courses {
             for &cable in &plan.test_cables_m {
                 for trial in 0..plan.trials {
                     let seed = 1000 * args.seed + 100 + trial as u64;
                     specs.push(FlightSpec {
                         method,
-                        path,
+                        course: course.clone(),
                         cable_length_m: cable,
                         seed,
                         model: model_of.get(&method).cloned(),
+                        cem: args.cem.clone(),
                         lead_in_ticks: LEAD_IN_TICKS,
                         log: flights_dir.join(format!(
                             "{}-{}-{}cm-seed{seed}.log",
                             method.name(),
-                            path.name(),
+                            course.name(),
                             cm(cable)
                         )),
                     });
@@ -380,7 +482,11 @@ async fn run_table(which: TableKind, args: &RunArgs) -> anyhow::Result<()> {
     let markdown = table.markdown();
     println!("\n{markdown}");
     let mut claim_failures = Vec::new();
-    let mut claims_md = String::from("\nThe paper's orderings, column by column:\n\n");
+    let mut claims_md = if plan.claims.is_empty() {
+        String::new()
+    } else {
+        String::from("\nThe paper's orderings, column by column:\n\n")
+    };
     for &(better, worse) in &plan.claims {
         let failures = report::ordering_failures(&table, better, worse);
         claims_md += &format!(
@@ -486,25 +592,31 @@ async fn fly_all(specs: &[FlightSpec], jobs: usize) -> anyhow::Result<Vec<Flight
             format!(
                 "flight {} {} {} cm seed {}",
                 spec.method.name(),
-                spec.path.name(),
+                spec.course.name(),
                 cm(spec.cable_length_m),
                 spec.seed
             )
         })?;
-        let how = match report::outcome(&record, spec.path) {
+        let how = match report::outcome(&record) {
             report::Outcome::Flown { pixel_error, .. } => format!("{pixel_error:.1} px"),
             report::Outcome::LeftView => "left the view".into(),
             report::Outcome::NeverStarted => "never reached the start".into(),
         };
         bar.inc(1);
-        bar.println(format!(
+        let line = format!(
             "{:>8} {:>8} {} cm seed {}: {how} ({:.0} s)",
             spec.method.name(),
-            spec.path.name(),
+            spec.course.name(),
             cm(spec.cable_length_m),
             spec.seed,
             record.wall_s
-        ));
+        );
+        if bar.is_hidden() {
+            // No terminal (a log, CI): the bar draws nothing, the lines still go out.
+            println!("[{}/{}] {line}", bar.position(), specs.len());
+        } else {
+            bar.println(line);
+        }
         records[i] = Some(record);
     }
     bar.finish_and_clear();
@@ -516,11 +628,11 @@ async fn fly_all(specs: &[FlightSpec], jobs: usize) -> anyhow::Result<Vec<Flight
 
 fn build_table(plan: &Plan, specs: &[FlightSpec], records: &[FlightRecord]) -> Table {
     let columns: Vec<Column> = plan
-        .paths
+        .courses
         .iter()
-        .flat_map(|&path| {
+        .flat_map(|course| {
             plan.test_cables_m.iter().map(move |&c| Column {
-                path,
+                path: course.name().into(),
                 cable_cm: cm(c),
             })
         })
@@ -528,13 +640,13 @@ fn build_table(plan: &Plan, specs: &[FlightSpec], records: &[FlightRecord]) -> T
     let mut outcomes: BTreeMap<(Method, String), Vec<report::Outcome>> = BTreeMap::new();
     for (spec, record) in specs.iter().zip(records) {
         let column = Column {
-            path: spec.path,
+            path: spec.course.name().into(),
             cable_cm: cm(spec.cable_length_m),
         };
         outcomes
             .entry((spec.method, column.key()))
             .or_default()
-            .push(report::outcome(record, spec.path));
+            .push(report::outcome(record));
     }
     let mut cells: BTreeMap<Method, BTreeMap<String, Cell>> = BTreeMap::new();
     for ((method, key), o) in outcomes {
@@ -572,13 +684,9 @@ fn figures_for(plan: &Plan, records: &[FlightRecord], out: &Path) -> anyhow::Res
             .cloned()
             .collect()
     };
-    figures::paths(&out.join("paths.png"), &first, &plan.paths, &cables)?;
-    figures::test_time(
-        &out.join("test-time.png"),
-        &first,
-        PathShape::Circle,
-        &cables,
-    )?;
+    figures::paths(&out.join("paths.png"), &first, &plan.courses, &cables)?;
+    let timeline = plan.courses.first().expect("a course").name();
+    figures::test_time(&out.join("test-time.png"), &first, timeline, &cables)?;
     if let Some(circle) = first.iter().find(|r| {
         r.method == Method::Latent
             && r.path == PathShape::Circle.name()

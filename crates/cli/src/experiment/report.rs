@@ -35,20 +35,39 @@ pub fn pixel_distance(a: &skyhook_msgs::PayloadState, b: &skyhook_msgs::PayloadS
     .of(a, b)
 }
 
-/// The per-tick pixel errors along the path (tick, error).
-pub fn errors_over_time(record: &FlightRecord, path: PathShape) -> Vec<(u64, f64)> {
-    tracking_errors(path.waypoints(), false, &record.states, pixel_distance)
+/// The per-tick errors along what was followed (tick, error): a path's time-indexed from
+/// the tick its first waypoint was reached, a moving target's from tick 0 (the payload's
+/// distance to where the target is at the same tick).
+pub fn errors_with(
+    record: &FlightRecord,
+    distance: impl Fn(&skyhook_msgs::PayloadState, &skyhook_msgs::PayloadState) -> f64,
+) -> Vec<(u64, f64)> {
+    if record.time_indexed_from_zero {
+        let n = record.waypoints.len();
+        record
+            .states
+            .range(1..n as u64)
+            .map(|(&tick, state)| (tick, distance(state, &record.waypoints[tick as usize])))
+            .collect()
+    } else {
+        tracking_errors(record.waypoints.clone(), false, &record.states, distance)
+    }
 }
 
-pub fn outcome(record: &FlightRecord, path: PathShape) -> Outcome {
+/// The per-tick pixel errors.
+pub fn errors_over_time(record: &FlightRecord) -> Vec<(u64, f64)> {
+    errors_with(record, pixel_distance)
+}
+
+pub fn outcome(record: &FlightRecord) -> Outcome {
     if record.left_view_at.is_some() {
         return Outcome::LeftView;
     }
-    let pixels = errors_over_time(record, path);
+    let pixels = errors_over_time(record);
     if record.started_at.is_none() || pixels.is_empty() {
         return Outcome::NeverStarted;
     }
-    let l1 = tracking_errors(path.waypoints(), false, &record.states, weighted_l1);
+    let l1 = errors_with(record, weighted_l1);
     let mean = |v: &[(u64, f64)]| v.iter().map(|e| e.1).sum::<f64>() / v.len() as f64;
     Outcome::Flown {
         pixel_error: mean(&pixels),
@@ -122,16 +141,16 @@ impl Cell {
     }
 }
 
-/// A column of a table: a path with one cable.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+/// A column of a table: a path (or other course) with one cable.
+#[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct Column {
-    pub path: PathShape,
+    pub path: String,
     pub cable_cm: u32,
 }
 
 impl Column {
     pub fn key(&self) -> String {
-        format!("{}-{}cm", self.path.name(), self.cable_cm)
+        format!("{}-{}cm", self.path, self.cable_cm)
     }
 }
 
@@ -205,11 +224,9 @@ pub fn paper_table2(method: Method) -> Option<[PaperCell; 6]> {
 
 /// The paper's column order: circle, square, figure-8, each with the two cables.
 pub fn paper_column_index(column: &Column, cables_cm: [u32; 2]) -> Option<usize> {
-    let path = match column.path {
-        PathShape::Circle => 0,
-        PathShape::Square => 1,
-        PathShape::Figure8 => 2,
-    };
+    let path = [PathShape::Circle, PathShape::Square, PathShape::Figure8]
+        .iter()
+        .position(|p| p.name() == column.path)?;
     let cable = cables_cm.iter().position(|&c| c == column.cable_cm)?;
     Some(path * 2 + cable)
 }
@@ -251,7 +268,7 @@ impl Table {
         let header: Vec<String> = self
             .columns
             .iter()
-            .map(|c| format!("{} {} cm", c.path.name(), c.cable_cm))
+            .map(|c| format!("{} {} cm", c.path, c.cable_cm))
             .collect();
         out += &format!("| method | {} |\n", header.join(" | "));
         out += &format!("|---|{}\n", "---|".repeat(header.len()));
@@ -359,7 +376,7 @@ mod tests {
     #[test]
     fn paper_columns_follow_the_papers_order() {
         let c = Column {
-            path: PathShape::Square,
+            path: "square".into(),
             cable_cm: 30,
         };
         assert_eq!(paper_column_index(&c, [18, 30]), Some(3));
