@@ -133,6 +133,50 @@ fn inside(
         .collect()
 }
 
+type Chart<'a, 'b> = ChartContext<
+    'a,
+    BitMapBackend<'b>,
+    Cartesian2d<plotters::coord::types::RangedCoordf64, plotters::coord::types::RangedCoordf64>,
+>;
+
+/// A panel with its caption, ranges and labelled axes.
+#[allow(clippy::too_many_arguments)]
+fn panel_chart<'a, 'b>(
+    area: &'a DrawingArea<BitMapBackend<'b>, plotters::coord::Shift>,
+    caption: &str,
+    caption_size: u32,
+    x: std::ops::Range<f64>,
+    y: std::ops::Range<f64>,
+    x_desc: &str,
+    y_desc: &str,
+) -> anyhow::Result<Chart<'a, 'b>> {
+    let mut chart = ChartBuilder::on(area)
+        .caption(caption, (FONT, caption_size))
+        .margin(12)
+        .x_label_area_size(36)
+        .y_label_area_size(48)
+        .build_cartesian_2d(x, y)
+        .map_err(draw_err)?;
+    chart
+        .configure_mesh()
+        .x_desc(x_desc)
+        .y_desc(y_desc)
+        .label_style((FONT, 14))
+        .draw()
+        .map_err(draw_err)?;
+    Ok(chart)
+}
+
+fn legend<'a, 'b: 'a>(chart: &mut Chart<'a, 'b>) -> anyhow::Result<()> {
+    chart
+        .configure_series_labels()
+        .label_font((FONT, 14))
+        .background_style(WHITE.mix(0.8))
+        .border_style(BLACK)
+        .draw()
+        .map_err(draw_err)
+}
+
 /// Closed courses (the paper's paths) are drawn as loops.
 fn closed(course: &Course) -> bool {
     course.shape().is_some()
@@ -157,23 +201,8 @@ pub fn paths(
         let waypoints = course.waypoints();
         let (x, y, y_label) = panel_ranges(&waypoints);
         let (x_range, y_range) = (x.clone(), y.clone());
-        let mut chart = ChartBuilder::on(panel)
-            .caption(
-                format!("{} — {cable_cm} cm cable", course.name()),
-                (FONT, 22),
-            )
-            .margin(12)
-            .x_label_area_size(36)
-            .y_label_area_size(48)
-            .build_cartesian_2d(x, y)
-            .map_err(draw_err)?;
-        chart
-            .configure_mesh()
-            .x_desc("u (px)")
-            .y_desc(y_label)
-            .label_style((FONT, 14))
-            .draw()
-            .map_err(draw_err)?;
+        let caption = format!("{} — {cable_cm} cm cable", course.name());
+        let mut chart = panel_chart(panel, &caption, 22, x, y, "u (px)", y_label)?;
         chart
             .draw_series(LineSeries::new(
                 reference_points(&waypoints, closed(course)),
@@ -200,13 +229,7 @@ pub fn paths(
                 .label(f.method.name())
                 .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], c));
         }
-        chart
-            .configure_series_labels()
-            .label_font((FONT, 14))
-            .background_style(WHITE.mix(0.8))
-            .border_style(BLACK)
-            .draw()
-            .map_err(draw_err)?;
+        legend(&mut chart)?;
     }
     root.present()
         .map_err(draw_err)
@@ -234,20 +257,8 @@ fn latent_and_error_panels(
             t_max = t_max.max(last as f64 * PERIOD_S);
         }
     }
-    let mut chart = ChartBuilder::on(top)
-        .caption(format!("{title}: inferred z (μ ± σ)"), (FONT, 20))
-        .margin(12)
-        .x_label_area_size(32)
-        .y_label_area_size(48)
-        .build_cartesian_2d(0.0..t_max, lo..hi)
-        .map_err(draw_err)?;
-    chart
-        .configure_mesh()
-        .x_desc("time (s)")
-        .y_desc("z")
-        .label_style((FONT, 14))
-        .draw()
-        .map_err(draw_err)?;
+    let caption = format!("{title}: inferred z (μ ± σ)");
+    let mut chart = panel_chart(top, &caption, 20, 0.0..t_max, lo..hi, "time (s)", "z")?;
     for f in flights {
         let c = colour(f.method);
         let band: Vec<(f64, f64)> = f
@@ -281,13 +292,7 @@ fn latent_and_error_panels(
                 .map_err(draw_err)?;
         }
     }
-    chart
-        .configure_series_labels()
-        .label_font((FONT, 14))
-        .background_style(WHITE.mix(0.8))
-        .border_style(BLACK)
-        .draw()
-        .map_err(draw_err)?;
+    legend(&mut chart)?;
 
     let errors: Vec<(Method, Vec<(u64, f64)>)> = flights
         .iter()
@@ -297,20 +302,17 @@ fn latent_and_error_panels(
         .iter()
         .flat_map(|(_, e)| e.iter().map(|x| x.1))
         .fold(10.0, f64::max);
-    let mut chart = ChartBuilder::on(bottom)
-        .caption(format!("{title}: tracking error"), (FONT, 20))
-        .margin(12)
-        .x_label_area_size(32)
-        .y_label_area_size(48)
-        .build_cartesian_2d(0.0..t_max, 0.0..e_max * 1.05)
-        .map_err(draw_err)?;
-    chart
-        .configure_mesh()
-        .x_desc("time (s)")
-        .y_desc("error (px)")
-        .label_style((FONT, 14))
-        .draw()
-        .map_err(draw_err)?;
+    let caption = format!("{title}: tracking error");
+    let y = 0.0..e_max * 1.05;
+    let mut chart = panel_chart(
+        bottom,
+        &caption,
+        20,
+        0.0..t_max,
+        y,
+        "time (s)",
+        "error (px)",
+    )?;
     for (method, e) in errors {
         let c = colour(method);
         chart
@@ -322,13 +324,7 @@ fn latent_and_error_panels(
             .label(method.name())
             .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], c));
     }
-    chart
-        .configure_series_labels()
-        .label_font((FONT, 14))
-        .background_style(WHITE.mix(0.8))
-        .border_style(BLACK)
-        .draw()
-        .map_err(draw_err)?;
+    legend(&mut chart)?;
     Ok(())
 }
 
@@ -372,23 +368,8 @@ pub fn thumbnail(out: &Path, flight: &FlightRecord) -> anyhow::Result<()> {
     let (x, y, y_label) = panel_ranges(&flight.waypoints);
     let (x_range, y_range) = (x.clone(), y.clone());
     let cable_cm = (flight.cable_length_m * 100.0).round();
-    let mut chart = ChartBuilder::on(&left)
-        .caption(
-            format!("{} on the circle, {cable_cm} cm", flight.method.label()),
-            (FONT, 20),
-        )
-        .margin(12)
-        .x_label_area_size(32)
-        .y_label_area_size(48)
-        .build_cartesian_2d(x, y)
-        .map_err(draw_err)?;
-    chart
-        .configure_mesh()
-        .x_desc("u (px)")
-        .y_desc(y_label)
-        .label_style((FONT, 14))
-        .draw()
-        .map_err(draw_err)?;
+    let caption = format!("{} on the circle, {cable_cm} cm", flight.method.label());
+    let mut chart = panel_chart(&left, &caption, 20, x, y, "u (px)", y_label)?;
     chart
         .draw_series(LineSeries::new(
             reference_points(&flight.waypoints, true),
