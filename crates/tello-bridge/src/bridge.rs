@@ -343,14 +343,14 @@ fn spawn_video(
     // after the stream stops, and the runtime would wait for it at exit.
     let decode = std::thread::spawn(move || {
         let mut source = CaptureSource::new(SourceSpec::Url(video::decoder_url(decoder_port)));
+        source.before_open({
+            let clock = clock.clone();
+            // A decoder about to open starts at the next key frame: so does the pairing.
+            move || clock.lock().unwrap_or_else(|p| p.into_inner()).restart()
+        });
         let give_up = || stop.load(std::sync::atomic::Ordering::SeqCst);
         let mut decoded = 0u64;
         while !give_up() {
-            if !source.is_open() {
-                // The decoder about to open starts at the next key frame: so does the pairing.
-                decoded = 0;
-                clock.lock().unwrap_or_else(|p| p.into_inner()).restart();
-            }
             let frame = source.next_frame(&give_up).map(|mat| mat_to_frame(mat, 0));
             match frame {
                 Ok(Ok(frame)) => {
@@ -361,11 +361,13 @@ fn spawn_video(
                     let published = std::time::Instant::now();
                     let mut clock = clock.lock().unwrap_or_else(|p| p.into_inner());
                     let resynchronised = clock.resynchronised;
-                    if let Some(latency) = clock.decoded(published) {
-                        drop(clock);
+                    let latency = clock.decoded(published);
+                    let frame = clock.frames();
+                    drop(clock);
+                    if let Some(latency) = latency {
                         let message = skyhook_msgs::FrameLatency {
                             header: skyhook_msgs::Header::default(),
-                            frame: decoded,
+                            frame,
                             latency_ms: latency.as_secs_f64() * 1e3,
                             resynchronised,
                         };

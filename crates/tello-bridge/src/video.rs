@@ -93,6 +93,8 @@ pub struct LatencyClock {
     /// Arrival of pictures not yet decoded, oldest first; empty until the first key frame.
     arrivals: VecDeque<Instant>,
     seen_key_frame: bool,
+    /// Frames decoded since the decoder (re)opened.
+    frames: u64,
     /// Pictures that fell off a full queue (the decoder stalled or dropped pictures).
     pub resynchronised: u64,
 }
@@ -106,6 +108,7 @@ impl LatencyClock {
             scanner: PictureScanner::default(),
             arrivals: VecDeque::new(),
             seen_key_frame: false,
+            frames: 0,
             resynchronised: 0,
         }
     }
@@ -114,7 +117,13 @@ impl LatencyClock {
     pub fn restart(&mut self) {
         self.arrivals.clear();
         self.seen_key_frame = false;
+        self.frames = 0;
         self.scanner = PictureScanner::default();
+    }
+
+    /// Frames decoded since the decoder (re)opened.
+    pub fn frames(&self) -> u64 {
+        self.frames
     }
 
     /// A datagram of the stream arrived at `at`.
@@ -124,6 +133,7 @@ impl LatencyClock {
             arrivals,
             seen_key_frame,
             resynchronised,
+            ..
         } = self;
         scanner.feed(bytes, |picture| {
             *seen_key_frame |= picture.key_frame;
@@ -141,6 +151,7 @@ impl LatencyClock {
     /// A frame came out of the decoder at `at`: the time since its picture arrived, or `None`
     /// when no picture is waiting (the decoder is ahead of the scanner: should not happen).
     pub fn decoded(&mut self, at: Instant) -> Option<Duration> {
+        self.frames += 1;
         let arrived = self.arrivals.pop_front()?;
         Some(at.saturating_duration_since(arrived))
     }
@@ -279,6 +290,9 @@ mod tests {
             Some(Duration::from_millis(40))
         );
         assert_eq!(clock.decoded(t0 + Duration::from_millis(60)), None);
+        assert_eq!(clock.frames(), 3);
+        clock.restart();
+        assert_eq!(clock.frames(), 0);
     }
 
     #[test]

@@ -68,6 +68,9 @@ pub struct CaptureSource {
     pub opens: u32,
     /// Times opening was tried.
     pub attempts: u32,
+    /// Called before every attempt at opening (a stream reader that must know when a new
+    /// decoder starts: the Tello bridge's latency pairing).
+    before_open: Option<Box<dyn FnMut() + Send>>,
 }
 
 impl CaptureSource {
@@ -79,7 +82,14 @@ impl CaptureSource {
             frame: Mat::default(),
             opens: 0,
             attempts: 0,
+            before_open: None,
         }
+    }
+
+    /// Calls `hook` before every attempt at (re)opening the source, including those
+    /// [`Self::next_frame`] makes by itself after a drop.
+    pub fn before_open(&mut self, hook: impl FnMut() + Send + 'static) {
+        self.before_open = Some(Box::new(hook));
     }
 
     /// How long the next failure will wait before retrying.
@@ -89,6 +99,9 @@ impl CaptureSource {
 
     fn open(&mut self) -> Result<VideoCapture, SourceError> {
         self.attempts += 1;
+        if let Some(hook) = &mut self.before_open {
+            hook();
+        }
         let capture = match &self.spec {
             SourceSpec::Device(i) => VideoCapture::new(*i, videoio::CAP_ANY)?,
             SourceSpec::File(path) => VideoCapture::from_file(path, videoio::CAP_ANY)?,
@@ -100,11 +113,6 @@ impl CaptureSource {
         } else {
             Err(SourceError::CannotOpen(self.spec.clone()))
         }
-    }
-
-    /// Whether a capture is open now (the next [`Self::next_frame`] opens one if not).
-    pub fn is_open(&self) -> bool {
-        self.capture.is_some()
     }
 
     /// The next frame, blocking. A file ends with [`SourceError::EndOfFile`]; a device or a
