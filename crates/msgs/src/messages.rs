@@ -521,11 +521,12 @@ pub struct SimGroundTruth {
     pub frame_seq: u64,
     pub drone_position_m: [f64; 3],
     pub drone_velocity_mps: [f64; 3],
+    /// The tracked body's centre: the first payload, or the magnet when the scenario tracks it.
     pub payload_position_m: [f64; 3],
     pub payload_velocity_mps: [f64; 3],
     pub cable_length_m: f64,
     pub cable_taut: bool,
-    /// False while the payload rests on the floor unattached.
+    /// Whether the first payload hangs from the magnet (false while it rests or falls).
     pub payload_attached: bool,
     pub projection: PayloadProjection,
 }

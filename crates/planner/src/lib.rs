@@ -8,11 +8,14 @@
 //! - [`oracle`]: the same CEM over the simulator's own physics and true parameters, the
 //!   limit a perfect model would reach (experiments only).
 //! - [`pid`]: the PID baseline controller; [`pid_tuning`]: its gains, tuned on a held-out path.
+//! - [`mission`]: tasks in legs (fly to the payload until attached, carry it to the goal and
+//!   release it, fly back), flown by the planner on its control ticks.
 //! - [`node`]: the bus loop in wall-clock and simulation time, with the hover safety rules.
 //! - [`step_noise`]: the authors' step noise on idle axes, for collecting training data.
 //! - [`random_pilot`]: step noise on every axis, kept in view: the data-collection pilot.
 //! - [`simulated`]: that pilot flying the simulator in process, for quick training data.
 
+pub mod mission;
 pub mod mpc;
 pub mod node;
 pub mod oracle;

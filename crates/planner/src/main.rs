@@ -8,6 +8,7 @@ use anyhow::Context;
 use clap::Parser;
 use skyhook_bus::{init_tracing, shutdown_signal, Bus, BusArgs, ClockRole};
 use skyhook_model::{DynamicsModel, Posterior, Variant};
+use skyhook_planner::mission::Mission;
 use skyhook_planner::mpc::CemConfig;
 use skyhook_planner::node::{
     Controller, LatentSource, ModelControl, PlannerOptions, ReferenceSpec,
@@ -66,6 +67,10 @@ struct Args {
     /// Reference from a waypoint file (TOML: name, repeat, waypoints = [[u, v, area], ...]).
     #[arg(long)]
     waypoints: Option<PathBuf>,
+    /// Fly a mission instead of one reference (TOML: name, [[legs]] with name, waypoints,
+    /// until = "flown" | "reached" | "attached" | "detached", then = "release", timeout_s).
+    #[arg(long, conflicts_with_all = ["waypoints", "path"])]
+    mission: Option<PathBuf>,
     /// Fly the path once instead of lap after lap.
     #[arg(long)]
     once: bool,
@@ -194,9 +199,15 @@ async fn main() -> anyhow::Result<()> {
         }
         None => ReferenceSpec::path(args.path, !args.once),
     };
+    let mission = args
+        .mission
+        .as_deref()
+        .map(|path| Mission::load(path, 1.0 / args.rate_hz))
+        .transpose()?;
     let options = PlannerOptions {
         controller,
         reference,
+        mission,
         control_period: Duration::from_secs_f64(1.0 / args.rate_hz),
         command_ttl_ms: args.ttl_ms,
         stale_after: Duration::from_millis(args.stale_after_ms),

@@ -8,6 +8,9 @@
 //! In simulation time a tick starts with the sim's clock message for tick k; the observation
 //! of the frame taken at t_k is awaited (vision handles frames in order), and the command is
 //! stamped with t_k and tick k so the sim can proceed.
+//!
+//! With a mission ([`crate::mission`]) the planner follows its legs instead of one reference,
+//! hears the phase events, and sends a leg's action (a release) before the tick's velocity.
 
 use std::collections::VecDeque;
 use std::sync::Arc;
@@ -17,13 +20,15 @@ use anyhow::Context;
 use skyhook_bus::{unix_time_ns, Bus, ClockMode, Delivery, Publisher, TypedSubscriber};
 use skyhook_model::{DynamicsModel, Posterior};
 use skyhook_msgs::keys::{
-    CLOCK, CMD_VEL, POSTERIOR, REFERENCE, REFERENCE_SET, SIM_TRUTH, STATE, TRANSITION,
+    CLOCK, CMD_FLIGHT, CMD_VEL, PHASE, POSTERIOR, REFERENCE, REFERENCE_SET, SIM_TRUTH, STATE,
+    TRANSITION,
 };
 use skyhook_msgs::*;
 
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
+use crate::mission::{LegAction, Mission, MissionProgress, MissionStatus, MissionStep};
 use crate::mpc::{CemConfig, CemPlanner};
 use crate::oracle::OraclePlanner;
 use crate::pid::{PidConfig, PidController};
@@ -109,6 +114,8 @@ pub struct PlannerOptions {
     pub stale_after: Duration,
     /// Earlier steps carried in each transition.
     pub history_steps: usize,
+    /// A mission to fly instead of `reference` (legs with end conditions and actions).
+    pub mission: Option<Mission>,
 }
 
 impl Default for PlannerOptions {
@@ -120,6 +127,7 @@ impl Default for PlannerOptions {
             command_ttl_ms: 500,
             stale_after: Duration::from_millis(500),
             history_steps: 8,
+            mission: None,
         }
     }
 }
@@ -150,11 +158,40 @@ enum Pilot {
     },
 }
 
+/// What the planner follows: a reference, or a mission's current leg.
+enum Guide {
+    Reference {
+        name: String,
+        follower: ReferenceFollower,
+    },
+    Mission(Box<MissionProgress>),
+}
+
+impl Guide {
+    fn follower(&self) -> &ReferenceFollower {
+        match self {
+            Guide::Reference { follower, .. } => follower,
+            Guide::Mission(m) => m.follower(),
+        }
+    }
+}
+
+/// One tick's decision.
+#[derive(Debug, Clone)]
+pub struct Decision {
+    pub velocity: Velocity3,
+    /// The transition this tick's observation completes.
+    pub transition: Option<Transition>,
+    /// Flight actions a mission's leg asks for, to go out before the velocity.
+    pub actions: Vec<FlightAction>,
+    /// The reference changed (a mission's leg): publish it.
+    pub reference_changed: bool,
+}
+
 pub struct Planner {
     options: PlannerOptions,
     pilot: Pilot,
-    reference_name: String,
-    follower: ReferenceFollower,
+    guide: Guide,
     previous: Option<Step>,
     history: VecDeque<HistoryStep>,
     hovering: bool,
@@ -217,13 +254,19 @@ impl Planner {
             "the reference {:?} has no waypoints",
             options.reference.name
         );
+        let guide = match &options.mission {
+            Some(mission) => Guide::Mission(Box::new(MissionProgress::new(mission.clone()))),
+            None => Guide::Reference {
+                name: options.reference.name.clone(),
+                follower: ReferenceFollower::new(
+                    options.reference.waypoints.clone(),
+                    options.reference.repeat,
+                ),
+            },
+        };
         Ok(Self {
             pilot,
-            reference_name: options.reference.name.clone(),
-            follower: ReferenceFollower::new(
-                options.reference.waypoints.clone(),
-                options.reference.repeat,
-            ),
+            guide,
             options,
             previous: None,
             history: VecDeque::new(),
@@ -285,12 +328,42 @@ impl Planner {
             start_tick = reference.start_tick,
             "new reference"
         );
-        self.follower = ReferenceFollower::from_message(reference, now_tick);
-        self.reference_name = reference.path_name.clone();
+        if let Guide::Mission(m) = &self.guide {
+            tracing::warn!(mission = %m.mission().name, "a new reference replaces the mission");
+        }
+        self.guide = Guide::Reference {
+            name: reference.path_name.clone(),
+            follower: ReferenceFollower::from_message(reference, now_tick),
+        };
+        self.reset_warm_start();
+    }
+
+    /// The plan carried over from the last tick aimed at the old reference: forget it.
+    fn reset_warm_start(&mut self) {
         match &mut self.pilot {
             Pilot::Model { cem, .. } => cem.reset(),
             Pilot::Oracle { planner, .. } => planner.reset(),
             _ => {}
+        }
+    }
+
+    /// Whether a mission is flown (it needs the phase events).
+    pub fn flies_mission(&self) -> bool {
+        matches!(self.guide, Guide::Mission(_))
+    }
+
+    /// A payload attached or came off, before the coming tick.
+    pub fn on_phase(&mut self, phase: Phase) {
+        if let Guide::Mission(m) = &mut self.guide {
+            m.on_phase(phase);
+        }
+    }
+
+    /// Where the mission stands, if one is flown.
+    pub fn mission_status(&self) -> Option<&MissionStatus> {
+        match &self.guide {
+            Guide::Mission(m) => Some(m.status()),
+            Guide::Reference { .. } => None,
         }
     }
 
@@ -311,11 +384,7 @@ impl Planner {
 
     /// Decides tick `tick`'s velocity from a fresh valid state, or hovers on `None`.
     /// Returns the velocity and the transition that this observation completes.
-    pub fn decide(
-        &mut self,
-        tick: u64,
-        fresh_state: Option<PayloadState>,
-    ) -> (Velocity3, Option<Transition>) {
+    pub fn decide(&mut self, tick: u64, fresh_state: Option<PayloadState>) -> Decision {
         let dt = self.options.control_period.as_secs_f64();
         let Some(state) = fresh_state else {
             if !self.hovering {
@@ -330,7 +399,12 @@ impl Planner {
             }
             self.previous = None;
             self.history.clear();
-            return (Velocity3::ZERO, None);
+            return Decision {
+                velocity: Velocity3::ZERO,
+                transition: None,
+                actions: Vec::new(),
+                reference_changed: false,
+            };
         };
         if self.hovering {
             tracing::info!(tick, "observations are back: resuming");
@@ -360,7 +434,15 @@ impl Planner {
             }
         };
 
-        let goal = self.follower.goal(0);
+        let mut leg = MissionStep::default();
+        if let Guide::Mission(m) = &mut self.guide {
+            leg = m.begin_tick(tick, &state);
+        }
+        if leg.reference_changed {
+            self.reset_warm_start();
+        }
+        let follower = self.guide.follower();
+        let goal = follower.goal(0);
         let dz = match &self.pilot {
             Pilot::Model { cem, .. } => cem.model().dynamics_variable_dim(),
             _ => 0,
@@ -370,7 +452,7 @@ impl Planner {
             Pilot::Pid(pid) => pid.command(&state, &goal, dt),
             Pilot::Random(pilot, rng) => pilot.command(&state, rng),
             Pilot::Model { cem, seed, .. } => {
-                let goals = goals_ahead(&self.follower, cem.config().horizon);
+                let goals = goals_ahead(follower, cem.config().horizon);
                 let history: Vec<HistoryStep> = self.history.iter().copied().collect();
                 let mut rng = tick_rng(*seed, tick);
                 let prior = Posterior::prior(0);
@@ -390,7 +472,7 @@ impl Planner {
                 }
             }
             Pilot::Oracle { planner, seed } => {
-                let goals = goals_ahead(&self.follower, planner.config().horizon);
+                let goals = goals_ahead(follower, planner.config().horizon);
                 let mut rng = tick_rng(*seed, tick);
                 let plan = match &self.truth {
                     Some(truth) => planner.plan(truth, &goals, &mut rng),
@@ -421,27 +503,44 @@ impl Planner {
                 goal.v_frac,
                 goal.area_frac,
                 crate::reference::weighted_l1(&state, &goal),
-                if self.follower.started() { "on the path" } else { "going to the first waypoint" },
+                if follower.started() { "on the path" } else { "going to the first waypoint" },
                 action.x_mps,
                 action.y_mps,
                 action.z_mps
             );
         }
-        self.follower.step(&state);
+        match &mut self.guide {
+            Guide::Reference { follower, .. } => follower.step(&state),
+            Guide::Mission(m) => m.end_tick(&state),
+        }
         self.previous = Some(Step {
             tick,
             state,
             action,
         });
-        (action, transition)
+        Decision {
+            velocity: action,
+            transition,
+            actions: leg
+                .actions
+                .iter()
+                .map(|a| match a {
+                    LegAction::Release => FlightAction::ReleasePayload,
+                })
+                .collect(),
+            reference_changed: leg.reference_changed,
+        }
     }
 
     pub fn reference_message(&self) -> Reference {
-        Reference {
-            header: Header::default(),
-            path_name: self.reference_name.clone(),
-            start_tick: 0,
-            waypoints: self.follower.waypoints().to_vec(),
+        match &self.guide {
+            Guide::Reference { name, follower } => Reference {
+                header: Header::default(),
+                path_name: name.clone(),
+                start_tick: 0,
+                waypoints: follower.waypoints().to_vec(),
+            },
+            Guide::Mission(m) => m.reference_message(),
         }
     }
 }
@@ -460,9 +559,46 @@ struct Io {
     commands: Publisher<VelocityCommand>,
     transitions: Publisher<Transition>,
     reference: Publisher<Reference>,
+    flight: Publisher<FlightCommand>,
 }
 
 impl Io {
+    /// A tick's outputs: a mission's actions and new reference first, then the velocity, then
+    /// the transition; the drone thus acts on a release in the tick that asked for it.
+    async fn send_decision(
+        &self,
+        planner: &Planner,
+        tick: u64,
+        decision: Decision,
+        stamp: Stamp,
+    ) -> anyhow::Result<()> {
+        for action in &decision.actions {
+            tracing::info!(tick, ?action, "mission action");
+            self.flight
+                .publish_stamped(
+                    FlightCommand {
+                        header: Header::default(),
+                        action: *action,
+                    },
+                    stamp,
+                )
+                .await?;
+        }
+        if decision.reference_changed {
+            self.reference
+                .publish_stamped(planner.reference_message(), stamp)
+                .await?;
+        }
+        self.send(
+            tick,
+            decision.velocity,
+            decision.transition,
+            stamp,
+            planner.options.command_ttl_ms,
+        )
+        .await
+    }
+
     async fn send(
         &self,
         tick: u64,
@@ -492,6 +628,8 @@ struct Inputs {
     /// The simulator's exact state, for the oracle.
     truths: Option<TypedSubscriber<SimGroundTruth>>,
     references: TypedSubscriber<Reference>,
+    /// Payload attached / detached, for a mission.
+    phases: Option<TypedSubscriber<PhaseEvent>>,
     /// False once a simulation-time tick waited for the adapter in vain; true again when it
     /// publishes. While false, ticks fly on the last posterior without waiting.
     adapter_answering: bool,
@@ -504,6 +642,11 @@ impl Inputs {
             while let Some(p) = posteriors.try_recv() {
                 planner.set_posterior(&p.message);
                 self.adapter_answering = true;
+            }
+        }
+        if let Some(phases) = &mut self.phases {
+            while let Some(p) = phases.try_recv() {
+                planner.on_phase(p.message.phase);
             }
         }
         let mut changed = false;
@@ -576,6 +719,7 @@ pub async fn run(
         commands: bus.publisher(CMD_VEL).await?,
         transitions: bus.publisher(TRANSITION).await?,
         reference: bus.publisher(REFERENCE).await?,
+        flight: bus.publisher(CMD_FLIGHT).await?,
     };
     let planner = Planner::new(options)?;
     let mode = bus.clock().mode();
@@ -612,6 +756,15 @@ pub async fn run(
             .subscriber(REFERENCE_SET, Delivery::FIFO)
             .await
             .context("subscribing to reference/set")?,
+        phases: if planner.flies_mission() {
+            Some(
+                bus.subscriber(PHASE, Delivery::FIFO)
+                    .await
+                    .context("subscribing to the phase events")?,
+            )
+        } else {
+            None
+        },
         adapter_answering: true,
     };
     let result = match mode {
@@ -669,15 +822,9 @@ async fn run_wall_clock(
         if let Some(truths) = &inputs.truths {
             planner.set_truth(truths.latest().map(|r| r.message));
         }
-        let (velocity, transition) = planner.decide(tick, fresh.map(|o| o.state));
-        io.send(
-            tick,
-            velocity,
-            transition,
-            clock.stamp(),
-            planner.options.command_ttl_ms,
-        )
-        .await?;
+        let decision = planner.decide(tick, fresh.map(|o| o.state));
+        io.send_decision(&planner, tick, decision, clock.stamp())
+            .await?;
         tick += 1;
         // After a stall (suspend, debugger), skip the missed ticks instead of bursting.
         let now_tick = clock.now_ns() / period_ns;
@@ -737,18 +884,12 @@ async fn run_lockstep(
             planner.set_truth(truth);
         }
         let fresh = observation.filter(|o| o.valid).map(|o| o.state);
-        let (velocity, transition) = planner.decide(tick, fresh);
-        if let Some(t) = &transition {
+        let decision = planner.decide(tick, fresh);
+        if let Some(t) = &decision.transition {
             transition_sent = Some(t.tick);
         }
-        io.send(
-            tick,
-            velocity,
-            transition,
-            stamp,
-            planner.options.command_ttl_ms,
-        )
-        .await?;
+        let velocity = decision.velocity;
+        io.send_decision(&planner, tick, decision, stamp).await?;
         answered = Some((tick, velocity));
     }
     Ok(())

@@ -109,6 +109,33 @@ pub enum WaypointFileError {
     Invalid { path: PathBuf, reason: String },
 }
 
+/// Waypoints `[u_frac, v_frac, area_frac]` as states, each checked to lie in the image;
+/// errors name the offending entry as `field[i]`.
+pub fn checked_waypoints(rows: &[[f64; 3]], field: &str) -> Result<Vec<PayloadState>, String> {
+    if rows.is_empty() || rows.len() > MAX_REFERENCE_WAYPOINTS {
+        return Err(format!(
+            "{field}: {} waypoints; between 1 and {MAX_REFERENCE_WAYPOINTS} are allowed",
+            rows.len()
+        ));
+    }
+    let mut waypoints = Vec::with_capacity(rows.len());
+    for (i, w) in rows.iter().enumerate() {
+        let state = PayloadState::from_array(*w);
+        state.validate().map_err(|e| format!("{field}[{i}]: {e}"))?;
+        let in_image = (0.0..=1.0).contains(&state.u_frac)
+            && (0.0..=1.0).contains(&state.v_frac)
+            && state.area_frac > 0.0
+            && state.area_frac < 1.0;
+        if !in_image {
+            return Err(format!(
+                "{field}[{i}] = {w:?} is outside the image (u and v within 0..1, area within 0..1 exclusive)"
+            ));
+        }
+        waypoints.push(state);
+    }
+    Ok(waypoints)
+}
+
 /// A reference read from a file.
 #[derive(Debug, Clone, PartialEq)]
 pub struct WaypointFile {
@@ -148,29 +175,7 @@ impl WaypointFile {
 
     pub fn parse(text: &str) -> Result<Self, String> {
         let file: WaypointToml = toml::from_str(text).map_err(|e| e.to_string())?;
-        if file.waypoints.is_empty() || file.waypoints.len() > MAX_REFERENCE_WAYPOINTS {
-            return Err(format!(
-                "{} waypoints; between 1 and {MAX_REFERENCE_WAYPOINTS} are allowed",
-                file.waypoints.len()
-            ));
-        }
-        let mut waypoints = Vec::with_capacity(file.waypoints.len());
-        for (i, w) in file.waypoints.iter().enumerate() {
-            let state = PayloadState::from_array(*w);
-            state
-                .validate()
-                .map_err(|e| format!("waypoints[{i}]: {e}"))?;
-            let in_image = (0.0..=1.0).contains(&state.u_frac)
-                && (0.0..=1.0).contains(&state.v_frac)
-                && state.area_frac > 0.0
-                && state.area_frac < 1.0;
-            if !in_image {
-                return Err(format!(
-                    "waypoints[{i}] = {w:?} is outside the image (u and v within 0..1, area within 0..1 exclusive)"
-                ));
-            }
-            waypoints.push(state);
-        }
+        let waypoints = checked_waypoints(&file.waypoints, "waypoints")?;
         if file.name.is_empty() || file.name.len() > 64 {
             return Err("name must have 1 to 64 characters".into());
         }
@@ -180,6 +185,15 @@ impl WaypointFile {
             waypoints,
         })
     }
+}
+
+/// The authors' rule for having reached a waypoint: weighted L1 below the tolerance's own
+/// (0.244).
+pub fn reached(state: &PayloadState, waypoint: &PayloadState) -> bool {
+    let tolerance: f64 = (0..3)
+        .map(|i| FIRST_WAYPOINT_TOLERANCE[i] / STATE_STD[i])
+        .sum();
+    weighted_l1(state, waypoint) < tolerance
 }
 
 /// The authors' cost: L1 distance weighted by 1/std per axis.
@@ -225,8 +239,20 @@ impl ReferenceFollower {
         follower
     }
 
+    /// A follower already on its path: waypoint `i` is the goal `i` steps from now.
+    pub fn started_at(waypoints: Vec<PayloadState>) -> Self {
+        let mut follower = Self::new(waypoints, false);
+        follower.started = true;
+        follower
+    }
+
     pub fn waypoints(&self) -> &[PayloadState] {
         &self.waypoints
+    }
+
+    /// On the path with no waypoint left after the current goal (or none left at all).
+    pub fn at_last_waypoint(&self) -> bool {
+        self.started && !self.repeat && self.index + 1 >= self.waypoints.len()
     }
 
     pub fn started(&self) -> bool {
@@ -255,11 +281,7 @@ impl ReferenceFollower {
     /// Called once per control step with the current state; advances the goal.
     pub fn step(&mut self, state: &PayloadState) {
         if !self.started {
-            // The authors' rule: cost below the tolerance's own weighted L1 (0.244).
-            let tolerance: f64 = (0..3)
-                .map(|i| FIRST_WAYPOINT_TOLERANCE[i] / STATE_STD[i])
-                .sum();
-            if weighted_l1(state, &self.waypoints[0]) < tolerance {
+            if reached(state, &self.waypoints[0]) {
                 self.started = true;
             } else {
                 return;

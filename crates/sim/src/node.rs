@@ -255,6 +255,9 @@ impl SimNode {
             let command = self
                 .await_command(tick, frame_message, truth, frame_stamp)
                 .await?;
+            // A flight command sent before this tick's velocity (a mission's release) is in
+            // by now: act on it in this tick, whichever of the two was read first.
+            self.take_flight_commands_at(tick).await?;
             self.apply_velocity(command);
             for j in 1..frames_per_tick {
                 let t = t_k + j as f64 * self.frame_period_s;
@@ -446,8 +449,12 @@ impl SimNode {
     }
 
     async fn take_flight_commands(&mut self) -> anyhow::Result<()> {
+        let tick = self.tick_of(self.world.time_s());
+        self.take_flight_commands_at(tick).await
+    }
+
+    async fn take_flight_commands_at(&mut self, tick: u64) -> anyhow::Result<()> {
         while let Some(r) = self.flight.try_recv() {
-            let tick = self.tick_of(self.world.time_s());
             self.handle_flight(r.message.action, tick).await?;
         }
         Ok(())

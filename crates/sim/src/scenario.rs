@@ -137,6 +137,19 @@ pub struct Scenario {
     pub camera: CameraConfig,
     #[serde(default)]
     pub distractors: Vec<DistractorConfig>,
+    /// What the tracker follows and `sim/truth` reports: the first payload, or the magnet at the
+    /// tether's end (the pick-up task, where the payload starts apart from the drone).
+    #[serde(default)]
+    pub tracked: Tracked,
+}
+
+/// The body whose image is the state.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Tracked {
+    #[default]
+    Payload,
+    Magnet,
 }
 
 #[derive(Debug, Clone, Deserialize)]
@@ -218,6 +231,10 @@ pub struct CableConfig {
     pub swing_damping_n_per_mps: Param,
     /// Distance from the magnet within which a resting payload is picked up.
     pub capture_radius_m: Param,
+    /// Radius of the magnet, drawn as a sphere at the tether's end (a fixed number).
+    pub magnet_radius_m: f64,
+    /// Colour of the magnet as blue, green, red.
+    pub magnet_colour_bgr: [u8; 3],
 }
 
 impl Default for CableConfig {
@@ -227,6 +244,8 @@ impl Default for CableConfig {
             magnet_mass_kg: 0.002.into(),
             swing_damping_n_per_mps: 0.002.into(),
             capture_radius_m: 0.03.into(),
+            magnet_radius_m: 0.005,
+            magnet_colour_bgr: [70, 70, 75],
         }
     }
 }
@@ -243,6 +262,10 @@ pub struct PayloadConfig {
     pub position_m: [Param; 3],
     /// Colour as blue, green, red.
     pub colour_bgr: [u8; 3],
+    /// How it hangs once attached: `false`, the string is tied to it and its centre is the
+    /// tether's end (the paper's trajectory experiments); `true`, the magnet holds it and it
+    /// hangs just beneath the magnet, which stays in view (the pick-up task).
+    pub hangs_below_magnet: bool,
 }
 
 fn default_payloads() -> Vec<PayloadConfig> {
@@ -257,6 +280,7 @@ impl Default for PayloadConfig {
             attached: true,
             position_m: fixed3([0.0, 0.0, 0.0125]),
             colour_bgr: [30, 70, 220],
+            hangs_below_magnet: false,
         }
     }
 }
@@ -496,6 +520,12 @@ impl Scenario {
             10.0,
         )?;
         check("cable.capture_radius_m", &c.capture_radius_m, 0.0, 1.0)?;
+        check(
+            "cable.magnet_radius_m",
+            &c.magnet_radius_m.into(),
+            0.001,
+            0.1,
+        )?;
         if self.payloads.len() > 8 {
             return Err(invalid(
                 "payloads",

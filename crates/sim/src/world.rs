@@ -8,16 +8,13 @@ use skyhook_msgs::{FlightAction, Header, PayloadProjection, SimGroundTruth};
 use crate::camera::{PinholeCamera, Scene, SphereSprite};
 use crate::dynamics::{BodyParams, CableSystem, DroneDrive, Wind};
 use crate::inner_loop::{InnerLoop, InnerLoopParams};
-use crate::scenario::{draw3, CameraConfig, Scenario};
+use crate::scenario::{draw3, CameraConfig, Scenario, Tracked};
 use crate::Vec3;
 
 /// Height the drone climbs to on `takeoff`, metres above the floor (the Tello's is about 0.8–1 m).
 pub const TAKEOFF_HEIGHT_M: f64 = 0.9;
 const TAKEOFF_SPEED_MPS: f64 = 0.6;
 const LANDING_SPEED_MPS: f64 = 0.4;
-/// Radius of the magnet at the tether's end.
-pub const MAGNET_RADIUS_M: f64 = 0.005;
-const MAGNET_BGR: [u8; 3] = [70, 70, 75];
 
 /// Where a payload is.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -38,6 +35,28 @@ pub struct PayloadBody {
     pub position_m: Vec3,
     pub velocity_mps: Vec3,
     pub place: PayloadPlace,
+    /// Held by the magnet, beneath it (see `PayloadConfig::hangs_below_magnet`).
+    pub hangs_below_magnet: bool,
+}
+
+impl PayloadBody {
+    /// From the magnet's centre down to this payload's centre while attached.
+    fn offset_below_magnet_m(&self, magnet_radius_m: f64) -> Vec3 {
+        if self.hangs_below_magnet {
+            Vec3::new(0.0, 0.0, magnet_radius_m + self.radius_m)
+        } else {
+            Vec3::zeros()
+        }
+    }
+
+    /// Radius of the sphere about the tether's end that touches the floor first while attached.
+    fn contact_radius_m(&self, magnet_radius_m: f64) -> f64 {
+        if self.hangs_below_magnet {
+            magnet_radius_m + 2.0 * self.radius_m
+        } else {
+            self.radius_m
+        }
+    }
 }
 
 /// The drone's flight state.
@@ -79,6 +98,9 @@ pub struct World {
     time_s: f64,
     dt_s: f64,
     capture_radius_m: f64,
+    magnet_radius_m: f64,
+    magnet_colour_bgr: [u8; 3],
+    tracked: Tracked,
     rng: ChaCha8Rng,
 }
 
@@ -110,7 +132,7 @@ impl World {
             magnet_mass_kg: scenario.cable.magnet_mass_kg.draw(&mut draws),
             swing_damping_n_per_mps: scenario.cable.swing_damping_n_per_mps.draw(&mut draws),
             bob_drag_n_per_mps: scenario.wind.payload_drag_n_per_mps.draw(&mut draws),
-            bob_radius_m: MAGNET_RADIUS_M,
+            bob_radius_m: scenario.cable.magnet_radius_m,
         };
         let payload_masses_kg: Vec<f64> = scenario
             .payloads
@@ -156,11 +178,13 @@ impl World {
                 position_m: Vec3::from(draw3(&cfg.position_m, &mut draws)),
                 velocity_mps: Vec3::zeros(),
                 place,
+                hangs_below_magnet: cfg.hangs_below_magnet,
             });
         }
+        let magnet_radius_m = scenario.cable.magnet_radius_m;
         if let Some(p) = payloads.iter().find(|p| p.place == PayloadPlace::Attached) {
             system.attach_mass(p.mass_kg);
-            system.set_bob_radius(p.radius_m);
+            system.set_bob_radius(p.contact_radius_m(magnet_radius_m));
         }
         if flight == FlightState::Landed {
             // Sitting on the floor with the tether lying slack beside it.
@@ -180,7 +204,7 @@ impl World {
             .iter_mut()
             .filter(|p| p.place == PayloadPlace::Attached)
         {
-            p.position_m = system.bob_position_m();
+            p.position_m = system.bob_position_m() - p.offset_below_magnet_m(magnet_radius_m);
         }
         let carried = system.bob_mass_kg();
         system
@@ -214,6 +238,9 @@ impl World {
             time_s: 0.0,
             dt_s: 1.0 / scenario.physics.rate_hz,
             capture_radius_m,
+            magnet_radius_m,
+            magnet_colour_bgr: scenario.cable.magnet_colour_bgr,
+            tracked: scenario.tracked,
             rng,
         };
         world.sync_drive();
@@ -302,10 +329,10 @@ impl World {
         let index = self.attached_payload()?;
         let p = &mut self.payloads[index];
         p.place = PayloadPlace::Falling;
-        p.position_m = self.system.bob_position_m();
+        p.position_m = self.system.bob_position_m() - p.offset_below_magnet_m(self.magnet_radius_m);
         p.velocity_mps = self.system.bob_velocity_mps();
         self.system.detach_all();
-        self.system.set_bob_radius(MAGNET_RADIUS_M);
+        self.system.set_bob_radius(self.magnet_radius_m);
         Some(WorldEvent::PayloadDetached(index))
     }
 
@@ -369,15 +396,17 @@ impl World {
                     }
                 }
                 PayloadPlace::Attached => {
-                    p.position_m = bob;
+                    p.position_m = bob - p.offset_below_magnet_m(self.magnet_radius_m);
                     p.velocity_mps = self.system.bob_velocity_mps();
                 }
                 PayloadPlace::Resting => {}
             }
         }
         if let Some(WorldEvent::PayloadAttached(i)) = event {
-            self.system.attach_mass(self.payloads[i].mass_kg);
-            self.system.set_bob_radius(self.payloads[i].radius_m);
+            let p = &self.payloads[i];
+            self.system.attach_mass(p.mass_kg);
+            self.system
+                .set_bob_radius(p.contact_radius_m(self.magnet_radius_m));
         }
         event
     }
@@ -391,27 +420,48 @@ impl World {
         events
     }
 
-    /// The tracked payload (the first in the scenario) as the camera sees it.
+    /// The tracked body (the first payload, or the magnet) as the camera sees it.
     pub fn payload_projection(&self) -> PayloadProjection {
-        match self.payloads.first() {
-            Some(p) => self.camera.payload_projection(p.position_m, p.radius_m),
+        match self.tracked_body() {
+            Some((centre_m, radius_m, _)) => self.camera.payload_projection(centre_m, radius_m),
             None => PayloadProjection::default(),
         }
     }
 
+    /// Centre, radius and velocity of the tracked body, if there is one.
+    fn tracked_body(&self) -> Option<(Vec3, f64, Vec3)> {
+        match self.tracked {
+            Tracked::Payload => self
+                .payloads
+                .first()
+                .map(|p| (p.position_m, p.radius_m, p.velocity_mps)),
+            Tracked::Magnet => Some((
+                self.system.bob_position_m(),
+                self.magnet_radius_m,
+                self.system.bob_velocity_mps(),
+            )),
+        }
+    }
+
+    /// Where the magnet (the tether's end) is now.
+    pub fn magnet_position_m(&self) -> Vec3 {
+        self.system.bob_position_m()
+    }
+
     /// Everything about this instant, as `sim/truth` carries it (`frame_seq` 0: the node
-    /// fills it in when the frame goes out). The payload is the tracked one (the first).
+    /// fills it in when the frame goes out). The "payload" fields are the tracked body's
+    /// (the first payload, or the magnet).
     pub fn ground_truth(&self, tick: u64) -> SimGroundTruth {
         let s = &self.system;
-        let tracked = self.payloads.first();
+        let tracked = self.tracked_body();
         SimGroundTruth {
             header: Header::default(),
             tick,
             frame_seq: 0,
             drone_position_m: s.drone_position_m().into(),
             drone_velocity_mps: s.drone_velocity_mps().into(),
-            payload_position_m: tracked.map(|p| p.position_m.into()).unwrap_or([0.0; 3]),
-            payload_velocity_mps: tracked.map(|p| p.velocity_mps.into()).unwrap_or([0.0; 3]),
+            payload_position_m: tracked.map(|b| b.0.into()).unwrap_or([0.0; 3]),
+            payload_velocity_mps: tracked.map(|b| b.2.into()).unwrap_or([0.0; 3]),
             cable_length_m: s.params.cable_length_m,
             cable_taut: s.is_taut(),
             payload_attached: self.attached_payload() == Some(0),
@@ -431,11 +481,15 @@ impl World {
                 velocity_mps: p.velocity_mps,
             })
             .collect();
-        if self.attached_payload().is_none() {
+        // The magnet is hidden inside a payload tied to the string, in view otherwise.
+        let magnet_in_view = self
+            .attached_payload()
+            .is_none_or(|i| self.payloads[i].hangs_below_magnet);
+        if magnet_in_view {
             spheres.push(SphereSprite {
                 centre_m: self.system.bob_position_m(),
-                radius_m: MAGNET_RADIUS_M,
-                colour_bgr: MAGNET_BGR,
+                radius_m: self.magnet_radius_m,
+                colour_bgr: self.magnet_colour_bgr,
                 velocity_mps: self.system.bob_velocity_mps(),
             });
         }

@@ -318,6 +318,75 @@ fn magnet_picks_up_a_resting_payload_and_release_drops_it() {
 }
 
 #[test]
+fn pickup_scenario_tracks_the_magnet_and_hangs_the_payload_beneath_it() {
+    let mut scenario = Scenario::load(std::path::Path::new(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../../deploy/scenarios/pickup.toml"
+    )))
+    .unwrap();
+    scenario.drone.drift_std_mps = 0.0.into();
+    scenario.drone.velocity_noise_std_mps = 0.0.into();
+    let mut world = World::new(&scenario);
+    let r_magnet = scenario.cable.magnet_radius_m;
+    let r_payload = world.payloads()[0].radius_m;
+    let magnet_seen = |w: &World| {
+        let truth = w.ground_truth(0);
+        let p = Vec3::from(truth.payload_position_m);
+        (p - w.magnet_position_m()).norm() < 1e-12
+    };
+    assert!(magnet_seen(&world), "the magnet is the tracked body");
+    // Fly the drone so that the magnet comes down onto the payload: a proportional velocity
+    // command on the true positions, as a perfect controller would.
+    let target = world.payloads()[0].position_m + Vec3::new(0.0, 0.0, r_payload + r_magnet);
+    let mut attached_at = None;
+    for step in 0..20_000 {
+        if step % 10 == 0 {
+            let error = target - world.magnet_position_m();
+            world.command_velocity(error * 1.5);
+        }
+        if world.step() == Some(WorldEvent::PayloadAttached(0)) {
+            attached_at = Some(world.time_s());
+            break;
+        }
+    }
+    assert!(
+        attached_at.is_some(),
+        "never picked up; magnet at {:?}",
+        world.magnet_position_m()
+    );
+    world.command_velocity(Vec3::new(0.0, 0.0, 0.2));
+    world.advance_to(world.time_s() + 1.0);
+    assert!(magnet_seen(&world), "still the magnet once carrying");
+    let below = world.magnet_position_m() - world.payloads()[0].position_m;
+    assert!(
+        (below - Vec3::new(0.0, 0.0, r_magnet + r_payload)).norm() < 1e-12,
+        "the payload hangs just beneath the magnet: {below:?}"
+    );
+    let scene = world.scene();
+    let colours: Vec<[u8; 3]> = scene.spheres.iter().map(|s| s.colour_bgr).collect();
+    assert!(
+        colours.contains(&scenario.cable.magnet_colour_bgr),
+        "magnet drawn"
+    );
+    assert!(
+        colours.contains(&scenario.payloads[0].colour_bgr),
+        "payload drawn"
+    );
+    let height_m = world.payloads()[0].position_m.z;
+    world.flight_action(FlightAction::ReleasePayload);
+    // Free fall from rest relative to the (slowly climbing) magnet: sqrt(2 h / g), plus the
+    // climb speed's small head start upward.
+    let fall_s = (2.0 * height_m / G).sqrt();
+    world.advance_to(world.time_s() + fall_s + 0.1);
+    let p = &world.payloads()[0];
+    assert!((p.position_m.z - p.radius_m).abs() < 1e-9, "on the floor");
+    assert!(
+        magnet_seen(&world),
+        "the magnet stays tracked after the drop"
+    );
+}
+
+#[test]
 fn same_seed_same_flight_other_seed_other_flight() {
     let run = |seed: u64| {
         let mut world = World::new(&scenario(&format!(

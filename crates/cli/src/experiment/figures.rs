@@ -8,6 +8,7 @@ use plotters::prelude::*;
 use skyhook_msgs::PayloadState;
 
 use super::flight::{Course, FlightRecord, Method};
+use super::mission::PickupTask;
 use super::report::{errors_over_time, IMAGE_HEIGHT_PX, IMAGE_WIDTH_PX};
 
 const FONT: &str = "sans-serif";
@@ -236,6 +237,22 @@ pub fn paths(
         .with_context(|| format!("writing {}", out.display()))
 }
 
+/// Black vertical lines at a task's phase boundaries (pick-up, release), as the paper draws them.
+fn phase_lines<'a, 'b: 'a>(
+    chart: &mut Chart<'a, 'b>,
+    flight: &FlightRecord,
+    lo: f64,
+    hi: f64,
+) -> anyhow::Result<()> {
+    for (tick, _) in &flight.phases {
+        let x = *tick as f64 * PERIOD_S;
+        chart
+            .draw_series(LineSeries::new([(x, lo), (x, hi)], BLACK.stroke_width(2)))
+            .map_err(draw_err)?;
+    }
+    Ok(())
+}
+
 /// μ ± σ of the first latent dimension over time (s), and the tracking error over time.
 fn latent_and_error_panels(
     top: &DrawingArea<BitMapBackend, plotters::coord::Shift>,
@@ -291,6 +308,7 @@ fn latent_and_error_panels(
                 .draw_series(LineSeries::new([(x, lo), (x, hi)], c.mix(0.5)))
                 .map_err(draw_err)?;
         }
+        phase_lines(&mut chart, f, lo, hi)?;
     }
     legend(&mut chart)?;
 
@@ -313,6 +331,9 @@ fn latent_and_error_panels(
         "time (s)",
         "error (px)",
     )?;
+    for f in flights {
+        phase_lines(&mut chart, f, 0.0, e_max * 1.05)?;
+    }
     for (method, e) in errors {
         let c = colour(method);
         chart
@@ -384,6 +405,91 @@ pub fn thumbnail(out: &Path, flight: &FlightRecord) -> anyhow::Result<()> {
         .map_err(draw_err)?;
     let (top, bottom) = right.split_vertically(250);
     latent_and_error_panels(&top, &bottom, "flight", &[flight])?;
+    root.present()
+        .map_err(draw_err)
+        .with_context(|| format!("writing {}", out.display()))
+}
+
+/// The pick-up task in the image (the paper's magnetic figure): the legs' reference, each
+/// method's first flight of the magnet, the payload on its stand (green) and where it was picked
+/// up (circle) and released (cross).
+pub fn task(out: &Path, flights: &[FlightRecord], task: &PickupTask) -> anyhow::Result<()> {
+    font()?;
+    let root = BitMapBackend::new(out, (900, 700)).into_drawing_area();
+    root.fill(&WHITE).map_err(draw_err)?;
+    let (x, y) = (0.0..IMAGE_WIDTH_PX, IMAGE_HEIGHT_PX..0.0);
+    let (x_range, y_range) = (x.clone(), y.clone());
+    let mut chart = panel_chart(
+        &root,
+        "pick-up, carry, release, return: the magnet in the image",
+        22,
+        x,
+        y,
+        "u (px)",
+        "v (px)",
+    )?;
+    let px = |w: &PayloadState| (w.u_frac * IMAGE_WIDTH_PX, w.v_frac * IMAGE_HEIGHT_PX);
+    chart
+        .draw_series(LineSeries::new(
+            task.waypoints().iter().map(px),
+            REFERENCE.stroke_width(3),
+        ))
+        .map_err(draw_err)?
+        .label("reference")
+        .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], REFERENCE));
+    let payload = px(&task.payload_image);
+    let green = RGBColor(40, 170, 60);
+    chart
+        .draw_series(std::iter::once(Circle::new(payload, 9, green.filled())))
+        .map_err(draw_err)?
+        .label("payload on its stand")
+        .legend(move |(x, y)| Circle::new((x + 9, y), 5, green.filled()));
+    let mut drawn = std::collections::BTreeSet::new();
+    for f in flights.iter().filter(|f| drawn.insert(f.method)) {
+        let c = colour(f.method);
+        let points: Vec<(f64, f64)> = f
+            .truth
+            .values()
+            .filter(|t| t.in_view)
+            .map(|t| (t.u_px, t.v_px))
+            .collect();
+        chart
+            .draw_series(LineSeries::new(
+                inside(points, &x_range, &y_range),
+                c.stroke_width(2),
+            ))
+            .map_err(draw_err)?
+            .label(f.method.name())
+            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], c));
+        for (tick, what) in &f.phases {
+            let Some(t) = f.truth.get(tick) else { continue };
+            let at = (t.u_px, t.v_px);
+            if what == "attached" {
+                chart
+                    .draw_series(std::iter::once(Circle::new(at, 7, c.stroke_width(3))))
+                    .map_err(draw_err)?;
+            } else {
+                chart
+                    .draw_series(std::iter::once(Cross::new(at, 8, c.stroke_width(3))))
+                    .map_err(draw_err)?;
+            }
+        }
+    }
+    legend(&mut chart)?;
+    root.present()
+        .map_err(draw_err)
+        .with_context(|| format!("writing {}", out.display()))
+}
+
+/// The paper's magnetic thumbnail: one task's inferred latent and tracking error over time,
+/// the phase boundaries (pick-up, release) as black lines.
+pub fn task_timeline(out: &Path, flight: &FlightRecord) -> anyhow::Result<()> {
+    font()?;
+    let root = BitMapBackend::new(out, (1100, 800)).into_drawing_area();
+    root.fill(&WHITE).map_err(draw_err)?;
+    let (top, bottom) = root.split_vertically(400);
+    let title = format!("{} pick-up task", flight.method.name());
+    latent_and_error_panels(&top, &bottom, &title, &[flight])?;
     root.present()
         .map_err(draw_err)
         .with_context(|| format!("writing {}", out.display()))

@@ -14,6 +14,7 @@ use skyhook_msgs::keys::{CLOCK, POSTERIOR, REFERENCE_SET, SIM_TRUTH, TRANSITION}
 use skyhook_msgs::{DroneId, PayloadState, Reference};
 use skyhook_planner::reference::{PathShape, ReferenceFollower};
 
+use super::mission::{LegFlown, PickupTask};
 use crate::launcher::{self, Deployment, LogSink, NodeSpec, Restart};
 
 /// The methods of the paper's Table I, and the oracle as the limit.
@@ -99,6 +100,8 @@ pub enum Course {
         name: String,
         positions: Vec<PayloadState>,
     },
+    /// The pick-up task, flown by the planner as a mission ([`super::mission`]).
+    Mission(Box<PickupTask>),
 }
 
 impl Course {
@@ -106,6 +109,7 @@ impl Course {
         match self {
             Course::Path(p) => p.name(),
             Course::Waypoints { name, .. } | Course::MovingTarget { name, .. } => name,
+            Course::Mission(_) => "pickup",
         }
     }
 
@@ -114,6 +118,7 @@ impl Course {
             Course::Path(p) => p.waypoints(),
             Course::Waypoints { waypoints, .. } => waypoints.clone(),
             Course::MovingTarget { positions, .. } => positions.clone(),
+            Course::Mission(task) => task.waypoints(),
         }
     }
 
@@ -140,6 +145,8 @@ pub struct FlightSpec {
     pub cem: Option<PathBuf>,
     /// Control ticks allowed for reaching the path's first waypoint.
     pub lead_in_ticks: u64,
+    /// Scenario file for the sim (the built-in default when `None`).
+    pub scenario: Option<PathBuf>,
     /// Node logs go here.
     pub log: PathBuf,
 }
@@ -152,6 +159,9 @@ pub struct TruthSample {
     pub v_px: f64,
     pub area_px2: f64,
     pub in_view: bool,
+    /// The tracked body's centre, metres (world frame).
+    #[serde(default)]
+    pub body_position_m: [f64; 3],
 }
 
 /// Everything kept from a flight.
@@ -177,10 +187,73 @@ pub struct FlightRecord {
     pub waypoints: Vec<PayloadState>,
     /// True for a moving target: waypoint k applies at tick k, whatever the payload does.
     pub time_indexed_from_zero: bool,
+    /// The goal aimed at each tick, for a course whose reference changes during the flight (a
+    /// mission); empty otherwise, the goals then follow from `waypoints`.
+    #[serde(default)]
+    pub goals: BTreeMap<u64, PayloadState>,
+    /// Ticks at which the task changed phase (pick-up, release), with what happened.
+    #[serde(default)]
+    pub phases: Vec<(u64, String)>,
+    /// A mission's legs as the planner announced them.
+    #[serde(default)]
+    pub legs: Vec<LegFlown>,
+}
+
+impl FlightRecord {
+    /// An empty record of `spec`'s flight.
+    pub fn new(spec: &FlightSpec) -> Self {
+        Self {
+            method: spec.method,
+            path: spec.course.name().into(),
+            cable_length_m: spec.cable_length_m,
+            seed: spec.seed,
+            states: BTreeMap::new(),
+            truth: BTreeMap::new(),
+            posteriors: Vec::new(),
+            started_at: None,
+            left_view_at: None,
+            finished: false,
+            wall_s: 0.0,
+            waypoints: spec.course.waypoints(),
+            time_indexed_from_zero: matches!(spec.course, Course::MovingTarget { .. }),
+            goals: BTreeMap::new(),
+            phases: Vec::new(),
+            legs: Vec::new(),
+        }
+    }
+
+    /// Keeps a transition's two states.
+    pub fn take_transition(&mut self, t: &skyhook_msgs::Transition) {
+        self.states.insert(t.tick, t.state);
+        self.states.insert(t.tick + 1, t.next_state);
+    }
+
+    /// Keeps the sim's view of a tick (its first frame). Returns false once the tracked body
+    /// has left the image.
+    pub fn take_truth(&mut self, g: &skyhook_msgs::SimGroundTruth) -> bool {
+        let projection = g.projection;
+        self.truth.entry(g.tick).or_insert(TruthSample {
+            drone_position_m: g.drone_position_m,
+            u_px: projection.u_px,
+            v_px: projection.v_px,
+            area_px2: projection.area_px2,
+            in_view: projection.in_view,
+            body_position_m: g.payload_position_m,
+        });
+        if !projection.in_view && self.left_view_at.is_none() {
+            self.left_view_at = Some(g.tick);
+        }
+        projection.in_view
+    }
+
+    pub fn take_posterior(&mut self, p: &skyhook_msgs::LatentPosterior) {
+        self.posteriors
+            .push((p.tick, p.mean.clone(), p.variance.clone()));
+    }
 }
 
 /// No transition for this long (wall clock) means a node is stuck: the flight is abandoned.
-const SILENCE_LIMIT: Duration = Duration::from_secs(60);
+pub const SILENCE_LIMIT: Duration = Duration::from_secs(60);
 
 fn free_hub_endpoint() -> anyhow::Result<String> {
     let port = std::net::TcpListener::bind("127.0.0.1:0")?
@@ -201,15 +274,14 @@ fn node(name: &str, program: &str, args: Vec<String>) -> NodeSpec {
     }
 }
 
+/// The nodes of `spec`'s flight; the sim stops after `ticks` control ticks.
 fn deployment(
     spec: &FlightSpec,
     drone: &str,
     hub: &str,
     waypoint_file: &Path,
+    ticks: u64,
 ) -> anyhow::Result<Deployment> {
-    let path_len = spec.course.waypoints().len() as u64;
-    // Lead-in, one lap, and the tick that closes the last transition.
-    let ticks = spec.lead_in_ticks + path_len + 2;
     let seed = spec.seed.to_string();
     let cable = spec.cable_length_m.to_string();
     let model = || -> anyhow::Result<String> {
@@ -229,6 +301,10 @@ fn deployment(
     ];
     match &spec.course {
         Course::Path(p) => planner.extend(["--path".into(), p.name().into()]),
+        // The caller wrote the mission file there.
+        Course::Mission(_) => {
+            planner.extend(["--mission".into(), waypoint_file.display().to_string()])
+        }
         Course::Waypoints { name, waypoints }
         | Course::MovingTarget {
             name,
@@ -270,21 +346,21 @@ fn deployment(
     if let (Some(cem), true) = (&spec.cem, spec.method != Method::Pid) {
         planner.extend(["--cem".into(), cem.display().to_string()]);
     }
+    let mut sim = vec![
+        "--seed".into(),
+        seed.clone(),
+        "--ticks".into(),
+        ticks.to_string(),
+        "--cable-length-m".into(),
+        cable,
+        "--command-timeout-s".into(),
+        "60".into(),
+    ];
+    if let Some(scenario) = &spec.scenario {
+        sim.extend(["--scenario".into(), scenario.display().to_string()]);
+    }
     let mut nodes = vec![
-        node(
-            "sim",
-            "skyhook-sim",
-            vec![
-                "--seed".into(),
-                seed.clone(),
-                "--ticks".into(),
-                ticks.to_string(),
-                "--cable-length-m".into(),
-                cable,
-                "--command-timeout-s".into(),
-                "60".into(),
-            ],
-        ),
+        node("sim", "skyhook-sim", sim),
         node("vision", "skyhook-vision", vec![]),
         node("planner", "skyhook-planner", planner),
     ];
@@ -304,21 +380,83 @@ fn deployment(
     })
 }
 
+/// One flight's nodes running, with this process on their bus. Subscribe on `bus` before
+/// [`FlightSession::launch`], so nothing the nodes publish is missed.
+pub struct FlightSession {
+    pub bus: Bus,
+    hub: String,
+    hub_session: Option<zenoh::Session>,
+    stop: Option<tokio::sync::oneshot::Sender<()>>,
+    nodes: Option<tokio::task::JoinHandle<anyhow::Result<()>>>,
+}
+
+impl FlightSession {
+    /// Opens a hub on a free loopback port and joins it as drone `drone`.
+    pub async fn join(drone: &str) -> anyhow::Result<Self> {
+        let hub = free_hub_endpoint()?;
+        let drone_id = DroneId::new(drone).context("drone id")?;
+        let hub_session = launcher::open_hub(&hub, Path::new("")).await?;
+        let bus = Bus::open(
+            &BusArgs::connecting_to(drone_id, &hub, ClockMode::Sim),
+            "experiment",
+            ClockRole::Follower,
+        )
+        .await
+        .context("joining the flight's bus")?;
+        Ok(Self {
+            bus,
+            hub,
+            hub_session: Some(hub_session),
+            stop: None,
+            nodes: None,
+        })
+    }
+
+    /// Starts `spec`'s nodes (the sim stops after `ticks`), their logs to `spec.log`.
+    pub fn launch(
+        &mut self,
+        spec: &FlightSpec,
+        drone: &str,
+        waypoint_file: &Path,
+        ticks: u64,
+    ) -> anyhow::Result<()> {
+        let deployment = deployment(spec, drone, &self.hub, waypoint_file, ticks)?;
+        let hub_session = self.hub_session.take().context("launched twice")?;
+        let log = LogSink::file(&spec.log)?;
+        let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
+        self.nodes = Some(tokio::spawn(launcher::run_logged(
+            deployment,
+            hub_session,
+            async move {
+                let _ = stop_rx.await;
+            },
+            log,
+        )));
+        self.stop = Some(stop_tx);
+        Ok(())
+    }
+
+    /// Stops the nodes and leaves the bus.
+    pub async fn close(mut self) {
+        if let Some(stop) = self.stop.take() {
+            let _ = stop.send(());
+        }
+        if let Some(nodes) = self.nodes.take() {
+            let _ = nodes.await;
+        }
+        self.bus.close().await;
+    }
+}
+
 /// Flies `spec` on drone id `drone` (unique among flights running at once).
 pub async fn fly(spec: &FlightSpec, drone: &str) -> anyhow::Result<FlightRecord> {
+    if let Course::Mission(task) = &spec.course {
+        return super::mission::fly(spec, task, drone).await;
+    }
     let started = Instant::now();
-    let hub = free_hub_endpoint()?;
     let waypoint_file = spec.log.with_extension("waypoints.toml");
-    let deployment = deployment(spec, drone, &hub, &waypoint_file)?;
-    let drone_id = DroneId::new(drone).context("drone id")?;
-    let hub_session = launcher::open_hub(&hub, Path::new("")).await?;
-    let bus = Bus::open(
-        &BusArgs::connecting_to(drone_id, &hub, ClockMode::Sim),
-        "experiment",
-        ClockRole::Follower,
-    )
-    .await
-    .context("joining the flight's bus")?;
+    let mut session = FlightSession::join(drone).await?;
+    let bus = &session.bus;
     let mut transitions = bus
         .subscriber(TRANSITION, Delivery::Fifo { capacity: 4096 })
         .await?;
@@ -336,34 +474,18 @@ pub async fn fly(spec: &FlightSpec, drone: &str) -> anyhow::Result<FlightRecord>
         .subscriber(CLOCK, Delivery::Fifo { capacity: 4096 })
         .await?;
     let target = bus.publisher(REFERENCE_SET).await?;
-    let log = LogSink::file(&spec.log)?;
-    let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
-    let nodes = tokio::spawn(launcher::run_logged(
-        deployment,
-        hub_session,
-        async move {
-            let _ = stop_rx.await;
-        },
-        log,
-    ));
+    let path_len = spec.course.waypoints().len() as u64;
+    // Lead-in, one lap, and the tick that closes the last transition.
+    session.launch(
+        spec,
+        drone,
+        &waypoint_file,
+        spec.lead_in_ticks + path_len + 2,
+    )?;
 
-    let mut record = FlightRecord {
-        method: spec.method,
-        path: spec.course.name().into(),
-        cable_length_m: spec.cable_length_m,
-        seed: spec.seed,
-        states: BTreeMap::new(),
-        truth: BTreeMap::new(),
-        posteriors: Vec::new(),
-        started_at: None,
-        left_view_at: None,
-        finished: false,
-        wall_s: 0.0,
-        waypoints: spec.course.waypoints(),
-        time_indexed_from_zero: moving.is_some(),
-    };
+    let mut record = FlightRecord::new(spec);
     let mut follower = ReferenceFollower::new(spec.course.waypoints(), false);
-    let last_tick = spec.lead_in_ticks + spec.course.waypoints().len() as u64;
+    let last_tick = spec.lead_in_ticks + path_len;
     let mut last_transition = Instant::now();
     let outcome: anyhow::Result<()> = async {
         loop {
@@ -372,8 +494,7 @@ pub async fn fly(spec: &FlightSpec, drone: &str) -> anyhow::Result<FlightRecord>
                     Some(t) => {
                         let t = t.message;
                         last_transition = Instant::now();
-                        record.states.insert(t.tick, t.state);
-                        record.states.insert(t.tick + 1, t.next_state);
+                        record.take_transition(&t);
                         if let Some(positions) = &moving {
                             // The target does not wait: it runs from tick 0.
                             record.started_at = Some(0);
@@ -416,22 +537,9 @@ pub async fn fly(spec: &FlightSpec, drone: &str) -> anyhow::Result<FlightRecord>
                         })
                         .await?;
                 }
-                Some(p) = posteriors.recv() => {
-                    let p = p.message;
-                    record.posteriors.push((p.tick, p.mean.clone(), p.variance.clone()));
-                }
+                Some(p) = posteriors.recv() => record.take_posterior(&p.message),
                 Some(g) = truths.recv() => {
-                    let g = g.message;
-                    let projection = g.projection;
-                    record.truth.entry(g.tick).or_insert(TruthSample {
-                        drone_position_m: g.drone_position_m,
-                        u_px: projection.u_px,
-                        v_px: projection.v_px,
-                        area_px2: projection.area_px2,
-                        in_view: projection.in_view,
-                    });
-                    if !projection.in_view && record.left_view_at.is_none() {
-                        record.left_view_at = Some(g.tick);
+                    if !record.take_truth(&g.message) {
                         return Ok(());
                     }
                 }
@@ -439,9 +547,7 @@ pub async fn fly(spec: &FlightSpec, drone: &str) -> anyhow::Result<FlightRecord>
         }
     }
     .await;
-    let _ = stop_tx.send(());
-    let _ = nodes.await;
-    bus.close().await;
+    session.close().await;
     outcome?;
     record.wall_s = started.elapsed().as_secs_f64();
     Ok(record)

@@ -8,6 +8,7 @@
 
 pub mod figures;
 pub mod flight;
+pub mod mission;
 pub mod report;
 pub mod training;
 
@@ -36,6 +37,19 @@ pub enum ExperimentCommand {
     /// and the authors' obstacle path (the payload brought toward the camera and back, around
     /// an obstacle in depth); latent, history, PID and the oracle with 18 and 30 cm cables.
     UseCases(RunArgs),
+    /// The paper's end-to-end task (its magnetic pick-up): fly the magnet to a payload on a
+    /// stand, pick it up, carry it to a goal, release it and fly back, as a planner mission;
+    /// success rate over 20 seeded trials each for latent, history and PID, with the latent and
+    /// the tracking error over time, phase boundaries marked. Trained as Table I (reuse its
+    /// models: copy results/table1/{data,models} into the output and pass --reuse-models).
+    Magnetic(RunArgs),
+    /// Write the pick-up task's mission file (for `skyhook-planner --mission`), drawn for
+    /// deploy/scenarios/pickup.toml; deploy/missions/pickup.toml is this command's output.
+    PickupMission {
+        /// Where to write it.
+        #[arg(long, default_value = "deploy/missions/pickup.toml")]
+        out: PathBuf,
+    },
     /// Tune the PID baseline as the paper did: on a path not used in the experiments, with
     /// one payload (24 cm), a coordinate search over each axis' gains; prints the gains.
     TunePid {
@@ -344,10 +358,271 @@ pub async fn run(command: ExperimentCommand) -> anyhow::Result<()> {
         ExperimentCommand::Table1(args) => run_table(TableKind::One, &args).await,
         ExperimentCommand::Table2(args) => run_table(TableKind::Two, &args).await,
         ExperimentCommand::UseCases(args) => run_table(TableKind::UseCases, &args).await,
+        ExperimentCommand::Magnetic(args) => run_magnetic(&args).await,
+        ExperimentCommand::PickupMission { out } => {
+            let text = mission::committed_task()?.mission_toml();
+            std::fs::write(&out, text).with_context(|| format!("writing {}", out.display()))?;
+            println!("wrote {}", out.display());
+            Ok(())
+        }
         ExperimentCommand::TunePid { seeds, rounds, out } => {
             tokio::task::block_in_place(|| tune_pid(seeds, rounds, out.as_deref()))
         }
     }
+}
+
+use mission::PICKUP_CABLE_M;
+
+async fn run_magnetic(args: &RunArgs) -> anyhow::Result<()> {
+    use mission::{PickupTask, TaskOutcome, TaskScore};
+    let started = Instant::now();
+    let quick = args.quick;
+    let scenario_text = mission::PICKUP_SCENARIO_TEXT;
+    let task = mission::committed_task()?;
+    let mut plan = Plan {
+        name: if quick { "magnetic-quick" } else { "magnetic" }.into(),
+        title: "The pick-up task (simulation)".into(),
+        data: table1_data(args),
+        small_models: quick,
+        latent_dim: 1,
+        methods: if quick {
+            vec![Method::Latent]
+        } else {
+            vec![Method::Latent, Method::History, Method::Pid]
+        },
+        courses: vec![Course::Mission(Box::new(task.clone()))],
+        test_cables_m: vec![PICKUP_CABLE_M],
+        trials: args.trials.unwrap_or(if quick { 2 } else { 20 }),
+        paper: |_| None,
+        paper_cables_cm: [18, 30],
+        claims: vec![],
+    };
+    if let Some(methods) = &args.methods {
+        plan.methods = methods.clone();
+    }
+    anyhow::ensure!(plan.trials >= 1, "--trials must be at least 1");
+    let out = args
+        .out
+        .clone()
+        .unwrap_or_else(|| PathBuf::from("results").join(&plan.name));
+    let flights_dir = out.join("flights");
+    std::fs::create_dir_all(&flights_dir)
+        .with_context(|| format!("creating {}", flights_dir.display()))?;
+    // The sim reads the scenario from a file: the one this binary was built with.
+    let scenario_file = out.join("pickup.toml");
+    std::fs::write(&scenario_file, scenario_text)
+        .with_context(|| format!("writing {}", scenario_file.display()))?;
+    let mut timings = Timings {
+        jobs: args.jobs.max(1),
+        machine: machine(),
+        ..Timings::default()
+    };
+    println!(
+        "{}: {} methods x {} trials of the pick-up task ({} cm cable)",
+        plan.name,
+        plan.methods.len(),
+        plan.trials,
+        cm(PICKUP_CABLE_M)
+    );
+    let model_of = prepare_models(&plan, args, &out, &mut timings).await?;
+
+    let t = Instant::now();
+    let mut specs = Vec::new();
+    for &method in &plan.methods {
+        for trial in 0..plan.trials {
+            let seed = 1000 * args.seed + 100 + trial as u64;
+            specs.push(FlightSpec {
+                method,
+                course: plan.courses[0].clone(),
+                cable_length_m: PICKUP_CABLE_M,
+                seed,
+                model: model_of.get(&method).cloned(),
+                cem: args.cem.clone(),
+                lead_in_ticks: LEAD_IN_TICKS,
+                scenario: Some(scenario_file.clone()),
+                log: flights_dir.join(format!("{}-pickup-seed{seed}.log", method.name())),
+            });
+        }
+    }
+    timings.flights = specs.len();
+    let records = fly_all(&specs, args.jobs.max(1)).await?;
+    for (spec, record) in specs.iter().zip(&records) {
+        write_json(&spec.log.with_extension("json"), record)?;
+    }
+    timings.flights_s = t.elapsed().as_secs_f64();
+
+    // Scores by method.
+    let scores: Vec<TaskScore> = records.iter().map(|r| mission::score(r, &task)).collect();
+    let mean =
+        |v: Vec<f64>| -> Option<(f64, f64)> { report::Stat::of(&v).map(|s| (s.mean, s.std)) };
+    let fmt = |v: Option<(f64, f64)>, scale: f64| match v {
+        Some((m, s)) => format!("{:.1} ± {:.1}", m * scale, s * scale),
+        None => "–".into(),
+    };
+    let mut markdown = format!(
+        "## {}\n\n{} trials per method, {} cm cable, seeds {}..{}.\n\n\
+         | method | delivered | picked up | pick-up time (s) | release error (cm) \
+         | approach (px) | carry (px) | return (px) | failures |\n\
+         |---|---|---|---|---|---|---|---|---|\n",
+        plan.title,
+        plan.trials,
+        cm(PICKUP_CABLE_M),
+        1000 * args.seed + 100,
+        1000 * args.seed + 100 + plan.trials as u64 - 1
+    );
+    #[derive(serde::Serialize)]
+    struct MethodRow {
+        method: Method,
+        trials: usize,
+        delivered: usize,
+        picked_up: usize,
+        scores: Vec<TaskScore>,
+    }
+    let mut rows = Vec::new();
+    for &method in &plan.methods {
+        let mine: Vec<&TaskScore> = specs
+            .iter()
+            .zip(&scores)
+            .filter(|(s, _)| s.method == method)
+            .map(|(_, sc)| sc)
+            .collect();
+        let delivered = mine
+            .iter()
+            .filter(|s| s.outcome == TaskOutcome::Delivered)
+            .count();
+        let picked_up = mine.iter().filter(|s| s.pickup_s.is_some()).count();
+        let leg = |name: &str| {
+            mean(
+                mine.iter()
+                    .filter_map(|s| s.leg_errors_px.iter().find(|l| l.0 == name).map(|l| l.1))
+                    .collect(),
+            )
+        };
+        let mut failures: BTreeMap<&str, usize> = BTreeMap::new();
+        for s in mine.iter().filter(|s| s.outcome != TaskOutcome::Delivered) {
+            *failures.entry(s.outcome.describe()).or_default() += 1;
+        }
+        let failures = failures
+            .iter()
+            .map(|(k, n)| format!("{n} {k}"))
+            .collect::<Vec<_>>()
+            .join(", ");
+        markdown += &format!(
+            "| {} | {delivered}/{} | {picked_up}/{} | {} | {} | {} | {} | {} | {} |\n",
+            method.label(),
+            mine.len(),
+            mine.len(),
+            fmt(mean(mine.iter().filter_map(|s| s.pickup_s).collect()), 1.0),
+            fmt(
+                mean(mine.iter().filter_map(|s| s.release_error_m).collect()),
+                100.0
+            ),
+            fmt(leg("approach"), 1.0),
+            fmt(leg("carry"), 1.0),
+            fmt(leg("return"), 1.0),
+            if failures.is_empty() {
+                "–".into()
+            } else {
+                failures
+            },
+        );
+        rows.push(MethodRow {
+            method,
+            trials: mine.len(),
+            delivered,
+            picked_up,
+            scores: mine.into_iter().cloned().collect(),
+        });
+    }
+    markdown += "\nDelivered: picked up, carried to the goal, released there (the planner's leg \
+                 ends when the magnet's image reaches the goal by the authors' rule) and flown \
+                 back, never leaving the view. Release error: the magnet's distance from the \
+                 release point when it let go. Leg errors: mean pixel distance to the goal of the \
+                 tick before, over the trials that flew the leg.\n";
+    println!("\n{markdown}");
+
+    // Figures: each method's first delivered flight (or its first), the latent method's
+    // timeline.
+    let shown: Vec<FlightRecord> = plan
+        .methods
+        .iter()
+        .filter_map(|&m| {
+            let mine = || {
+                records
+                    .iter()
+                    .zip(&scores)
+                    .filter(move |(r, _)| r.method == m)
+            };
+            mine()
+                .find(|(_, s)| s.outcome == TaskOutcome::Delivered)
+                .or_else(|| mine().next())
+                .map(|(r, _)| r.clone())
+        })
+        .collect();
+    figures::task(&out.join("magnetic.png"), &shown, &task)?;
+    if let Some(f) = shown
+        .iter()
+        .find(|f| f.method.adapts())
+        .or_else(|| shown.first())
+    {
+        figures::task_timeline(&out.join("magnetic-thumbnail.png"), f)?;
+    }
+    timings.total_s = started.elapsed().as_secs_f64();
+    let timing_md = format!(
+        "\nTook {:.1} min on {} ({} flights, {} at a time): data {:.0} s, training {:.0} s, flights {:.0} s.\n",
+        timings.total_s / 60.0,
+        timings.machine,
+        timings.flights,
+        timings.jobs,
+        timings.data_s,
+        timings.training_s,
+        timings.flights_s
+    );
+    println!("{timing_md}");
+    std::fs::write(out.join("table.md"), format!("{markdown}{timing_md}"))
+        .context("writing table.md")?;
+    #[derive(serde::Serialize)]
+    struct Summary<'a> {
+        task: &'a PickupTask,
+        methods: &'a [MethodRow],
+        data: &'a DataPlan,
+        small_models: bool,
+        seed: u64,
+        timings: &'a Timings,
+    }
+    write_json(
+        &out.join("table.json"),
+        &Summary {
+            task: &task,
+            methods: &rows,
+            data: &plan.data,
+            small_models: plan.small_models,
+            seed: args.seed,
+            timings: &timings,
+        },
+    )?;
+    publish(args, &out)?;
+    println!("everything is in {}", out.display());
+    Ok(())
+}
+
+/// Copies a run's table and figures to `--publish`.
+fn publish(args: &RunArgs, out: &Path) -> anyhow::Result<()> {
+    let Some(publish) = &args.publish else {
+        return Ok(());
+    };
+    std::fs::create_dir_all(publish)?;
+    for entry in std::fs::read_dir(out)? {
+        let path = entry?.path();
+        if matches!(
+            path.extension().and_then(|e| e.to_str()),
+            Some("md" | "json" | "png")
+        ) {
+            std::fs::copy(&path, publish.join(path.file_name().expect("a file")))?;
+        }
+    }
+    println!("copied the table and figures to {}", publish.display());
+    Ok(())
 }
 
 async fn run_table(which: TableKind, args: &RunArgs) -> anyhow::Result<()> {
@@ -376,72 +651,7 @@ async fn run_table(which: TableKind, args: &RunArgs) -> anyhow::Result<()> {
         ..Timings::default()
     };
 
-    // 1. Training data.
-    let t = Instant::now();
-    let period_s = 1.0
-        / skyhook_sim::scenario::Scenario::default_scenario()
-            .physics
-            .control_rate_hz;
-    println!(
-        "{}: {} training transitions ({}), {} methods, {} paths x {} cables x {} trials",
-        plan.name,
-        plan.data.transitions(period_s),
-        plan.data
-            .flights
-            .iter()
-            .map(|(c, m)| format!("{} cm {m:.1} min", cm(*c)))
-            .collect::<Vec<_>>()
-            .join(", "),
-        plan.methods.len(),
-        plan.courses.len(),
-        plan.test_cables_m.len(),
-        plan.trials
-    );
-    let dataset = tokio::task::block_in_place(|| training::collect(&plan.data, &out.join("data")))?;
-    timings.data_s = t.elapsed().as_secs_f64();
-
-    // 2. Models.
-    let t = Instant::now();
-    let models_dir = out.join("models");
-    std::fs::create_dir_all(&models_dir)?;
-    let jobs: Vec<(Method, ModelJob)> = plan
-        .methods
-        .iter()
-        .filter_map(|&m| {
-            m.variant().map(|v| {
-                (
-                    m,
-                    ModelJob {
-                        config: {
-                            let mut c =
-                                training::model_config(v, plan.small_models, plan.latent_dim);
-                            if let (Some(h), true) = (args.dynamics_variable_history, m.adapts()) {
-                                c.history_steps = h;
-                            }
-                            c
-                        },
-                        options: training::train_config(plan.small_models, args.seed),
-                        out: models_dir.join(format!("{}.skm", m.name())),
-                    },
-                )
-            })
-        })
-        .collect();
-    let to_train: Vec<ModelJob> = jobs
-        .iter()
-        .filter(|(_, j)| !(args.reuse_models && training::reusable(j)))
-        .map(|(_, j)| j.clone())
-        .collect();
-    if !to_train.is_empty() {
-        println!(
-            "training {} models, {} at a time",
-            to_train.len(),
-            args.jobs.max(1)
-        );
-        tokio::task::block_in_place(|| training::train_all(&dataset, &to_train, args.jobs))?;
-    }
-    let model_of: BTreeMap<Method, PathBuf> = jobs.into_iter().map(|(m, j)| (m, j.out)).collect();
-    timings.training_s = t.elapsed().as_secs_f64();
+    let model_of = prepare_models(&plan, args, &out, &mut timings).await?;
 
     // 3. Flights, the same seeds for every method.
     let t = Instant::now();
@@ -459,6 +669,7 @@ async fn run_table(which: TableKind, args: &RunArgs) -> anyhow::Result<()> {
                         model: model_of.get(&method).cloned(),
                         cem: args.cem.clone(),
                         lead_in_ticks: LEAD_IN_TICKS,
+                        scenario: None,
                         log: flights_dir.join(format!(
                             "{}-{}-{}cm-seed{seed}.log",
                             method.name(),
@@ -544,19 +755,7 @@ async fn run_table(which: TableKind, args: &RunArgs) -> anyhow::Result<()> {
             timings: &timings,
         },
     )?;
-    if let Some(publish) = &args.publish {
-        std::fs::create_dir_all(publish)?;
-        for entry in std::fs::read_dir(&out)? {
-            let path = entry?.path();
-            if matches!(
-                path.extension().and_then(|e| e.to_str()),
-                Some("md" | "json" | "png")
-            ) {
-                std::fs::copy(&path, publish.join(path.file_name().expect("a file")))?;
-            }
-        }
-        println!("copied the table and figures to {}", publish.display());
-    }
+    publish(args, &out)?;
     println!("everything is in {}", out.display());
     if args.quick && !claim_failures.is_empty() {
         anyhow::bail!(
@@ -565,6 +764,84 @@ async fn run_table(which: TableKind, args: &RunArgs) -> anyhow::Result<()> {
         );
     }
     Ok(())
+}
+
+/// Steps 1 and 2 of every run: the training flights, then the models of the plan's methods
+/// (one per learned method, reused from an earlier run with `--reuse-models`).
+async fn prepare_models(
+    plan: &Plan,
+    args: &RunArgs,
+    out: &Path,
+    timings: &mut Timings,
+) -> anyhow::Result<BTreeMap<Method, PathBuf>> {
+    // 1. Training data.
+    let t = Instant::now();
+    let period_s = 1.0
+        / skyhook_sim::scenario::Scenario::default_scenario()
+            .physics
+            .control_rate_hz;
+    println!(
+        "{}: {} training transitions ({}), {} methods, {} paths x {} cables x {} trials",
+        plan.name,
+        plan.data.transitions(period_s),
+        plan.data
+            .flights
+            .iter()
+            .map(|(c, m)| format!("{} cm {m:.1} min", cm(*c)))
+            .collect::<Vec<_>>()
+            .join(", "),
+        plan.methods.len(),
+        plan.courses.len(),
+        plan.test_cables_m.len(),
+        plan.trials
+    );
+    let dataset = tokio::task::block_in_place(|| training::collect(&plan.data, &out.join("data")))?;
+    timings.data_s = t.elapsed().as_secs_f64();
+
+    // 2. Models.
+    let t = Instant::now();
+    let models_dir = out.join("models");
+    std::fs::create_dir_all(&models_dir)?;
+    let jobs: Vec<(Method, ModelJob)> = plan
+        .methods
+        .iter()
+        .filter_map(|&m| {
+            m.variant().map(|v| {
+                (
+                    m,
+                    ModelJob {
+                        config: {
+                            let mut c =
+                                training::model_config(v, plan.small_models, plan.latent_dim);
+                            if let (Some(h), true) = (args.dynamics_variable_history, m.adapts()) {
+                                c.history_steps = h;
+                            }
+                            c
+                        },
+                        options: training::train_config(plan.small_models, args.seed),
+                        out: models_dir.join(format!("{}.skm", m.name())),
+                    },
+                )
+            })
+        })
+        .collect();
+    let to_train: Vec<ModelJob> = jobs
+        .iter()
+        .filter(|(_, j)| !(args.reuse_models && training::reusable(j)))
+        .map(|(_, j)| j.clone())
+        .collect();
+    if !to_train.is_empty() {
+        println!(
+            "training {} models, {} at a time",
+            to_train.len(),
+            args.jobs.max(1)
+        );
+        tokio::task::block_in_place(|| training::train_all(&dataset, &to_train, args.jobs))?;
+    }
+    let model_of: BTreeMap<Method, PathBuf> = jobs.into_iter().map(|(m, j)| (m, j.out)).collect();
+    timings.training_s = t.elapsed().as_secs_f64();
+
+    Ok(model_of)
 }
 
 async fn fly_all(specs: &[FlightSpec], jobs: usize) -> anyhow::Result<Vec<FlightRecord>> {
@@ -597,10 +874,13 @@ async fn fly_all(specs: &[FlightSpec], jobs: usize) -> anyhow::Result<Vec<Flight
                 spec.seed
             )
         })?;
-        let how = match report::outcome(&record) {
-            report::Outcome::Flown { pixel_error, .. } => format!("{pixel_error:.1} px"),
-            report::Outcome::LeftView => "left the view".into(),
-            report::Outcome::NeverStarted => "never reached the start".into(),
+        let how = match (&spec.course, report::outcome(&record)) {
+            (Course::Mission(task), _) => {
+                mission::score(&record, task).outcome.describe().to_owned()
+            }
+            (_, report::Outcome::Flown { pixel_error, .. }) => format!("{pixel_error:.1} px"),
+            (_, report::Outcome::LeftView) => "left the view".into(),
+            (_, report::Outcome::NeverStarted) => "never reached the start".into(),
         };
         bar.inc(1);
         let line = format!(

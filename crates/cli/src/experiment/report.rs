@@ -42,7 +42,17 @@ pub fn errors_with(
     record: &FlightRecord,
     distance: impl Fn(&skyhook_msgs::PayloadState, &skyhook_msgs::PayloadState) -> f64,
 ) -> Vec<(u64, f64)> {
-    if record.time_indexed_from_zero {
+    if !record.goals.is_empty() {
+        // Each state against the goal aimed at the tick before.
+        record
+            .states
+            .iter()
+            .filter_map(|(&tick, state)| {
+                let goal = record.goals.get(&tick.checked_sub(1)?)?;
+                Some((tick, distance(state, goal)))
+            })
+            .collect()
+    } else if record.time_indexed_from_zero {
         let n = record.waypoints.len();
         record
             .states
