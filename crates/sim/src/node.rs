@@ -72,6 +72,8 @@ pub struct SimNode {
     commands: skyhook_bus::TypedSubscriber<VelocityCommand>,
     flight: skyhook_bus::TypedSubscriber<FlightCommand>,
     gate: CommandGate,
+    /// Whether a live velocity command was in force at the last frame (wall clock).
+    commanded: bool,
     options: SimNodeOptions,
     control_period_s: f64,
     frame_period_s: f64,
@@ -158,6 +160,7 @@ impl SimNode {
             commands,
             flight,
             gate: CommandGate::new(),
+            commanded: false,
             options,
             control_period_s,
             frame_period_s,
@@ -215,6 +218,15 @@ impl SimNode {
                 }
                 // Physics runs to now in steps; the gate is re-read at every frame, so a
                 // command stops acting within one frame period of its expiry.
+                let live = self.gate.live(&clock).is_some();
+                if self.commanded && !live {
+                    tracing::warn!(
+                        "the velocity command expired (its time-to-live ran out): hovering"
+                    );
+                } else if !self.commanded && live {
+                    tracing::info!("velocity commands are live again");
+                }
+                self.commanded = live;
                 let velocity = self.gate.velocity(&clock);
                 self.apply_velocity(velocity);
             }

@@ -1,0 +1,291 @@
+//! Faults on the whole system, on the wall clock, through the launcher (`skyhook up`): each node
+//! is SIGKILLed in turn mid-flight. The launcher restarts it; while the planner is dead the
+//! drone's last command runs out its time-to-live and the sim hovers; while vision is dead the
+//! planner's observations go stale and it commands hover; no stale command is ever flown; and
+//! tracking resumes once the node is back. The measured times are printed (run with
+//! `--nocapture`) and quoted in docs/RELIABILITY.md.
+//!
+//! The bounds asserted are the design's, with slack for a loaded 2-core machine:
+//! - restart: the launcher's first back-off, 250 ms, plus process start;
+//! - hover after the planner dies: its last command lives for its TTL (500 ms) and the sim
+//!   re-reads the gate every frame (33 ms);
+//! - hover after vision dies: the planner's `stale_after` (500 ms) plus one control tick
+//!   (250 ms) until it next decides.
+
+use std::process::Stdio;
+use std::time::{Duration, Instant};
+
+use skyhook_bus::{ClockMode, Delivery};
+use skyhook_integration_tests::*;
+use skyhook_msgs::keys::{CMD_VEL, STATE};
+use tokio::io::{AsyncBufReadExt, BufReader};
+use tokio::process::Command;
+use tokio::sync::mpsc;
+
+const NODES: [&str; 4] = ["sim", "vision", "adapter", "planner"];
+const SLACK: Duration = Duration::from_millis(250);
+
+/// Launcher output lines with the instant each was read.
+struct Output {
+    lines: mpsc::UnboundedReceiver<(Instant, String)>,
+    all: Vec<(Instant, String)>,
+}
+
+impl Output {
+    /// Where the output stands now (after what has arrived).
+    fn mark(&mut self) -> usize {
+        while let Ok(line) = self.lines.try_recv() {
+            self.all.push(line);
+        }
+        self.all.len()
+    }
+
+    /// The first line after `mark` containing every needle, and when it came.
+    async fn find(
+        &mut self,
+        mark: usize,
+        needles: &[&str],
+        timeout: Duration,
+    ) -> (Instant, String) {
+        let matches = |line: &str| needles.iter().all(|n| line.contains(n));
+        if let Some(found) = self.all[mark..].iter().find(|(_, l)| matches(l)) {
+            return found.clone();
+        }
+        let deadline = tokio::time::Instant::now() + timeout;
+        loop {
+            match tokio::time::timeout_at(deadline, self.lines.recv()).await {
+                Ok(Some((at, line))) => {
+                    self.all.push((at, line.clone()));
+                    if matches(&line) {
+                        return (at, line);
+                    }
+                }
+                Ok(None) => panic!("launcher output ended before {needles:?}"),
+                Err(_) => panic!("no line with {needles:?} within {timeout:?}"),
+            }
+        }
+    }
+}
+
+fn pid_in(line: &str) -> i32 {
+    let start = line.find("(pid ").expect("pid in line") + 5;
+    line[start..].split(')').next().unwrap().parse().unwrap()
+}
+
+/// Waits for tracking: a valid state newer than `since`, then a moving command. Returns when.
+async fn tracking(
+    states: &mut skyhook_bus::TypedSubscriber<skyhook_msgs::PayloadObservation>,
+    commands: &mut skyhook_bus::TypedSubscriber<skyhook_msgs::VelocityCommand>,
+    since: Instant,
+) -> Instant {
+    let deadline = tokio::time::Instant::now() + Duration::from_secs(20);
+    let mut seen_state = false;
+    let mut seen_command = false;
+    while !(seen_state && seen_command) {
+        tokio::select! {
+            Some(s) = states.recv() => {
+                seen_state |= s.message.valid && Instant::now() > since;
+            }
+            Some(c) = commands.recv() => {
+                let v = c.message.velocity;
+                seen_command |= seen_state && (v.x_mps, v.y_mps, v.z_mps) != (0.0, 0.0, 0.0);
+            }
+            _ = tokio::time::sleep_until(deadline) => panic!("tracking did not resume within 20 s"),
+        }
+    }
+    Instant::now()
+}
+
+/// What one fault measured.
+#[derive(Debug)]
+struct Figures {
+    node: &'static str,
+    restart: Duration,
+    alive: Duration,
+    hover: Option<Duration>,
+    resumed: Duration,
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn every_node_killed_mid_flight_is_restarted_and_the_drone_hovers_until_it_is_back() {
+    let drone = unique_drone("faults");
+    let hub_endpoint = format!("tcp/127.0.0.1:{}", free_port());
+    let dir = std::env::temp_dir().join(format!("skyhook-faults-{}", drone.as_str()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let deployment = dir.join("deployment.toml");
+    let mut text = format!("drone = \"{drone}\"\nclock = \"wall\"\nhub = \"{hub_endpoint}\"\n");
+    for node in NODES {
+        text.push_str(&format!(
+            "[[nodes]]\nname = \"{node}\"\nprogram = \"{}\"\n",
+            bin_path(&format!("skyhook-{node}")).display()
+        ));
+        if node == "planner" {
+            text.push_str("args = [\"--controller\", \"pid\", \"--path\", \"circle\"]\n");
+        }
+    }
+    std::fs::write(&deployment, text).unwrap();
+
+    let mut launcher = Command::new(bin_path("skyhook"))
+        .arg("up")
+        .arg(&deployment)
+        .current_dir(workspace_root())
+        .env("RUST_LOG", "warn")
+        .stdout(Stdio::piped())
+        .stdin(Stdio::null())
+        .kill_on_drop(true)
+        .spawn()
+        .unwrap();
+    let (tx, rx) = mpsc::unbounded_channel();
+    let mut reader = BufReader::new(launcher.stdout.take().unwrap()).lines();
+    tokio::spawn(async move {
+        while let Ok(Some(line)) = reader.next_line().await {
+            if tx.send((Instant::now(), line)).is_err() {
+                break;
+            }
+        }
+    });
+    let mut out = Output {
+        lines: rx,
+        all: Vec::new(),
+    };
+    let mut pids = std::collections::BTreeMap::new();
+    while pids.len() < NODES.len() {
+        let (_, line) = out
+            .find(
+                out.all.len(),
+                &["[launcher] started"],
+                Duration::from_secs(20),
+            )
+            .await;
+        let node = NODES
+            .iter()
+            .find(|n| line.contains(&format!("started {n} ")))
+            .expect("a node of the deployment");
+        pids.insert(*node, pid_in(&line));
+    }
+
+    let client = skyhook_bus::BusArgs::connecting_to(drone.clone(), &hub_endpoint, ClockMode::Wall);
+    let bus = skyhook_bus::Bus::open(&client, "test", skyhook_bus::ClockRole::Follower)
+        .await
+        .unwrap();
+    for node in NODES {
+        wait_alive(&bus, &drone, node, Duration::from_secs(20)).await;
+    }
+    let mut states = bus.subscriber(STATE, Delivery::FIFO).await.unwrap();
+    let mut commands = bus.subscriber(CMD_VEL, Delivery::FIFO).await.unwrap();
+
+    tracking(&mut states, &mut commands, Instant::now()).await;
+
+    let mut figures = Vec::new();
+    for node in ["planner", "vision", "adapter", "sim"] {
+        // Let the flight settle, and forget what came before.
+        tokio::time::sleep(Duration::from_secs(2)).await;
+        let mark = out.mark();
+        while states.try_recv().is_some() {}
+        while commands.try_recv().is_some() {}
+        let killed = Instant::now();
+        nix::sys::signal::kill(
+            nix::unistd::Pid::from_raw(pids[node]),
+            nix::sys::signal::Signal::SIGKILL,
+        )
+        .unwrap();
+        let hover = match node {
+            "planner" => {
+                let (at, _) = out
+                    .find(mark, &["[sim", "expired"], Duration::from_secs(5))
+                    .await;
+                Some(at - killed)
+            }
+            "vision" => {
+                let (at, _) = out
+                    .find(
+                        mark,
+                        &["[planner", "no fresh valid observation: hovering"],
+                        Duration::from_secs(5),
+                    )
+                    .await;
+                Some(at - killed)
+            }
+            _ => None,
+        };
+        let (at, line) = out
+            .find(
+                mark,
+                &[&format!("started {node} (pid"), "restart 1"],
+                Duration::from_secs(10),
+            )
+            .await;
+        let restart = at - killed;
+        pids.insert(node, pid_in(&line));
+        wait_alive(&bus, &drone, node, Duration::from_secs(10)).await;
+        let alive = killed.elapsed();
+        let resumed = tracking(&mut states, &mut commands, killed).await - killed;
+        figures.push(Figures {
+            node,
+            restart,
+            alive,
+            hover,
+            resumed,
+        });
+    }
+    out.mark();
+    let stale_flown = out
+        .all
+        .iter()
+        .filter(|(_, l)| l.contains("ignored a velocity command"))
+        .count();
+
+    println!("node     restarted  alive    hover    tracking again");
+    for f in &figures {
+        println!(
+            "{:<8} {:>6.0} ms {:>6.0} ms {:>8} {:>6.0} ms",
+            f.node,
+            f.restart.as_secs_f64() * 1e3,
+            f.alive.as_secs_f64() * 1e3,
+            f.hover
+                .map(|h| format!("{:.0} ms", h.as_secs_f64() * 1e3))
+                .unwrap_or_else(|| "–".into()),
+            f.resumed.as_secs_f64() * 1e3
+        );
+    }
+    println!("velocity commands refused as stale: {stale_flown}");
+
+    for f in &figures {
+        assert!(
+            f.restart < Duration::from_secs(2),
+            "{} restarted after {:?}",
+            f.node,
+            f.restart
+        );
+    }
+    let ttl = Duration::from_millis(500);
+    let frame = Duration::from_millis(34);
+    let tick = Duration::from_millis(250);
+    assert!(
+        figures[0].hover.unwrap() <= ttl + frame + SLACK,
+        "hover {:?} after the planner died",
+        figures[0].hover
+    );
+    assert!(
+        figures[1].hover.unwrap() <= ttl + tick + SLACK,
+        "hover {:?} after vision died",
+        figures[1].hover
+    );
+    assert_eq!(stale_flown, 0, "a stale command reached the sim");
+
+    nix::sys::signal::kill(
+        nix::unistd::Pid::from_raw(launcher.id().unwrap() as i32),
+        nix::sys::signal::Signal::SIGINT,
+    )
+    .unwrap();
+    let mark = out.mark();
+    out.find(mark, &["all nodes stopped"], Duration::from_secs(15))
+        .await;
+    let status = tokio::time::timeout(Duration::from_secs(10), launcher.wait())
+        .await
+        .unwrap()
+        .unwrap();
+    assert!(status.success(), "launcher exit: {status}");
+    bus.close().await;
+    let _ = std::fs::remove_dir_all(&dir);
+}
