@@ -167,10 +167,15 @@ impl Array {
             .map(|s| s.parse::<usize>())
             .collect::<Result<_, _>>()
             .map_err(|_| bad(name, format!("bad shape {shape_text}")))?;
-        let count: usize = shape.iter().product();
+        // Checked: a corrupt header's shape must not overflow (it is compared with the bytes
+        // actually there, never allocated).
+        let count = shape
+            .iter()
+            .try_fold(1usize, |n, &d| n.checked_mul(d))
+            .ok_or_else(|| bad(name, format!("shape {shape_text} is too large")))?;
         let data = &bytes[data_start..];
         let need = |width: usize| -> Result<(), NpzError> {
-            if data.len() != count * width {
+            if count.checked_mul(width) != Some(data.len()) {
                 Err(bad(
                     name,
                     format!(
@@ -178,7 +183,7 @@ impl Array {
                         data.len(),
                         shape,
                         width,
-                        count * width
+                        count.saturating_mul(width)
                     ),
                 ))
             } else {
@@ -273,6 +278,9 @@ pub fn write_npz<W: Write + Seek>(
     Ok(())
 }
 
+/// Largest array file an archive may hold (1 GiB: a 30-minute flight is about 3 MB).
+pub const MAX_ENTRY_BYTES: u64 = 1 << 30;
+
 /// Reads every array of an `.npz` archive.
 pub fn read_npz<R: Read + Seek>(input: R) -> Result<BTreeMap<String, Array>, NpzError> {
     let mut zip = zip::ZipArchive::new(input)?;
@@ -284,8 +292,21 @@ pub fn read_npz<R: Read + Seek>(input: R) -> Result<BTreeMap<String, Array>, Npz
             .strip_suffix(".npy")
             .unwrap_or(file.name())
             .to_string();
+        // The declared size is the file's word: refuse a huge one, and read no more than it.
+        if file.size() > MAX_ENTRY_BYTES {
+            return Err(bad(
+                &name,
+                format!(
+                    "declares {} bytes, more than the {MAX_ENTRY_BYTES} allowed",
+                    file.size()
+                ),
+            ));
+        }
         let mut bytes = Vec::with_capacity(file.size() as usize);
-        file.read_to_end(&mut bytes)?;
+        (&mut file).take(MAX_ENTRY_BYTES + 1).read_to_end(&mut bytes)?;
+        if bytes.len() as u64 > MAX_ENTRY_BYTES {
+            return Err(bad(&name, "holds more than it declares"));
+        }
         arrays.insert(name.clone(), Array::from_npy(&name, &bytes)?);
     }
     Ok(arrays)

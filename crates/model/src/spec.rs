@@ -121,6 +121,25 @@ impl ModelConfig {
         if self.members == 0 || self.hidden_width == 0 || self.hidden_layers == 0 {
             return Err("members, hidden width and hidden layers must be at least 1".into());
         }
+        // A checkpoint's manifest sizes the network built to load it: bounded, so a corrupt
+        // or hostile file cannot ask for an unbounded allocation.
+        if self.members > MAX_MEMBERS
+            || self.hidden_width > MAX_HIDDEN_WIDTH
+            || self.hidden_layers > MAX_HIDDEN_LAYERS
+        {
+            return Err(format!(
+                "{} members of {}x{} exceed the limits ({MAX_MEMBERS} members, \
+                 {MAX_HIDDEN_LAYERS} layers of {MAX_HIDDEN_WIDTH})",
+                self.members, self.hidden_layers, self.hidden_width
+            ));
+        }
+        if self.latent_dim > skyhook_msgs::MAX_LATENT_DIM {
+            return Err(format!(
+                "latent_dim {} exceeds the wire limit {}",
+                self.latent_dim,
+                skyhook_msgs::MAX_LATENT_DIM
+            ));
+        }
         if self.variant == Variant::Latent && self.latent_dim == 0 {
             return Err("the latent variant needs latent_dim >= 1".into());
         }
@@ -138,6 +157,13 @@ impl ModelConfig {
         Ok(())
     }
 }
+
+/// Largest ensemble a configuration may ask for.
+pub const MAX_MEMBERS: usize = 64;
+/// Widest hidden layer.
+pub const MAX_HIDDEN_WIDTH: usize = 4096;
+/// Deepest stack of hidden layers.
+pub const MAX_HIDDEN_LAYERS: usize = 16;
 
 /// Column layout of a model input row: `[s, a, (s, a) history most recent first, known z]`,
 /// all standardised, then the latent z (unstandardised: its prior is already N(0, I)).

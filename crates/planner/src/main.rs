@@ -167,7 +167,14 @@ async fn main() -> anyhow::Result<()> {
     );
     let controller = match args.controller {
         ControllerKind::Pid => Controller::Pid(match &args.pid {
-            Some(path) => read_toml(path, "PID gains")?,
+            Some(path) => {
+                let gains: PidConfig = read_toml(path, "PID gains")?;
+                gains
+                    .check()
+                    .map_err(anyhow::Error::msg)
+                    .with_context(|| format!("PID gains {}", path.display()))?;
+                gains
+            }
             None => PidConfig::default(),
         }),
         ControllerKind::Random => Controller::Random {

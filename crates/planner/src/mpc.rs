@@ -100,11 +100,33 @@ impl Default for CemConfig {
     }
 }
 
+/// Longest CEM horizon, in control steps.
+pub const MAX_CEM_HORIZON: usize = 64;
+/// Most candidate sequences per iteration.
+pub const MAX_CEM_SAMPLES: usize = 10_000;
+/// Most CEM iterations per plan.
+pub const MAX_CEM_ITERATIONS: usize = 100;
+/// Most particles per candidate.
+pub const MAX_CEM_PARTICLES: usize = 1_000;
+
 impl CemConfig {
     /// Checks the settings against an ensemble of `members`.
     pub fn check(&self, members: usize) -> Result<(), String> {
         if self.horizon == 0 || self.samples == 0 || self.iterations == 0 {
             return Err("CEM horizon, samples and iterations must be at least 1".into());
+        }
+        // Bounded, so a settings file cannot ask for an unbounded allocation per plan.
+        if self.horizon > MAX_CEM_HORIZON
+            || self.samples > MAX_CEM_SAMPLES
+            || self.iterations > MAX_CEM_ITERATIONS
+            || self.particles > MAX_CEM_PARTICLES
+        {
+            return Err(format!(
+                "CEM settings beyond the limits: horizon {} (<= {MAX_CEM_HORIZON}), samples {} \
+                 (<= {MAX_CEM_SAMPLES}), iterations {} (<= {MAX_CEM_ITERATIONS}), particles {} \
+                 (<= {MAX_CEM_PARTICLES})",
+                self.horizon, self.samples, self.iterations, self.particles
+            ));
         }
         if self.elites == 0 || self.elites > self.samples {
             return Err(format!(

@@ -30,6 +30,38 @@ pub struct PidConfig {
     pub max_integral_mps: f64,
 }
 
+impl PidConfig {
+    /// Every gain finite and not negative, the speed limit within (0, 5] m/s, the integral
+    /// bound finite and not negative; errors name the field.
+    pub fn check(&self) -> Result<(), String> {
+        for (axis, g) in [
+            ("lateral", &self.lateral),
+            ("vertical", &self.vertical),
+            ("depth", &self.depth),
+        ] {
+            for (name, v) in [("kp", g.kp), ("ki", g.ki), ("kd", g.kd)] {
+                if !(v.is_finite() && v >= 0.0) {
+                    return Err(format!("{axis}.{name} = {v} must be a finite gain >= 0"));
+                }
+            }
+        }
+        if !(self.max_speed_mps.is_finite() && self.max_speed_mps > 0.0 && self.max_speed_mps <= 5.0)
+        {
+            return Err(format!(
+                "max_speed_mps = {} must be within (0, 5] m/s",
+                self.max_speed_mps
+            ));
+        }
+        if !(self.max_integral_mps.is_finite() && self.max_integral_mps >= 0.0) {
+            return Err(format!(
+                "max_integral_mps = {} must be finite and >= 0",
+                self.max_integral_mps
+            ));
+        }
+        Ok(())
+    }
+}
+
 /// The gains `skyhook experiment tune-pid` finds (coordinate search on a held-out path with a
 /// 24 cm cable, [`crate::pid_tuning`]); a test keeps them equal to what the search returns.
 impl Default for PidConfig {

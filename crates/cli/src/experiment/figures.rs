@@ -453,10 +453,12 @@ pub fn task(out: &Path, flights: &[FlightRecord], task: &PickupTask) -> anyhow::
             .filter(|t| t.in_view)
             .map(|t| (t.u_px, t.v_px))
             .collect();
+        // One pixel wide: plotters draws wide lines with spikes at the sharp turns of a
+        // swinging magnet's track.
         chart
             .draw_series(LineSeries::new(
                 inside(points, &x_range, &y_range),
-                c.stroke_width(2),
+                c.stroke_width(1),
             ))
             .map_err(draw_err)?
             .label(f.method.name())
