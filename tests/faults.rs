@@ -2,7 +2,8 @@
 //! is SIGKILLed in turn mid-flight. The launcher restarts it; while the planner is dead the
 //! drone's last command runs out its time-to-live and the sim hovers; while vision is dead the
 //! planner's observations go stale and it commands hover; no stale command is ever flown; and
-//! tracking resumes once the node is back. The measured times are printed (run with
+//! tracking resumes once the node is back; killing the launcher itself takes its nodes with it.
+//! The measured times are printed (run with
 //! `--nocapture`) and quoted in docs/RELIABILITY.md.
 //!
 //! The bounds asserted are the design's, with slack for a loaded 2-core machine:
@@ -273,19 +274,31 @@ async fn every_node_killed_mid_flight_is_restarted_and_the_drone_hovers_until_it
     );
     assert_eq!(stale_flown, 0, "a stale command reached the sim");
 
+    // Last, the launcher itself is SIGKILLed: its nodes must not live on unsupervised.
     nix::sys::signal::kill(
         nix::unistd::Pid::from_raw(launcher.id().unwrap() as i32),
-        nix::sys::signal::Signal::SIGINT,
+        nix::sys::signal::Signal::SIGKILL,
     )
     .unwrap();
-    let mark = out.mark();
-    out.find(mark, &["all nodes stopped"], Duration::from_secs(15))
-        .await;
-    let status = tokio::time::timeout(Duration::from_secs(10), launcher.wait())
-        .await
-        .unwrap()
-        .unwrap();
-    assert!(status.success(), "launcher exit: {status}");
+    let _ = launcher.wait().await;
+    let deadline = Instant::now() + Duration::from_secs(10);
+    let running = |pid: i32| {
+        std::fs::read_to_string(format!("/proc/{pid}/stat"))
+            .ok()
+            .and_then(|s| {
+                let after = &s[s.rfind(')')? + 1..];
+                after.split_whitespace().next().map(|state| state != "Z")
+            })
+            .unwrap_or(false)
+    };
+    while pids.values().any(|&p| running(p)) {
+        assert!(
+            Instant::now() < deadline,
+            "nodes outlived the launcher: {:?}",
+            pids.iter().filter(|(_, &p)| running(p)).collect::<Vec<_>>()
+        );
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
     bus.close().await;
     let _ = std::fs::remove_dir_all(&dir);
 }

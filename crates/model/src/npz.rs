@@ -303,7 +303,9 @@ pub fn read_npz<R: Read + Seek>(input: R) -> Result<BTreeMap<String, Array>, Npz
             ));
         }
         let mut bytes = Vec::with_capacity(file.size() as usize);
-        (&mut file).take(MAX_ENTRY_BYTES + 1).read_to_end(&mut bytes)?;
+        (&mut file)
+            .take(MAX_ENTRY_BYTES + 1)
+            .read_to_end(&mut bytes)?;
         if bytes.len() as u64 > MAX_ENTRY_BYTES {
             return Err(bad(&name, "holds more than it declares"));
         }

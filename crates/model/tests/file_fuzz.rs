@@ -136,5 +136,8 @@ fn a_checkpoint_asking_for_a_huge_network_is_refused_before_building_it() {
     let path = scratch("huge-network.skm");
     std::fs::write(&path, hostile).unwrap();
     let e = DynamicsModel::load(&path).unwrap_err().to_string();
-    assert!(e.contains("huge-network.skm") && e.contains("exceed"), "{e}");
+    assert!(
+        e.contains("huge-network.skm") && e.contains("exceed"),
+        "{e}"
+    );
 }

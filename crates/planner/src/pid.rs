@@ -45,7 +45,9 @@ impl PidConfig {
                 }
             }
         }
-        if !(self.max_speed_mps.is_finite() && self.max_speed_mps > 0.0 && self.max_speed_mps <= 5.0)
+        if !(self.max_speed_mps.is_finite()
+            && self.max_speed_mps > 0.0
+            && self.max_speed_mps <= 5.0)
         {
             return Err(format!(
                 "max_speed_mps = {} must be within (0, 5] m/s",
