@@ -6,6 +6,9 @@
 //!   controller tracks better with it than with z held at the prior, on the same seeds.
 //! - Killing the adapter mid-flight leaves the planner flying on its last posterior; a new
 //!   adapter starts from the prior and adapts again.
+//! - On the wall clock, with every node losing 10% or 30% of what it receives, or receiving
+//!   30% of it 100 ms late (out of order), the latent controller keeps the payload in view on
+//!   the circle.
 
 use std::collections::BTreeMap;
 use std::path::PathBuf;
@@ -15,7 +18,7 @@ use std::time::Duration;
 use skyhook_bus::{ClockMode, Delivery};
 use skyhook_integration_tests::*;
 use skyhook_model::{train, Dataset, ModelConfig, TrainConfig, Variant};
-use skyhook_msgs::keys::{CMD_VEL, POSTERIOR, TRANSITION};
+use skyhook_msgs::keys::{CMD_VEL, POSTERIOR, SIM_TRUTH, STATE, TRANSITION};
 use skyhook_msgs::{LatentPosterior, PayloadState};
 use skyhook_planner::mpc::TrackingCost;
 use skyhook_planner::reference::{tracking_errors, PathShape};
@@ -391,4 +394,99 @@ async fn the_planner_flies_on_when_the_adapter_dies_and_a_new_one_re_adapts() {
         "{} of {TICKS} ticks observed",
         flight.states.len()
     );
+}
+
+/// What a wall-clock flight under injected faults saw.
+struct LossyFlight {
+    frames: usize,
+    out_of_view: usize,
+    valid_states: usize,
+    commands: usize,
+}
+
+/// 20 s of the latent controller on the circle, on the wall clock, with `env` (fault
+/// injection) given to every node.
+async fn fly_lossy(env: &[(&str, &str)]) -> LossyFlight {
+    let _one_at_a_time = FLIGHTS.lock().await;
+    let model_path = model().path.to_str().unwrap();
+    let hub = Hub::start().await;
+    let drone = unique_drone("lossy");
+    let bus = hub.join(&drone, ClockMode::Wall).await;
+    let mut truths = bus
+        .subscriber(SIM_TRUTH, Delivery::Fifo { capacity: 4096 })
+        .await
+        .unwrap();
+    let mut states = bus
+        .subscriber(STATE, Delivery::Fifo { capacity: 4096 })
+        .await
+        .unwrap();
+    let mut commands = bus
+        .subscriber(CMD_VEL, Delivery::Fifo { capacity: 4096 })
+        .await
+        .unwrap();
+    let cable = CABLE_M.to_string();
+    let start = |program: &str, args: &[&str]| {
+        NodeProcess::start_with_env(program, args, env, &hub, &drone, ClockMode::Wall)
+    };
+    let vision = start("skyhook-vision", &[]);
+    let adapter = start("skyhook-adapter", &["--model", model_path, "--seed", "3"]);
+    let planner = start(
+        "skyhook-planner",
+        &["--controller", "latent", "--model", model_path, "--path", "circle"],
+    );
+    for node in ["vision", "adapter", "planner"] {
+        wait_alive(&bus, &drone, node, Duration::from_secs(20)).await;
+    }
+    let sim = start("skyhook-sim", &["--cable-length-m", &cable, "--seed", "21"]);
+    let mut flight = LossyFlight {
+        frames: 0,
+        out_of_view: 0,
+        valid_states: 0,
+        commands: 0,
+    };
+    let until = tokio::time::Instant::now() + Duration::from_secs(20);
+    loop {
+        tokio::select! {
+            Some(t) = truths.recv() => {
+                flight.frames += 1;
+                flight.out_of_view += usize::from(!t.message.projection.in_view);
+            }
+            Some(s) = states.recv() => flight.valid_states += usize::from(s.message.valid),
+            Some(_) = commands.recv() => flight.commands += 1,
+            _ = tokio::time::sleep_until(until) => break,
+        }
+    }
+    for node in [sim, planner, adapter, vision] {
+        node.stop().await;
+    }
+    bus.close().await;
+    hub.close().await;
+    flight
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_latent_controller_keeps_the_payload_in_view_when_messages_are_lost_or_late() {
+    for (what, env) in [
+        ("10% lost", vec![("SKYHOOK_FAULT_DROP", "0.1")]),
+        ("30% lost", vec![("SKYHOOK_FAULT_DROP", "0.3")]),
+        (
+            "30% late by 100 ms",
+            vec![
+                ("SKYHOOK_FAULT_DELAY_MS", "100"),
+                ("SKYHOOK_FAULT_DELAY_FRACTION", "0.3"),
+            ],
+        ),
+    ] {
+        let f = fly_lossy(&env).await;
+        println!(
+            "{what}: {} frames, {} out of view, {} valid states, {} commands",
+            f.frames, f.out_of_view, f.valid_states, f.commands
+        );
+        // 20 s at 30 frames/s seen by this (fault-free) subscriber, less start-up.
+        assert!(f.frames > 300, "{what}: the sim ran ({} frames)", f.frames);
+        assert_eq!(f.out_of_view, 0, "{what}: the payload left the view");
+        // The planner still commanded most ticks (4 Hz for ~20 s), and vision tracked.
+        assert!(f.commands > 40, "{what}: {} commands", f.commands);
+        assert!(f.valid_states > 150, "{what}: {} valid states", f.valid_states);
+    }
 }

@@ -115,6 +115,18 @@ impl NodeProcess {
         Self::spawn(program, args, hub, drone, clock, false)
     }
 
+    /// Like [`NodeProcess::start`], with extra environment variables (fault injection).
+    pub fn start_with_env(
+        program: &str,
+        args: &[&str],
+        env: &[(&str, &str)],
+        hub: &Hub,
+        drone: &DroneId,
+        clock: ClockMode,
+    ) -> Self {
+        Self::spawn_env(program, args, env, hub, drone, clock, false)
+    }
+
     /// Like [`NodeProcess::start`], with stderr piped so the test can read the node's log.
     pub fn start_logged(
         program: &str,
@@ -129,6 +141,18 @@ impl NodeProcess {
     fn spawn(
         program: &str,
         args: &[&str],
+        hub: &Hub,
+        drone: &DroneId,
+        clock: ClockMode,
+        logged: bool,
+    ) -> Self {
+        Self::spawn_env(program, args, &[], hub, drone, clock, logged)
+    }
+
+    fn spawn_env(
+        program: &str,
+        args: &[&str],
+        env: &[(&str, &str)],
         hub: &Hub,
         drone: &DroneId,
         clock: ClockMode,
@@ -152,6 +176,7 @@ impl NodeProcess {
                 },
             )
             .env("RUST_LOG", log_filter)
+            .envs(env.iter().copied())
             .stdin(Stdio::null())
             .stderr(if logged {
                 Stdio::piped()

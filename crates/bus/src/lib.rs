@@ -7,6 +7,7 @@
 //! subscriber never panics or stops on bad input.
 
 pub mod clock;
+pub mod fault;
 pub mod node;
 pub mod staleness;
 mod typed;

@@ -9,6 +9,7 @@ use tokio::sync::{mpsc, watch};
 use zenoh::qos::{CongestionControl, Priority};
 
 use crate::clock::Clock;
+use crate::fault::{FaultInjection, Injector};
 use crate::node::BusError;
 
 /// How a subscriber queues what arrives.
@@ -38,6 +39,7 @@ pub struct SubscriberStats {
     accepted: AtomicU64,
     rejected: AtomicU64,
     overflowed: AtomicU64,
+    injected_drops: AtomicU64,
     warned: Mutex<Option<(Instant, u64)>>,
 }
 
@@ -56,6 +58,10 @@ impl SubscriberStats {
     /// Valid messages dropped because the reader's FIFO was full.
     pub fn overflowed(&self) -> u64 {
         self.overflowed.load(Ordering::Relaxed)
+    }
+    /// Valid messages dropped on purpose by fault injection ([`crate::fault`]).
+    pub fn injected_drops(&self) -> u64 {
+        self.injected_drops.load(Ordering::Relaxed)
     }
 
     fn reject(&self, key: &str, reason: &dyn std::fmt::Display) {
@@ -218,6 +224,12 @@ impl<T: Message> TypedSubscriber<T> {
             }
         };
         let callback_stats = stats.clone();
+        let push: Arc<Push<T>> = Arc::new(push);
+        // Tests of the whole system may ask every node to lose or delay what it receives.
+        let injector = FaultInjection::current().map(|faults| {
+            let push = push.clone();
+            Injector::new(faults, &key_expr, move |r| push(r))
+        });
         let inner = session
             .declare_subscriber(key_expr.clone())
             .callback(move |sample: zenoh::sample::Sample| {
@@ -225,8 +237,19 @@ impl<T: Message> TypedSubscriber<T> {
                 let bytes = sample.payload().to_bytes();
                 match decode::<T>(&bytes) {
                     Ok(message) => {
+                        let received = Received { key, message };
+                        let received = match &injector {
+                            Some(injector) if injector.drops() => {
+                                callback_stats.injected_drops.fetch_add(1, Ordering::Relaxed);
+                                return;
+                            }
+                            Some(injector) => injector.delay(received),
+                            None => Some(received),
+                        };
                         callback_stats.accepted.fetch_add(1, Ordering::Relaxed);
-                        push(Received { key, message });
+                        if let Some(received) = received {
+                            push(received);
+                        }
                     }
                     Err(e) => callback_stats.reject(&key, &e),
                 }
