@@ -83,6 +83,25 @@ impl Hub {
         }
     }
 
+    /// A router on a free loopback port from a Zenoh config file of `deploy/` (its listen
+    /// endpoints replaced).
+    pub async fn start_with_config(relative_path: &str) -> Self {
+        let endpoint = format!("tcp/127.0.0.1:{}", free_port());
+        let mut config = zenoh::Config::from_file(workspace_root().join(relative_path))
+            .unwrap_or_else(|e| panic!("{relative_path}: {e}"));
+        config
+            .insert_json5(
+                "listen/endpoints",
+                &serde_json::to_string(&[&endpoint]).unwrap(),
+            )
+            .unwrap();
+        let session = zenoh::open(config).await.expect("hub opens");
+        Self {
+            endpoint,
+            session: Some(session),
+        }
+    }
+
     /// A session for the test itself, joined to this hub.
     pub async fn join(&self, drone: &DroneId, clock: ClockMode) -> Bus {
         let args = BusArgs::connecting_to(drone.clone(), &self.endpoint, clock);

@@ -208,7 +208,10 @@ mod tests {
         }
         std::thread::sleep(Duration::from_millis(200));
         let got = got.lock().unwrap();
-        assert_eq!(got.iter().map(|g| g.0).collect::<Vec<_>>(), vec![0, 1, 2, 3, 4]);
+        assert_eq!(
+            got.iter().map(|g| g.0).collect::<Vec<_>>(),
+            vec![0, 1, 2, 3, 4]
+        );
         assert!(got.iter().all(|g| g.1 >= Duration::from_millis(30)));
     }
 }

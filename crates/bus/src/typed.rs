@@ -240,7 +240,9 @@ impl<T: Message> TypedSubscriber<T> {
                         let received = Received { key, message };
                         let received = match &injector {
                             Some(injector) if injector.drops() => {
-                                callback_stats.injected_drops.fetch_add(1, Ordering::Relaxed);
+                                callback_stats
+                                    .injected_drops
+                                    .fetch_add(1, Ordering::Relaxed);
                                 return;
                             }
                             Some(injector) => injector.delay(received),

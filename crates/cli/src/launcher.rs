@@ -463,3 +463,51 @@ fn forward_output(child: &mut Child, prefix: &str, log: &LogSink) {
         });
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Every deployment in `deploy/` loads, names only nodes that exist, and the Zenoh configs
+    /// and mission or scenario files it points at are there.
+    #[test]
+    fn every_deployment_in_deploy_loads() {
+        let deploy = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../deploy");
+        let mut checked = 0;
+        for entry in std::fs::read_dir(&deploy).unwrap() {
+            let path = entry.unwrap().path();
+            let text = std::fs::read_to_string(&path).unwrap_or_default();
+            if path.extension().is_none_or(|e| e != "toml") || !text.contains("[[nodes]]") {
+                continue;
+            }
+            let d = Deployment::load(&path).unwrap_or_else(|e| panic!("{e:#}"));
+            if let Some(hub) = &d.hub_config {
+                assert!(
+                    deploy.join(hub).is_file(),
+                    "{}: {}",
+                    path.display(),
+                    hub.display()
+                );
+            }
+            for node in &d.nodes {
+                assert!(
+                    node.program.starts_with("skyhook-"),
+                    "{}: {}",
+                    path.display(),
+                    node.program
+                );
+                let files = node
+                    .args
+                    .iter()
+                    .chain(node.env.values())
+                    .filter(|a| a.starts_with("deploy/"));
+                for file in files {
+                    let on_disk = deploy.join("..").join(file);
+                    assert!(on_disk.exists(), "{}: {file} is missing", path.display());
+                }
+            }
+            checked += 1;
+        }
+        assert!(checked >= 5, "only {checked} deployments found");
+    }
+}

@@ -1,0 +1,139 @@
+//! The access-controlled profile (`deploy/zenoh/secure/`): a publisher without the right to
+//! command the drone is not obeyed, one with the planner's identity is; telemetry from anyone
+//! but the bridge's identity never reaches a subscriber.
+
+use std::time::Duration;
+
+use skyhook_bus::{Bus, BusArgs, ClockMode, ClockRole, Delivery};
+use skyhook_integration_tests::*;
+use skyhook_msgs::keys::{CMD_VEL, SIM_TRUTH, TELEMETRY};
+use skyhook_msgs::*;
+
+/// A session of the secure profile with the identity of `config` (node, planner or bridge).
+async fn join(hub: &Hub, drone: &DroneId, config: &str, name: &str) -> Bus {
+    let args = BusArgs {
+        zenoh_config: Some(workspace_root().join(format!("deploy/zenoh/secure/{config}.json5"))),
+        ..BusArgs::connecting_to(drone.clone(), &hub.endpoint, ClockMode::Wall)
+    };
+    Bus::open(&args, name, ClockRole::Follower)
+        .await
+        .unwrap_or_else(|e| panic!("{name} joins: {e}"))
+}
+
+/// Commands +0.4 m/s sideways for 2 s from `bus`; returns the fastest sideways speed the
+/// sim's drone reached meanwhile.
+async fn command_and_watch(
+    bus: &Bus,
+    truths: &mut skyhook_bus::TypedSubscriber<SimGroundTruth>,
+    first_tick: u64,
+) -> f64 {
+    let commands = bus.publisher(CMD_VEL).await.unwrap();
+    let mut fastest: f64 = 0.0;
+    for tick in first_tick..first_tick + 20 {
+        commands
+            .publish(VelocityCommand {
+                header: Header::default(),
+                tick,
+                velocity: Velocity3 {
+                    x_mps: 0.4,
+                    y_mps: 0.0,
+                    z_mps: 0.0,
+                },
+                yaw_rate_radps: 0.0,
+                ttl_ms: 500,
+            })
+            .await
+            .unwrap();
+        let until = tokio::time::Instant::now() + Duration::from_millis(100);
+        while let Ok(Some(t)) = tokio::time::timeout_at(until, truths.recv()).await {
+            fastest = fastest.max(t.message.drone_velocity_mps[0].abs());
+        }
+    }
+    fastest
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn only_the_planner_commands_and_only_the_bridge_reports_telemetry() {
+    let hub = Hub::start_with_config("deploy/zenoh/secure/hub.json5").await;
+    let drone = unique_drone("acl");
+    let mut sim = tokio::process::Command::new(bin_path("skyhook-sim"))
+        .current_dir(workspace_root())
+        .env("SKYHOOK_CONNECT", &hub.endpoint)
+        .env("SKYHOOK_DRONE", drone.as_str())
+        .env("SKYHOOK_CLOCK", "wall")
+        .env(
+            "SKYHOOK_ZENOH_CONFIG",
+            workspace_root().join("deploy/zenoh/secure/bridge.json5"),
+        )
+        .env("RUST_LOG", "warn")
+        .kill_on_drop(true)
+        .spawn()
+        .unwrap();
+    let observer = join(&hub, &drone, "node", "observer").await;
+    wait_alive(&observer, &drone, "sim", Duration::from_secs(20)).await;
+    let mut truths = observer
+        .subscriber(SIM_TRUTH, Delivery::Fifo { capacity: 4096 })
+        .await
+        .unwrap();
+    let mut telemetry = observer
+        .subscriber(TELEMETRY, Delivery::Fifo { capacity: 4096 })
+        .await
+        .unwrap();
+
+    // Someone without the planner's identity: commands and fake telemetry.
+    let rogue = join(&hub, &drone, "node", "rogue").await;
+    let fake = rogue.publisher(TELEMETRY).await.unwrap();
+    for _ in 0..5 {
+        fake.publish(Telemetry {
+            header: Header::default(),
+            link: LinkState::Connected,
+            flying: true,
+            pitch_deg: 0.0,
+            roll_deg: 0.0,
+            yaw_deg: 0.0,
+            velocity: Velocity3::ZERO,
+            height_m: 1.0,
+            tof_m: 1.0,
+            flight_time_s: 1.0,
+            battery_pct: 7,
+            temperature_c: 40.0,
+        })
+        .await
+        .unwrap();
+    }
+    let rogue_speed = command_and_watch(&rogue, &mut truths, 1).await;
+    // The planner's identity: obeyed.
+    let planner = join(&hub, &drone, "planner", "planner").await;
+    let planner_speed = command_and_watch(&planner, &mut truths, 100).await;
+    println!("drone speed: {rogue_speed:.3} m/s under the rogue, {planner_speed:.3} m/s under the planner");
+    // Without commands the drone hovers; its velocity is the hold's drift (σ 0.02 m/s) and
+    // noise (σ 0.01 m/s): 0.1 m/s is five drift σ.
+    assert!(
+        rogue_speed < 0.1,
+        "the rogue's commands moved the drone to {rogue_speed} m/s"
+    );
+    // 2 s of 0.4 m/s through a 0.2 s velocity loop (with its 0.1 s delay) reaches ~0.4.
+    assert!(
+        planner_speed > 0.3,
+        "the planner's commands were not obeyed: {planner_speed} m/s"
+    );
+    // Everything that came on `telemetry` meanwhile (it keeps coming at 10 Hz).
+    let mut reports = 0;
+    while let Some(t) = telemetry.try_recv() {
+        assert_ne!(
+            t.message.battery_pct, 7,
+            "the rogue's telemetry got through"
+        );
+        reports += 1;
+    }
+    assert!(
+        reports > 10,
+        "the sim's own telemetry arrives: {reports} reports"
+    );
+
+    let _ = sim.kill().await;
+    for bus in [planner, rogue, observer] {
+        bus.close().await;
+    }
+    hub.close().await;
+}
