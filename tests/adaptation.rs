@@ -526,3 +526,76 @@ async fn the_latent_controller_keeps_the_payload_in_view_when_30_percent_is_late
 async fn the_latent_controller_keeps_the_payload_in_view_when_30_percent_is_lost() {
     stays_in_view("30% lost", &[("SKYHOOK_FAULT_DROP", "0.3")]).await;
 }
+
+/// `ticks` control ticks of the latent controller on the circle in simulation time, with `env`
+/// (fault injection) given to every node, the sim included: (frames, frames out of view).
+async fn fly_lossy_in_sim_time(env: &[(&str, &str)], ticks: u64) -> (usize, usize) {
+    let _one_at_a_time = FLIGHTS.lock().await;
+    let model_path = model().path.to_str().unwrap();
+    let hub = Hub::start().await;
+    let drone = unique_drone("lossy-sim");
+    let bus = hub.join(&drone, ClockMode::Sim).await;
+    let mut truths = bus
+        .subscriber(SIM_TRUTH, Delivery::Fifo { capacity: 16384 })
+        .await
+        .unwrap();
+    let start = |program: &str, args: &[&str]| {
+        NodeProcess::start_with_env(program, args, env, &hub, &drone, ClockMode::Sim)
+    };
+    let vision = start("skyhook-vision", &[]);
+    let adapter = start("skyhook-adapter", &["--model", model_path, "--seed", "3"]);
+    let planner = start(
+        "skyhook-planner",
+        &["--controller", "latent", "--model", model_path, "--seed", "21"],
+    );
+    for node in ["vision", "adapter", "planner"] {
+        wait_alive(&bus, &drone, node, Duration::from_secs(20)).await;
+    }
+    let (cable, ticks) = (CABLE_M.to_string(), ticks.to_string());
+    let mut sim = start(
+        "skyhook-sim",
+        &[
+            "--seed", "21", "--ticks", &ticks, "--command-timeout-s", "30", "--cable-length-m",
+            &cable,
+        ],
+    );
+    let (mut frames, mut out) = (0, 0);
+    let deadline = tokio::time::Instant::now() + Duration::from_secs(400);
+    loop {
+        tokio::select! {
+            status = sim.child.wait() => {
+                assert!(status.unwrap().success(), "the sim failed");
+                break;
+            }
+            Some(t) = truths.recv() => {
+                frames += 1;
+                out += usize::from(!t.message.projection.in_view);
+            }
+            _ = tokio::time::sleep_until(deadline) => panic!("the flight did not finish in 400 s"),
+        }
+    }
+    while let Some(t) = truths.recv_timeout(Duration::from_millis(300)).await {
+        frames += 1;
+        out += usize::from(!t.message.projection.in_view);
+    }
+    for node in [planner, adapter, vision] {
+        node.stop().await;
+    }
+    bus.close().await;
+    hub.close().await;
+    (frames, out)
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+#[ignore = "being measured: message loss in simulation time (docs/RELIABILITY.md)"]
+async fn in_simulation_time_the_payload_stays_in_view_with_messages_lost() {
+    for (what, drop) in [("10% lost", "0.1"), ("30% lost", "0.3")] {
+        let started = std::time::Instant::now();
+        let (frames, out) = fly_lossy_in_sim_time(&[("SKYHOOK_FAULT_DROP", drop)], 80).await;
+        println!(
+            "sim time, {what}: {frames} frames, {out} out of view, {:.0} s of wall time",
+            started.elapsed().as_secs_f64()
+        );
+        assert_eq!(out, 0, "{what}: the payload left the view");
+    }
+}

@@ -230,11 +230,15 @@ async fn every_node_killed_mid_flight_is_restarted_and_the_drone_hovers_until_it
         });
     }
     out.mark();
-    let stale_flown = out
-        .all
-        .iter()
-        .filter(|(_, l)| l.contains("ignored a velocity command"))
-        .count();
+    // The sim refuses (and logs) a command past its TTL and one sent before the one in force.
+    let refused = |what: &str| {
+        out.all
+            .iter()
+            .filter(|(_, l)| l.contains("ignored a velocity command") && l.contains(what))
+            .count()
+    };
+    let stale_flown = refused("time-to-live");
+    let superseded = refused("older than the one in force");
 
     println!("node     restarted  alive    hover    tracking again");
     for f in &figures {
@@ -249,7 +253,9 @@ async fn every_node_killed_mid_flight_is_restarted_and_the_drone_hovers_until_it
             f.resumed.as_secs_f64() * 1e3
         );
     }
-    println!("velocity commands refused as stale: {stale_flown}");
+    println!(
+        "velocity commands refused: {stale_flown} stale, {superseded} sent before the one in force"
+    );
 
     for f in &figures {
         assert!(
@@ -272,7 +278,10 @@ async fn every_node_killed_mid_flight_is_restarted_and_the_drone_hovers_until_it
         "hover {:?} after vision died",
         figures[1].hover
     );
+    // On loopback no command arrives past its TTL, and a restarted planner's commands (ticks
+    // from 0 again, but sent later) are never taken for older ones.
     assert_eq!(stale_flown, 0, "a stale command reached the sim");
+    assert_eq!(superseded, 0, "a fresh command was refused as older");
 
     // Last, the launcher itself is SIGKILLed: its nodes must not live on unsupervised.
     nix::sys::signal::kill(

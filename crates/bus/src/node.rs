@@ -244,7 +244,7 @@ impl Bus {
     }
 }
 
-/// Resolves on Ctrl-C or SIGTERM.
+/// Resolves on Ctrl-C or SIGTERM, or when the launcher that started this node is gone.
 pub async fn shutdown_signal() {
     #[cfg(unix)]
     {
@@ -260,11 +260,34 @@ pub async fn shutdown_signal() {
         tokio::select! {
             _ = tokio::signal::ctrl_c() => {}
             _ = term.recv() => {}
+            _ = parent_gone() => {
+                tracing::warn!("the launcher that started this node is gone: stopping");
+            }
         }
     }
     #[cfg(not(unix))]
     {
         let _ = tokio::signal::ctrl_c().await;
+    }
+}
+
+/// Set by the launcher on the nodes it starts: a node whose launcher dies (even by SIGKILL)
+/// stops, so none flies on unsupervised (its last command then runs out: hover).
+pub const EXIT_WITH_PARENT_ENV: &str = "SKYHOOK_EXIT_WITH_PARENT";
+
+/// Resolves once this process's parent has gone (it is re-parented), when
+/// [`EXIT_WITH_PARENT_ENV`] is set; never otherwise. Polled every 100 ms.
+#[cfg(unix)]
+async fn parent_gone() {
+    if std::env::var_os(EXIT_WITH_PARENT_ENV).is_none() {
+        return std::future::pending().await;
+    }
+    let parent = std::os::unix::process::parent_id();
+    loop {
+        tokio::time::sleep(std::time::Duration::from_millis(100)).await;
+        if std::os::unix::process::parent_id() != parent {
+            return;
+        }
     }
 }
 

@@ -40,7 +40,8 @@ impl CommandGate {
         Self::default()
     }
 
-    /// Takes a command if it is still alive and not older than the one in force.
+    /// Takes a command if it is still alive and not older (sent earlier; for the same instant,
+    /// an earlier tick) than the one in force.
     pub fn offer(&mut self, command: VelocityCommand, clock: &Clock) -> Result<(), Rejected> {
         let now = on_base(&clock.stamp(), clock.mode());
         let stamped = on_base(&command.header.stamp, clock.mode());
@@ -52,8 +53,11 @@ impl CommandGate {
                 ttl_ms: command.ttl_ms,
             });
         }
+        // Older means sent earlier; the tick breaks ties (a resent tick). Not the tick alone:
+        // a restarted planner counts ticks from 0 again, and its fresh commands must win.
         if let Some((current, _)) = &self.current {
-            if command.tick < current.tick {
+            let current_stamped = on_base(&current.header.stamp, clock.mode());
+            if (stamped, command.tick) < (current_stamped, current.tick) {
                 return Err(Rejected::Superseded {
                     tick: command.tick,
                     current: current.tick,
@@ -151,5 +155,11 @@ mod tests {
             }
         ));
         assert_eq!(gate.velocity(&clock).x_mps, 0.3);
+        // A restarted planner: ticks from 0 again, but sent later: it takes over at once.
+        clock.advance_to_ns(2_100_000_000);
+        gate.offer(command(0, 2_100_000_000, 500), &clock).unwrap();
+        assert_eq!(gate.live(&clock).map(|c| c.tick), Some(0));
+        // An earlier-sent command arriving late is refused, whatever its tick.
+        assert!(gate.offer(command(9, 2_050_000_000, 500), &clock).is_err());
     }
 }

@@ -427,17 +427,11 @@ fn spawn(node: &Supervised, deployment: &Deployment) -> anyhow::Result<Child> {
         .stdout(std::process::Stdio::piped())
         .stderr(std::process::Stdio::piped())
         .kill_on_drop(true);
-    // Nodes die with the launcher, even when it is SIGKILLed: no orphan keeps flying a drone
-    // nobody supervises (its last command then runs out its TTL: hover). Linux only.
-    #[cfg(target_os = "linux")]
-    // SAFETY: the closure runs in the forked child before exec and only makes one
-    // async-signal-safe system call.
-    unsafe {
-        command.pre_exec(|| {
-            nix::sys::prctl::set_pdeathsig(nix::sys::signal::Signal::SIGTERM)
-                .map_err(std::io::Error::from)
-        });
-    }
+    // Nodes stop when the launcher is gone, even after a SIGKILL: none flies on unsupervised
+    // (the last command then runs out its TTL: hover). The node watches its parent
+    // (`shutdown_signal`); PR_SET_PDEATHSIG would fire when the spawning *thread* exits, which
+    // a tokio runtime does at will.
+    command.env(skyhook_bus::node::EXIT_WITH_PARENT_ENV, "1");
     command
         .spawn()
         .with_context(|| format!("spawning {}", node.program.display()))
