@@ -546,7 +546,14 @@ async fn fly_lossy_in_sim_time(env: &[(&str, &str)], ticks: u64) -> (usize, usiz
     let adapter = start("skyhook-adapter", &["--model", model_path, "--seed", "3"]);
     let planner = start(
         "skyhook-planner",
-        &["--controller", "latent", "--model", model_path, "--seed", "21"],
+        &[
+            "--controller",
+            "latent",
+            "--model",
+            model_path,
+            "--seed",
+            "21",
+        ],
     );
     for node in ["vision", "adapter", "planner"] {
         wait_alive(&bus, &drone, node, Duration::from_secs(20)).await;
@@ -555,7 +562,13 @@ async fn fly_lossy_in_sim_time(env: &[(&str, &str)], ticks: u64) -> (usize, usiz
     let mut sim = start(
         "skyhook-sim",
         &[
-            "--seed", "21", "--ticks", &ticks, "--command-timeout-s", "30", "--cable-length-m",
+            "--seed",
+            "21",
+            "--ticks",
+            &ticks,
+            "--command-timeout-s",
+            "30",
+            "--cable-length-m",
             &cable,
         ],
     );

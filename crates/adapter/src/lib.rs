@@ -273,9 +273,21 @@ pub async fn run(
     tokio::pin!(shutdown);
     let result = match mode {
         ClockMode::Sim => loop {
+            // Phase events first, always: one published during tick t's physics is on the bus
+            // before transition t (which the planner sends a tick later), and must flush before
+            // it is taken in, or the same episode would adapt differently from run to run.
             tokio::select! {
+                biased;
+                p = phases.recv() => {
+                    let Some(p) = p else { break Ok(()) };
+                    adapter.flush(&p.message);
+                    publish(&publisher, &adapter).await?;
+                }
                 t = transitions.recv() => {
                     let Some(t) = t else { break Ok(()) };
+                    while let Some(p) = phases.try_recv() {
+                        adapter.flush(&p.message);
+                    }
                     let tick = t.message.tick;
                     adapter.push(t.message);
                     let seed = options.inference.seed ^ tick.wrapping_mul(0x9e37_79b9_7f4a_7c15);
@@ -288,11 +300,6 @@ pub async fn run(
                     .await?;
                     adapter = a;
                     report(&adapter, &round?);
-                    publish(&publisher, &adapter).await?;
-                }
-                p = phases.recv() => {
-                    let Some(p) = p else { break Ok(()) };
-                    adapter.flush(&p.message);
                     publish(&publisher, &adapter).await?;
                 }
                 _ = &mut shutdown => break Ok(()),
