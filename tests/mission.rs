@@ -10,8 +10,11 @@ use skyhook_integration_tests::*;
 use skyhook_msgs::keys::{CMD_FLIGHT, PHASE, REFERENCE};
 use skyhook_msgs::{FlightAction, Phase};
 
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn the_pid_planner_picks_up_carries_and_releases_the_payload_as_its_mission_says() {
+/// What a pick-up flight did: the legs announced (name, start tick), the phase events (phase,
+/// tick) and the first flight command sent.
+type Flown = (Vec<(String, u64)>, Vec<(Phase, u64)>, Option<FlightAction>);
+
+async fn fly_pickup(seed: u64) -> Flown {
     let root = workspace_root();
     let mission = root.join("deploy/missions/pickup.toml");
     let scenario = root.join("deploy/scenarios/pickup.toml");
@@ -39,7 +42,7 @@ async fn the_pid_planner_picks_up_carries_and_releases_the_payload_as_its_missio
     let sim = start_sim_episode(
         &hub,
         &drone,
-        100,
+        seed,
         400,
         20,
         &["--scenario", scenario.to_str().unwrap()],
@@ -60,6 +63,25 @@ async fn the_pid_planner_picks_up_carries_and_releases_the_payload_as_its_missio
             legs.push((r.message.path_name.clone(), r.message.start_tick));
         }
     }
+    let mut events = Vec::new();
+    while let Some(p) = phases.recv_timeout(Duration::from_millis(300)).await {
+        events.push((p.message.phase, p.message.tick));
+    }
+    let release = flight
+        .recv_timeout(Duration::from_millis(300))
+        .await
+        .map(|r| r.message.action);
+    sim.stop().await;
+    vision.stop().await;
+    planner.stop().await;
+    bus.close().await;
+    hub.close().await;
+    (legs, events, release)
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_pid_planner_picks_up_carries_and_releases_the_payload_as_its_mission_says() {
+    let (legs, events, release) = fly_pickup(100).await;
     let names: Vec<&str> = legs.iter().map(|(n, _)| n.as_str()).collect();
     assert_eq!(
         names,
@@ -70,10 +92,6 @@ async fn the_pid_planner_picks_up_carries_and_releases_the_payload_as_its_missio
             "pickup/complete"
         ]
     );
-    let mut events = Vec::new();
-    while let Some(p) = phases.recv_timeout(Duration::from_millis(300)).await {
-        events.push((p.message.phase, p.message.tick));
-    }
     assert_eq!(
         events.iter().map(|e| e.0).collect::<Vec<_>>(),
         [Phase::PayloadAttached, Phase::PayloadDetached],
@@ -92,15 +110,12 @@ async fn the_pid_planner_picks_up_carries_and_releases_the_payload_as_its_missio
         legs[2].1, detached,
         "released in the tick the goal was reached"
     );
-    let release = flight
-        .recv_timeout(Duration::from_millis(300))
-        .await
-        .expect("the planner sent the release");
-    assert_eq!(release.message.action, FlightAction::ReleasePayload);
+    assert_eq!(release, Some(FlightAction::ReleasePayload));
 
-    sim.stop().await;
-    vision.stop().await;
-    planner.stop().await;
-    bus.close().await;
-    hub.close().await;
+    // The same seed flies the same task: every leg and phase on the same tick.
+    assert_eq!(
+        fly_pickup(100).await,
+        (legs, events, release),
+        "not reproducible"
+    );
 }
