@@ -176,4 +176,6 @@ async fn a_recorded_flight_replays_and_builds_into_the_planners_transitions() {
     listener.close().await;
     bus.close().await;
     hub.close().await;
+    // The recording holds every camera frame (≈ 280 MB): never leave it behind.
+    let _ = std::fs::remove_dir_all(&dir);
 }

@@ -253,6 +253,18 @@ impl Adapter {
     }
 }
 
+/// Applies the pending phase events of ticks up to `through` (simulation time), in order.
+fn flush_due(
+    adapter: &mut Adapter,
+    pending: &mut std::collections::VecDeque<PhaseEvent>,
+    through: u64,
+) {
+    while pending.front().is_some_and(|p| p.tick <= through) {
+        let p = pending.pop_front().expect("checked");
+        adapter.flush(&p);
+    }
+}
+
 pub async fn run(
     bus: Bus,
     model: Option<Arc<DynamicsModel>>,
@@ -272,39 +284,43 @@ pub async fn run(
     publisher.publish(adapter.message()).await?;
     tokio::pin!(shutdown);
     let result = match mode {
-        ClockMode::Sim => loop {
-            // Phase events first, always: one published during tick t's physics is on the bus
-            // before transition t (which the planner sends a tick later), and must flush before
-            // it is taken in, or the same episode would adapt differently from run to run.
-            tokio::select! {
-                biased;
-                p = phases.recv() => {
-                    let Some(p) = p else { break Ok(()) };
-                    adapter.flush(&p.message);
-                    publish(&publisher, &adapter).await?;
-                }
-                t = transitions.recv() => {
-                    let Some(t) = t else { break Ok(()) };
-                    while let Some(p) = phases.try_recv() {
-                        adapter.flush(&p.message);
+        ClockMode::Sim => {
+            // Phase events are applied in tick order with the transitions, whichever arrives
+            // first: one that happened during tick t's physics flushes after transition t-1
+            // and before transition t. A flush publishes nothing here: the planner waits for
+            // the posterior of each transition, and an extra one would race it.
+            let mut pending: std::collections::VecDeque<PhaseEvent> = Default::default();
+            loop {
+                tokio::select! {
+                    biased;
+                    _ = &mut shutdown => break Ok(()),
+                    p = phases.recv() => {
+                        let Some(p) = p else { break Ok(()) };
+                        pending.push_back(p.message);
+                        let through = adapter.newest_tick.saturating_add(1);
+                        flush_due(&mut adapter, &mut pending, through);
                     }
-                    let tick = t.message.tick;
-                    adapter.push(t.message);
-                    let seed = options.inference.seed ^ tick.wrapping_mul(0x9e37_79b9_7f4a_7c15);
-                    // Inference is CPU-bound: off the async threads.
-                    let steps = options.steps_per_transition;
-                    let (a, round) = tokio::task::spawn_blocking(move || {
-                        let round = adapter.round(Budget::Steps(steps), seed);
-                        (adapter, round)
-                    })
-                    .await?;
-                    adapter = a;
-                    report(&adapter, &round?);
-                    publish(&publisher, &adapter).await?;
+                    t = transitions.recv() => {
+                        let Some(t) = t else { break Ok(()) };
+                        let tick = t.message.tick;
+                        flush_due(&mut adapter, &mut pending, tick);
+                        adapter.push(t.message);
+                        let seed = options.inference.seed ^ tick.wrapping_mul(0x9e37_79b9_7f4a_7c15);
+                        // Inference is CPU-bound: off the async threads.
+                        let steps = options.steps_per_transition;
+                        let (a, round) = tokio::task::spawn_blocking(move || {
+                            let round = adapter.round(Budget::Steps(steps), seed);
+                            (adapter, round)
+                        })
+                        .await?;
+                        adapter = a;
+                        report(&adapter, &round?);
+                        publish(&publisher, &adapter).await?;
+                        flush_due(&mut adapter, &mut pending, tick.saturating_add(1));
+                    }
                 }
-                _ = &mut shutdown => break Ok(()),
             }
-        },
+        }
         ClockMode::Wall => loop {
             let round_started = Instant::now();
             while let Some(p) = phases.try_recv() {
