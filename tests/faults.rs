@@ -97,13 +97,30 @@ async fn tracking(
     Instant::now()
 }
 
+/// How the drone was kept safe while a node was gone, and after how long.
+#[derive(Debug, Clone, Copy)]
+enum Safe {
+    /// The sim hovered (its command ran out, or the planner commanded hover).
+    Hovered(Duration),
+    /// The restarted planner's fresh commands took over before the old one ran out.
+    TakenOver(Duration),
+}
+
+impl Safe {
+    fn after(self) -> Duration {
+        match self {
+            Safe::Hovered(d) | Safe::TakenOver(d) => d,
+        }
+    }
+}
+
 /// What one fault measured.
 #[derive(Debug)]
 struct Figures {
     node: &'static str,
     restart: Duration,
     alive: Duration,
-    hover: Option<Duration>,
+    hover: Option<Safe>,
     resumed: Duration,
 }
 
@@ -183,7 +200,11 @@ async fn every_node_killed_mid_flight_is_restarted_and_the_drone_hovers_until_it
         tokio::time::sleep(Duration::from_secs(2)).await;
         let mark = out.mark();
         while states.try_recv().is_some() {}
-        while commands.try_recv().is_some() {}
+        // The newest tick the running planner has commanded: a restarted one counts from 0.
+        let mut newest_tick = 0;
+        while let Some(c) = commands.try_recv() {
+            newest_tick = newest_tick.max(c.message.tick);
+        }
         let killed = Instant::now();
         nix::sys::signal::kill(
             nix::unistd::Pid::from_raw(pids[node]),
@@ -192,10 +213,29 @@ async fn every_node_killed_mid_flight_is_restarted_and_the_drone_hovers_until_it
         .unwrap();
         let hover = match node {
             "planner" => {
-                let (at, _) = out
-                    .find(mark, &["[sim", "expired"], Duration::from_secs(5))
-                    .await;
-                Some(at - killed)
+                // Either the last command runs out and the sim hovers, or the restarted planner
+                // is back within the TTL and its fresh commands take over (no hover needed).
+                let deadline = Instant::now() + Duration::from_secs(5);
+                loop {
+                    let now = out.mark();
+                    if let Some((at, _)) = out.all[mark..now]
+                        .iter()
+                        .find(|(_, l)| l.contains("[sim") && l.contains("expired"))
+                    {
+                        break Some(Safe::Hovered(*at - killed));
+                    }
+                    if let Ok(Some(c)) =
+                        tokio::time::timeout(Duration::from_millis(20), commands.recv()).await
+                    {
+                        if c.message.tick < newest_tick {
+                            break Some(Safe::TakenOver(killed.elapsed()));
+                        }
+                    }
+                    assert!(
+                        Instant::now() < deadline,
+                        "neither hover nor a new planner in 5 s"
+                    );
+                }
             }
             "vision" => {
                 let (at, _) = out
@@ -205,7 +245,7 @@ async fn every_node_killed_mid_flight_is_restarted_and_the_drone_hovers_until_it
                         Duration::from_secs(5),
                     )
                     .await;
-                Some(at - killed)
+                Some(Safe::Hovered(at - killed))
             }
             _ => None,
         };
@@ -240,7 +280,7 @@ async fn every_node_killed_mid_flight_is_restarted_and_the_drone_hovers_until_it
     let stale_flown = refused("time-to-live");
     let superseded = refused("older than the one in force");
 
-    println!("node     restarted  alive    hover    tracking again");
+    println!("node     restarted  alive    safe (hover or new planner)  tracking again");
     for f in &figures {
         println!(
             "{:<8} {:>6.0} ms {:>6.0} ms {:>8} {:>6.0} ms",
@@ -248,7 +288,10 @@ async fn every_node_killed_mid_flight_is_restarted_and_the_drone_hovers_until_it
             f.restart.as_secs_f64() * 1e3,
             f.alive.as_secs_f64() * 1e3,
             f.hover
-                .map(|h| format!("{:.0} ms", h.as_secs_f64() * 1e3))
+                .map(|h| match h {
+                    Safe::Hovered(d) => format!("hover {:.0} ms", d.as_secs_f64() * 1e3),
+                    Safe::TakenOver(d) => format!("new planner {:.0} ms", d.as_secs_f64() * 1e3),
+                })
                 .unwrap_or_else(|| "–".into()),
             f.resumed.as_secs_f64() * 1e3
         );
@@ -269,12 +312,12 @@ async fn every_node_killed_mid_flight_is_restarted_and_the_drone_hovers_until_it
     let frame = Duration::from_millis(34);
     let tick = Duration::from_millis(250);
     assert!(
-        figures[0].hover.unwrap() <= ttl + frame + SLACK,
-        "hover {:?} after the planner died",
+        figures[0].hover.unwrap().after() <= ttl + frame + SLACK,
+        "safe only {:?} after the planner died",
         figures[0].hover
     );
     assert!(
-        figures[1].hover.unwrap() <= ttl + tick + SLACK,
+        matches!(figures[1].hover, Some(Safe::Hovered(d)) if d <= ttl + tick + SLACK),
         "hover {:?} after vision died",
         figures[1].hover
     );
