@@ -64,31 +64,25 @@ pub struct Hub {
 
 impl Hub {
     pub async fn start() -> Self {
-        let endpoint = format!("tcp/127.0.0.1:{}", free_port());
         let mut config = zenoh::Config::default();
         config.insert_json5("mode", r#""router""#).unwrap();
         config
             .insert_json5("scouting/multicast/enabled", "false")
             .unwrap();
-        config
-            .insert_json5(
-                "listen/endpoints",
-                &serde_json::to_string(&[&endpoint]).unwrap(),
-            )
-            .unwrap();
-        let session = zenoh::open(config).await.expect("hub opens");
-        Self {
-            endpoint,
-            session: Some(session),
-        }
+        Self::open(config).await
     }
 
     /// A router on a free loopback port from a Zenoh config file of `deploy/` (its listen
     /// endpoints replaced).
     pub async fn start_with_config(relative_path: &str) -> Self {
-        let endpoint = format!("tcp/127.0.0.1:{}", free_port());
-        let mut config = zenoh::Config::from_file(workspace_root().join(relative_path))
+        let config = zenoh::Config::from_file(workspace_root().join(relative_path))
             .unwrap_or_else(|e| panic!("{relative_path}: {e}"));
+        Self::open(config).await
+    }
+
+    /// Opens `config` as a router listening on a free loopback port.
+    async fn open(mut config: zenoh::Config) -> Self {
+        let endpoint = format!("tcp/127.0.0.1:{}", free_port());
         config
             .insert_json5(
                 "listen/endpoints",

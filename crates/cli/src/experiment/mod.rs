@@ -313,6 +313,22 @@ struct Timings {
     machine: String,
 }
 
+impl Timings {
+    /// The line the tables end with.
+    fn markdown(&self) -> String {
+        format!(
+            "\nTook {:.1} min on {} ({} flights, {} at a time): data {:.0} s, training {:.0} s, flights {:.0} s.\n",
+            self.total_s / 60.0,
+            self.machine,
+            self.flights,
+            self.jobs,
+            self.data_s,
+            self.training_s,
+            self.flights_s
+        )
+    }
+}
+
 fn machine() -> String {
     let cores = std::thread::available_parallelism().map_or(0, |n| n.get());
     let cpu = std::fs::read_to_string("/proc/cpuinfo")
@@ -568,16 +584,7 @@ async fn run_magnetic(args: &RunArgs) -> anyhow::Result<()> {
         figures::task_timeline(&out.join("magnetic-thumbnail.png"), f)?;
     }
     timings.total_s = started.elapsed().as_secs_f64();
-    let timing_md = format!(
-        "\nTook {:.1} min on {} ({} flights, {} at a time): data {:.0} s, training {:.0} s, flights {:.0} s.\n",
-        timings.total_s / 60.0,
-        timings.machine,
-        timings.flights,
-        timings.jobs,
-        timings.data_s,
-        timings.training_s,
-        timings.flights_s
-    );
+    let timing_md = timings.markdown();
     println!("{timing_md}");
     std::fs::write(out.join("table.md"), format!("{markdown}{timing_md}"))
         .context("writing table.md")?;
@@ -717,16 +724,7 @@ async fn run_table(which: TableKind, args: &RunArgs) -> anyhow::Result<()> {
     println!("{claims_md}");
     figures_for(&plan, &records, &out)?;
     timings.total_s = started.elapsed().as_secs_f64();
-    let timing_md = format!(
-        "\nTook {:.1} min on {} ({} flights, {} at a time): data {:.0} s, training {:.0} s, flights {:.0} s.\n",
-        timings.total_s / 60.0,
-        timings.machine,
-        timings.flights,
-        timings.jobs,
-        timings.data_s,
-        timings.training_s,
-        timings.flights_s
-    );
+    let timing_md = timings.markdown();
     println!("{timing_md}");
     std::fs::write(
         out.join("table.md"),
