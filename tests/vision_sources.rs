@@ -85,7 +85,13 @@ async fn vision_tracks_a_video_file_and_publishes_debug_frames() {
         FRAMES,
         "one observation per frame of the file"
     );
-    assert_eq!(annotated, FRAMES, "one debug frame per frame");
+    // Debug frames go out on a lossy publisher (a congested link drops them rather than
+    // delay tracking), and the file is read as fast as it decodes: one may be dropped now and
+    // then (44 of 45 once in the full suite). Most must arrive, none may be invented.
+    assert!(
+        annotated <= FRAMES && annotated >= FRAMES * 9 / 10,
+        "{annotated} debug frames for {FRAMES} frames"
+    );
     // The gate trusts the track from its 7th consistent frame on.
     assert!(observations[..6].iter().all(|o| !o.valid));
     assert!(
