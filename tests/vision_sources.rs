@@ -89,7 +89,7 @@ async fn vision_tracks_a_video_file_and_publishes_debug_frames() {
     // delay tracking), and the file is read as fast as it decodes: one may be dropped now and
     // then (44 of 45 once in the full suite). Most must arrive, none may be invented.
     assert!(
-        annotated <= FRAMES && annotated >= FRAMES * 9 / 10,
+        (FRAMES * 9 / 10..=FRAMES).contains(&annotated),
         "{annotated} debug frames for {FRAMES} frames"
     );
     // The gate trusts the track from its 7th consistent frame on.
