@@ -396,6 +396,26 @@ async fn the_planner_flies_on_when_the_adapter_dies_and_a_new_one_re_adapts() {
     );
 }
 
+/// Vision, the adapter and the latent planner (with `planner_args`) started by `start`, once
+/// all three are on the bus.
+async fn start_latent_nodes(
+    bus: &skyhook_bus::Bus,
+    drone: &skyhook_msgs::DroneId,
+    start: impl Fn(&str, &[&str]) -> NodeProcess,
+    planner_args: &[&str],
+) -> [NodeProcess; 3] {
+    let model_path = model().path.to_str().unwrap();
+    let vision = start("skyhook-vision", &[]);
+    let adapter = start("skyhook-adapter", &["--model", model_path, "--seed", "3"]);
+    let mut args = vec!["--controller", "latent", "--model", model_path];
+    args.extend_from_slice(planner_args);
+    let planner = start("skyhook-planner", &args);
+    for node in ["vision", "adapter", "planner"] {
+        wait_alive(bus, drone, node, Duration::from_secs(20)).await;
+    }
+    [vision, adapter, planner]
+}
+
 /// What a wall-clock flight under injected faults saw.
 struct LossyFlight {
     frames: usize,
@@ -408,7 +428,6 @@ struct LossyFlight {
 /// injection) given to every node.
 async fn fly_lossy(env: &[(&str, &str)]) -> LossyFlight {
     let _one_at_a_time = FLIGHTS.lock().await;
-    let model_path = model().path.to_str().unwrap();
     let hub = Hub::start().await;
     let drone = unique_drone("lossy");
     let bus = hub.join(&drone, ClockMode::Wall).await;
@@ -428,22 +447,8 @@ async fn fly_lossy(env: &[(&str, &str)]) -> LossyFlight {
     let start = |program: &str, args: &[&str]| {
         NodeProcess::start_with_env(program, args, env, &hub, &drone, ClockMode::Wall)
     };
-    let vision = start("skyhook-vision", &[]);
-    let adapter = start("skyhook-adapter", &["--model", model_path, "--seed", "3"]);
-    let planner = start(
-        "skyhook-planner",
-        &[
-            "--controller",
-            "latent",
-            "--model",
-            model_path,
-            "--path",
-            "circle",
-        ],
-    );
-    for node in ["vision", "adapter", "planner"] {
-        wait_alive(&bus, &drone, node, Duration::from_secs(20)).await;
-    }
+    let [vision, adapter, planner] =
+        start_latent_nodes(&bus, &drone, start, &["--path", "circle"]).await;
     let sim = start("skyhook-sim", &["--cable-length-m", &cable, "--seed", "21"]);
     let mut flight = LossyFlight {
         frames: 0,
@@ -531,7 +536,6 @@ async fn the_latent_controller_keeps_the_payload_in_view_when_30_percent_is_lost
 /// (fault injection) given to every node, the sim included: (frames, frames out of view).
 async fn fly_lossy_in_sim_time(env: &[(&str, &str)], ticks: u64) -> (usize, usize) {
     let _one_at_a_time = FLIGHTS.lock().await;
-    let model_path = model().path.to_str().unwrap();
     let hub = Hub::start().await;
     let drone = unique_drone("lossy-sim");
     let bus = hub.join(&drone, ClockMode::Sim).await;
@@ -542,22 +546,8 @@ async fn fly_lossy_in_sim_time(env: &[(&str, &str)], ticks: u64) -> (usize, usiz
     let start = |program: &str, args: &[&str]| {
         NodeProcess::start_with_env(program, args, env, &hub, &drone, ClockMode::Sim)
     };
-    let vision = start("skyhook-vision", &[]);
-    let adapter = start("skyhook-adapter", &["--model", model_path, "--seed", "3"]);
-    let planner = start(
-        "skyhook-planner",
-        &[
-            "--controller",
-            "latent",
-            "--model",
-            model_path,
-            "--seed",
-            "21",
-        ],
-    );
-    for node in ["vision", "adapter", "planner"] {
-        wait_alive(&bus, &drone, node, Duration::from_secs(20)).await;
-    }
+    let [vision, adapter, planner] =
+        start_latent_nodes(&bus, &drone, start, &["--seed", "21"]).await;
     let (cable, ticks) = (CABLE_M.to_string(), ticks.to_string());
     let mut sim = start(
         "skyhook-sim",

@@ -416,14 +416,7 @@ async fn run_magnetic(args: &RunArgs) -> anyhow::Result<()> {
     if let Some(methods) = &args.methods {
         plan.methods = methods.clone();
     }
-    anyhow::ensure!(plan.trials >= 1, "--trials must be at least 1");
-    let out = args
-        .out
-        .clone()
-        .unwrap_or_else(|| PathBuf::from("results").join(&plan.name));
-    let flights_dir = out.join("flights");
-    std::fs::create_dir_all(&flights_dir)
-        .with_context(|| format!("creating {}", flights_dir.display()))?;
+    let (out, flights_dir) = output_dirs(&plan, args)?;
     // The sim reads the scenario from a file: the one this binary was built with.
     let scenario_file = out.join("pickup.toml");
     std::fs::write(&scenario_file, scenario_text)
@@ -613,6 +606,20 @@ async fn run_magnetic(args: &RunArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// The run's output directory (`--out`, or results/<name>) and its `flights/`, created; checks
+/// the trial count first.
+fn output_dirs(plan: &Plan, args: &RunArgs) -> anyhow::Result<(PathBuf, PathBuf)> {
+    anyhow::ensure!(plan.trials >= 1, "--trials must be at least 1");
+    let out = args
+        .out
+        .clone()
+        .unwrap_or_else(|| PathBuf::from("results").join(&plan.name));
+    let flights_dir = out.join("flights");
+    std::fs::create_dir_all(&flights_dir)
+        .with_context(|| format!("creating {}", flights_dir.display()))?;
+    Ok((out, flights_dir))
+}
+
 /// Copies a run's table and figures to `--publish`.
 fn publish(args: &RunArgs, out: &Path) -> anyhow::Result<()> {
     let Some(publish) = &args.publish else {
@@ -644,14 +651,7 @@ async fn run_table(which: TableKind, args: &RunArgs) -> anyhow::Result<()> {
         plan.courses
             .retain(|c| c.shape().is_some_and(|s| paths.contains(&s)));
     }
-    anyhow::ensure!(plan.trials >= 1, "--trials must be at least 1");
-    let out = args
-        .out
-        .clone()
-        .unwrap_or_else(|| PathBuf::from("results").join(&plan.name));
-    let flights_dir = out.join("flights");
-    std::fs::create_dir_all(&flights_dir)
-        .with_context(|| format!("creating {}", flights_dir.display()))?;
+    let (out, flights_dir) = output_dirs(&plan, args)?;
     let mut timings = Timings {
         jobs: args.jobs.max(1),
         machine: machine(),
