@@ -112,6 +112,11 @@ enum AdapterFate {
         tick: u64,
         restart_after: u64,
     },
+    /// SIGSTOPped (frozen) once a posterior behind this tick arrives, continued `ticks` later.
+    FrozenAt {
+        tick: u64,
+        thaw_after: u64,
+    },
 }
 
 /// The planner's controller for a flight.
@@ -213,14 +218,17 @@ async fn fly(seed: u64, pilot: Pilot, fate: AdapterFate) -> Flight {
             }
             Some(p) = posteriors.recv() => {
                 let p = p.message;
+                if let AdapterFate::FrozenAt { tick, thaw_after } = fate {
+                    if p.tick >= tick && restart_at.is_none() {
+                        let a = adapter.as_ref().unwrap();
+                        signal(a, nix::sys::signal::Signal::SIGSTOP);
+                        restart_at = Some(tick + thaw_after);
+                    }
+                }
                 if let AdapterFate::KilledAt { tick, restart_after } = fate {
                     if p.tick >= tick && restart_at.is_none() {
                         if let Some(a) = adapter.take() {
-                            nix::sys::signal::kill(
-                                nix::unistd::Pid::from_raw(a.pid() as i32),
-                                nix::sys::signal::Signal::SIGKILL,
-                            )
-                            .unwrap();
+                            signal(&a, nix::sys::signal::Signal::SIGKILL);
                             drop(a);
                             restart_at = Some(tick + restart_after);
                         }
@@ -232,6 +240,10 @@ async fn fly(seed: u64, pilot: Pilot, fate: AdapterFate) -> Flight {
                 let t = t.message;
                 flight.states.insert(t.tick, t.state);
                 flight.states.insert(t.tick + 1, t.next_state);
+                if matches!(fate, AdapterFate::FrozenAt { .. }) && restart_at.is_some_and(|at| t.tick >= at) {
+                    restart_at = Some(u64::MAX);
+                    signal(adapter.as_ref().unwrap(), nix::sys::signal::Signal::SIGCONT);
+                }
                 if restart_at.is_some_and(|at| t.tick >= at) && adapter.is_none() {
                     restart_at = Some(u64::MAX);
                     adapter = Some(NodeProcess::start(
@@ -270,6 +282,10 @@ async fn fly(seed: u64, pilot: Pilot, fate: AdapterFate) -> Flight {
     bus.close().await;
     hub.close().await;
     flight
+}
+
+fn signal(node: &NodeProcess, signal: nix::sys::signal::Signal) {
+    nix::sys::signal::kill(nix::unistd::Pid::from_raw(node.pid() as i32), signal).unwrap();
 }
 
 fn mean_of(posteriors: &[LatentPosterior]) -> Vec<f64> {
@@ -389,6 +405,56 @@ async fn the_planner_flies_on_when_the_adapter_dies_and_a_new_one_re_adapts() {
         again.mean[0]
     );
     // The payload stayed in view through it all: most ticks have a state.
+    assert!(
+        flight.states.len() as u64 > TICKS * 3 / 4,
+        "{} of {TICKS} ticks observed",
+        flight.states.len()
+    );
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_planner_flies_on_the_last_posterior_while_the_adapter_is_frozen() {
+    let flight = fly(
+        13,
+        Pilot::Adapted,
+        AdapterFate::FrozenAt {
+            tick: 80,
+            thaw_after: 20,
+        },
+    )
+    .await;
+    assert!(
+        flight.commands as u64 >= TICKS,
+        "a command for every tick: {} of {TICKS}",
+        flight.commands
+    );
+    assert!(
+        flight.planner_log.contains("flying on the last one"),
+        "the planner noticed the silent adapter"
+    );
+    // Thawed, the same adapter carries on from where it was (its step count keeps rising:
+    // nothing was reset) and catches up with the transitions sent meanwhile.
+    assert!(
+        flight
+            .posteriors
+            .windows(2)
+            .all(|w| w[1].steps >= w[0].steps),
+        "one adapter throughout, never reset"
+    );
+    let frozen_at = flight.posteriors.iter().position(|p| p.tick >= 80).unwrap();
+    let last = flight.posteriors.last().unwrap();
+    assert!(
+        last.tick >= 80 + 20 && flight.posteriors.len() > frozen_at + 20,
+        "the thawed adapter caught up: last posterior behind tick {}, {} after the freeze",
+        last.tick,
+        flight.posteriors.len() - frozen_at
+    );
+    let m = model();
+    assert!(
+        (last.mean[0] - m.mu30).abs() < (last.mean[0] - m.mu18).abs(),
+        "still adapted to the 30 cm task: μ {:.2}",
+        last.mean[0]
+    );
     assert!(
         flight.states.len() as u64 > TICKS * 3 / 4,
         "{} of {TICKS} ticks observed",
@@ -589,16 +655,27 @@ async fn fly_lossy_in_sim_time(env: &[(&str, &str)], ticks: u64) -> (usize, usiz
     (frames, out)
 }
 
+/// 80 ticks (20 s) of the latent controller on the circle in simulation time, with `drop` of
+/// every node's input lost (the sim's too), stay in view: the lockstep turns ask again for
+/// what was lost (docs/RELIABILITY.md).
+async fn stays_in_view_in_sim_time(what: &str, drop: &str) {
+    let started = std::time::Instant::now();
+    let (frames, out) = fly_lossy_in_sim_time(&[("SKYHOOK_FAULT_DROP", drop)], 80).await;
+    println!(
+        "sim time, {what}: {frames} frames, {out} out of view, {:.0} s of wall time",
+        started.elapsed().as_secs_f64()
+    );
+    // 8 frames a tick, resends on top.
+    assert!(frames >= 80 * 8, "{what}: {frames} frames");
+    assert_eq!(out, 0, "{what}: the payload left the view");
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-#[ignore = "being measured: message loss in simulation time (docs/RELIABILITY.md)"]
-async fn in_simulation_time_the_payload_stays_in_view_with_messages_lost() {
-    for (what, drop) in [("10% lost", "0.1"), ("30% lost", "0.3")] {
-        let started = std::time::Instant::now();
-        let (frames, out) = fly_lossy_in_sim_time(&[("SKYHOOK_FAULT_DROP", drop)], 80).await;
-        println!(
-            "sim time, {what}: {frames} frames, {out} out of view, {:.0} s of wall time",
-            started.elapsed().as_secs_f64()
-        );
-        assert_eq!(out, 0, "{what}: the payload left the view");
-    }
+async fn in_simulation_time_the_payload_stays_in_view_when_10_percent_is_lost() {
+    stays_in_view_in_sim_time("10% lost", "0.1").await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn in_simulation_time_the_payload_stays_in_view_when_30_percent_is_lost() {
+    stays_in_view_in_sim_time("30% lost", "0.3").await;
 }

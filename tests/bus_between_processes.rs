@@ -96,3 +96,83 @@ async fn sim_and_vision_processes_exchange_frames_and_observations() {
     bus.close().await;
     hub.close().await;
 }
+
+/// A `Latest` reader keeps the newest message by its stamp: one delayed past a later one (as
+/// a lossy, reordering link delivers them) does not replace it, and is counted.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_latest_reader_is_not_set_back_by_a_late_older_message() {
+    use skyhook_msgs::keys::CMD_VEL;
+    use skyhook_msgs::{Header, Stamp, Velocity3, VelocityCommand};
+    let hub = Hub::start().await;
+    let drone = unique_drone("latest");
+    let receiver = hub.join(&drone, ClockMode::Wall).await;
+    let sender = hub.join(&drone, ClockMode::Wall).await;
+    let mut latest = receiver
+        .subscriber(CMD_VEL, Delivery::Latest)
+        .await
+        .unwrap();
+    let publisher = sender.publisher(CMD_VEL).await.unwrap();
+    assert!(
+        publisher
+            .wait_for_subscribers(Duration::from_secs(10))
+            .await
+    );
+    let command = |tick: u64| VelocityCommand {
+        header: Header::default(),
+        tick,
+        velocity: Velocity3::ZERO,
+        yaw_rate_radps: 0.0,
+        ttl_ms: 500,
+    };
+    let now = skyhook_bus::unix_time_ns();
+    let at = |offset_ms: i64| Stamp {
+        wall_time_ns: (now as i64 + offset_ms * 1_000_000) as u64,
+        sim_time_ns: 0,
+    };
+    // Sent in the order 1, 0 (0 stamped 100 ms earlier: a late one), then 2 stamped 10 s
+    // earlier still (beyond the reorder window: a new stream, taken), then 3.
+    publisher.publish_stamped(command(1), at(0)).await.unwrap();
+    publisher
+        .publish_stamped(command(0), at(-100))
+        .await
+        .unwrap();
+    let newest = latest.recv_timeout(Duration::from_secs(5)).await.unwrap();
+    // Let the late one arrive (it is dropped in the callback, so `recv` would not see it).
+    let deadline = tokio::time::Instant::now() + Duration::from_secs(5);
+    while latest.stats().superseded() < 1 && tokio::time::Instant::now() < deadline {
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+    assert_eq!(newest.message.tick, 1);
+    assert_eq!(latest.stats().superseded(), 1, "the late one was refused");
+    assert_eq!(latest.latest().unwrap().message.tick, 1);
+    publisher
+        .publish_stamped(command(2), at(-10_000))
+        .await
+        .unwrap();
+    assert_eq!(
+        latest
+            .recv_timeout(Duration::from_secs(5))
+            .await
+            .unwrap()
+            .message
+            .tick,
+        2
+    );
+    publisher
+        .publish_stamped(command(3), at(-9_990))
+        .await
+        .unwrap();
+    assert_eq!(
+        latest
+            .recv_timeout(Duration::from_secs(5))
+            .await
+            .unwrap()
+            .message
+            .tick,
+        3
+    );
+    assert_eq!(latest.stats().superseded(), 1);
+    sender.close().await;
+    receiver.close().await;
+    hub.close().await;
+}

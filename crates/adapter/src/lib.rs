@@ -8,7 +8,8 @@
 //!   publishes the result, so the posterior goes out at the publishing rate (4 Hz by default)
 //!   whether or not the planner is listening.
 //! - Simulation time: after each transition, a fixed number of steps with a seed derived from
-//!   the tick, then a publication, so an episode is reproducible.
+//!   the tick, then a publication, so an episode is reproducible. A transition seen again (the
+//!   planner asking, after a lost message) is answered with the posterior as it stands.
 //!
 //! A round whose posterior is not finite, strays beyond [`MAX_ABS_MEAN`] or lowers the ELBO
 //! by more than `divergence_nats` per transition (estimated for both posteriors on the same
@@ -290,6 +291,10 @@ pub async fn run(
             // and before transition t. A flush publishes nothing here: the planner waits for
             // the posterior of each transition, and an extra one would race it.
             let mut pending: std::collections::VecDeque<PhaseEvent> = Default::default();
+            // The last transition again is the planner asking (its posterior was lost, or the
+            // transition seemed to be): answer with the posterior as it stands, without
+            // another round or a second copy of the data.
+            let mut last_taken: Option<u64> = None;
             loop {
                 tokio::select! {
                     biased;
@@ -303,6 +308,12 @@ pub async fn run(
                     t = transitions.recv() => {
                         let Some(t) = t else { break Ok(()) };
                         let tick = t.message.tick;
+                        if last_taken == Some(tick) {
+                            tracing::debug!(tick, "a transition seen before: publishing the posterior again");
+                            publish(&publisher, &adapter).await?;
+                            continue;
+                        }
+                        last_taken = Some(tick);
                         flush_due(&mut adapter, &mut pending, tick);
                         adapter.push(t.message);
                         let seed = options.inference.seed ^ tick.wrapping_mul(0x9e37_79b9_7f4a_7c15);

@@ -8,11 +8,13 @@
 
 pub mod clock;
 pub mod fault;
+pub mod lockstep;
 pub mod node;
 pub mod staleness;
 mod typed;
 
 pub use clock::{unix_time_ns, Clock, ClockMode};
+pub use lockstep::ResendTimer;
 pub use node::{init_tracing, shutdown_signal, Bus, BusArgs, BusError, ClockRole};
 pub use staleness::{CommandGate, Rejected};
 pub use typed::{Delivery, Publisher, Received, SubscriberStats, TypedSubscriber};

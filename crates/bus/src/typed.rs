@@ -19,11 +19,26 @@ pub enum Delivery {
     /// counted (a slow reader never blocks Zenoh's own threads).
     Fifo { capacity: usize },
     /// Only the newest message is kept: for "freshest state" readers such as a 4 Hz planner.
+    /// Newest by the sender's stamp: a message that arrives late, after one stamped later
+    /// (delayed, reordered), does not replace it and is counted in
+    /// [`SubscriberStats::superseded`]. One stamped more than [`REORDER_WINDOW`] earlier is
+    /// taken as a new stream (a replay started over, a sender whose clock was reset).
     Latest,
 }
 
 impl Delivery {
     pub const FIFO: Delivery = Delivery::Fifo { capacity: 1024 };
+}
+
+/// How much earlier than the newest message a late one may be stamped and still be refused by
+/// a [`Delivery::Latest`] reader.
+pub const REORDER_WINDOW: Duration = Duration::from_secs(2);
+
+/// Whether a message stamped `incoming` should replace the newest one held, stamped `held`
+/// (wall time, ns): not if it is older by less than the reorder window.
+fn replaces(held: Stamp, incoming: Stamp) -> bool {
+    let behind_ns = i128::from(held.wall_time_ns) - i128::from(incoming.wall_time_ns);
+    behind_ns <= 0 || behind_ns > REORDER_WINDOW.as_nanos() as i128
 }
 
 /// A decoded, validated message and the key it came on.
@@ -40,6 +55,7 @@ pub struct SubscriberStats {
     rejected: AtomicU64,
     overflowed: AtomicU64,
     injected_drops: AtomicU64,
+    superseded: AtomicU64,
     warned: Mutex<Option<(Instant, u64)>>,
 }
 
@@ -62,6 +78,12 @@ impl SubscriberStats {
     /// Valid messages dropped on purpose by fault injection ([`crate::fault`]).
     pub fn injected_drops(&self) -> u64 {
         self.injected_drops.load(Ordering::Relaxed)
+    }
+
+    /// Messages a [`Delivery::Latest`] reader did not keep because a later-stamped one had
+    /// already arrived.
+    pub fn superseded(&self) -> u64 {
+        self.superseded.load(Ordering::Relaxed)
     }
 
     fn reject(&self, key: &str, reason: &dyn std::fmt::Display) {
@@ -216,9 +238,20 @@ impl<T: Message> TypedSubscriber<T> {
                 (Queue::Fifo(rx), Box::new(push))
             }
             Delivery::Latest => {
-                let (tx, rx) = watch::channel(None);
+                let (tx, rx) = watch::channel(None::<Received<T>>);
+                let stats = stats.clone();
                 let push = move |r: Received<T>| {
-                    tx.send_replace(Some(r));
+                    tx.send_if_modified(|held| {
+                        let keep = held.as_ref().is_none_or(|h| {
+                            replaces(h.message.header().stamp, r.message.header().stamp)
+                        });
+                        if keep {
+                            *held = Some(r);
+                        } else {
+                            stats.superseded.fetch_add(1, Ordering::Relaxed);
+                        }
+                        keep
+                    });
                 };
                 (Queue::Latest(rx), Box::new(push))
             }

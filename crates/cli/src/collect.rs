@@ -162,6 +162,7 @@ pub async fn run(args: CollectArgs) -> anyhow::Result<()> {
         .progress_chars("=> "),
     );
     let mut last = Instant::now();
+    let mut last_tick = None;
     let outcome: anyhow::Result<()> = async {
         loop {
             tokio::select! {
@@ -170,8 +171,12 @@ pub async fn run(args: CollectArgs) -> anyhow::Result<()> {
                     return Ok(());
                 }
                 received = transitions.recv_timeout(Duration::from_millis(500)) => match received {
+                    // The same transition again is a planner asking its adapter to answer
+                    // (simulation time, a message lost): the data already has it.
+                    Some(r) if last_tick == Some(r.message.tick) => last = Instant::now(),
                     Some(r) => {
                         let t = r.message;
+                        last_tick = Some(t.tick);
                         writer.push_transition(t.tick, t.state.to_array(), t.action.to_array(), t.next_state.to_array())?;
                         last = Instant::now();
                         bar.set_position(t.tick + 2);

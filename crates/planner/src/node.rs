@@ -17,7 +17,9 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use anyhow::Context;
-use skyhook_bus::{unix_time_ns, Bus, ClockMode, Delivery, Publisher, TypedSubscriber};
+use skyhook_bus::{
+    unix_time_ns, Bus, ClockMode, Delivery, Publisher, ResendTimer, TypedSubscriber,
+};
 use skyhook_model::{DynamicsModel, Posterior};
 use skyhook_msgs::keys::{
     CLOCK, CMD_FLIGHT, CMD_VEL, PHASE, POSTERIOR, REFERENCE, REFERENCE_SET, SIM_TRUTH, STATE,
@@ -633,6 +635,18 @@ struct Inputs {
     /// False once a simulation-time tick waited for the adapter in vain; true again when it
     /// publishes. While false, ticks fly on the last posterior without waiting.
     adapter_answering: bool,
+    /// Simulation time: the newest transition sent, whose posterior the next plan waits for.
+    pending: Option<PendingTransition>,
+    /// Simulation time: when to send the pending transition again (a message may be lost).
+    posterior_resend: ResendTimer,
+}
+
+/// A transition sent for the adapter, not yet answered by a posterior that includes it.
+struct PendingTransition {
+    message: Transition,
+    stamp: Stamp,
+    sent_wall_ns: u64,
+    answered: bool,
 }
 
 impl Inputs {
@@ -640,7 +654,12 @@ impl Inputs {
     fn drain(&mut self, planner: &mut Planner, tick: u64) -> bool {
         if let Some(posteriors) = &mut self.posteriors {
             while let Some(p) = posteriors.try_recv() {
-                planner.set_posterior(&p.message);
+                take_posterior(
+                    planner,
+                    &mut self.pending,
+                    &mut self.posterior_resend,
+                    &p.message,
+                );
                 self.adapter_answering = true;
             }
         }
@@ -659,22 +678,46 @@ impl Inputs {
 
     /// Simulation time: waits (at most `POSTERIOR_WAIT` of wall time) for the posterior that
     /// includes the transition sent at the previous tick, so an episode does not depend on
-    /// how fast the adapter ran. A silent adapter is waited for once, then flown without.
-    async fn await_posterior(&mut self, planner: &mut Planner, expected_tick: u64) {
-        let Some(posteriors) = &mut self.posteriors else {
-            return;
+    /// how fast the adapter ran. The transition is sent again while no answer comes (it, or
+    /// the posterior, may have been lost; the adapter answers a repeat with its posterior). A
+    /// silent adapter is waited for once, then flown without.
+    async fn await_posterior(&mut self, planner: &mut Planner, io: &Io) -> anyhow::Result<()> {
+        let (Some(posteriors), Some(pending)) = (&mut self.posteriors, &self.pending) else {
+            return Ok(());
         };
+        let expected_tick = pending.message.tick;
         if !self.adapter_answering || planner.posterior_tick() >= Some(expected_tick) {
-            return;
+            return Ok(());
         }
-        let deadline = tokio::time::Instant::now() + POSTERIOR_WAIT;
+        let now = tokio::time::Instant::now();
+        let give_up = now + POSTERIOR_WAIT;
+        let since_sent = Duration::from_nanos(unix_time_ns().saturating_sub(pending.sent_wall_ns));
+        let mut ask_again = now + self.posterior_resend.interval().saturating_sub(since_sent);
         loop {
-            match tokio::time::timeout_at(deadline, posteriors.recv()).await {
+            let until = ask_again.min(give_up);
+            match tokio::time::timeout_at(until, posteriors.recv()).await {
                 Ok(Some(p)) => {
-                    planner.set_posterior(&p.message);
+                    take_posterior(
+                        planner,
+                        &mut self.pending,
+                        &mut self.posterior_resend,
+                        &p.message,
+                    );
                     if p.message.tick >= expected_tick {
-                        return;
+                        return Ok(());
                     }
+                }
+                Err(_) if until < give_up => {
+                    if let Some(pending) = &self.pending {
+                        tracing::debug!(
+                            tick = expected_tick,
+                            "no posterior yet: sending the transition again"
+                        );
+                        io.transitions
+                            .publish_stamped(pending.message.clone(), pending.stamp)
+                            .await?;
+                    }
+                    ask_again = tokio::time::Instant::now() + self.posterior_resend.interval();
                 }
                 _ => {
                     tracing::warn!(
@@ -682,7 +725,7 @@ impl Inputs {
                         "no posterior from the adapter: flying on the last one"
                     );
                     self.adapter_answering = false;
-                    return;
+                    return Ok(());
                 }
             }
         }
@@ -707,8 +750,34 @@ impl Inputs {
     }
 }
 
+/// Takes in a posterior; the first that includes the pending transition tells how long the
+/// adapter takes to answer (both stamps are wall time on this host's clock in a lockstep run).
+fn take_posterior(
+    planner: &mut Planner,
+    pending: &mut Option<PendingTransition>,
+    resend: &mut ResendTimer,
+    posterior: &LatentPosterior,
+) {
+    planner.set_posterior(posterior);
+    if let Some(p) = pending
+        .as_mut()
+        .filter(|p| !p.answered && posterior.tick >= p.message.tick)
+    {
+        p.answered = true;
+        let after_ns = posterior
+            .header
+            .stamp
+            .wall_time_ns
+            .saturating_sub(p.sent_wall_ns);
+        resend.answered(Duration::from_nanos(after_ns));
+    }
+}
+
 /// How long, in wall time, a simulation-time tick waits for the adapter's posterior.
 const POSTERIOR_WAIT: Duration = Duration::from_millis(1000);
+/// The pending transition is sent again after a few typical answer times, between these.
+const POSTERIOR_RESEND_FLOOR: Duration = Duration::from_millis(100);
+const POSTERIOR_RESEND_CEILING: Duration = Duration::from_millis(500);
 
 pub async fn run(
     bus: Bus,
@@ -766,6 +835,8 @@ pub async fn run(
             None
         },
         adapter_answering: true,
+        pending: None,
+        posterior_resend: ResendTimer::new(POSTERIOR_RESEND_FLOOR, POSTERIOR_RESEND_CEILING),
     };
     let result = match mode {
         ClockMode::Wall => {
@@ -843,8 +914,6 @@ async fn run_lockstep(
 ) -> anyhow::Result<()> {
     let mut answered: Option<(u64, Velocity3)> = None;
     let mut reference_sent = false;
-    // Tick of the newest transition sent, which the next plan's posterior should include.
-    let mut transition_sent: Option<u64> = None;
     while let Some(r) = clock.recv().await {
         let tick = r.message.tick;
         let t_k = r.message.header.stamp.sim_time_ns;
@@ -876,20 +945,24 @@ async fn run_lockstep(
                 break;
             }
         }
-        if let Some(expected) = transition_sent {
-            inputs.await_posterior(&mut planner, expected).await;
-        }
+        inputs.await_posterior(&mut planner, io).await?;
         if planner.needs_truth() {
             let truth = inputs.truth_at(t_k, deadline).await;
             planner.set_truth(truth);
         }
         let fresh = observation.filter(|o| o.valid).map(|o| o.state);
         let decision = planner.decide(tick, fresh);
-        if let Some(t) = &decision.transition {
-            transition_sent = Some(t.tick);
-        }
+        let transition = decision.transition.clone();
         let velocity = decision.velocity;
         io.send_decision(&planner, tick, decision, stamp).await?;
+        if let Some(message) = transition {
+            inputs.pending = Some(PendingTransition {
+                message,
+                stamp,
+                sent_wall_ns: unix_time_ns(),
+                answered: false,
+            });
+        }
         answered = Some((tick, velocity));
     }
     Ok(())

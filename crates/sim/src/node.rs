@@ -9,14 +9,16 @@
 //! then it flies [t_k, t_k+1) with that command, publishing the frames in between. The camera is
 //! triggered on a grid aligned with the ticks, `round(rate × period)` frames per tick (8 at
 //! 30 Hz and 4 Hz, so 32 frames/s of simulated time), so the frame at t_k exists exactly. If no
-//! command comes within a second of wall time, the tick's frame and clock are published again
-//! (a node that joined late, or restarted, catches up); after `command_timeout` the episode
-//! fails loudly.
+//! command comes within a few typical answer times (0.1–1 s of wall time,
+//! [`skyhook_bus::lockstep`]), the tick's frame and clock are published again: a message lost
+//! on the way, or a node that joined late or restarted, is caught up, and vision and the
+//! planner answer a repeat with what they already worked out. After `command_timeout` the
+//! episode fails loudly.
 
 use std::time::Duration;
 
 use anyhow::{bail, Context};
-use skyhook_bus::{Bus, CommandGate, Delivery, Publisher};
+use skyhook_bus::{Bus, CommandGate, Delivery, Publisher, ResendTimer};
 use skyhook_msgs::keys::{CAMERA_FRAME, CLOCK, CMD_FLIGHT, CMD_VEL, PHASE, SIM_TRUTH, TELEMETRY};
 use skyhook_msgs::*;
 
@@ -53,8 +55,11 @@ impl Default for SimNodeOptions {
 const FLIGHT_TIME_S: f64 = 13.0 * 60.0;
 /// Telemetry rate, like the Tello's state stream.
 const TELEMETRY_PERIOD_S: f64 = 0.1;
-/// Time-to-live of the simulation clock's own lockstep resend.
-const RESEND_AFTER: Duration = Duration::from_secs(1);
+/// Simulation time: a tick's frame and clock are published again when its command has not come
+/// within a few typical answer times ([`ResendTimer`]), never sooner than this...
+const RESEND_FLOOR: Duration = Duration::from_millis(100);
+/// ...nor later than this (the wait before the first answers, while nodes load their models).
+const RESEND_CEILING: Duration = Duration::from_secs(1);
 
 struct Outputs {
     frame: Publisher<CameraFrame>,
@@ -72,6 +77,8 @@ pub struct SimNode {
     commands: skyhook_bus::TypedSubscriber<VelocityCommand>,
     flight: skyhook_bus::TypedSubscriber<FlightCommand>,
     gate: CommandGate,
+    /// When to resend a tick's frame and clock (simulation time).
+    resend: ResendTimer,
     /// Whether a live velocity command was in force at the last frame (wall clock).
     commanded: bool,
     options: SimNodeOptions,
@@ -160,6 +167,7 @@ impl SimNode {
             commands,
             flight,
             gate: CommandGate::new(),
+            resend: ResendTimer::new(RESEND_FLOOR, RESEND_CEILING),
             commanded: false,
             options,
             control_period_s,
@@ -297,9 +305,10 @@ impl SimNode {
         let started = std::time::Instant::now();
         loop {
             tokio::select! {
-                received = self.commands.recv_timeout(RESEND_AFTER) => {
+                received = self.commands.recv_timeout(self.resend.interval()) => {
                     match received {
                         Some(r) if r.message.tick == tick => {
+                            self.resend.answered(started.elapsed());
                             return match self.gate.offer(r.message, &clock) {
                                 Ok(()) => Ok(self.gate.velocity(&clock)),
                                 Err(e) => {

@@ -143,6 +143,11 @@ pub async fn run(
     tokio::pin!(shutdown);
     let mut tracked = 0u64;
     let mut untrackable = 0u64;
+    // The stamp of the last frame tracked and what was published for it: in simulation time
+    // the sim publishes a tick's frame again when its command is late (a message may have been
+    // lost), and the repeat is answered with the same observation, not tracked a second time
+    // (the track's consistency count would then depend on how often frames were resent).
+    let mut last: Option<(skyhook_msgs::Stamp, PayloadObservation)> = None;
     loop {
         let frame = tokio::select! {
             f = async { bus_frames.as_mut().expect("bus source").recv().await }, if bus_frames.is_some() => match f {
@@ -155,6 +160,28 @@ pub async fn run(
             },
             _ = &mut shutdown => break,
         };
+        // In simulation time the observation belongs to the frame's instant; in wall-clock
+        // mode it is stamped when it was made (its age is frame_stamp's).
+        let made_now = || match clock.mode() {
+            skyhook_bus::ClockMode::Sim => skyhook_msgs::Stamp {
+                wall_time_ns: skyhook_bus::unix_time_ns(),
+                sim_time_ns: frame.header.stamp.sim_time_ns,
+            },
+            skyhook_bus::ClockMode::Wall => clock.stamp(),
+        };
+        if let Some((_, observation)) = last
+            .as_ref()
+            .filter(|(seen, _)| *seen == frame.header.stamp)
+        {
+            tracing::debug!(
+                tick = frame.tick,
+                "a repeated frame: publishing its observation again"
+            );
+            state
+                .publish_stamped(observation.clone(), made_now())
+                .await?;
+            continue;
+        }
         let mat = frame_as_mat(&frame);
         let (observation, gated, error) = pipeline.process(&frame, mat.as_ref());
         if let Some(e) = error {
@@ -168,16 +195,8 @@ pub async fn run(
                 );
             }
         }
-        // In simulation time the observation belongs to the frame's instant; in wall-clock
-        // mode it is stamped when it was made (its age is frame_stamp's).
-        let stamp = match clock.mode() {
-            skyhook_bus::ClockMode::Sim => skyhook_msgs::Stamp {
-                wall_time_ns: skyhook_bus::unix_time_ns(),
-                sim_time_ns: frame.header.stamp.sim_time_ns,
-            },
-            skyhook_bus::ClockMode::Wall => clock.stamp(),
-        };
-        state.publish_stamped(observation, stamp).await?;
+        last = Some((frame.header.stamp, observation.clone()));
+        state.publish_stamped(observation, made_now()).await?;
         if let (Some(debug), Ok(mat)) = (&debug, &mat) {
             let annotated = annotate(mat, &gated)?;
             debug
