@@ -1,7 +1,10 @@
-//! The access-controlled profile (`deploy/zenoh/secure/`): a publisher without the right to
-//! command the drone is not obeyed, one with the planner's identity is; telemetry from anyone
-//! but the bridge's identity never reaches a subscriber.
+//! The access-controlled profile (`deploy/zenoh/secure/`): every session is a TLS client of a
+//! hub that checks client certificates; a publisher without the right to command the drone is
+//! not obeyed, one with the planner's certificate is; telemetry from anyone but the bridge's
+//! certificate never reaches a subscriber; a client without a certificate of the profile's CA
+//! (none, or a self-made one claiming to be the planner) cannot join at all.
 
+use std::path::Path;
 use std::time::Duration;
 
 use skyhook_bus::{Bus, BusArgs, ClockMode, ClockRole, Delivery};
@@ -9,13 +12,29 @@ use skyhook_integration_tests::*;
 use skyhook_msgs::keys::{CMD_VEL, SIM_TRUTH, TELEMETRY};
 use skyhook_msgs::*;
 
-/// A session of the secure profile with the identity of `config` (node, planner or bridge).
-async fn join(hub: &Hub, drone: &DroneId, config: &str, name: &str) -> Bus {
+/// The secure profile's session config of `identity` (node, planner or bridge).
+fn secure_config(identity: &str) -> std::path::PathBuf {
+    workspace_root().join(format!("deploy/zenoh/secure/{identity}.json5"))
+}
+
+/// Opens a session with the Zenoh config at `config`.
+async fn try_join(hub: &Hub, drone: &DroneId, config: &Path, name: &str) -> Result<Bus, String> {
     let args = BusArgs {
-        zenoh_config: Some(workspace_root().join(format!("deploy/zenoh/secure/{config}.json5"))),
+        zenoh_config: Some(config.to_owned()),
         ..BusArgs::connecting_to(drone.clone(), &hub.endpoint, ClockMode::Wall)
     };
-    Bus::open(&args, name, ClockRole::Follower)
+    tokio::time::timeout(
+        Duration::from_secs(15),
+        Bus::open(&args, name, ClockRole::Follower),
+    )
+    .await
+    .map_err(|_| "no answer in 15 s".to_owned())?
+    .map_err(|e| format!("{e:#}"))
+}
+
+/// A session of the secure profile with the certificate of `identity`.
+async fn join(hub: &Hub, drone: &DroneId, identity: &str, name: &str) -> Bus {
+    try_join(hub, drone, &secure_config(identity), name)
         .await
         .unwrap_or_else(|e| panic!("{name} joins: {e}"))
 }
@@ -61,10 +80,7 @@ async fn only_the_planner_commands_and_only_the_bridge_reports_telemetry() {
         .env("SKYHOOK_CONNECT", &hub.endpoint)
         .env("SKYHOOK_DRONE", drone.as_str())
         .env("SKYHOOK_CLOCK", "wall")
-        .env(
-            "SKYHOOK_ZENOH_CONFIG",
-            workspace_root().join("deploy/zenoh/secure/bridge.json5"),
-        )
+        .env("SKYHOOK_ZENOH_CONFIG", secure_config("bridge"))
         .env("RUST_LOG", "warn")
         .kill_on_drop(true)
         .spawn()
@@ -80,7 +96,8 @@ async fn only_the_planner_commands_and_only_the_bridge_reports_telemetry() {
         .await
         .unwrap();
 
-    // Someone without the planner's identity: commands and fake telemetry.
+    // A node of the deployment (a valid certificate, CN=node) without the planner's right:
+    // commands and fake telemetry.
     let rogue = join(&hub, &drone, "node", "rogue").await;
     let fake = rogue.publisher(TELEMETRY).await.unwrap();
     for _ in 0..5 {
@@ -136,4 +153,84 @@ async fn only_the_planner_commands_and_only_the_bridge_reports_telemetry() {
         bus.close().await;
     }
     hub.close().await;
+}
+
+/// A client config like the node's, with `certificate` and `key` (absolute paths) or none.
+fn client_config(
+    dir: &Path,
+    name: &str,
+    certificate: Option<(&Path, &Path)>,
+) -> std::path::PathBuf {
+    let ca = workspace_root().join("deploy/zenoh/secure/certs/ca.pem");
+    let identity = match certificate {
+        Some((cert, key)) => format!(
+            "enable_mtls: true, connect_certificate: {:?}, connect_private_key: {:?},",
+            cert.display().to_string(),
+            key.display().to_string()
+        ),
+        None => String::new(),
+    };
+    let text = format!(
+        r#"{{
+  mode: "client",
+  connect: {{ endpoints: [], timeout_ms: {{ client: 0 }}, exit_on_failure: {{ client: true }} }},
+  scouting: {{ multicast: {{ enabled: false }}, gossip: {{ enabled: false }} }},
+  transport: {{ link: {{ tls: {{ root_ca_certificate: {ca:?}, {identity} }} }} }},
+}}"#,
+        ca = ca.display().to_string(),
+    );
+    let path = dir.join(format!("{name}.json5"));
+    std::fs::write(&path, text).unwrap();
+    path
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_client_without_a_certificate_of_the_profile_cannot_join() {
+    let hub = Hub::start_with_config("deploy/zenoh/secure/hub.json5").await;
+    let drone = unique_drone("acl-tls");
+    let dir = fresh_temp_dir("acl-tls");
+    // No client certificate: the hub's mutual TLS refuses the link.
+    let anonymous = client_config(&dir, "anonymous", None);
+    let refused = try_join(&hub, &drone, &anonymous, "anonymous").await;
+    println!("no certificate: {:?}", refused.as_ref().err());
+    assert!(refused.is_err(), "a client without a certificate joined");
+    // A self-made CA's certificate claiming to be the planner: refused as well.
+    let forged_dir = &dir.join("forged");
+    let made = std::process::Command::new(workspace_root().join("deploy/zenoh/secure/make-certs"))
+        .arg(&forged_dir)
+        .arg("2")
+        .output()
+        .expect("make-certs runs (it needs openssl)");
+    assert!(
+        made.status.success(),
+        "make-certs: {}",
+        String::from_utf8_lossy(&made.stderr)
+    );
+    let forged = client_config(
+        &dir,
+        "forged",
+        Some((
+            &forged_dir.join("planner.pem"),
+            &forged_dir.join("planner-key.pem"),
+        )),
+    );
+    let refused = try_join(&hub, &drone, &forged, "forged-planner").await;
+    println!("forged planner certificate: {:?}", refused.as_ref().err());
+    assert!(refused.is_err(), "a forged planner certificate joined");
+    // The profile's own certificate of the same shape joins (so the refusals are the
+    // certificates', not the config's).
+    let genuine = client_config(
+        &dir,
+        "genuine",
+        Some((
+            &workspace_root().join("deploy/zenoh/secure/certs/planner.pem"),
+            &workspace_root().join("deploy/zenoh/secure/certs/planner-key.pem"),
+        )),
+    );
+    let joined = try_join(&hub, &drone, &genuine, "planner")
+        .await
+        .expect("the genuine planner joins");
+    joined.close().await;
+    hub.close().await;
+    let _ = std::fs::remove_dir_all(&dir);
 }

@@ -31,16 +31,9 @@ fn collect_command(dir: &Path, minutes: f64, seed: u64) -> Command {
     c
 }
 
-fn temp_dir(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("skyhook-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
-    dir
-}
-
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_collection_flight_through_the_nodes_writes_consistent_transitions() {
-    let dir = temp_dir("collect");
+    let dir = fresh_temp_dir("collect");
     let status = tokio::time::timeout(
         Duration::from_secs(120),
         collect_command(&dir, 0.5, 3).status(),
@@ -75,7 +68,7 @@ async fn a_collection_flight_through_the_nodes_writes_consistent_transitions() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_killed_collection_leaves_a_readable_recording() {
-    let dir = temp_dir("collect-killed");
+    let dir = fresh_temp_dir("collect-killed");
     let path = dir.join("cable-0.18m-seed4.npz");
     let mut command = collect_command(&dir, 10.0, 4);
     // Its own process group, so the kill takes the nodes it started too.

@@ -13,13 +13,6 @@ use std::time::Duration;
 
 use skyhook_integration_tests::*;
 
-fn temp_dir(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("skyhook-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
-    dir
-}
-
 /// Runs the quick Table I into `out`; its exit status and stdout.
 async fn quick_table1(out: &Path) -> (bool, String) {
     let output = tokio::time::timeout(
@@ -51,8 +44,8 @@ fn cells(summary: &serde_json::Value) -> &serde_json::Value {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn quick_table1_is_complete_reproducible_and_its_verdict_matches_the_table() {
-    let first = temp_dir("table1-a");
-    let second = temp_dir("table1-b");
+    let first = fresh_temp_dir("table1-a");
+    let second = fresh_temp_dir("table1-b");
     let (ok, log) = quick_table1(&first).await;
     let read = |dir: &Path| -> serde_json::Value {
         let text = std::fs::read_to_string(dir.join("table.json"))

@@ -50,6 +50,15 @@ pub fn free_udp_port() -> u16 {
 }
 
 /// A unique drone id per test in this process.
+/// An empty directory of this test process under the system's temp dir, named after `name`
+/// (whatever an earlier run left there is removed).
+pub fn fresh_temp_dir(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("skyhook-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
 pub fn unique_drone(prefix: &str) -> DroneId {
     static COUNTER: AtomicU32 = AtomicU32::new(0);
     let n = COUNTER.fetch_add(1, Ordering::Relaxed);
@@ -69,20 +78,24 @@ impl Hub {
         config
             .insert_json5("scouting/multicast/enabled", "false")
             .unwrap();
-        Self::open(config).await
+        Self::open(config, "tcp").await
     }
 
     /// A router on a free loopback port from a Zenoh config file of `deploy/` (its listen
-    /// endpoints replaced).
+    /// endpoints replaced, on the same protocol: tcp or tls).
     pub async fn start_with_config(relative_path: &str) -> Self {
-        let config = zenoh::Config::from_file(workspace_root().join(relative_path))
+        let config = skyhook_bus::read_zenoh_config(&workspace_root().join(relative_path))
             .unwrap_or_else(|e| panic!("{relative_path}: {e}"));
-        Self::open(config).await
+        let protocol = match config.get_json("listen/endpoints") {
+            Ok(endpoints) if endpoints.contains("\"tls/") => "tls",
+            _ => "tcp",
+        };
+        Self::open(config, protocol).await
     }
 
     /// Opens `config` as a router listening on a free loopback port.
-    async fn open(mut config: zenoh::Config) -> Self {
-        let endpoint = format!("tcp/127.0.0.1:{}", free_port());
+    async fn open(mut config: zenoh::Config, protocol: &str) -> Self {
+        let endpoint = format!("{protocol}/127.0.0.1:{}", free_port());
         config
             .insert_json5(
                 "listen/endpoints",

@@ -15,6 +15,8 @@ mod typed;
 
 pub use clock::{unix_time_ns, Clock, ClockMode};
 pub use lockstep::ResendTimer;
-pub use node::{init_tracing, shutdown_signal, Bus, BusArgs, BusError, ClockRole};
+pub use node::{
+    init_tracing, read_zenoh_config, shutdown_signal, Bus, BusArgs, BusError, ClockRole,
+};
 pub use staleness::{CommandGate, Rejected};
 pub use typed::{Delivery, Publisher, Received, SubscriberStats, TypedSubscriber};

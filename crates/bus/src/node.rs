@@ -1,6 +1,6 @@
 //! Opening a node's session on the bus.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use skyhook_msgs::keys::CLOCK;
 use skyhook_msgs::{DroneId, Message, Topic};
@@ -25,6 +25,14 @@ pub enum BusError {
         origin: String,
         #[source]
         source: zenoh::Error,
+    },
+    #[error("Zenoh config {origin}: {key} names {path}, which cannot be read: {source}")]
+    ConfigFile {
+        origin: String,
+        key: String,
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
     },
     #[error("cannot open the Zenoh session: {0}")]
     Open(#[source] zenoh::Error),
@@ -83,25 +91,23 @@ impl BusArgs {
 
     /// The Zenoh config these options describe.
     pub fn zenoh_config(&self) -> Result<zenoh::Config, BusError> {
-        let (origin, text) = match &self.zenoh_config {
-            Some(path) => {
-                let text =
-                    std::fs::read_to_string(path).map_err(|source| BusError::ReadConfig {
-                        path: path.clone(),
+        let (origin, mut config) = match &self.zenoh_config {
+            Some(path) => (path.display().to_string(), read_zenoh_config(path)?),
+            None => {
+                let origin = "(built-in peer.json5)".to_owned();
+                let config = zenoh::Config::from_json5(DEFAULT_PEER_CONFIG).map_err(|source| {
+                    BusError::Config {
+                        origin: origin.clone(),
                         source,
-                    })?;
-                (path.display().to_string(), text)
+                    }
+                })?;
+                (origin, config)
             }
-            None => (
-                "(built-in peer.json5)".to_owned(),
-                DEFAULT_PEER_CONFIG.to_owned(),
-            ),
         };
         let config_error = |source| BusError::Config {
             origin: origin.clone(),
             source,
         };
-        let mut config = zenoh::Config::from_json5(&text).map_err(config_error)?;
         if !self.connect.is_empty() {
             let endpoints = serde_json::to_string(&self.connect).expect("strings serialise");
             config
@@ -116,6 +122,54 @@ impl BusArgs {
         }
         Ok(config)
     }
+}
+
+/// The TLS files a Zenoh config may name (`transport/link/tls/...`).
+const TLS_FILE_KEYS: [&str; 5] = [
+    "root_ca_certificate",
+    "listen_private_key",
+    "listen_certificate",
+    "connect_private_key",
+    "connect_certificate",
+];
+
+/// Reads a Zenoh config file (JSON5). The TLS certificates and keys it names are taken
+/// relative to the file's own directory, as a deployment's files are laid out, not to
+/// wherever the node was started from; each must be readable, or the error names it.
+pub fn read_zenoh_config(path: &Path) -> Result<zenoh::Config, BusError> {
+    let origin = path.display().to_string();
+    let text = std::fs::read_to_string(path).map_err(|source| BusError::ReadConfig {
+        path: path.to_owned(),
+        source,
+    })?;
+    let config_error = |source| BusError::Config {
+        origin: origin.clone(),
+        source,
+    };
+    let mut config = zenoh::Config::from_json5(&text).map_err(config_error)?;
+    let base = path.parent().unwrap_or(Path::new("."));
+    for name in TLS_FILE_KEYS {
+        let key = format!("transport/link/tls/{name}");
+        let Ok(json) = config.get_json(&key) else {
+            continue;
+        };
+        let Ok(Some(file)) = serde_json::from_str::<Option<PathBuf>>(&json) else {
+            continue;
+        };
+        let resolved = base.join(&file);
+        if let Err(source) = std::fs::File::open(&resolved) {
+            return Err(BusError::ConfigFile {
+                origin,
+                key,
+                path: resolved,
+                source,
+            });
+        }
+        let value =
+            serde_json::to_string(&resolved.display().to_string()).expect("strings serialise");
+        config.insert_json5(&key, &value).map_err(config_error)?;
+    }
+    Ok(config)
 }
 
 /// Whether this node owns the simulation clock or follows it.

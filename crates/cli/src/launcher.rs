@@ -314,14 +314,12 @@ fn signal(pid: u32, sig: nix::sys::signal::Signal, name: &str) {
 
 /// Opens a deployment's hub: a Zenoh router listening on `endpoint`.
 pub async fn open_hub(endpoint: &str, config_path: &Path) -> anyhow::Result<zenoh::Session> {
-    let text = if config_path.as_os_str().is_empty() {
-        include_str!("../../../deploy/zenoh/hub.json5").to_owned()
+    let mut config = if config_path.as_os_str().is_empty() {
+        zenoh::Config::from_json5(include_str!("../../../deploy/zenoh/hub.json5"))
+            .map_err(|e| anyhow::anyhow!("built-in hub config: {e}"))?
     } else {
-        std::fs::read_to_string(config_path)
-            .with_context(|| format!("reading hub config {}", config_path.display()))?
+        skyhook_bus::read_zenoh_config(config_path).context("the hub's config")?
     };
-    let mut config =
-        zenoh::Config::from_json5(&text).map_err(|e| anyhow::anyhow!("hub config: {e}"))?;
     config
         .insert_json5("listen/endpoints", &serde_json::to_string(&[endpoint])?)
         .map_err(|e| anyhow::anyhow!("hub endpoint {endpoint}: {e}"))?;
