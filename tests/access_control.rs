@@ -197,7 +197,7 @@ async fn a_client_without_a_certificate_of_the_profile_cannot_join() {
     // A self-made CA's certificate claiming to be the planner: refused as well.
     let forged_dir = &dir.join("forged");
     let made = std::process::Command::new(workspace_root().join("deploy/zenoh/secure/make-certs"))
-        .arg(&forged_dir)
+        .arg(forged_dir.as_os_str())
         .arg("2")
         .output()
         .expect("make-certs runs (it needs openssl)");

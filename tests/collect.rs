@@ -1,7 +1,7 @@
 //! `skyhook collect`: a data-collection flight through the real sim, vision and planner
 //! processes, recorded crash-safely as a dataset a model can train on.
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::Stdio;
 use std::time::Duration;
 

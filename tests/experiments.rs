@@ -7,7 +7,7 @@
 //! history does not beat the tuned PID on the 18 cm circle (docs/RESULTS.md), so this test
 //! asserts that the verdict matches the table rather than that it is favourable.
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::Stdio;
 use std::time::Duration;
 
