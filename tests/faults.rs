@@ -1,7 +1,7 @@
 //! Faults on the whole system, on the wall clock, through the launcher (`skyhook up`): each node
 //! is SIGKILLed in turn mid-flight. The launcher restarts it; while the planner is dead the
 //! drone's last command runs out its time-to-live and the sim hovers; while vision is dead the
-//! planner's observations go stale and it commands hover; no stale command is ever flown; and
+//! planner's observations stop and it commands hover; no stale command is ever flown; and
 //! tracking resumes once the node is back; killing the launcher itself takes its nodes with it.
 //! The measured times are printed (run with
 //! `--nocapture`) and quoted in docs/RELIABILITY.md.
@@ -10,8 +10,9 @@
 //! - restart: the launcher's first back-off, 250 ms, plus process start;
 //! - hover after the planner dies: its last command lives for its TTL (500 ms) and the sim
 //!   re-reads the gate every frame (33 ms);
-//! - hover after vision dies: the planner's `stale_after` (500 ms) plus one control tick
-//!   (250 ms) until it next decides.
+//! - hover after vision dies: the planner's `silence_after` (300 ms) after the last
+//!   observation arrived, which came at most a frame (33 ms) before the kill; the planner
+//!   hovers at once then, between ticks.
 
 use std::process::Stdio;
 use std::time::{Duration, Instant};
@@ -310,14 +311,14 @@ async fn every_node_killed_mid_flight_is_restarted_and_the_drone_hovers_until_it
     }
     let ttl = Duration::from_millis(500);
     let frame = Duration::from_millis(34);
-    let tick = Duration::from_millis(250);
+    let silence = Duration::from_millis(300);
     assert!(
         figures[0].hover.unwrap().after() <= ttl + frame + SLACK,
         "safe only {:?} after the planner died",
         figures[0].hover
     );
     assert!(
-        matches!(figures[1].hover, Some(Safe::Hovered(d)) if d <= ttl + tick + SLACK),
+        matches!(figures[1].hover, Some(Safe::Hovered(d)) if d <= silence + frame + SLACK),
         "hover {:?} after vision died",
         figures[1].hover
     );

@@ -46,6 +46,9 @@ fn replaces(held: Stamp, incoming: Stamp) -> bool {
 pub struct Received<T> {
     pub key: String,
     pub message: T,
+    /// When it was handed to this reader (after any injected delay): how a reader tells that a
+    /// sender has gone silent, whatever the latency its stamps carry.
+    pub received_at: Instant,
 }
 
 /// Counters of one subscriber, shared with its Zenoh callback.
@@ -230,7 +233,8 @@ impl<T: Message> TypedSubscriber<T> {
             Delivery::Fifo { capacity } => {
                 let (tx, rx) = mpsc::channel(capacity.max(1));
                 let stats = stats.clone();
-                let push = move |r: Received<T>| {
+                let push = move |mut r: Received<T>| {
+                    r.received_at = Instant::now();
                     if tx.try_send(r).is_err() {
                         stats.overflowed.fetch_add(1, Ordering::Relaxed);
                     }
@@ -240,7 +244,8 @@ impl<T: Message> TypedSubscriber<T> {
             Delivery::Latest => {
                 let (tx, rx) = watch::channel(None::<Received<T>>);
                 let stats = stats.clone();
-                let push = move |r: Received<T>| {
+                let push = move |mut r: Received<T>| {
+                    r.received_at = Instant::now();
                     tx.send_if_modified(|held| {
                         let keep = held.as_ref().is_none_or(|h| {
                             replaces(h.message.header().stamp, r.message.header().stamp)
@@ -270,7 +275,11 @@ impl<T: Message> TypedSubscriber<T> {
                 let bytes = sample.payload().to_bytes();
                 match decode::<T>(&bytes) {
                     Ok(message) => {
-                        let received = Received { key, message };
+                        let received = Received {
+                            key,
+                            message,
+                            received_at: Instant::now(),
+                        };
                         let received = match &injector {
                             Some(injector) if injector.drops() => {
                                 callback_stats

@@ -86,6 +86,10 @@ struct Args {
     /// Hover when the newest observation is older than this, milliseconds.
     #[arg(long, default_value_t = 500)]
     stale_after_ms: u64,
+    /// Hover at once, between ticks, when no observation has arrived for this long
+    /// (milliseconds; wall clock): vision or its camera has gone silent.
+    #[arg(long, default_value_t = 300)]
+    silence_after_ms: u64,
 }
 
 #[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
@@ -218,6 +222,7 @@ async fn main() -> anyhow::Result<()> {
         control_period: Duration::from_secs_f64(1.0 / args.rate_hz),
         command_ttl_ms: args.ttl_ms,
         stale_after: Duration::from_millis(args.stale_after_ms),
+        silence_after: Duration::from_millis(args.silence_after_ms),
         ..PlannerOptions::default()
     };
     let bus = Bus::open(&args.bus, "planner", ClockRole::Follower)

@@ -1,7 +1,9 @@
 //! The planner's control loop.
 //!
 //! Every tick: take the freshest observation; if it is valid and younger than
-//! `stale_after`, command toward the reference, otherwise hover (zero velocity). Commands are
+//! `stale_after`, command toward the reference, otherwise hover (zero velocity). On the wall
+//! clock, observations that stop arriving for `silence_after` (vision or its camera gone)
+//! bring a hover command at once, between ticks. Commands are
 //! clamped by the controller and carry a time-to-live. Once s_{t+1} is seen, the transition
 //! (s_t, a_t, s_{t+1}) goes out for the adapter and for data collection.
 //!
@@ -114,6 +116,10 @@ pub struct PlannerOptions {
     pub command_ttl_ms: u32,
     /// An observation older than this is not acted on: hover instead.
     pub stale_after: Duration,
+    /// Wall clock: when no observation has arrived for this long, vision (or its camera) has
+    /// gone silent: hover at once, between ticks, and until observations come again. Counted
+    /// from arrival, so the camera's latency does not eat into it.
+    pub silence_after: Duration,
     /// Earlier steps carried in each transition.
     pub history_steps: usize,
     /// A mission to fly instead of `reference` (legs with end conditions and actions).
@@ -128,6 +134,7 @@ impl Default for PlannerOptions {
             control_period: Duration::from_millis(250),
             command_ttl_ms: 500,
             stale_after: Duration::from_millis(500),
+            silence_after: Duration::from_millis(300),
             history_steps: 8,
             mission: None,
         }
@@ -879,17 +886,44 @@ async fn run_wall_clock(
     let period_ns = planner.options.control_period.as_nanos() as u64;
     let stale_ns = planner.options.stale_after.as_nanos() as i128;
     let reference_every = (5.0 / planner.options.control_period.as_secs_f64()).ceil() as u64;
+    let silence_after = planner.options.silence_after;
+    let ttl_ms = planner.options.command_ttl_ms;
+    // The arrival of the observation last declared silent (hover sent between ticks).
+    let mut silent_since: Option<std::time::Instant> = None;
     let mut tick = 0u64;
     loop {
-        clock.sleep_until_ns(tick * period_ns).await;
+        // Until the tick, watching for vision to go silent: then hover at once rather than
+        // at the next tick (up to a period later).
+        let tick_due = clock.sleep_until_ns(tick * period_ns);
+        tokio::pin!(tick_due);
+        loop {
+            let last_arrival = states.latest().map(|r| r.received_at);
+            let silence = last_arrival
+                .filter(|at| silent_since != Some(*at))
+                .map(|at| at + silence_after);
+            tokio::select! {
+                _ = &mut tick_due => break,
+                _ = tokio::time::sleep_until(silence.unwrap_or_else(std::time::Instant::now).into()), if silence.is_some() => {
+                    if states.latest().map(|r| r.received_at) == last_arrival {
+                        tracing::warn!(tick, "no fresh valid observation: hovering (none arrived for {silence_after:?})");
+                        io.send(tick, Velocity3::ZERO, None, clock.stamp(), ttl_ms).await?;
+                        silent_since = last_arrival;
+                    }
+                }
+            }
+        }
         let changed = inputs.drain(&mut planner, tick);
         if changed || tick.is_multiple_of(reference_every) {
             io.reference.publish(planner.reference_message()).await?;
         }
-        let fresh = states.latest().map(|r| r.message).filter(|o| {
-            let age_ns = i128::from(unix_time_ns()) - i128::from(o.frame_stamp.wall_time_ns);
-            o.valid && age_ns <= stale_ns
-        });
+        let fresh = states
+            .latest()
+            .filter(|r| r.received_at.elapsed() < silence_after)
+            .map(|r| r.message)
+            .filter(|o| {
+                let age_ns = i128::from(unix_time_ns()) - i128::from(o.frame_stamp.wall_time_ns);
+                o.valid && age_ns <= stale_ns
+            });
         if let Some(truths) = &inputs.truths {
             planner.set_truth(truths.latest().map(|r| r.message));
         }
