@@ -28,8 +28,16 @@ pub fn bin_path(name: &str) -> PathBuf {
     path
 }
 
+/// This package's directory, as cargo gives it when running the test (read at run time: a
+/// test binary reused from a clone at another path would otherwise look in that clone).
+fn manifest_dir() -> std::path::PathBuf {
+    std::env::var_os("CARGO_MANIFEST_DIR")
+        .map(std::path::PathBuf::from)
+        .unwrap_or_else(|| env!("CARGO_MANIFEST_DIR").into())
+}
+
 pub fn workspace_root() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..")
+    manifest_dir().join("..")
 }
 
 pub fn free_port() -> u16 {

@@ -461,10 +461,18 @@ mod tests {
     use super::*;
 
     /// Every deployment in `deploy/` loads, names only nodes that exist, and the Zenoh configs
+    /// This package's directory, as cargo gives it when running the test (read at run time: a
+    /// test binary reused from a clone at another path would otherwise look in that clone).
+    fn manifest_dir() -> std::path::PathBuf {
+        std::env::var_os("CARGO_MANIFEST_DIR")
+            .map(std::path::PathBuf::from)
+            .unwrap_or_else(|| env!("CARGO_MANIFEST_DIR").into())
+    }
+
     /// and mission or scenario files it points at are there.
     #[test]
     fn every_deployment_in_deploy_loads() {
-        let deploy = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../deploy");
+        let deploy = manifest_dir().join("../../deploy");
         let mut checked = 0;
         for entry in std::fs::read_dir(&deploy).unwrap() {
             let path = entry.unwrap().path();

@@ -8,15 +8,23 @@
 //! and rewrite the golden files with `SKYHOOK_BLESS=1 cargo test -p skyhook-msgs`.
 
 use std::collections::BTreeMap;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 use serde::Deserialize;
 use serde_reflection::{ContainerFormat, Format, Samples, Tracer, TracerConfig};
 use skyhook_msgs::keys::ALL_TOPICS;
 use skyhook_msgs::*;
 
+/// This package's directory, as cargo gives it when running the test (read at run time: a
+/// test binary reused from a clone at another path would otherwise look in that clone).
+fn manifest_dir() -> std::path::PathBuf {
+    std::env::var_os("CARGO_MANIFEST_DIR")
+        .map(std::path::PathBuf::from)
+        .unwrap_or_else(|| env!("CARGO_MANIFEST_DIR").into())
+}
+
 fn schemas_dir() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../../schemas")
+    manifest_dir().join("../../schemas")
 }
 
 #[derive(Deserialize)]

@@ -319,11 +319,11 @@ fn magnet_picks_up_a_resting_payload_and_release_drops_it() {
 
 #[test]
 fn pickup_scenario_tracks_the_magnet_and_hangs_the_payload_beneath_it() {
-    let mut scenario = Scenario::load(std::path::Path::new(concat!(
-        env!("CARGO_MANIFEST_DIR"),
-        "/../../deploy/scenarios/pickup.toml"
-    )))
-    .unwrap();
+    // The package's directory at run time (a reused test binary may come from another clone).
+    let package = std::env::var_os("CARGO_MANIFEST_DIR")
+        .map(std::path::PathBuf::from)
+        .unwrap_or_else(|| env!("CARGO_MANIFEST_DIR").into());
+    let mut scenario = Scenario::load(&package.join("../../deploy/scenarios/pickup.toml")).unwrap();
     scenario.drone.drift_std_mps = 0.0.into();
     scenario.drone.velocity_noise_std_mps = 0.0.into();
     let mut world = World::new(&scenario);
