@@ -15,7 +15,7 @@ use std::path::PathBuf;
 use std::sync::OnceLock;
 use std::time::Duration;
 
-use skyhook_bus::{ClockMode, Delivery};
+use skyhook_bus::ClockMode;
 use skyhook_integration_tests::*;
 use skyhook_model::{train, Dataset, ModelConfig, TrainConfig, Variant};
 use skyhook_msgs::keys::{CMD_VEL, POSTERIOR, SIM_TRUTH, STATE, TRANSITION};
@@ -137,18 +137,9 @@ async fn fly(seed: u64, pilot: Pilot, fate: AdapterFate) -> Flight {
     let hub = Hub::start().await;
     let drone = unique_drone("adapt");
     let bus = hub.join(&drone, ClockMode::Sim).await;
-    let mut transitions = bus
-        .subscriber(TRANSITION, Delivery::Fifo { capacity: 4096 })
-        .await
-        .unwrap();
-    let mut posteriors = bus
-        .subscriber(POSTERIOR, Delivery::Fifo { capacity: 4096 })
-        .await
-        .unwrap();
-    let mut commands = bus
-        .subscriber(CMD_VEL, Delivery::Fifo { capacity: 4096 })
-        .await
-        .unwrap();
+    let mut transitions = record(&bus, TRANSITION).await;
+    let mut posteriors = record(&bus, POSTERIOR).await;
+    let mut commands = record(&bus, CMD_VEL).await;
     let adapter_args = ["--model", model_path, "--seed", "3"];
     let vision = NodeProcess::start("skyhook-vision", &[], &hub, &drone, ClockMode::Sim);
     let mut adapter = Some(NodeProcess::start(
@@ -374,15 +365,7 @@ async fn the_planner_flies_on_when_the_adapter_dies_and_a_new_one_re_adapts() {
         },
     )
     .await;
-    assert!(
-        flight.commands as u64 >= TICKS,
-        "a command for every tick: {} of {TICKS}",
-        flight.commands
-    );
-    assert!(
-        flight.planner_log.contains("flying on the last one"),
-        "the planner noticed the silent adapter"
-    );
+    assert_flew_on_through_the_silence(&flight);
     // The new adapter's first posterior is the prior (its step count starts again), then it
     // adapts again.
     let restart = (1..flight.posteriors.len())
@@ -404,12 +387,8 @@ async fn the_planner_flies_on_when_the_adapter_dies_and_a_new_one_re_adapts() {
         after.len(),
         again.mean[0]
     );
-    // The payload stayed in view through it all: most ticks have a state.
-    assert!(
-        flight.states.len() as u64 > TICKS * 3 / 4,
-        "{} of {TICKS} ticks observed",
-        flight.states.len()
-    );
+    // The payload stayed in view through it all.
+    assert_in_view_most_ticks(&flight);
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -423,15 +402,7 @@ async fn the_planner_flies_on_the_last_posterior_while_the_adapter_is_frozen() {
         },
     )
     .await;
-    assert!(
-        flight.commands as u64 >= TICKS,
-        "a command for every tick: {} of {TICKS}",
-        flight.commands
-    );
-    assert!(
-        flight.planner_log.contains("flying on the last one"),
-        "the planner noticed the silent adapter"
-    );
+    assert_flew_on_through_the_silence(&flight);
     // Thawed, the same adapter carries on from where it was (its step count keeps rising:
     // nothing was reset) and catches up with the transitions sent meanwhile.
     assert!(
@@ -455,6 +426,24 @@ async fn the_planner_flies_on_the_last_posterior_while_the_adapter_is_frozen() {
         "still adapted to the 30 cm task: μ {:.2}",
         last.mean[0]
     );
+    assert_in_view_most_ticks(&flight);
+}
+
+/// The planner commanded every tick and said it flew on without the adapter's posterior.
+fn assert_flew_on_through_the_silence(flight: &Flight) {
+    assert!(
+        flight.commands as u64 >= TICKS,
+        "a command for every tick: {} of {TICKS}",
+        flight.commands
+    );
+    assert!(
+        flight.planner_log.contains("flying on the last one"),
+        "the planner noticed the silent adapter"
+    );
+}
+
+/// The payload stayed in view: most ticks have a state.
+fn assert_in_view_most_ticks(flight: &Flight) {
     assert!(
         flight.states.len() as u64 > TICKS * 3 / 4,
         "{} of {TICKS} ticks observed",
@@ -497,18 +486,9 @@ async fn fly_lossy(env: &[(&str, &str)]) -> LossyFlight {
     let hub = Hub::start().await;
     let drone = unique_drone("lossy");
     let bus = hub.join(&drone, ClockMode::Wall).await;
-    let mut truths = bus
-        .subscriber(SIM_TRUTH, Delivery::Fifo { capacity: 4096 })
-        .await
-        .unwrap();
-    let mut states = bus
-        .subscriber(STATE, Delivery::Fifo { capacity: 4096 })
-        .await
-        .unwrap();
-    let mut commands = bus
-        .subscriber(CMD_VEL, Delivery::Fifo { capacity: 4096 })
-        .await
-        .unwrap();
+    let mut truths = record(&bus, SIM_TRUTH).await;
+    let mut states = record(&bus, STATE).await;
+    let mut commands = record(&bus, CMD_VEL).await;
     let cable = CABLE_M.to_string();
     let start = |program: &str, args: &[&str]| {
         NodeProcess::start_with_env(program, args, env, &hub, &drone, ClockMode::Wall)
@@ -605,10 +585,7 @@ async fn fly_lossy_in_sim_time(env: &[(&str, &str)], ticks: u64) -> (usize, usiz
     let hub = Hub::start().await;
     let drone = unique_drone("lossy-sim");
     let bus = hub.join(&drone, ClockMode::Sim).await;
-    let mut truths = bus
-        .subscriber(SIM_TRUTH, Delivery::Fifo { capacity: 16384 })
-        .await
-        .unwrap();
+    let mut truths = record(&bus, SIM_TRUTH).await;
     let start = |program: &str, args: &[&str]| {
         NodeProcess::start_with_env(program, args, env, &hub, &drone, ClockMode::Sim)
     };

@@ -129,8 +129,7 @@ async fn a_latest_reader_is_not_set_back_by_a_late_older_message() {
         wall_time_ns: (now as i64 + offset_ms * 1_000_000) as u64,
         sim_time_ns: 0,
     };
-    // Sent in the order 1, 0 (0 stamped 100 ms earlier: a late one), then 2 stamped 10 s
-    // earlier still (beyond the reorder window: a new stream, taken), then 3.
+    // Sent in the order 1, 0 (0 stamped 100 ms earlier: a late one).
     publisher.publish_stamped(command(1), at(0)).await.unwrap();
     publisher
         .publish_stamped(command(0), at(-100))
@@ -145,32 +144,15 @@ async fn a_latest_reader_is_not_set_back_by_a_late_older_message() {
     assert_eq!(newest.message.tick, 1);
     assert_eq!(latest.stats().superseded(), 1, "the late one was refused");
     assert_eq!(latest.latest().unwrap().message.tick, 1);
-    publisher
-        .publish_stamped(command(2), at(-10_000))
-        .await
-        .unwrap();
-    assert_eq!(
-        latest
-            .recv_timeout(Duration::from_secs(5))
+    // Sent 10 s earlier still: beyond the reorder window, a new stream, taken; then 3.
+    for (tick, offset_ms) in [(2, -10_000), (3, -9_990)] {
+        publisher
+            .publish_stamped(command(tick), at(offset_ms))
             .await
-            .unwrap()
-            .message
-            .tick,
-        2
-    );
-    publisher
-        .publish_stamped(command(3), at(-9_990))
-        .await
-        .unwrap();
-    assert_eq!(
-        latest
-            .recv_timeout(Duration::from_secs(5))
-            .await
-            .unwrap()
-            .message
-            .tick,
-        3
-    );
+            .unwrap();
+        let got = latest.recv_timeout(Duration::from_secs(5)).await.unwrap();
+        assert_eq!(got.message.tick, tick);
+    }
     assert_eq!(latest.stats().superseded(), 1);
     sender.close().await;
     receiver.close().await;

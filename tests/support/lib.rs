@@ -67,6 +67,17 @@ pub fn fresh_temp_dir(name: &str) -> PathBuf {
     dir
 }
 
+/// A subscriber that keeps everything on `topic` for a test to count (a queue deep enough for a
+/// whole flight's frames).
+pub async fn record<T: skyhook_msgs::Message>(
+    bus: &Bus,
+    topic: skyhook_msgs::keys::Topic<T>,
+) -> skyhook_bus::TypedSubscriber<T> {
+    bus.subscriber(topic, skyhook_bus::Delivery::Fifo { capacity: 16384 })
+        .await
+        .unwrap_or_else(|e| panic!("subscribing to {}: {e}", topic.suffix))
+}
+
 pub fn unique_drone(prefix: &str) -> DroneId {
     static COUNTER: AtomicU32 = AtomicU32::new(0);
     let n = COUNTER.fetch_add(1, Ordering::Relaxed);
