@@ -208,6 +208,9 @@ pub struct Planner {
     posterior: Option<(Posterior, u64)>,
     /// The simulator's exact state at this tick (the oracle only).
     truth: Option<SimGroundTruth>,
+    /// Following a live target (a reference with `start_tick` > 0): the last tick its
+    /// waypoints cover.
+    live_through: Option<u64>,
 }
 
 impl Planner {
@@ -282,6 +285,7 @@ impl Planner {
             hovering: false,
             posterior: None,
             truth: None,
+            live_through: None,
         })
     }
 
@@ -340,11 +344,29 @@ impl Planner {
         if let Guide::Mission(m) = &self.guide {
             tracing::warn!(mission = %m.mission().name, "a new reference replaces the mission");
         }
+        let live = reference.start_tick > 0;
+        // The next position of the live target being followed continues it: the plan carried
+        // over from the last tick still aims the right way.
+        let continues = live
+            && self.live_through.is_some()
+            && matches!(&self.guide, Guide::Reference { name, .. } if *name == reference.path_name);
+        self.live_through = live.then(|| {
+            reference.start_tick + (reference.waypoints.len() as u64).saturating_sub(1)
+        });
         self.guide = Guide::Reference {
             name: reference.path_name.clone(),
             follower: ReferenceFollower::from_message(reference, now_tick),
         };
-        self.reset_warm_start();
+        if !continues {
+            self.reset_warm_start();
+        }
+    }
+
+    /// Whether tick `tick` is past what the live target followed has said (simulation time
+    /// then waits for its position at this tick).
+    pub fn awaits_live_reference(&self, tick: u64) -> bool {
+        matches!(self.guide, Guide::Reference { .. })
+            && self.live_through.is_some_and(|through| through < tick)
     }
 
     /// The plan carried over from the last tick aimed at the old reference: forget it.
@@ -642,6 +664,9 @@ struct Inputs {
     /// False once a simulation-time tick waited for the adapter in vain; true again when it
     /// publishes. While false, ticks fly on the last posterior without waiting.
     adapter_answering: bool,
+    /// False once a simulation-time tick waited for a live target's position in vain; true
+    /// again when a reference comes.
+    live_reference_answering: bool,
     /// Simulation time: the newest transition sent, whose posterior the next plan waits for.
     pending: Option<PendingTransition>,
     /// Simulation time: when to send the pending transition again (a message may be lost).
@@ -678,9 +703,32 @@ impl Inputs {
         let mut changed = false;
         while let Some(r) = self.references.try_recv() {
             planner.set_reference(&r.message, tick);
+            self.live_reference_answering = true;
             changed = true;
         }
         changed
+    }
+
+    /// Simulation time: a live target's position for this tick is waited for (at most
+    /// `REFERENCE_WAIT` of wall time), so which position a tick aims at does not depend on
+    /// whether its publisher or the planner ran first. A target gone silent is waited for
+    /// once; its last position is then held. Returns whether the reference changed.
+    async fn await_live_reference(&mut self, planner: &mut Planner, tick: u64) -> bool {
+        if !self.live_reference_answering || !planner.awaits_live_reference(tick) {
+            return false;
+        }
+        let give_up = tokio::time::Instant::now() + REFERENCE_WAIT;
+        while planner.awaits_live_reference(tick) {
+            match tokio::time::timeout_at(give_up, self.references.recv()).await {
+                Ok(Some(r)) => planner.set_reference(&r.message, tick),
+                _ => {
+                    tracing::warn!(tick, "no live target position for this tick: holding its last one");
+                    self.live_reference_answering = false;
+                    break;
+                }
+            }
+        }
+        true
     }
 
     /// Simulation time: waits (at most `POSTERIOR_WAIT` of wall time) for the posterior that
@@ -782,6 +830,8 @@ fn take_posterior(
 
 /// How long, in wall time, a simulation-time tick waits for the adapter's posterior.
 const POSTERIOR_WAIT: Duration = Duration::from_millis(1000);
+/// How long, in wall time, a simulation-time tick waits for a live target's position.
+const REFERENCE_WAIT: Duration = Duration::from_millis(1000);
 /// The pending transition is sent again after a few typical answer times, between these.
 const POSTERIOR_RESEND_FLOOR: Duration = Duration::from_millis(100);
 const POSTERIOR_RESEND_CEILING: Duration = Duration::from_millis(500);
@@ -842,6 +892,7 @@ pub async fn run(
             None
         },
         adapter_answering: true,
+        live_reference_answering: true,
         pending: None,
         posterior_resend: ResendTimer::new(POSTERIOR_RESEND_FLOOR, POSTERIOR_RESEND_CEILING),
     };
@@ -956,6 +1007,7 @@ async fn run_lockstep(
             sim_time_ns: t_k,
         };
         let changed = inputs.drain(&mut planner, tick);
+        let changed = inputs.await_live_reference(&mut planner, tick).await || changed;
         if !reference_sent || changed {
             io.reference
                 .publish_stamped(planner.reference_message(), stamp)
@@ -1000,4 +1052,41 @@ async fn run_lockstep(
         answered = Some((tick, velocity));
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn live(start_tick: u64, waypoints: usize) -> Reference {
+        Reference {
+            header: Header::default(),
+            path_name: "live".into(),
+            start_tick,
+            waypoints: vec![
+                PayloadState {
+                    u_frac: 0.5,
+                    v_frac: 0.4,
+                    area_frac: 7e-4,
+                };
+                waypoints
+            ],
+        }
+    }
+
+    #[test]
+    fn a_live_target_is_awaited_past_the_ticks_it_covers() {
+        let mut planner = Planner::new(PlannerOptions::default()).unwrap();
+        // A path of its own: nothing to wait for.
+        assert!(!planner.awaits_live_reference(5));
+        planner.set_reference(&live(5, 1), 5);
+        assert!(!planner.awaits_live_reference(5));
+        assert!(planner.awaits_live_reference(6));
+        planner.set_reference(&live(6, 3), 6);
+        assert!(!planner.awaits_live_reference(8));
+        assert!(planner.awaits_live_reference(9));
+        // A path (start_tick 0) ends the live target.
+        planner.set_reference(&live(0, 4), 10);
+        assert!(!planner.awaits_live_reference(100));
+    }
 }
