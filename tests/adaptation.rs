@@ -51,9 +51,13 @@ fn model() -> &'static Trained {
             })
             .collect();
         let data = Dataset::from_recordings(recordings).unwrap();
+        // Two past steps, not the default 8: on 3 minutes per cable a long history lets the
+        // network read the cable itself and z separates the tasks less (as in
+        // crates/model/tests/meta_learning.rs); at full size 8 separates them cleanly.
         let config = ModelConfig {
             hidden_width: 64,
             hidden_layers: 3,
+            history_steps: 2,
             ..ModelConfig::paper(Variant::Latent)
         };
         let options = TrainConfig {

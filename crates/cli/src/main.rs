@@ -167,7 +167,7 @@ struct TrainArgs {
     hidden_width: usize,
     #[arg(long, default_value_t = 4)]
     hidden_layers: usize,
-    /// Past steps in the input [default: 0 mbrl, 8 history, 2 known and latent].
+    /// Past steps in the input [default: 0 mbrl, 8 history, known and latent].
     #[arg(long)]
     history_steps: Option<usize>,
     /// Dimension of the latent z (latent variant).

@@ -54,7 +54,7 @@ impl std::str::FromStr for Variant {
 }
 
 /// Past steps the known and latent variants see by default (see [`ModelConfig::paper`]).
-pub const DYNAMICS_VARIABLE_HISTORY: usize = 2;
+pub const DYNAMICS_VARIABLE_HISTORY: usize = 8;
 
 /// Shape of the network and its inputs.
 #[derive(Serialize, Deserialize, Debug, Clone, PartialEq)]
@@ -78,15 +78,17 @@ impl ModelConfig {
     /// The paper's configuration for `variant`: 5 members of 4×200 swish, a 1-D latent, a
     /// history of 8 for the history baseline, none for plain MBRL.
     ///
-    /// The known and latent variants see the last [`DYNAMICS_VARIABLE_HISTORY`] steps too.
-    /// The paper writes p(s' | s, a, z); the authors' released latent configuration conditions
-    /// on 10 past steps as well. The payload's image position alone is not a Markov state (the
-    /// drone's velocity and the swing are hidden), and measured on sim flights without any
-    /// history the latent does not separate 18 cm from 30 cm cables (task means −0.00 and
-    /// 0.02, σ ≈ 0.9) and 5-step errors stay near 1.1–1.2 state standard deviations; with two
-    /// steps the tasks separate (means +1.6 and −1.1, σ ≈ 0.2) and the error drops to ≈ 0.25.
-    /// A long history (8) lets the network read the cable from the history itself and the
-    /// latent separates less, so the default is short. Set `history_steps` to choose.
+    /// The known and latent variants see the last [`DYNAMICS_VARIABLE_HISTORY`] (8) steps too,
+    /// as many as the history baseline, so that "latent" is "history" plus z. The paper writes
+    /// p(s' | s, a, z); the authors' released latent configuration conditions on 10 past steps
+    /// as well. The payload's image position alone is not a Markov state (the drone's velocity
+    /// and the swing are hidden): measured on sim flights without any history the latent does
+    /// not separate 18 cm from 30 cm cables (task means −0.00 and 0.02, σ ≈ 0.9). At full size
+    /// (16,000 transitions, the paper's network) a history of 8 gives the latent model a
+    /// holdout NLL of −6.49 nats per transition against −3.82 with 2 steps and −5.13 for the
+    /// history baseline, and the online posteriors still settle apart (+1.6…+2.5 for 18 cm,
+    /// −2.0…−2.2 for 30 cm, σ < 0.1); docs/RESULTS.md has the flights. Set `history_steps` to
+    /// choose.
     pub fn paper(variant: Variant) -> Self {
         Self {
             variant,
@@ -229,8 +231,8 @@ mod tests {
             .iter()
             .map(|v| ModelConfig::paper(*v).layout().input_dim())
             .collect();
-        // mbrl: s, a; history: + 8 pairs; known: + 2 pairs + cable; latent: + 2 pairs + z.
-        assert_eq!(dims, vec![6, 6 + 8 * 6, 6 + 2 * 6 + 1, 6 + 2 * 6 + 1]);
+        // mbrl: s, a; history: + 8 pairs; known: + 8 pairs + cable; latent: + 8 pairs + z.
+        assert_eq!(dims, vec![6, 6 + 8 * 6, 6 + 8 * 6 + 1, 6 + 8 * 6 + 1]);
     }
 
     #[test]

@@ -12,13 +12,24 @@ use skyhook_model::inference::{Budget, InferenceOptions, TestTransition};
 use skyhook_model::{train, Dataset, DynamicsModel, ModelConfig, Posterior, TrainConfig, Variant};
 
 fn small(variant: Variant) -> ModelConfig {
+    let paper = ModelConfig::paper(variant);
     ModelConfig {
         members: 3,
         hidden_width: 64,
         hidden_layers: 3,
-        ..ModelConfig::paper(variant)
+        history_steps: match variant {
+            Variant::Known | Variant::Latent => SMALL_DATA_HISTORY,
+            _ => paper.history_steps,
+        },
+        ..paper
     }
 }
+
+/// Past steps the known and latent models see on these 3 minutes per cable. The default (8)
+/// separates the tasks at full size (docs/RESULTS.md), but on this little data the network
+/// reads the cable from the long history itself and z separates less (task means +0.54 and
+/// −0.74, σ 0.55, measured); two steps keep what is tested here, the meta-learning, visible.
+const SMALL_DATA_HISTORY: usize = 2;
 
 fn options() -> TrainConfig {
     TrainConfig {
