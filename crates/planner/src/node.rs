@@ -350,9 +350,8 @@ impl Planner {
         let continues = live
             && self.live_through.is_some()
             && matches!(&self.guide, Guide::Reference { name, .. } if *name == reference.path_name);
-        self.live_through = live.then(|| {
-            reference.start_tick + (reference.waypoints.len() as u64).saturating_sub(1)
-        });
+        self.live_through = live
+            .then(|| reference.start_tick + (reference.waypoints.len() as u64).saturating_sub(1));
         self.guide = Guide::Reference {
             name: reference.path_name.clone(),
             follower: ReferenceFollower::from_message(reference, now_tick),
@@ -722,7 +721,10 @@ impl Inputs {
             match tokio::time::timeout_at(give_up, self.references.recv()).await {
                 Ok(Some(r)) => planner.set_reference(&r.message, tick),
                 _ => {
-                    tracing::warn!(tick, "no live target position for this tick: holding its last one");
+                    tracing::warn!(
+                        tick,
+                        "no live target position for this tick: holding its last one"
+                    );
                     self.live_reference_answering = false;
                     break;
                 }
