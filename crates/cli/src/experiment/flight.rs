@@ -223,6 +223,13 @@ impl FlightRecord {
     }
 
     /// Keeps a transition's two states.
+    /// Whether `t` was taken already: the planner sends a transition again while the adapter's
+    /// answer is late (simulation time), and a flight must not count it twice (transitions
+    /// come in tick order, so only a repeat finds its next state recorded).
+    pub fn is_repeat(&self, t: &skyhook_msgs::Transition) -> bool {
+        self.states.contains_key(&(t.tick + 1))
+    }
+
     pub fn take_transition(&mut self, t: &skyhook_msgs::Transition) {
         self.states.insert(t.tick, t.state);
         self.states.insert(t.tick + 1, t.next_state);
@@ -491,6 +498,7 @@ pub async fn fly(spec: &FlightSpec, drone: &str) -> anyhow::Result<FlightRecord>
         loop {
             tokio::select! {
                 t = transitions.recv_timeout(Duration::from_millis(500)) => match t {
+                    Some(t) if record.is_repeat(&t.message) => last_transition = Instant::now(),
                     Some(t) => {
                         let t = t.message;
                         last_transition = Instant::now();

@@ -338,6 +338,7 @@ pub async fn fly(
         loop {
             tokio::select! {
                 t = transitions.recv_timeout(Duration::from_millis(500)) => match t {
+                    Some(t) if record.is_repeat(&t.message) => last_transition = Instant::now(),
                     Some(t) => {
                         let t = t.message;
                         last_transition = Instant::now();
