@@ -55,7 +55,9 @@ struct Args {
     #[arg(long)]
     oracle_cable_length_m: Option<f64>,
     /// CEM settings (TOML: horizon, samples, elites, iterations, particles, action_bound_mps,
-    /// initial_std_mps, cost = { kind = "weighted_l1" | "pixels", ... }, sample_next_state).
+    /// initial_std_mps, cost = { kind = "weighted_l1" | "pixels", ... }, sample_next_state,
+    /// keep_elites, solution = "elite_mean" | "best_candidate"); keys left out keep the
+    /// defaults (the paper's budget with kept elites).
     #[arg(long)]
     cem: Option<PathBuf>,
     /// Seed of the random pilot and of CEM's sampling (with the node's name and the tick).

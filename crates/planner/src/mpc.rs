@@ -12,10 +12,18 @@
 //! payload state to the next `horizon` reference points. After each iteration the Gaussian is
 //! refitted to the `elites` best candidates; the command is the first step of the final mean.
 //!
+//! Kept elites (iCEM, Pinneri et al. 2020; `keep_elites`, on by default): each iteration's
+//! elites are scored again in the next iteration in place of as many fresh samples, the
+//! refitted mean in the last, and the last elites, shifted by a step, open the next tick. The
+//! paper's sample count is unchanged (50 scored per iteration); what changes is that a good
+//! sequence once found survives the refit. At the paper's budget this is what lets the planner
+//! damp the payload's swing (docs/RESULTS.md, "Kept elites").
+//!
 //! Where this follows PETS rather than the authors' code (which starts from uniform samples
 //! without a warm start, re-draws z at every model call, averages members and returns the best
 //! elite): warm start, TS∞ particles with z fixed per particle, and the elite mean, as the
-//! issue and PETS specify. docs/ARCHITECTURE.md lists the differences.
+//! issue and PETS specify (`solution = "best_candidate"` gives the authors' choice).
+//! docs/ARCHITECTURE.md lists the differences.
 
 use std::sync::Arc;
 
@@ -63,8 +71,9 @@ impl TrackingCost {
 }
 
 /// The cross-entropy method's settings. Defaults are the paper's (horizon 5, 50 samples,
-/// 10 elites, 3 iterations) and PETS' (20 particles, initial std a quarter of the action
-/// range).
+/// 10 elites, 3 iterations), PETS' (20 particles, initial std a quarter of the action range,
+/// the elite mean) and iCEM's kept elites (docs/RESULTS.md measured why: at this budget plain
+/// CEM could not damp the swing, and its trials often never reached the path's start).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct CemConfig {
@@ -82,6 +91,23 @@ pub struct CemConfig {
     /// Sample each particle's next state from its member's Gaussian (PETS); off propagates
     /// the member's mean.
     pub sample_next_state: bool,
+    /// Carry each iteration's elites into the next iteration's population (the last ones,
+    /// shifted by a step, into the next tick's first) and the refitted mean into the last
+    /// iteration, in place of fresh samples (iCEM, Pinneri et al. 2020): the sample count
+    /// stays the paper's, but a good sequence once found is not lost to the refit.
+    pub keep_elites: bool,
+    /// What the tick's command is taken from.
+    pub solution: CemSolution,
+}
+
+/// Which sequence a plan returns (and warm-starts the next tick from).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum CemSolution {
+    /// The mean of the last iteration's elites (PETS).
+    EliteMean,
+    /// The lowest-cost candidate scored in the last iteration (the authors' code, iCEM).
+    BestCandidate,
 }
 
 impl Default for CemConfig {
@@ -96,6 +122,8 @@ impl Default for CemConfig {
             initial_std_mps: 0.4,
             cost: TrackingCost::WeightedL1,
             sample_next_state: true,
+            keep_elites: true,
+            solution: CemSolution::EliteMean,
         }
     }
 }
@@ -171,7 +199,7 @@ pub struct Plan {
 pub struct CemPlanner {
     model: Arc<DynamicsModel>,
     config: CemConfig,
-    warm_start: Option<Vec<[f64; 3]>>,
+    warm_start: Option<WarmStart>,
 }
 
 const STATE: usize = 3;
@@ -207,7 +235,7 @@ impl CemPlanner {
     /// Starts the next plan from `sequence` shifted by one step, as if this planner had
     /// produced it (e.g. another planner's solution).
     pub fn warm_start_from(&mut self, sequence: &[[f64; 3]]) {
-        self.warm_start = Some(sequence.to_vec());
+        self.warm_start = Some(WarmStart::from_sequence(sequence));
     }
 
     /// Forgets the warm start (after a hover, a new reference).
@@ -339,31 +367,63 @@ impl CemPlanner {
     }
 }
 
+/// What one tick's CEM leaves for the next: its solution and (with `keep_elites`) its last
+/// elites, each shifted by one step when the next tick starts.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct WarmStart {
+    sequence: Vec<[f64; 3]>,
+    /// Candidate-major, `horizon` steps each.
+    elites: Vec<[f64; 3]>,
+}
+
+impl WarmStart {
+    /// Starts from `sequence` alone (e.g. another planner's solution).
+    pub fn from_sequence(sequence: &[[f64; 3]]) -> Self {
+        Self {
+            sequence: sequence.to_vec(),
+            elites: Vec::new(),
+        }
+    }
+
+    /// `steps` (a multiple of `h`) shifted one step earlier per sequence, the freed last step
+    /// zero (the hover).
+    fn shifted(steps: &[[f64; 3]], h: usize) -> Vec<[f64; 3]> {
+        steps
+            .chunks_exact(h)
+            .flat_map(|seq| seq[1..].iter().copied().chain(std::iter::once([0.0; 3])))
+            .collect()
+    }
+}
+
 /// The cross-entropy method over action sequences, whatever scores them: `score` gets the
 /// candidates (`samples × horizon` steps, candidate-major) and adds each candidate's cost
-/// into its slot (zeroed before each call). `warm_start` holds the previous solution, which
-/// is shifted by one step to start this one, and receives this one.
+/// into its slot (zeroed before each call). `warm_start` holds the previous tick's solution
+/// (and elites), shifted by one step to start this one, and receives this one's.
 pub fn optimise<E>(
     c: &CemConfig,
-    warm_start: &mut Option<Vec<[f64; 3]>>,
+    warm_start: &mut Option<WarmStart>,
     rng: &mut impl Rng,
     mut score: impl FnMut(&[[f64; 3]], &mut [f64]) -> Result<(), E>,
 ) -> Result<Plan, E> {
     let (h, n) = (c.horizon, c.samples);
     let bound = c.action_bound_mps;
-    let mut mean: Vec<[f64; 3]> = match warm_start.take() {
-        Some(prev) if prev.len() == h => {
-            let mut shifted: Vec<[f64; 3]> = prev[1..].to_vec();
-            shifted.push([0.0; 3]);
-            shifted
-        }
-        _ => vec![[0.0; 3]; h],
+    let (mut mean, mut kept) = match warm_start.take() {
+        Some(prev) if prev.sequence.len() == h && prev.elites.len() % h == 0 => (
+            WarmStart::shifted(&prev.sequence, h),
+            WarmStart::shifted(&prev.elites, h),
+        ),
+        _ => (vec![[0.0; 3]; h], Vec::new()),
     };
+    if !c.keep_elites {
+        kept.clear();
+    }
     let mut std = vec![[c.initial_std_mps; 3]; h];
     let mut candidates = vec![[0.0f64; 3]; n * h];
     let mut cost = vec![0.0f64; n];
     let mut best_cost = f64::INFINITY;
-    for _ in 0..c.iterations {
+    let mut best_sequence: Vec<[f64; 3]> = mean.clone();
+    for iteration in 0..c.iterations {
+        let last = iteration + 1 == c.iterations;
         for (i, a) in candidates.iter_mut().enumerate() {
             let t = i % h;
             for k in 0..ACTION {
@@ -371,12 +431,33 @@ pub fn optimise<E>(
                 a[k] = (mean[t][k] + std[t][k] * e).clamp(-bound, bound);
             }
         }
+        if c.keep_elites {
+            // Fresh samples first, then the kept elites, then (last iteration) the mean.
+            let mut at = n * h;
+            if last && n > 1 {
+                at -= h;
+                for (slot, m) in candidates[at..at + h].iter_mut().zip(&mean) {
+                    *slot = m.map(|v| v.clamp(-bound, bound));
+                }
+            }
+            let room = at.min(kept.len());
+            candidates[at - room..at].copy_from_slice(&kept[kept.len() - room..]);
+        }
         cost.iter_mut().for_each(|v| *v = 0.0);
         score(&candidates, &mut cost)?;
         let mut order: Vec<usize> = (0..n).collect();
         order.sort_by(|a, b| cost[*a].total_cmp(&cost[*b]));
         best_cost = best_cost.min(cost[order[0]]);
         let elites = &order[..c.elites];
+        if last {
+            best_sequence = candidates[order[0] * h..(order[0] + 1) * h].to_vec();
+        }
+        if c.keep_elites {
+            kept.clear();
+            for e in elites {
+                kept.extend_from_slice(&candidates[e * h..(e + 1) * h]);
+            }
+        }
         for t in 0..h {
             for k in 0..ACTION {
                 let values = elites.iter().map(|e| candidates[e * h + t][k]);
@@ -391,8 +472,15 @@ pub fn optimise<E>(
             }
         }
     }
-    let first = mean[0].map(|v| v.clamp(-bound, bound));
-    *warm_start = Some(mean.clone());
+    let solution = match c.solution {
+        CemSolution::EliteMean => mean,
+        CemSolution::BestCandidate => best_sequence,
+    };
+    let first = solution[0].map(|v| v.clamp(-bound, bound));
+    *warm_start = Some(WarmStart {
+        sequence: solution.clone(),
+        elites: kept,
+    });
     Ok(Plan {
         action: Velocity3 {
             x_mps: first[0],
@@ -400,6 +488,6 @@ pub fn optimise<E>(
             z_mps: first[2],
         },
         predicted_cost: best_cost,
-        sequence: mean,
+        sequence: solution,
     })
 }

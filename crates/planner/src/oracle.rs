@@ -17,7 +17,7 @@ use skyhook_sim::scenario::Scenario;
 use skyhook_sim::world::World;
 use skyhook_sim::Vec3;
 
-use crate::mpc::{optimise, CemConfig, Plan};
+use crate::mpc::{optimise, CemConfig, Plan, WarmStart};
 
 pub struct OraclePlanner {
     /// The episode's bodies and inner loop, noise off; its state is set from the truth.
@@ -27,7 +27,7 @@ pub struct OraclePlanner {
     physics_dt_s: f64,
     control_period_s: f64,
     config: CemConfig,
-    warm_start: Option<Vec<[f64; 3]>>,
+    warm_start: Option<WarmStart>,
     last_command_mps: Vec3,
 }
 
