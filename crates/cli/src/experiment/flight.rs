@@ -550,6 +550,12 @@ pub async fn fly(spec: &FlightSpec, drone: &str) -> anyhow::Result<FlightRecord>
                     if !record.take_truth(&g.message) {
                         return Ok(());
                     }
+                    // The sim has flown past the last tick scored: the flight is over even
+                    // if no transition closed it (the planner hovers without transitions
+                    // while vision sees nothing).
+                    if g.message.tick > last_tick {
+                        return Ok(());
+                    }
                 }
             }
         }

@@ -389,6 +389,12 @@ pub async fn fly(
                     if !record.take_truth(&g.message) {
                         return Ok(());
                     }
+                    // The sim has flown past the last tick scored: the flight is over even
+                    // if no transition closed it (the planner hovers without transitions
+                    // while vision sees nothing).
+                    if g.message.tick > budget {
+                        return Ok(());
+                    }
                 }
             }
         }

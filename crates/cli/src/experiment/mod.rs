@@ -67,9 +67,9 @@ pub enum ExperimentCommand {
 
 #[derive(clap::Args, Debug, Clone)]
 pub struct RunArgs {
-    /// A few minutes instead of most of an hour: 3 minutes of data per cable, small models,
-    /// the circle only, 2 trials, the methods whose ordering the paper claims; fails unless
-    /// that ordering holds.
+    /// A few minutes instead of most of an hour: small models briefly trained (Table I: on the
+    /// paper's data; Table II: 3 minutes per cable), the circle only, the methods whose
+    /// ordering the paper claims; fails unless that ordering holds.
     #[arg(long)]
     pub quick: bool,
     /// Output directory [default: results/<table>, results/<table>-quick].
@@ -78,7 +78,8 @@ pub struct RunArgs {
     /// Seed of the training data, the training and the trials.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
-    /// Trials per cell [default: 5; quick: 2].
+    /// Trials per cell [default: Table I 5, Table II 5 (quick 2), use cases 3 (quick 1),
+    /// magnetic 20 (quick 2)].
     #[arg(long)]
     pub trials: Option<usize>,
     /// Flights (and trainings) run at once.
@@ -188,13 +189,11 @@ fn obstacle() -> Course {
     }
 }
 
-/// Table I's training flights: 18 and 30 cm, 8,000 transitions each (3 minutes for a quick run).
+/// Table I's training flights: 18 and 30 cm, 8,000 transitions each (quick runs too).
 fn table1_data(args: &RunArgs) -> DataPlan {
-    let minutes = if args.quick {
-        3.0
-    } else {
-        PAPER_MINUTES_PER_CABLE
-    };
+    // The quick run keeps the paper's amount: flown in process it takes a second, and with
+    // 60% of it latent beat history on the circle for 1 of 3 seeds (docs/RESULTS.md).
+    let minutes = PAPER_MINUTES_PER_CABLE;
     DataPlan {
         flights: vec![(0.18, minutes), (0.30, minutes)],
         seed: args.seed,
@@ -252,7 +251,9 @@ fn plan(which: TableKind, args: &RunArgs) -> Plan {
                 },
                 courses: paper_paths(quick),
                 test_cables_m: vec![0.18, 0.30],
-                trials: args.trials.unwrap_or(if quick { 2 } else { 5 }),
+                // Single trials differ by ±2 px, about as much as the methods do: with
+                // fewer than 5 the verdict turns on one trial (docs/RESULTS.md).
+                trials: args.trials.unwrap_or(5),
                 paper: report::paper_table1,
                 paper_cables_cm: [18, 30],
                 claims: vec![
@@ -863,7 +864,7 @@ async fn fly_all(specs: &[FlightSpec], jobs: usize) -> anyhow::Result<Vec<Flight
     while let Some(done) = tasks.join_next().await {
         let (i, record) = done.context("a flight task panicked")?;
         let spec = &specs[i];
-        let record = record.with_context(|| {
+        let record = match record.with_context(|| {
             format!(
                 "flight {} {} {} cm seed {}",
                 spec.method.name(),
@@ -871,7 +872,16 @@ async fn fly_all(specs: &[FlightSpec], jobs: usize) -> anyhow::Result<Vec<Flight
                 cm(spec.cable_length_m),
                 spec.seed
             )
-        })?;
+        }) {
+            Ok(record) => record,
+            Err(e) => {
+                // Said now: the flights still running are stopped on the way out, and
+                // nothing after this may get printed if one of them fails to stop.
+                bar.suspend(|| eprintln!("error: {e:#}"));
+                tasks.shutdown().await;
+                return Err(e);
+            }
+        };
         let how = match (&spec.course, report::outcome(&record)) {
             (Course::Mission(task), _) => {
                 mission::score(&record, task).outcome.describe().to_owned()

@@ -145,7 +145,7 @@ pub fn model_config(variant: Variant, small: bool, latent_dim: usize) -> ModelCo
     let paper = ModelConfig::paper(variant);
     let config = if small {
         ModelConfig {
-            hidden_width: 64,
+            hidden_width: 128,
             hidden_layers: 3,
             ..paper
         }
@@ -162,7 +162,7 @@ pub fn train_config(small: bool, seed: u64) -> TrainConfig {
     if small {
         TrainConfig {
             batch_size: 64,
-            max_epochs: 100,
+            max_epochs: 300,
             steps_per_epoch: Some(40),
             seed,
             ..TrainConfig::default()
