@@ -155,7 +155,13 @@ async fn fly(seed: u64, pilot: Pilot, fate: AdapterFate) -> Flight {
     ));
     let seed_arg = seed.to_string();
     let cable_arg = CABLE_M.to_string();
-    let mut planner_args = vec!["--seed", &seed_arg];
+    // Plain CEM: with kept elites (the default) the payload swings so little that after 200
+    // ticks this small model's posterior had not left the prior by two standard deviations
+    // (N(-0.38, 0.36²) on seed 11); these tests are about adaptation, which needs the motion
+    // to tell the cables apart (docs/RESULTS.md, "Not done").
+    let cem_plain = workspace_root().join("deploy/cem-plain.toml");
+    let cem_arg = cem_plain.to_str().expect("a UTF-8 path").to_owned();
+    let mut planner_args = vec!["--seed", &seed_arg, "--cem", &cem_arg];
     match pilot {
         Pilot::Adapted | Pilot::Prior => planner_args.extend([
             "--controller",
