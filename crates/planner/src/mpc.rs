@@ -421,7 +421,8 @@ pub fn optimise<E>(
     let mut candidates = vec![[0.0f64; 3]; n * h];
     let mut cost = vec![0.0f64; n];
     let mut best_cost = f64::INFINITY;
-    let mut best_sequence: Vec<[f64; 3]> = mean.clone();
+    // The last iteration's lowest-cost candidate (set there: there is at least one).
+    let mut best_sequence: Vec<[f64; 3]> = Vec::new();
     for iteration in 0..c.iterations {
         let last = iteration + 1 == c.iterations;
         for (i, a) in candidates.iter_mut().enumerate() {

@@ -8,13 +8,15 @@ use skyhook_planner::mpc::{optimise, CemConfig, CemSolution, WarmStart};
 /// The sequence every test cost is centred on (m/s per step, within the ±0.8 bound).
 const TARGET: [f64; 3] = [0.5, -0.3, 0.2];
 
+/// Squared distance of one step to `TARGET`.
+fn off_target(a: &[f64; 3]) -> f64 {
+    a.iter().zip(TARGET).map(|(x, t)| (x - t) * (x - t)).sum()
+}
+
 /// Squared distance of each step to `TARGET`, summed over the horizon.
 fn bowl(candidates: &[[f64; 3]], cost: &mut [f64], h: usize) {
     for (seq, c) in candidates.chunks_exact(h).zip(cost.iter_mut()) {
-        *c += seq
-            .iter()
-            .flat_map(|a| a.iter().zip(TARGET).map(|(x, t)| (x - t) * (x - t)))
-            .sum::<f64>();
+        *c += seq.iter().map(off_target).sum::<f64>();
     }
 }
 
@@ -24,10 +26,7 @@ fn wells(candidates: &[[f64; 3]], cost: &mut [f64], h: usize) {
     for (seq, c) in candidates.chunks_exact(h).zip(cost.iter_mut()) {
         *c += seq
             .iter()
-            .map(|a| {
-                let d2: f64 = a.iter().zip(TARGET).map(|(x, t)| (x - t) * (x - t)).sum();
-                (d2 / (0.15 * 0.15)).min(1.0)
-            })
+            .map(|a| (off_target(a) / (0.15 * 0.15)).min(1.0))
             .sum::<f64>();
     }
 }

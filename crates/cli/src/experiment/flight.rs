@@ -235,9 +235,11 @@ impl FlightRecord {
         self.states.insert(t.tick + 1, t.next_state);
     }
 
-    /// Keeps the sim's view of a tick (its first frame). Returns false once the tracked body
-    /// has left the image.
-    pub fn take_truth(&mut self, g: &skyhook_msgs::SimGroundTruth) -> bool {
+    /// Keeps the sim's view of a tick (its first frame). Returns false when the flight is
+    /// over by the sim's account: the tracked body has left the image, or the sim has flown
+    /// past `last_tick`, the last tick scored (even if no transition closed it: the planner
+    /// hovers without transitions while vision sees nothing).
+    pub fn take_truth(&mut self, g: &skyhook_msgs::SimGroundTruth, last_tick: u64) -> bool {
         let projection = g.projection;
         self.truth.entry(g.tick).or_insert(TruthSample {
             drone_position_m: g.drone_position_m,
@@ -250,7 +252,7 @@ impl FlightRecord {
         if !projection.in_view && self.left_view_at.is_none() {
             self.left_view_at = Some(g.tick);
         }
-        projection.in_view
+        projection.in_view && g.tick <= last_tick
     }
 
     pub fn take_posterior(&mut self, p: &skyhook_msgs::LatentPosterior) {
@@ -547,13 +549,7 @@ pub async fn fly(spec: &FlightSpec, drone: &str) -> anyhow::Result<FlightRecord>
                 }
                 Some(p) = posteriors.recv() => record.take_posterior(&p.message),
                 Some(g) = truths.recv() => {
-                    if !record.take_truth(&g.message) {
-                        return Ok(());
-                    }
-                    // The sim has flown past the last tick scored: the flight is over even
-                    // if no transition closed it (the planner hovers without transitions
-                    // while vision sees nothing).
-                    if g.message.tick > last_tick {
+                    if !record.take_truth(&g.message, last_tick) {
                         return Ok(());
                     }
                 }

@@ -386,13 +386,7 @@ pub async fn fly(
                 }
                 Some(p) = posteriors.recv() => record.take_posterior(&p.message),
                 Some(g) = truths.recv() => {
-                    if !record.take_truth(&g.message) {
-                        return Ok(());
-                    }
-                    // The sim has flown past the last tick scored: the flight is over even
-                    // if no transition closed it (the planner hovers without transitions
-                    // while vision sees nothing).
-                    if g.message.tick > budget {
+                    if !record.take_truth(&g.message, budget) {
                         return Ok(());
                     }
                 }
