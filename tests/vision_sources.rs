@@ -14,7 +14,7 @@ use skyhook_sim::world::World;
 const FRAMES: usize = 45;
 
 fn write_flight_video(path: &std::path::Path) {
-    let scenario = Scenario::default_scenario();
+    let scenario = Scenario::simple();
     let mut world = World::new(&scenario);
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(8);
     let mut renderer = world.renderer().unwrap();

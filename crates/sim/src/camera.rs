@@ -297,6 +297,9 @@ pub struct Renderer {
     noise_bank: Vec<Mat>,
     noise_std: f64,
     exposure_time_s: f64,
+    /// JPEG quality of the camera's compressed stream, if it compresses.
+    jpeg_quality: Option<u8>,
+    jpeg_buffer: core::Vector<u8>,
     frame: Mat,
 }
 
@@ -328,7 +331,16 @@ impl Renderer {
             noise_bank,
             noise_std,
             exposure_time_s,
+            jpeg_quality: None,
+            jpeg_buffer: core::Vector::new(),
         })
+    }
+
+    /// Frames pass through JPEG at `quality` before they are returned, as a webcam's MJPEG
+    /// stream does: blocking and ringing at the payload's edge, colour subsampling.
+    pub fn with_jpeg_quality(mut self, quality: Option<u8>) -> Self {
+        self.jpeg_quality = quality;
+        self
     }
 
     pub fn camera(&self) -> &PinholeCamera {
@@ -351,6 +363,23 @@ impl Renderer {
             .collect();
         spheres.sort_by(|a, b| b.0.total_cmp(&a.0));
         let drone_depth = self.camera.to_camera_frame(scene.drone_position_m).z;
+
+        // Where the coloured bodies are drawn, blur included: the part of the frame the
+        // camera's compression is applied to (see `compress`).
+        let mut coloured: Option<(f64, f64, f64, f64)> = None;
+        for (_, sprite, image) in &spheres {
+            let blur = self.motion_blur_px(sprite);
+            let reach = 0.5 * blur.0.hypot(blur.1);
+            for &(u, v) in &image.outline_px {
+                let b = coloured.get_or_insert((u, v, u, v));
+                *b = (
+                    b.0.min(u - reach),
+                    b.1.min(v - reach),
+                    b.2.max(u + reach),
+                    b.3.max(v + reach),
+                );
+            }
+        }
 
         let mut drone_drawn = false;
         for (depth, sprite, image) in &spheres {
@@ -386,7 +415,42 @@ impl Renderer {
             )?;
             self.frame = noisy;
         }
+        if let (Some(quality), Some(region)) = (self.jpeg_quality, coloured) {
+            self.compress(quality, region)?;
+        }
         Ok(&self.frame)
+    }
+
+    /// The camera's JPEG compression, applied around the coloured bodies (`region`: their
+    /// bounding box in pixels). JPEG codes each 8×8 block (16×16 with 4:2:0 colour) on its
+    /// own, so a crop on that grid, with a margin of a few blocks for the decoder's colour
+    /// upsampling, decodes to the same pixels there as the whole frame would; the rest of the
+    /// frame, plain background the tracker never keeps, is left as rendered. One crop instead
+    /// of the whole frame costs a tenth of the time.
+    fn compress(&mut self, quality: u8, region: (f64, f64, f64, f64)) -> opencv::Result<()> {
+        const BLOCK: i32 = 16;
+        const MARGIN: i32 = 2 * BLOCK;
+        let (cols, rows) = (self.frame.cols(), self.frame.rows());
+        let down = |x: f64| ((x.floor() as i32 - MARGIN).div_euclid(BLOCK) * BLOCK).max(0);
+        let up = |x: f64, limit: i32| {
+            ((x.ceil() as i32 + MARGIN + BLOCK - 1).div_euclid(BLOCK) * BLOCK).min(limit)
+        };
+        let (x0, y0) = (down(region.0), down(region.1));
+        let (x1, y1) = (up(region.2, cols), up(region.3, rows));
+        if x1 <= x0 || y1 <= y0 {
+            return Ok(());
+        }
+        let rect = core::Rect::new(x0, y0, x1 - x0, y1 - y0);
+        let crop = Mat::roi(&self.frame, rect)?.try_clone()?;
+        let params = core::Vector::<i32>::from_slice(&[
+            opencv::imgcodecs::IMWRITE_JPEG_QUALITY,
+            i32::from(quality),
+        ]);
+        opencv::imgcodecs::imencode(".jpg", &crop, &mut self.jpeg_buffer, &params)?;
+        let decoded =
+            opencv::imgcodecs::imdecode(&self.jpeg_buffer, opencv::imgcodecs::IMREAD_COLOR)?;
+        let mut target = Mat::roi_mut(&mut self.frame, rect)?;
+        decoded.copy_to(&mut target)
     }
 
     fn draw_sphere(&mut self, sprite: &SphereSprite, image: &SphereImage) -> opencv::Result<()> {

@@ -18,7 +18,7 @@ use skyhook_sim::tello_peer::TelloPeerConfig;
 struct Args {
     #[command(flatten)]
     bus: BusArgs,
-    /// Scenario file (TOML); default: the built-in deploy/scenarios/default.toml.
+    /// Scenario file (TOML); default: the built-in deploy/scenarios/realistic.toml.
     #[arg(long, env = "SKYHOOK_SCENARIO")]
     scenario: Option<PathBuf>,
     /// Replace the scenario's seed.

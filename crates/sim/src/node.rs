@@ -137,8 +137,12 @@ impl SimNode {
             cable_length_m = p.bodies.cable_length_m,
             drone_mass_kg = p.bodies.drone_mass_kg,
             payload_masses_kg = ?p.payload_masses_kg,
-            time_constant_s = p.inner_loop.time_constant_s,
-            transport_delay_s = p.inner_loop.transport_delay_s,
+            horizontal_time_constant_s = p.inner_loop.horizontal.time_constant_s,
+            horizontal_delay_s = p.inner_loop.horizontal.transport_delay_s,
+            horizontal_speed_per_rc_unit_mps = p.inner_loop.horizontal.speed_per_rc_unit_mps,
+            vertical_time_constant_s = p.inner_loop.vertical.time_constant_s,
+            vertical_delay_s = p.inner_loop.vertical.transport_delay_s,
+            camera_latency_s = p.camera.latency_s.value(),
             seed = scenario.seed,
             "episode parameters"
         );
@@ -524,7 +528,16 @@ impl SimNode {
         } else {
             lo
         };
-        let scene = self.world.scene();
+        // A camera with latency shows the scene as it was when this frame's exposure began.
+        let jitter_unit = if self.world.params.camera.latency_jitter_s.value() > 0.0 {
+            use rand::Rng;
+            frame_noise_rng(self.noise_seed ^ LATENCY_JITTER_SALT, self.frames_rendered)
+                .random::<f64>()
+        } else {
+            0.0
+        };
+        let latency_s = self.world.frame_latency_s(jitter_unit);
+        let scene = self.world.scene_at(self.world.time_s() - latency_s);
         let mut rng = frame_noise_rng(self.noise_seed, self.frames_rendered);
         let mat = self
             .renderer
@@ -612,6 +625,10 @@ impl SimNode {
         Ok(())
     }
 }
+
+/// Mixed into the seed of each frame's latency draw, so that it does not share the noise's
+/// stream.
+const LATENCY_JITTER_SALT: u64 = 0x1a7e_5c0d_e11a_9e00;
 
 /// The noise of frame n comes from stream n of the episode's seed, so a frame's noise does
 /// not depend on anything but the seed and its index.

@@ -1,5 +1,6 @@
 //! Flights without the bus or the renderer: the world stepped at the control rate, the
-//! camera's exact projection of the payload standing in for the vision node. This is for
+//! camera's exact projection of the payload standing in for the vision node (taken as late as
+//! the scenario's camera latency makes the frames: the mean of each frame's jitter added). This is for
 //! producing training data quickly (tests, benchmarks, experiments); `skyhook collect` flies
 //! the same world through the real processes, with rendering and tracking.
 
@@ -32,8 +33,9 @@ pub fn fly(
     let t0 = world.time_s();
     let mut out = Vec::with_capacity(ticks as usize);
     for tick in 0..ticks {
-        world.advance_to(t0 + tick as f64 * period_s);
-        let projection = world.payload_projection();
+        let now_s = t0 + tick as f64 * period_s;
+        world.advance_to(now_s);
+        let projection = world.payload_projection_at(now_s - world.frame_latency_s(0.5));
         let state = projection.in_view.then_some(projection.state);
         let action = match &state {
             Some(s) => policy(tick, Some(s)),
@@ -69,7 +71,7 @@ mod tests {
 
     #[test]
     fn a_hovering_flight_keeps_the_payload_in_view_and_nearly_still() {
-        let scenario = Scenario::default_scenario();
+        let scenario = Scenario::simple();
         let ticks = fly(&scenario, 40, |_, _| Velocity3::ZERO);
         assert_eq!(ticks.len(), 40);
         let t = transitions(&ticks);

@@ -1,7 +1,8 @@
 //! Scenario files: everything that defines a simulated flight, in TOML.
 //!
-//! Every section has Tello-like defaults (see `deploy/scenarios/default.toml` for the full list
-//! with comments), unknown keys are refused, and [`Scenario::validate`] checks every value once,
+//! Every section has Tello-like defaults (see `deploy/scenarios/simple.toml` for the full list
+//! with comments; `deploy/scenarios/realistic.toml`, flown by default, overrides them with
+//! measured figures), unknown keys are refused, and [`Scenario::validate`] checks every value once,
 //! before anything starts, naming the offending field. Any scalar can be given as a range
 //! `{ min = .., max = .. }` to be drawn uniformly per episode from the scenario's seed.
 
@@ -9,6 +10,11 @@ use std::path::Path;
 
 use rand::Rng;
 use serde::Deserialize;
+
+/// The text of `deploy/scenarios/realistic.toml`, built in.
+pub const REALISTIC_TOML: &str = include_str!("../../../deploy/scenarios/realistic.toml");
+/// The text of `deploy/scenarios/simple.toml`, built in.
+pub const SIMPLE_TOML: &str = include_str!("../../../deploy/scenarios/simple.toml");
 
 /// A number fixed in the file, or drawn per episode from a range.
 #[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
@@ -177,10 +183,18 @@ impl Default for PhysicsConfig {
 #[serde(deny_unknown_fields, default)]
 pub struct DroneConfig {
     pub mass_kg: Param,
-    /// Time constant of the horizontal and vertical velocity loops.
+    /// Time constant of the horizontal velocity loop (and of the vertical one unless
+    /// `vertical_time_constant_s` is given).
     pub velocity_time_constant_s: Param,
-    /// Delay between a command arriving and the loop acting on it.
+    /// Dead time between a command arriving and the loop acting on it (horizontal; vertical
+    /// too unless `vertical_transport_delay_s` is given).
     pub transport_delay_s: Param,
+    /// The vertical loop's own time constant, when it differs from the horizontal one.
+    pub vertical_time_constant_s: Option<Param>,
+    /// The vertical loop's own dead time.
+    pub vertical_transport_delay_s: Option<Param>,
+    /// The vertical speed per rc unit, when it differs from the horizontal one.
+    pub vertical_speed_per_rc_unit_mps: Option<Param>,
     pub max_horizontal_accel_mps2: Param,
     pub max_vertical_accel_mps2: Param,
     /// Integral gain of the vertical loop, which holds altitude against the payload's weight.
@@ -207,6 +221,9 @@ impl Default for DroneConfig {
             mass_kg: 0.080.into(),
             velocity_time_constant_s: 0.2.into(),
             transport_delay_s: 0.1.into(),
+            vertical_time_constant_s: None,
+            vertical_transport_delay_s: None,
+            vertical_speed_per_rc_unit_mps: None,
             max_horizontal_accel_mps2: 3.5.into(),
             max_vertical_accel_mps2: 2.5.into(),
             vertical_integral_gain_per_s2: 6.0.into(),
@@ -330,6 +347,16 @@ pub struct CameraConfig {
     pub exposure_gain: Param,
     /// Exposure time over which moving objects blur; 0 disables motion blur.
     pub exposure_time_s: Param,
+    /// Capture latency, drawn per episode: a published frame shows the scene as it was this
+    /// long before (exposure start to the frame reaching the application).
+    pub latency_s: Param,
+    /// Spread of each frame's latency beyond `latency_s`, drawn uniformly per frame from
+    /// `0..latency_jitter_s` (the phase of the camera's own frame clock against the
+    /// planner's tick); its width is drawn per episode.
+    pub latency_jitter_s: Param,
+    /// JPEG quality of the camera's compressed stream (a webcam's MJPEG), 1–100; frames are
+    /// encoded and decoded at it before they go out. Absent: uncompressed frames.
+    pub jpeg_quality: Option<u8>,
 }
 
 impl Default for CameraConfig {
@@ -354,6 +381,9 @@ impl Default for CameraConfig {
             noise_std: 2.0.into(),
             exposure_gain: 1.0.into(),
             exposure_time_s: 0.0.into(),
+            latency_s: 0.0.into(),
+            latency_jitter_s: 0.0.into(),
+            jpeg_quality: None,
         }
     }
 }
@@ -385,28 +415,141 @@ impl CameraConfig {
             noise_std: d(&self.noise_std),
             exposure_gain: self.exposure_gain,
             exposure_time_s: d(&self.exposure_time_s),
+            // Drawn by the world from a stream of their own (see `World::new`), so that
+            // scenarios written before they existed keep their episodes.
+            latency_s: self.latency_s,
+            latency_jitter_s: self.latency_jitter_s,
+            jpeg_quality: self.jpeg_quality,
         }
     }
 }
 
+/// Tables merge key by key; anything else the overlay gives replaces the base's.
+fn merge_tables(base: &mut toml::Table, overlay: toml::Table) {
+    for (key, value) in overlay {
+        match (base.get_mut(&key), value) {
+            (Some(toml::Value::Table(b)), toml::Value::Table(o)) => merge_tables(b, o),
+            (_, value) => {
+                base.insert(key, value);
+            }
+        }
+    }
+}
+
+/// A scenario table with its `base` (and the base's base) laid under it.
+fn resolve_bases(
+    mut table: toml::Table,
+    origin: &str,
+    dir: Option<&Path>,
+    depth: usize,
+) -> Result<toml::Table, ScenarioError> {
+    let Some(base) = table.remove("base") else {
+        return Ok(table);
+    };
+    let bad = |reason: String| invalid("base", format!("{origin}: {reason}"));
+    if depth >= 4 {
+        return Err(bad("more than 4 bases deep (a cycle?)".into()));
+    }
+    let name = base
+        .as_str()
+        .ok_or_else(|| bad("must be a scenario name or a file".into()))?;
+    let (text, base_origin, base_dir) = match name {
+        "realistic" => (REALISTIC_TOML.to_owned(), name.to_owned(), None),
+        "simple" => (SIMPLE_TOML.to_owned(), name.to_owned(), None),
+        file => {
+            let dir = dir.ok_or_else(|| {
+                bad(format!(
+                    "`{file}`: only \"realistic\" or \"simple\" here, not a file"
+                ))
+            })?;
+            let path = dir.join(file);
+            let text = std::fs::read_to_string(&path).map_err(|source| ScenarioError::Read {
+                path: path.display().to_string(),
+                source,
+            })?;
+            (
+                text,
+                path.display().to_string(),
+                path.parent().map(Path::to_path_buf),
+            )
+        }
+    };
+    let parsed: toml::Table = text
+        .parse()
+        .map_err(|e: toml::de::Error| ScenarioError::Parse {
+            path: base_origin.clone(),
+            message: e.to_string(),
+        })?;
+    let mut merged = resolve_bases(parsed, &base_origin, base_dir.as_deref(), depth + 1)?;
+    merge_tables(&mut merged, table);
+    Ok(merged)
+}
+
 impl Scenario {
-    /// Reads, parses and validates a scenario file.
+    /// Reads, parses and validates a scenario file. A file whose `base` names another
+    /// scenario (`"realistic"`, `"simple"`, or a file relative to this one) is laid over it.
     pub fn load(path: &Path) -> Result<Self, ScenarioError> {
         let text = std::fs::read_to_string(path).map_err(|source| ScenarioError::Read {
             path: path.display().to_string(),
             source,
         })?;
-        Self::parse(&text, &path.display().to_string())
+        Self::parse_in(&text, &path.display().to_string(), path.parent())
     }
 
-    /// Parses and validates scenario TOML; `origin` names it in errors.
+    /// Parses and validates scenario TOML; `origin` names it in errors. A `base` may name a
+    /// built-in scenario only (there is no directory to find a file in).
     pub fn parse(text: &str, origin: &str) -> Result<Self, ScenarioError> {
-        let scenario: Scenario = toml::from_str(text).map_err(|e| ScenarioError::Parse {
+        Self::parse_in(text, origin, None)
+    }
+
+    fn parse_in(text: &str, origin: &str, dir: Option<&Path>) -> Result<Self, ScenarioError> {
+        let parse_error = |message: String| ScenarioError::Parse {
             path: origin.to_owned(),
-            message: e.to_string(),
-        })?;
+            message,
+        };
+        let table: toml::Table = text
+            .parse()
+            .map_err(|e: toml::de::Error| parse_error(e.to_string()))?;
+        let scenario: Scenario = if table.contains_key("base") {
+            let merged = resolve_bases(table, origin, dir, 0)?;
+            toml::Value::Table(merged)
+                .try_into()
+                .map_err(|e: toml::de::Error| parse_error(e.to_string()))?
+        } else {
+            // Without a base, straight from the text: errors keep their line numbers.
+            toml::from_str(text).map_err(|e| parse_error(e.to_string()))?
+        };
         scenario.validate()?;
         Ok(scenario)
+    }
+
+    /// `overlay`'s tables laid over `base`'s (scenario TOML both), as a `base` key does: a key
+    /// the overlay gives replaces the base's, tables merge key by key, arrays (the payloads)
+    /// are replaced whole. The overlay's own `base`, if any, is dropped. Returns the merged
+    /// TOML, checked to be a valid scenario.
+    pub fn layered_toml(base: &str, overlay: &str) -> Result<String, ScenarioError> {
+        let parse = |text: &str, which: &str| {
+            text.parse::<toml::Table>()
+                .map_err(|e| ScenarioError::Parse {
+                    path: which.to_owned(),
+                    message: e.to_string(),
+                })
+        };
+        let mut merged = resolve_bases(
+            parse(base, "the base scenario")?,
+            "the base scenario",
+            None,
+            0,
+        )?;
+        let mut overlay = parse(overlay, "the overlay scenario")?;
+        overlay.remove("base");
+        merge_tables(&mut merged, overlay);
+        let text = toml::to_string(&merged).map_err(|e| ScenarioError::Parse {
+            path: "the layered scenario".into(),
+            message: e.to_string(),
+        })?;
+        Self::parse(&text, "the layered scenario")?;
+        Ok(text)
     }
 
     /// The episode a sim node flies: the scenario file (or the built-in one), with the seed
@@ -436,13 +579,24 @@ impl Scenario {
         Ok(scenario)
     }
 
-    /// The built-in scenario: `deploy/scenarios/default.toml`.
+    /// The scenario flown when none is named: [`Scenario::realistic`].
     pub fn default_scenario() -> Self {
-        Self::parse(
-            include_str!("../../../deploy/scenarios/default.toml"),
-            "deploy/scenarios/default.toml",
-        )
-        .expect("the built-in scenario is valid")
+        Self::realistic()
+    }
+
+    /// The realistic lab, `deploy/scenarios/realistic.toml`: the delays, lags and noise
+    /// measured on a real Tello and webcam, each cited in the file.
+    pub fn realistic() -> Self {
+        Self::parse(REALISTIC_TOML, "deploy/scenarios/realistic.toml")
+            .expect("the built-in realistic scenario is valid")
+    }
+
+    /// The first, gentler lab, `deploy/scenarios/simple.toml`: 0.1 s dead time, τ 0.2 s, one
+    /// response for every axis, a camera without latency or compression. Every field a
+    /// scenario file leaves out takes its value from here.
+    pub fn simple() -> Self {
+        Self::parse(SIMPLE_TOML, "deploy/scenarios/simple.toml")
+            .expect("the built-in simple scenario is valid")
     }
 
     pub fn validate(&self) -> Result<(), ScenarioError> {
@@ -464,6 +618,15 @@ impl Scenario {
             5.0,
         )?;
         check("drone.transport_delay_s", &d.transport_delay_s, 0.0, 1.0)?;
+        if let Some(tau) = &d.vertical_time_constant_s {
+            check("drone.vertical_time_constant_s", tau, 0.01, 5.0)?;
+        }
+        if let Some(delay) = &d.vertical_transport_delay_s {
+            check("drone.vertical_transport_delay_s", delay, 0.0, 1.0)?;
+        }
+        if let Some(gain) = &d.vertical_speed_per_rc_unit_mps {
+            check("drone.vertical_speed_per_rc_unit_mps", gain, 0.0001, 1.0)?;
+        }
         check(
             "drone.max_horizontal_accel_mps2",
             &d.max_horizontal_accel_mps2,
@@ -610,6 +773,11 @@ impl Scenario {
         check("camera.noise_std", &cam.noise_std, 0.0, 100.0)?;
         check("camera.exposure_gain", &cam.exposure_gain, 0.05, 20.0)?;
         check("camera.exposure_time_s", &cam.exposure_time_s, 0.0, 0.5)?;
+        check("camera.latency_s", &cam.latency_s, 0.0, 1.0)?;
+        check("camera.latency_jitter_s", &cam.latency_jitter_s, 0.0, 1.0)?;
+        if let Some(q) = cam.jpeg_quality {
+            check("camera.jpeg_quality", &f64::from(q).into(), 1.0, 100.0)?;
+        }
         for (i, dist) in self.distractors.iter().enumerate() {
             check(
                 &format!("distractors[{i}].radius_m"),
@@ -633,9 +801,61 @@ mod tests {
     use super::*;
 
     #[test]
-    fn built_in_scenario_is_valid() {
-        let s = Scenario::default_scenario();
-        assert_eq!(s.payloads.len(), 1);
+    fn built_in_scenarios_are_valid() {
+        for s in [Scenario::simple(), Scenario::realistic()] {
+            assert_eq!(s.payloads.len(), 1);
+        }
+    }
+
+    #[test]
+    fn the_simple_file_is_the_code_defaults() {
+        // simple.toml documents every field: it must say what a left-out field takes.
+        let file = Scenario::simple();
+        let empty = Scenario::parse("seed = 1\n", "empty").unwrap();
+        assert_eq!(format!("{file:?}"), format!("{empty:?}"));
+    }
+
+    #[test]
+    fn a_base_is_laid_under_the_file() {
+        let s = Scenario::parse(
+            "base = \"realistic\"\nseed = 9\n[cable]\nlength_m = 0.3\n",
+            "t.toml",
+        )
+        .unwrap();
+        let realistic = Scenario::realistic();
+        assert_eq!(s.seed, 9);
+        assert_eq!(s.cable.length_m, Param::Fixed(0.3));
+        // The rest of [cable] and every other section come from the base.
+        assert_eq!(
+            s.cable.swing_damping_n_per_mps,
+            realistic.cable.swing_damping_n_per_mps
+        );
+        assert_eq!(s.camera, realistic.camera);
+        // A file base, relative to the file; a bad one is named.
+        let dir = std::env::temp_dir().join(format!("skyhook-base-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        std::fs::write(
+            dir.join("lab.toml"),
+            "seed = 1\n[camera]\nnoise_std = 7.0\n",
+        )
+        .unwrap();
+        std::fs::write(dir.join("task.toml"), "base = \"lab.toml\"\nseed = 2\n").unwrap();
+        let s = Scenario::load(&dir.join("task.toml")).unwrap();
+        assert_eq!((s.seed, s.camera.noise_std), (2, Param::Fixed(7.0)));
+        std::fs::write(dir.join("bad.toml"), "base = \"nowhere.toml\"\nseed = 2\n").unwrap();
+        let err = Scenario::load(&dir.join("bad.toml")).unwrap_err();
+        assert!(err.to_string().contains("nowhere.toml"), "{err}");
+        let err = Scenario::parse("base = 3\nseed = 1\n", "t.toml").unwrap_err();
+        assert!(err.to_string().contains("base"), "{err}");
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    #[test]
+    fn the_pickup_task_flies_in_the_realistic_lab() {
+        let text = include_str!("../../../deploy/scenarios/pickup.toml");
+        let s = Scenario::parse(text, "pickup.toml").unwrap();
+        assert_eq!(s.tracked, Tracked::Magnet);
+        assert_eq!(s.camera.latency_s, Scenario::realistic().camera.latency_s);
     }
 
     #[test]

@@ -1,14 +1,16 @@
 //! One simulated episode: the drone and its tether, the payloads in the room, the flight state
 //! machine (take-off, landing, emergency stop), the magnet and the release mechanism.
 
+use std::collections::VecDeque;
+
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use skyhook_msgs::{FlightAction, Header, PayloadProjection, SimGroundTruth};
 
 use crate::camera::{PinholeCamera, Scene, SphereSprite};
 use crate::dynamics::{BodyParams, CableSystem, DroneDrive, Wind};
-use crate::inner_loop::{InnerLoop, InnerLoopParams};
-use crate::scenario::{draw3, CameraConfig, Scenario, Tracked};
+use crate::inner_loop::{AxisResponse, InnerLoop, InnerLoopParams};
+use crate::scenario::{draw3, CameraConfig, Param, Scenario, Tracked};
 use crate::Vec3;
 
 /// Height the drone climbs to on `takeoff`, metres above the floor (the Tello's is about 0.8–1 m).
@@ -102,6 +104,19 @@ pub struct World {
     magnet_colour_bgr: [u8; 3],
     tracked: Tracked,
     rng: ChaCha8Rng,
+    /// What the camera would see at each recent physics instant, oldest first: kept for as
+    /// long as a frame can lag behind (its latency and jitter), empty when it cannot.
+    recent: VecDeque<Glimpse>,
+    recent_s: f64,
+}
+
+/// The scene of one physics instant, kept for a camera with latency.
+#[derive(Debug, Clone)]
+struct Glimpse {
+    time_s: f64,
+    scene: Scene,
+    /// The tracked body's centre and radius.
+    tracked: Option<(Vec3, f64)>,
 }
 
 impl World {
@@ -111,18 +126,44 @@ impl World {
         let mut draws = ChaCha8Rng::seed_from_u64(scenario.seed);
         let mut rng = ChaCha8Rng::seed_from_u64(scenario.seed);
         rng.set_stream(1);
+        // Parameters added after the first scenarios were written (the vertical loop's own
+        // response, the camera's latency) come from a third stream: a scenario that does not
+        // set them keeps the episodes it always had.
+        let mut later_draws = ChaCha8Rng::seed_from_u64(scenario.seed);
+        later_draws.set_stream(2);
 
         let d = &scenario.drone;
-        let inner_loop = InnerLoopParams {
+        let horizontal = AxisResponse {
             time_constant_s: d.velocity_time_constant_s.draw(&mut draws),
             transport_delay_s: d.transport_delay_s.draw(&mut draws),
-            max_horizontal_accel_mps2: d.max_horizontal_accel_mps2.draw(&mut draws),
-            max_vertical_accel_mps2: d.max_vertical_accel_mps2.draw(&mut draws),
-            vertical_integral_gain_per_s2: d.vertical_integral_gain_per_s2.draw(&mut draws),
+            speed_per_rc_unit_mps: 0.0,
+        };
+        let max_horizontal_accel_mps2 = d.max_horizontal_accel_mps2.draw(&mut draws);
+        let max_vertical_accel_mps2 = d.max_vertical_accel_mps2.draw(&mut draws);
+        let vertical_integral_gain_per_s2 = d.vertical_integral_gain_per_s2.draw(&mut draws);
+        let horizontal = AxisResponse {
             speed_per_rc_unit_mps: d.speed_per_rc_unit_mps.draw(&mut draws),
+            ..horizontal
+        };
+        let mut inner_loop = InnerLoopParams {
+            horizontal,
+            vertical: horizontal,
+            max_horizontal_accel_mps2,
+            max_vertical_accel_mps2,
+            vertical_integral_gain_per_s2,
             drift_std_mps: d.drift_std_mps.draw(&mut draws),
             drift_correlation_s: d.drift_correlation_s.draw(&mut draws),
             velocity_noise_std_mps: d.velocity_noise_std_mps.draw(&mut draws),
+        };
+        let mut later =
+            |p: &Option<Param>, otherwise: f64| p.map_or(otherwise, |p| p.draw(&mut later_draws));
+        inner_loop.vertical = AxisResponse {
+            time_constant_s: later(&d.vertical_time_constant_s, horizontal.time_constant_s),
+            transport_delay_s: later(&d.vertical_transport_delay_s, horizontal.transport_delay_s),
+            speed_per_rc_unit_mps: later(
+                &d.vertical_speed_per_rc_unit_mps,
+                horizontal.speed_per_rc_unit_mps,
+            ),
         };
         let bodies = BodyParams {
             gravity_mps2: scenario.physics.gravity_mps2,
@@ -144,11 +185,14 @@ impl World {
             scenario.wind.gust_std_mps.draw(&mut draws),
             scenario.wind.gust_correlation_s.draw(&mut draws),
         );
-        let camera = scenario.camera.drawn(&mut draws);
+        let mut camera = scenario.camera.drawn(&mut draws);
+        camera.latency_s = Param::Fixed(scenario.camera.latency_s.draw(&mut later_draws));
+        camera.latency_jitter_s =
+            Param::Fixed(scenario.camera.latency_jitter_s.draw(&mut later_draws));
         let capture_radius_m = scenario.cable.capture_radius_m.draw(&mut draws);
         let exposure_gain_range = match scenario.camera.exposure_gain {
-            crate::scenario::Param::Fixed(g) => (g, g),
-            crate::scenario::Param::Range { min, max } => (min, max),
+            Param::Fixed(g) => (g, g),
+            Param::Range { min, max } => (min, max),
         };
 
         let start = Vec3::from(draw3(&d.start_position_m, &mut draws));
@@ -242,9 +286,71 @@ impl World {
             magnet_colour_bgr: scenario.cable.magnet_colour_bgr,
             tracked: scenario.tracked,
             rng,
+            recent: VecDeque::new(),
+            recent_s: camera.latency_s.value() + camera.latency_jitter_s.value(),
         };
         world.sync_drive();
+        world.remember_scene();
         world
+    }
+
+    /// Keeps the scene of this instant for a camera with latency, forgetting what no frame
+    /// can show any more.
+    fn remember_scene(&mut self) {
+        if self.recent_s <= 0.0 {
+            return;
+        }
+        let now = self.time_s;
+        // Two steps of margin, so the oldest instant a frame may ask for is always there.
+        while self
+            .recent
+            .front()
+            .is_some_and(|g| g.time_s < now - self.recent_s - 2.0 * self.dt_s)
+        {
+            self.recent.pop_front();
+        }
+        let tracked = self.tracked_body().map(|(c, r, _)| (c, r));
+        self.recent.push_back(Glimpse {
+            time_s: now,
+            scene: self.scene(),
+            tracked,
+        });
+    }
+
+    /// The kept instant a frame taken at `t_s` shows: the latest not after it; `None` for a
+    /// camera without latency or a time not in the past.
+    fn glimpse_at(&self, t_s: f64) -> Option<&Glimpse> {
+        if self.recent.is_empty() || t_s >= self.time_s {
+            return None;
+        }
+        let after = self.recent.partition_point(|g| g.time_s <= t_s + 1e-9);
+        self.recent.get(after.saturating_sub(1))
+    }
+
+    /// What the camera saw at `t_s` (at most the camera's latency and jitter ago): the scene
+    /// of the latest physics instant not after it. Now, for a camera without latency.
+    pub fn scene_at(&self, t_s: f64) -> Scene {
+        match self.glimpse_at(t_s) {
+            Some(g) => g.scene.clone(),
+            None => self.scene(),
+        }
+    }
+
+    /// The tracked body's exact projection at `t_s`, as [`World::scene_at`] shows it.
+    pub fn payload_projection_at(&self, t_s: f64) -> PayloadProjection {
+        match self.glimpse_at(t_s) {
+            Some(g) => match g.tracked {
+                Some((centre_m, radius_m)) => self.camera.payload_projection(centre_m, radius_m),
+                None => PayloadProjection::default(),
+            },
+            None => self.payload_projection(),
+        }
+    }
+
+    /// The capture latency of a frame whose jitter draw is `unit` (uniform in 0..1).
+    pub fn frame_latency_s(&self, unit: f64) -> f64 {
+        let c = &self.params.camera;
+        c.latency_s.value() + unit * c.latency_jitter_s.value()
     }
 
     pub fn time_s(&self) -> f64 {
@@ -282,7 +388,11 @@ impl World {
         let c = &self.params.camera;
         let (noise, exposure) = (c.noise_std.value(), c.exposure_time_s.value());
         let camera = self.camera.clone();
-        crate::camera::Renderer::new(camera, noise, exposure, &mut self.rng)
+        let jpeg_quality = c.jpeg_quality;
+        Ok(
+            crate::camera::Renderer::new(camera, noise, exposure, &mut self.rng)?
+                .with_jpeg_quality(jpeg_quality),
+        )
     }
 
     /// A velocity command from the bus (m/s, rc = 100 v). Ignored unless flying.
@@ -408,6 +518,7 @@ impl World {
             self.system
                 .set_bob_radius(p.contact_radius_m(self.magnet_radius_m));
         }
+        self.remember_scene();
         event
     }
 

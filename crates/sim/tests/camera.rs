@@ -126,7 +126,7 @@ fn sphere_area_follows_the_inverse_square_of_depth() {
 
 #[test]
 fn rendered_payload_is_orange_where_the_ground_truth_says() {
-    let scenario = Scenario::default_scenario();
+    let scenario = Scenario::simple();
     let mut world = World::new(&scenario);
     let mut rng = ChaCha8Rng::seed_from_u64(5);
     let mut renderer = world.renderer().unwrap();
@@ -188,4 +188,59 @@ fn payload_leaving_the_image_is_reported_out_of_view() {
     .unwrap();
     let world = World::new(&scenario);
     assert!(!world.payload_projection().in_view);
+}
+
+#[test]
+fn compressing_around_the_payload_gives_the_pixels_of_a_compressed_frame() {
+    // The renderer compresses a block-aligned crop around the coloured bodies; JPEG codes
+    // blocks independently, so near the payload the pixels must be those of the whole frame
+    // compressed at the same quality.
+    // No sensor noise: the renderers' noise banks come from OpenCV's own generator, which
+    // two renderers do not share.
+    let text = "seed = 6\n[camera]\nnoise_std = 0.0\njpeg_quality = 85\n";
+    let scenario = Scenario::parse(text, "jpeg").unwrap();
+    let plain_scenario = Scenario::parse("seed = 6\n[camera]\nnoise_std = 0.0\n", "plain").unwrap();
+    let mut world = World::new(&scenario);
+    let mut plain_world = World::new(&plain_scenario);
+    let mut cropped = world.renderer().unwrap();
+    let mut plain = plain_world.renderer().unwrap();
+    let scene = world.scene();
+    let ours = cropped
+        .render(&scene, 1.0, &mut ChaCha8Rng::seed_from_u64(2))
+        .unwrap()
+        .try_clone()
+        .unwrap();
+    let raw = plain
+        .render(&scene, 1.0, &mut ChaCha8Rng::seed_from_u64(2))
+        .unwrap()
+        .try_clone()
+        .unwrap();
+    let mut bytes = Vector::<u8>::new();
+    let params = Vector::<i32>::from_slice(&[opencv::imgcodecs::IMWRITE_JPEG_QUALITY, 85]);
+    opencv::imgcodecs::imencode(".jpg", &raw, &mut bytes, &params).unwrap();
+    let whole = opencv::imgcodecs::imdecode(&bytes, opencv::imgcodecs::IMREAD_COLOR).unwrap();
+    let truth = world.payload_projection();
+    assert!(truth.in_view);
+    let (mut worst, mut changed) = (0i32, 0usize);
+    // The payload and two blocks around it.
+    let r = truth.area_px2.sqrt() as i32 + 16;
+    for y in (truth.v_px as i32 - r)..=(truth.v_px as i32 + r) {
+        for x in (truth.u_px as i32 - r)..=(truth.u_px as i32 + r) {
+            let a = ours.at_2d::<core::Vec3b>(y, x).unwrap();
+            let b = whole.at_2d::<core::Vec3b>(y, x).unwrap();
+            let c = raw.at_2d::<core::Vec3b>(y, x).unwrap();
+            for ch in 0..3 {
+                worst = worst.max((i32::from(a[ch]) - i32::from(b[ch])).abs());
+                changed += usize::from(a[ch] != c[ch]);
+            }
+        }
+    }
+    assert!(
+        changed > 100,
+        "compression changed only {changed} values near the payload"
+    );
+    assert!(
+        worst <= 1,
+        "near the payload the crop differs from the whole frame by {worst}"
+    );
 }

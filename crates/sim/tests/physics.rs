@@ -7,7 +7,7 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use skyhook_msgs::FlightAction;
 use skyhook_sim::dynamics::{BodyParams, CableSystem, DroneDrive};
-use skyhook_sim::inner_loop::{InnerLoop, InnerLoopParams};
+use skyhook_sim::inner_loop::{AxisResponse, InnerLoop, InnerLoopParams};
 use skyhook_sim::scenario::Scenario;
 use skyhook_sim::world::{World, WorldEvent};
 use skyhook_sim::Vec3;
@@ -31,13 +31,17 @@ fn bodies(cable_length_m: f64, bob_kg: f64) -> BodyParams {
 }
 
 fn quiet_loop() -> InnerLoop {
-    InnerLoop::new(InnerLoopParams {
+    let response = AxisResponse {
         time_constant_s: 0.2,
         transport_delay_s: 0.1,
+        speed_per_rc_unit_mps: 0.01,
+    };
+    InnerLoop::new(InnerLoopParams {
+        horizontal: response,
+        vertical: response,
         max_horizontal_accel_mps2: 3.5,
         max_vertical_accel_mps2: 2.5,
         vertical_integral_gain_per_s2: 6.0,
-        speed_per_rc_unit_mps: 0.01,
         drift_std_mps: 0.0,
         drift_correlation_s: 1.0,
         velocity_noise_std_mps: 0.0,
@@ -178,8 +182,8 @@ fn velocity_step_is_tracked_with_the_configured_time_constant() {
         quiet_loop(),
         Vec3::new(0.0, 1.0, 1.5),
     );
-    let tau = sys.inner_loop.params.time_constant_s;
-    let delay = sys.inner_loop.params.transport_delay_s;
+    let tau = sys.inner_loop.params.horizontal.time_constant_s;
+    let delay = sys.inner_loop.params.horizontal.transport_delay_s;
     let step_mps = 0.5;
     sys.inner_loop.command(0.0, Vec3::new(step_mps, 0.0, 0.0));
     let mut rng = ChaCha8Rng::seed_from_u64(0);
@@ -496,4 +500,178 @@ fn every_range_is_drawn_per_episode_from_the_seed() {
             .all(|o| o.0 != a.0 && o.2 != a.2 && o.3 != a.3),
         "other seeds draw other values"
     );
+}
+
+/// A loop with the realistic lab's shape: slower, later and stronger horizontally than
+/// vertically (`deploy/scenarios/realistic.toml`'s central values).
+fn realistic_loop() -> InnerLoop {
+    InnerLoop::new(InnerLoopParams {
+        horizontal: AxisResponse {
+            time_constant_s: 0.75,
+            transport_delay_s: 0.35,
+            speed_per_rc_unit_mps: 0.016,
+        },
+        vertical: AxisResponse {
+            time_constant_s: 0.2,
+            transport_delay_s: 0.3,
+            speed_per_rc_unit_mps: 0.005,
+        },
+        max_horizontal_accel_mps2: 3.5,
+        max_vertical_accel_mps2: 2.5,
+        vertical_integral_gain_per_s2: 6.0,
+        drift_std_mps: 0.0,
+        drift_correlation_s: 1.0,
+        velocity_noise_std_mps: 0.0,
+    })
+}
+
+#[test]
+fn each_axis_answers_with_its_own_dead_time_lag_and_gain() {
+    let mut sys = CableSystem::hanging(
+        bodies(0.24, 1e-4),
+        DroneDrive::VelocityLoop,
+        realistic_loop(),
+        Vec3::new(0.0, 1.0, 1.5),
+    );
+    // Trimmed for the tether end's weight, so the drone holds its height until the climb.
+    sys.inner_loop.trim_for_load(DRONE_KG, 1e-4, G);
+    let p = sys.inner_loop.params.clone();
+    // A bus command of 0.25 m/s on x and z: rc 25 on each stick.
+    let command_mps = 0.25;
+    sys.inner_loop
+        .command(0.0, Vec3::new(command_mps, 0.0, command_mps));
+    let target_x = command_mps * p.horizontal.command_gain();
+    let target_z = command_mps * p.vertical.command_gain();
+    let (tau, k) = (p.vertical.time_constant_s, p.vertical_integral_gain_per_s2);
+    // The vertical loop is proportional plus integral: V/R = (s/τ + k)/(s² + s/τ + k). With
+    // τ = 0.2 s and k = 6 /s² its poles are -2 and -3, and the step response is
+    // 1 + 2 e^{-2t} - 3 e^{-3t} (partial fractions), t counted from the dead time.
+    assert_eq!(
+        (tau, k),
+        (0.2, 6.0),
+        "the closed form below is for these values"
+    );
+    let vertical = |t: f64| target_z * (1.0 + 2.0 * (-2.0 * t).exp() - 3.0 * (-3.0 * t).exp());
+    let mut rng = ChaCha8Rng::seed_from_u64(0);
+    let mut reached_x = None;
+    let mut previous_x = 0.0;
+    for i in 1..=6000 {
+        let t = i as f64 * DT;
+        sys.step(t, DT, &mut rng);
+        let v = sys.drone_velocity_mps();
+        if t < p.horizontal.transport_delay_s - DT {
+            assert!(v.x.abs() < 1e-9, "x moved at {t} s, before its dead time");
+        }
+        if t < p.vertical.transport_delay_s - DT {
+            assert!(v.z.abs() < 1e-9, "z moved at {t} s, before its dead time");
+        } else if t > p.vertical.transport_delay_s + DT {
+            let expected = vertical(t - p.vertical.transport_delay_s);
+            assert!(
+                (v.z - expected).abs() < 0.01 * target_z,
+                "z at {t:.3} s: {:.5} m/s, the closed form {expected:.5}",
+                v.z
+            );
+        }
+        let threshold = target_x * (1.0 - (-1.0f64).exp());
+        if reached_x.is_none() && v.x >= threshold {
+            let fraction = (threshold - previous_x) / (v.x - previous_x);
+            reached_x = Some(t - DT + fraction * DT);
+        }
+        previous_x = v.x;
+    }
+    let measured_tau = reached_x.expect("x reached 63 %") - p.horizontal.transport_delay_s;
+    assert_within(
+        measured_tau,
+        p.horizontal.time_constant_s,
+        0.02,
+        "horizontal time constant",
+    );
+    // Settled at the rc's speed: 25 units at 0.016 m/s per unit on x, 0.005 on z.
+    let v = sys.drone_velocity_mps();
+    assert!((v.x - 25.0 * 0.016).abs() < 1e-3, "x settles at {:.4}", v.x);
+    assert!((v.z - 25.0 * 0.005).abs() < 1e-3, "z settles at {:.4}", v.z);
+}
+
+#[test]
+fn a_camera_with_latency_shows_the_scene_as_it_was() {
+    let world_with = |latency: &str| {
+        World::new(&scenario(&format!(
+            "seed = 3\n[camera]\nlatency_s = {latency}\nlatency_jitter_s = 0.02\n"
+        )))
+    };
+    let mut world = world_with("0.08");
+    // The projection at every physics instant while the drone moves.
+    let mut seen = Vec::new();
+    world.command_velocity(Vec3::new(0.4, 0.0, 0.2));
+    for _ in 0..600 {
+        world.step();
+        seen.push((world.time_s(), world.payload_projection()));
+    }
+    let now = world.time_s();
+    for lag in [0.0, 0.03, 0.08, 0.1] {
+        let t = now - lag;
+        let (_, expected) = seen
+            .iter()
+            .rev()
+            .find(|(s, _)| *s <= t + 1e-9)
+            .expect("kept");
+        assert_eq!(
+            world.payload_projection_at(t),
+            *expected,
+            "the projection {lag} s ago"
+        );
+        let scene = world.scene_at(t);
+        let shown = world.camera.project(scene.spheres[0].centre_m).unwrap();
+        assert!(
+            (shown.0 - expected.u_px).abs() < 1e-9 && (shown.1 - expected.v_px).abs() < 1e-9,
+            "the scene {lag} s ago"
+        );
+    }
+    // The moving payload is somewhere else now than 0.1 s ago.
+    assert_ne!(
+        world.payload_projection_at(now - 0.1),
+        world.payload_projection()
+    );
+    // A frame's latency is the episode's latency plus its share of the jitter.
+    assert!((world.frame_latency_s(0.0) - 0.08).abs() < 1e-12);
+    assert!((world.frame_latency_s(1.0) - 0.10).abs() < 1e-12);
+    // Without latency the camera shows the present.
+    let mut instant = world_with("0.0");
+    instant.command_velocity(Vec3::new(0.4, 0.0, 0.0));
+    instant.advance_to(1.0);
+    assert!((instant.frame_latency_s(0.5) - 0.01).abs() < 1e-12);
+    let camera_free = World::new(&scenario("seed = 3\n"));
+    assert_eq!(
+        camera_free.payload_projection_at(-1.0),
+        camera_free.payload_projection()
+    );
+}
+
+#[test]
+fn parameters_added_later_leave_older_scenarios_episodes_alone() {
+    // A scenario with ranges drawn before the vertical loop and the camera latency existed:
+    // its draws must not change when those are left out.
+    let text = "seed = 5\n[drone]\ntransport_delay_s = { min = 0.05, max = 0.15 }\n\
+                [cable]\nlength_m = { min = 0.18, max = 0.30 }\n";
+    let a = World::new(&scenario(text));
+    let b = World::new(&scenario(
+        "seed = 5\n[drone]\ntransport_delay_s = { min = 0.05, max = 0.15 }\n\
+         vertical_transport_delay_s = { min = 0.2, max = 0.4 }\n\
+         [cable]\nlength_m = { min = 0.18, max = 0.30 }\n\
+         [camera]\nlatency_s = { min = 0.03, max = 0.13 }\n",
+    ));
+    assert_eq!(
+        a.params.inner_loop.horizontal, b.params.inner_loop.horizontal,
+        "the horizontal draws are unchanged"
+    );
+    assert_eq!(
+        a.params.bodies, b.params.bodies,
+        "the cable draw is unchanged"
+    );
+    assert_eq!(
+        a.params.inner_loop.vertical, a.params.inner_loop.horizontal,
+        "left out, the vertical loop is the horizontal one"
+    );
+    let v = b.params.inner_loop.vertical.transport_delay_s;
+    assert!((0.2..=0.4).contains(&v), "drawn from its range: {v}");
 }

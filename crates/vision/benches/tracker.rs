@@ -7,7 +7,7 @@ use skyhook_sim::world::World;
 use skyhook_vision::tracker::{Tracker, TrackerConfig};
 
 fn tracker(c: &mut Criterion) {
-    let scenario = Scenario::default_scenario();
+    let scenario = Scenario::simple();
     let mut world = World::new(&scenario);
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
     let mut renderer = world.renderer().unwrap();

@@ -59,7 +59,7 @@ fn fly(
 
 #[test]
 fn track_matches_the_exact_projection_over_a_flight() {
-    let scenario = Scenario::default_scenario();
+    let scenario = Scenario::simple();
     let mut tracker = Tracker::new(TrackerConfig::default()).unwrap();
     let mut gate = StableTrack::new(GatingConfig::default());
     let (mut centre_errors, mut area_errors) = (Vec::new(), Vec::new());
@@ -125,7 +125,7 @@ fn motion_blurred_frames_are_still_tracked() {
 
 #[test]
 fn missing_payload_goes_invalid_within_the_gating_window() {
-    let scenario = Scenario::default_scenario();
+    let scenario = Scenario::simple();
     let mut world = World::new(&scenario);
     let mut renderer = world.renderer().unwrap();
     let mut rng = ChaCha8Rng::seed_from_u64(1);
@@ -163,7 +163,7 @@ fn missing_payload_goes_invalid_within_the_gating_window() {
 
 #[test]
 fn payload_leaving_the_image_goes_invalid() {
-    let scenario = Scenario::default_scenario();
+    let scenario = Scenario::simple();
     let mut tracker = Tracker::new(TrackerConfig::default()).unwrap();
     let mut gate = StableTrack::new(GatingConfig::default());
     let mut world = World::new(&scenario);
@@ -226,7 +226,7 @@ fn distractors_of_other_colours_are_ignored() {
 
 #[test]
 fn a_video_file_written_by_opencv_gives_the_same_track() {
-    let scenario = Scenario::default_scenario();
+    let scenario = Scenario::simple();
     let path = std::env::temp_dir().join(format!("skyhook-track-{}.avi", std::process::id()));
     let fourcc = videoio::VideoWriter::fourcc('M', 'J', 'P', 'G').unwrap();
     let mut writer = videoio::VideoWriter::new(
@@ -299,7 +299,7 @@ fn bad_frames_are_errors_not_crashes() {
 
 #[test]
 fn calibration_picks_a_range_that_selects_the_payload_and_little_else() {
-    let scenario = Scenario::default_scenario();
+    let scenario = Scenario::simple();
     let (frame, truth) = first_frame(&scenario, 4);
     let (u, v) = (truth.u_px.round() as i32, truth.v_px.round() as i32);
     let calibration = calibrate(&frame, Rect::new(u - 3, v - 3, 7, 7)).unwrap();
@@ -320,4 +320,35 @@ fn calibration_picks_a_range_that_selects_the_payload_and_little_else() {
         calibrate(&frame, Rect::new(630, 470, 20, 20)).is_err(),
         "a region outside the image is refused"
     );
+}
+
+#[test]
+fn realistic_lab_frames_are_tracked_and_the_tracker_noise_is_measured() {
+    // The realistic lab's camera: 10 ms exposure blur, sensor noise of 2-4 grey levels, MJPEG
+    // at quality 85. The frames are compared with the projection of the instant they show.
+    let scenario = Scenario::realistic();
+    let mut tracker = Tracker::new(TrackerConfig::default()).unwrap();
+    let mut gate = StableTrack::new(GatingConfig::default());
+    let (mut errors, mut detected, mut in_view) = (Vec::new(), 0, 0);
+    fly(&scenario, 20.0, |frame, truth| {
+        let gated = gate.update(tracker.detect(frame).unwrap());
+        in_view += usize::from(truth.in_view);
+        if let (Gated::Tracked(b), true) = (gated, truth.in_view) {
+            detected += 1;
+            errors.push((b.u_px - truth.u_px, b.v_px - truth.v_px));
+        }
+    });
+    let n = errors.len() as f64;
+    let mean_u = errors.iter().map(|e| e.0).sum::<f64>() / n;
+    let mean_v = errors.iter().map(|e| e.1).sum::<f64>() / n;
+    let std = |f: fn(&(f64, f64)) -> f64, m: f64| {
+        (errors.iter().map(|e| (f(e) - m).powi(2)).sum::<f64>() / n).sqrt()
+    };
+    eprintln!(
+        "realistic lab: tracked {detected} of {in_view} frames in view; centre error mean \
+         ({mean_u:.2}, {mean_v:.2}) px, std ({:.2}, {:.2}) px",
+        std(|e| e.0, mean_u),
+        std(|e| e.1, mean_v)
+    );
+    assert!(detected + 10 >= in_view, "tracked {detected} of {in_view}");
 }
