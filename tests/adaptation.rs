@@ -2,6 +2,12 @@
 //! simulated 18 cm and 30 cm flights, then `sim` (30 cm cable), `vision`, `adapter` and
 //! `planner --controller latent` flying the circle over Zenoh in simulation time.
 //!
+//! These flights are in the simple lab (`deploy/scenarios/simple.toml`): three minutes of
+//! training flight per cable and a small model are enough to fly its quick drone, not the
+//! realistic lab's, whose 1.1 s response needs the quick Table I's data and models
+//! (`tests/experiments.rs` checks adaptation there, as shipped). What these tests check is the
+//! machinery: the posterior moving, the adapter dying or freezing, messages lost.
+//!
 //! - The posterior's mean leaves the prior toward the 30 cm task and settles, and the same
 //!   controller tracks better with it than with z held at the prior, on the same seeds.
 //! - Killing the adapter mid-flight leaves the planner flying on its last posterior; a new
@@ -30,6 +36,15 @@ const CABLE_M: f64 = 0.30;
 /// One flight at a time: they share two cores, and each is lockstep.
 static FLIGHTS: tokio::sync::Mutex<()> = tokio::sync::Mutex::const_new(());
 
+/// The simple lab's scenario file, for `skyhook-sim --scenario`.
+fn simple_lab() -> String {
+    workspace_root()
+        .join("deploy/scenarios/simple.toml")
+        .to_str()
+        .expect("a UTF-8 path")
+        .to_owned()
+}
+
 struct Trained {
     path: PathBuf,
     /// Meta-training posteriors' means of the 18 cm and 30 cm tasks.
@@ -41,12 +56,17 @@ struct Trained {
 fn model() -> &'static Trained {
     static MODEL: OnceLock<Trained> = OnceLock::new();
     MODEL.get_or_init(|| {
-        let scenario = Scenario::default_scenario();
+        let scenario = Scenario::simple();
         let recordings = [(0.18, 1), (0.30, 2)]
             .iter()
             .map(|&(cable, seed)| {
-                let r =
-                    skyhook_planner::simulated::random_pilot_recording(&scenario, cable, 3.0, seed);
+                let r = skyhook_planner::simulated::random_pilot_recording(
+                    &scenario,
+                    cable,
+                    3.0,
+                    seed,
+                    skyhook_planner::random_pilot::PilotBounds::simple_lab(),
+                );
                 (PathBuf::from(format!("cable-{cable}.npz")), r)
             })
             .collect();
@@ -155,6 +175,7 @@ async fn fly(seed: u64, pilot: Pilot, fate: AdapterFate) -> Flight {
     ));
     let seed_arg = seed.to_string();
     let cable_arg = CABLE_M.to_string();
+    let lab = simple_lab();
     // Plain CEM: with kept elites (the default) the payload swings so little that after 200
     // ticks this small model's posterior had not left the prior by two standard deviations
     // (N(-0.38, 0.36²) on seed 11); these tests are about adaptation, which needs the motion
@@ -182,6 +203,8 @@ async fn fly(seed: u64, pilot: Pilot, fate: AdapterFate) -> Flight {
             &seed_arg,
             "--oracle-cable-length-m",
             &cable_arg,
+            "--oracle-scenario",
+            &lab,
         ]),
     }
     let planner = NodeProcess::start_logged(
@@ -200,7 +223,7 @@ async fn fly(seed: u64, pilot: Pilot, fate: AdapterFate) -> Flight {
         seed,
         TICKS,
         30,
-        &["--cable-length-m", &cable_arg],
+        &["--cable-length-m", &cable_arg, "--scenario", &lab],
     );
 
     let mut flight = Flight {
@@ -505,7 +528,18 @@ async fn fly_lossy(env: &[(&str, &str)]) -> LossyFlight {
     };
     let [vision, adapter, planner] =
         start_latent_nodes(&bus, &drone, start, &["--path", "circle"]).await;
-    let sim = start("skyhook-sim", &["--cable-length-m", &cable, "--seed", "21"]);
+    let lab = simple_lab();
+    let sim = start(
+        "skyhook-sim",
+        &[
+            "--cable-length-m",
+            &cable,
+            "--seed",
+            "21",
+            "--scenario",
+            &lab,
+        ],
+    );
     let mut flight = LossyFlight {
         frames: 0,
         out_of_view: 0,
@@ -602,9 +636,12 @@ async fn fly_lossy_in_sim_time(env: &[(&str, &str)], ticks: u64) -> (usize, usiz
     let [vision, adapter, planner] =
         start_latent_nodes(&bus, &drone, start, &["--seed", "21"]).await;
     let (cable, ticks) = (CABLE_M.to_string(), ticks.to_string());
+    let lab = simple_lab();
     let mut sim = start(
         "skyhook-sim",
         &[
+            "--scenario",
+            &lab,
             "--seed",
             "21",
             "--ticks",

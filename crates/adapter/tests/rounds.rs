@@ -8,18 +8,23 @@ use skyhook_adapter::{Adapter, AdapterOptions, Round};
 use skyhook_model::inference::Budget;
 use skyhook_model::{train, Dataset, DynamicsModel, ModelConfig, TrainConfig, Variant};
 use skyhook_msgs::{Header, HistoryStep, Phase, PhaseEvent, Transition, Velocity3};
+use skyhook_planner::random_pilot::PilotBounds;
 use skyhook_sim::scenario::Scenario;
 
 fn model() -> Arc<DynamicsModel> {
     static MODEL: OnceLock<Arc<DynamicsModel>> = OnceLock::new();
     MODEL
         .get_or_init(|| {
-            let scenario = Scenario::default_scenario();
+            let scenario = Scenario::simple();
             let recordings = [(0.18, 1), (0.30, 2)]
                 .iter()
                 .map(|&(cable, seed)| {
                     let r = skyhook_planner::simulated::random_pilot_recording(
-                        &scenario, cable, 2.0, seed,
+                        &scenario,
+                        cable,
+                        2.0,
+                        seed,
+                        PilotBounds::simple_lab(),
                     );
                     (format!("cable-{cable}.npz").into(), r)
                 })
@@ -45,10 +50,11 @@ fn model() -> Arc<DynamicsModel> {
 /// Transitions of a 30 cm random-pilot flight, as the planner would publish them.
 fn flight(n: usize) -> Vec<Transition> {
     let r = skyhook_planner::simulated::random_pilot_recording(
-        &Scenario::default_scenario(),
+        &Scenario::simple(),
         0.30,
         1.0,
         9,
+        PilotBounds::simple_lab(),
     );
     let state = |s: [f64; 3]| skyhook_msgs::PayloadState::from_array(s);
     (0..n)
@@ -141,8 +147,14 @@ fn a_discarded_round_keeps_the_last_good_posterior() {
 
 #[test]
 fn a_model_without_a_dynamics_variable_is_refused() {
-    let scenario = Scenario::default_scenario();
-    let r = skyhook_planner::simulated::random_pilot_recording(&scenario, 0.18, 0.5, 1);
+    let scenario = Scenario::simple();
+    let r = skyhook_planner::simulated::random_pilot_recording(
+        &scenario,
+        0.18,
+        0.5,
+        1,
+        PilotBounds::simple_lab(),
+    );
     let data = Dataset::from_recordings(vec![("a.npz".into(), r)]).unwrap();
     let config = ModelConfig {
         members: 1,

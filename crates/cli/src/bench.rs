@@ -300,6 +300,7 @@ pub fn model(transitions: usize, max_epochs: usize, seed: u64) -> anyhow::Result
                 *cable,
                 per_task_minutes,
                 seed + i as u64,
+                skyhook_planner::random_pilot::PilotBounds::default(),
             );
             r.steps.truncate(per_task);
             (format!("bench-{i}.npz").into(), r)
@@ -403,7 +404,13 @@ pub fn planner(plans: usize, cem_file: Option<&std::path::Path>) -> anyhow::Resu
 
     anyhow::ensure!(plans >= 1, "--plans must be at least 1");
     let scenario = skyhook_sim::scenario::Scenario::default_scenario();
-    let recording = skyhook_planner::simulated::random_pilot_recording(&scenario, 0.30, 2.0, 0);
+    let recording = skyhook_planner::simulated::random_pilot_recording(
+        &scenario,
+        0.30,
+        2.0,
+        0,
+        skyhook_planner::random_pilot::PilotBounds::default(),
+    );
     let dataset = skyhook_model::Dataset::from_recordings(vec![("bench.npz".into(), recording)])?;
     let options = TrainConfig {
         max_epochs: 2,

@@ -12,7 +12,7 @@ use skyhook_model::{Recording, RecordingWriter, TaskLabel};
 use skyhook_msgs::keys::TRANSITION;
 use skyhook_msgs::DroneId;
 
-use crate::launcher::{self, Deployment, NodeSpec, Restart};
+use crate::launcher::{self, Deployment, LogSink, NodeSpec, Restart};
 
 #[derive(clap::Args, Debug)]
 pub struct CollectArgs {
@@ -28,7 +28,7 @@ pub struct CollectArgs {
     /// Seed of the episode and of the pilot's noise.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
-    /// Sim scenario (default: the built-in one, deploy/scenarios/default.toml).
+    /// Sim scenario (default: the built-in realistic lab, deploy/scenarios/realistic.toml).
     #[arg(long)]
     pub scenario: Option<PathBuf>,
     /// Drone id on the bus.
@@ -37,21 +37,61 @@ pub struct CollectArgs {
     /// Hub endpoint (default: a free port on loopback).
     #[arg(long)]
     pub hub: Option<String>,
+    /// The pilot's bounds and noise (TOML, as `skyhook-planner --pilot`; default: the pilot
+    /// for the realistic lab).
+    #[arg(long)]
+    pub pilot: Option<PathBuf>,
 }
 
 /// Give up when no transition arrives for this long (wall clock).
 const SILENCE_LIMIT: Duration = Duration::from_secs(60);
 
+/// One data-collection flight through the processes.
+#[derive(Clone)]
+pub struct CollectFlight {
+    pub cable_length_m: f64,
+    pub minutes: f64,
+    /// Seed of the episode and of the pilot's noise.
+    pub seed: u64,
+    /// Scenario file the sim flies (its built-in realistic lab when `None`).
+    pub scenario: Option<PathBuf>,
+    /// Drone id on the bus (unique among flights running at once on one hub).
+    pub drone: String,
+    /// Hub endpoint (a free loopback port when `None`).
+    pub hub: Option<String>,
+    /// The pilot's bounds file (the realistic lab's pilot when `None`).
+    pub pilot: Option<PathBuf>,
+    /// The recording's path (`.npz`).
+    pub out: PathBuf,
+    /// Node logs: the terminal, or a file.
+    pub logs: LogSink,
+    /// Show a progress bar (a terminal); otherwise a line every 10 % of the flight.
+    pub progress_bar: bool,
+}
+
+impl CollectFlight {
+    /// The control period of the flight's scenario; refuses a bad scenario file before any
+    /// node starts.
+    fn scenario(&self) -> anyhow::Result<skyhook_sim::scenario::Scenario> {
+        match &self.scenario {
+            Some(p) => skyhook_sim::scenario::Scenario::load(p)
+                .with_context(|| format!("--scenario {}", p.display())),
+            None => Ok(skyhook_sim::scenario::Scenario::default_scenario()),
+        }
+    }
+
+    /// What the recording says produced it: a later run that would fly the same flight can
+    /// reuse it.
+    pub fn provenance(&self, scenario_description: &str) -> String {
+        format!(
+            "skyhook collect --cable {} --minutes {} --seed {} ({scenario_description})",
+            self.cable_length_m, self.minutes, self.seed
+        )
+    }
+}
+
 pub async fn run(args: CollectArgs) -> anyhow::Result<()> {
-    anyhow::ensure!(
-        args.cable.is_finite() && (0.02..=2.0).contains(&args.cable),
-        "--cable must be within 0.02..=2 m"
-    );
-    anyhow::ensure!(
-        args.minutes.is_finite() && args.minutes > 0.0,
-        "--minutes must be positive"
-    );
-    let drone = DroneId::new(args.drone.clone()).context("--drone")?;
+    DroneId::new(args.drone.clone()).context("--drone")?;
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("creating {}", args.out.display()))?;
     let task = TaskLabel::for_cable(args.cable);
@@ -63,15 +103,55 @@ pub async fn run(args: CollectArgs) -> anyhow::Result<()> {
         "{} exists; choose another --seed or remove it",
         path.display()
     );
-    // The scenario sets the control rate; read it (and refuse a bad file) before any node starts.
-    let scenario = match &args.scenario {
-        Some(p) => skyhook_sim::scenario::Scenario::load(p)
-            .with_context(|| format!("--scenario {}", p.display()))?,
-        None => skyhook_sim::scenario::Scenario::default_scenario(),
+    let flight = CollectFlight {
+        cable_length_m: args.cable,
+        minutes: args.minutes,
+        seed: args.seed,
+        scenario: args.scenario.clone(),
+        drone: args.drone.clone(),
+        hub: args.hub.clone(),
+        pilot: args.pilot.clone(),
+        out: path.clone(),
+        logs: LogSink::Stdout,
+        progress_bar: true,
     };
+    let mut description = match &args.scenario {
+        Some(p) => format!("scenario {}", p.display()),
+        None => "the built-in realistic lab".into(),
+    };
+    if let Some(p) = &args.pilot {
+        description += &format!(", pilot {}", p.display());
+    }
+    let recorded = fly(&flight, &flight.provenance(&description)).await?;
+    let segments = recorded.steps.last().map(|s| s.segment + 1).unwrap_or(0);
+    println!(
+        "wrote {} transitions in {segments} unbroken segments to {}",
+        recorded.steps.len(),
+        path.display()
+    );
+    Ok(())
+}
+
+/// Flies `flight`: a hub, the sim in simulation time, vision and the random pilot; every
+/// transition the planner publishes goes into the recording at `flight.out`, written
+/// crash-safely as it comes (at most the last second lost). Returns what was recorded;
+/// `source` is the recording's provenance.
+pub async fn fly(flight: &CollectFlight, source: &str) -> anyhow::Result<Recording> {
+    anyhow::ensure!(
+        flight.cable_length_m.is_finite() && (0.02..=2.0).contains(&flight.cable_length_m),
+        "--cable must be within 0.02..=2 m"
+    );
+    anyhow::ensure!(
+        flight.minutes.is_finite() && flight.minutes > 0.0,
+        "--minutes must be positive"
+    );
+    let drone = DroneId::new(flight.drone.clone()).context("--drone")?;
+    let task = TaskLabel::for_cable(flight.cable_length_m);
+    // The scenario sets the control rate; read it (and refuse a bad file) before any node starts.
+    let scenario = flight.scenario()?;
     let control_period_s = 1.0 / scenario.physics.control_rate_hz;
-    let ticks = (args.minutes * 60.0 / control_period_s).round() as u64;
-    let hub = match &args.hub {
+    let ticks = (flight.minutes * 60.0 / control_period_s).round() as u64;
+    let hub = match &flight.hub {
         Some(h) => h.clone(),
         None => format!(
             "tcp/127.0.0.1:{}",
@@ -84,39 +164,40 @@ pub async fn run(args: CollectArgs) -> anyhow::Result<()> {
         "--ticks".to_string(),
         ticks.to_string(),
         "--cable-length-m".into(),
-        args.cable.to_string(),
+        flight.cable_length_m.to_string(),
         "--seed".into(),
-        args.seed.to_string(),
+        flight.seed.to_string(),
     ];
-    if let Some(s) = &args.scenario {
+    if let Some(s) = &flight.scenario {
         sim_args.extend(["--scenario".into(), s.display().to_string()]);
     }
     let node = |name: &str, program: &str, args: Vec<String>, restart| NodeSpec {
         name: name.into(),
         program: program.into(),
         args,
-        env: Default::default(),
+        // One thread per node: flights side by side share the cores, and one-thread
+        // arithmetic is reproducible.
+        env: [("RAYON_NUM_THREADS".to_string(), "1".to_string())].into(),
         restart,
     };
+    let mut pilot_args = vec![
+        "--controller".into(),
+        "random".into(),
+        "--seed".into(),
+        flight.seed.to_string(),
+    ];
+    if let Some(p) = &flight.pilot {
+        pilot_args.extend(["--pilot".into(), p.display().to_string()]);
+    }
     let deployment = Deployment {
-        drone: args.drone.clone(),
+        drone: flight.drone.clone(),
         clock: ClockMode::Sim,
         hub: hub.clone(),
         hub_config: None,
         nodes: vec![
             node("sim", "skyhook-sim", sim_args, Restart::Never),
             node("vision", "skyhook-vision", vec![], Restart::OnFailure),
-            node(
-                "planner",
-                "skyhook-planner",
-                vec![
-                    "--controller".into(),
-                    "random".into(),
-                    "--seed".into(),
-                    args.seed.to_string(),
-                ],
-                Restart::OnFailure,
-            ),
+            node("planner", "skyhook-planner", pilot_args, Restart::OnFailure),
         ],
     };
 
@@ -131,43 +212,47 @@ pub async fn run(args: CollectArgs) -> anyhow::Result<()> {
     .context("joining the bus")?;
     let mut transitions = bus.subscriber(TRANSITION, Delivery::FIFO).await?;
     let mut writer = RecordingWriter::create(
-        &path,
-        Recording::new(
-            task,
-            control_period_s,
-            format!("skyhook collect --seed {}", args.seed),
-        ),
+        &flight.out,
+        Recording::new(task, control_period_s, source.to_owned()),
     )?;
-    println!(
-        "collecting {:.1} simulated minutes ({ticks} ticks) with a {} m cable into {}",
-        args.minutes,
-        args.cable,
-        path.display()
-    );
+    let progress = if flight.progress_bar {
+        println!(
+            "collecting {:.1} simulated minutes ({ticks} ticks) with a {} m cable into {}",
+            flight.minutes,
+            flight.cable_length_m,
+            flight.out.display()
+        );
+        let bar = indicatif::ProgressBar::new(ticks);
+        bar.set_style(
+            indicatif::ProgressStyle::with_template(
+                "{elapsed_precise} [{bar:30}] tick {pos}/{len} {msg}",
+            )
+            .expect("valid template")
+            .progress_chars("=> "),
+        );
+        bar
+    } else {
+        indicatif::ProgressBar::hidden()
+    };
 
     let (done_tx, done_rx) = tokio::sync::oneshot::channel::<()>();
-    let nodes = tokio::spawn(launcher::run_with_hub(
+    let nodes = tokio::spawn(launcher::run_logged(
         deployment,
         hub_session,
         async move {
             let _ = done_rx.await;
         },
+        flight.logs.clone(),
     ));
-    let bar = indicatif::ProgressBar::new(ticks);
-    bar.set_style(
-        indicatif::ProgressStyle::with_template(
-            "{elapsed_precise} [{bar:30}] tick {pos}/{len} {msg}",
-        )
-        .expect("valid template")
-        .progress_chars("=> "),
-    );
+    let started = Instant::now();
     let mut last = Instant::now();
     let mut last_tick = None;
+    let mut next_report = 1;
     let outcome: anyhow::Result<()> = async {
         loop {
             tokio::select! {
                 _ = skyhook_bus::shutdown_signal() => {
-                    bar.println("interrupted: keeping what was recorded");
+                    progress.println("interrupted: keeping what was recorded");
                     return Ok(());
                 }
                 received = transitions.recv_timeout(Duration::from_millis(500)) => match received {
@@ -179,14 +264,26 @@ pub async fn run(args: CollectArgs) -> anyhow::Result<()> {
                         last_tick = Some(t.tick);
                         writer.push_transition(t.tick, t.state.to_array(), t.action.to_array(), t.next_state.to_array())?;
                         last = Instant::now();
-                        bar.set_position(t.tick + 2);
-                        bar.set_message(format!("{} transitions", writer.len()));
+                        progress.set_position(t.tick + 2);
+                        progress.set_message(format!("{} transitions", writer.len()));
+                        if !flight.progress_bar && (t.tick + 2) * 10 >= next_report * ticks {
+                            // No terminal (a log, CI, an experiment): a line every 10 %.
+                            println!(
+                                "collect {} cm seed {}: tick {}/{ticks}, {} transitions ({:.0} s)",
+                                (flight.cable_length_m * 100.0).round(),
+                                flight.seed,
+                                t.tick + 2,
+                                writer.len(),
+                                started.elapsed().as_secs_f64()
+                            );
+                            next_report += 1;
+                        }
                         if t.tick + 2 >= ticks {
                             return Ok(());
                         }
                     }
                     None if last.elapsed() > SILENCE_LIMIT => anyhow::bail!(
-                        "no transition for {SILENCE_LIMIT:?}; the nodes' logs above say why"
+                        "no transition for {SILENCE_LIMIT:?}; the nodes' logs say why"
                     ),
                     None => {}
                 },
@@ -194,17 +291,11 @@ pub async fn run(args: CollectArgs) -> anyhow::Result<()> {
         }
     }
     .await;
-    bar.finish_and_clear();
+    progress.finish_and_clear();
     let _ = done_tx.send(());
     let recorded = writer.finish()?;
     let _ = nodes.await;
     bus.close().await;
     outcome?;
-    let segments = recorded.steps.last().map(|s| s.segment + 1).unwrap_or(0);
-    println!(
-        "wrote {} transitions in {segments} unbroken segments to {}",
-        recorded.steps.len(),
-        path.display()
-    );
-    Ok(())
+    Ok(recorded)
 }

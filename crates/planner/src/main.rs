@@ -76,9 +76,15 @@ struct Args {
     /// Fly the path once instead of lap after lap.
     #[arg(long)]
     once: bool,
-    /// PID gains (TOML with lateral/vertical/depth = { kp, ki, kd }, max_speed_mps, max_integral_mps).
+    /// PID gains (TOML with lateral/vertical/depth = { kp, ki, kd }, max_speed_mps, max_integral_mps);
+    /// default: the gains tuned in the realistic lab.
     #[arg(long)]
     pid: Option<PathBuf>,
+    /// `random` only: the data-collection pilot's bounds (TOML: edge_margin_frac,
+    /// low_limit_frac, high_limit_frac, area_ratio, recovery_mps, centring_mps_per_frac,
+    /// max_speed_mps, noise_scale); default: the pilot for the realistic lab.
+    #[arg(long)]
+    pilot: Option<PathBuf>,
     /// Control rate.
     #[arg(long, default_value_t = 4.0)]
     rate_hz: f64,
@@ -184,7 +190,17 @@ async fn main() -> anyhow::Result<()> {
             None => PidConfig::default(),
         }),
         ControllerKind::Random => Controller::Random {
-            bounds: PilotBounds::default(),
+            bounds: match &args.pilot {
+                Some(path) => {
+                    let bounds: PilotBounds = read_toml(path, "pilot bounds")?;
+                    bounds
+                        .check()
+                        .map_err(anyhow::Error::msg)
+                        .with_context(|| format!("pilot bounds {}", path.display()))?;
+                    bounds
+                }
+                None => PilotBounds::default(),
+            },
             seed: args.seed,
         },
         ControllerKind::Oracle => Controller::Oracle {

@@ -28,7 +28,11 @@ pub struct OraclePlanner {
     control_period_s: f64,
     config: CemConfig,
     warm_start: Option<WarmStart>,
-    last_command_mps: Vec3,
+    /// The oracle's own recent commands, newest last, as many as can still be in the inner
+    /// loop's delay line when a tick starts.
+    recent_commands_mps: std::collections::VecDeque<Vec3>,
+    /// How many ticks of commands the delay line can hold.
+    commands_in_flight: usize,
 }
 
 impl OraclePlanner {
@@ -45,15 +49,24 @@ impl OraclePlanner {
             .first()
             .map(|p| p.radius_m)
             .ok_or("the scenario has no payload for the oracle to track")?;
+        let control_period_s = 1.0 / scenario.physics.control_rate_hz;
+        let loop_params = &template.inner_loop.params;
+        let longest_delay_s = loop_params
+            .horizontal
+            .transport_delay_s
+            .max(loop_params.vertical.transport_delay_s);
+        // A command sent j ticks ago still acts (or is about to) while j·T ≤ delay + T.
+        let commands_in_flight = (longest_delay_s / control_period_s).floor() as usize + 1;
         Ok(Self {
             template,
             camera: world.camera.clone(),
             payload_radius_m,
             physics_dt_s: world.dt_s(),
-            control_period_s: 1.0 / scenario.physics.control_rate_hz,
+            control_period_s,
             config,
             warm_start: None,
-            last_command_mps: Vec3::zeros(),
+            recent_commands_mps: std::collections::VecDeque::new(),
+            commands_in_flight,
         })
     }
 
@@ -63,7 +76,7 @@ impl OraclePlanner {
 
     pub fn reset(&mut self) {
         self.warm_start = None;
-        self.last_command_mps = Vec3::zeros();
+        self.recent_commands_mps.clear();
     }
 
     /// The payload states a sequence of commands leads to from `truth`, one per control step
@@ -80,7 +93,18 @@ impl OraclePlanner {
             Vec3::from(truth.payload_position_m),
             Vec3::from(truth.payload_velocity_mps),
         );
-        system.inner_loop.hold(self.last_command_mps);
+        // The delay line as the drone has it at the tick: the oracle's last commands, sent one
+        // control period apart, the newest one period ago.
+        let history: Vec<(f64, Vec3)> = self
+            .recent_commands_mps
+            .iter()
+            .rev()
+            .enumerate()
+            .map(|(j, &v)| (-((j + 1) as f64) * self.control_period_s, v))
+            .rev()
+            .collect();
+        system.inner_loop.clear();
+        system.inner_loop.replay(0.0, &history);
         // Unused with the noise off; `step` wants one.
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
         let substeps = (self.control_period_s / self.physics_dt_s).round().max(1.0) as usize;
@@ -131,7 +155,11 @@ impl OraclePlanner {
         })?;
         self.warm_start = warm_start;
         let a = plan.action;
-        self.last_command_mps = Vec3::new(a.x_mps, a.y_mps, a.z_mps);
+        self.recent_commands_mps
+            .push_back(Vec3::new(a.x_mps, a.y_mps, a.z_mps));
+        while self.recent_commands_mps.len() > self.commands_in_flight {
+            self.recent_commands_mps.pop_front();
+        }
         Ok(plan)
     }
 }

@@ -64,10 +64,37 @@ impl PidConfig {
     }
 }
 
-/// The gains `skyhook experiment tune-pid` finds (coordinate search on a held-out path with a
-/// 24 cm cable, [`crate::pid_tuning`]); a test keeps them equal to what the search returns.
+/// The gains `skyhook experiment tune-pid` finds in the realistic lab (coordinate search on a
+/// held-out path with a 24 cm cable, [`crate::pid_tuning`]); a test keeps them equal to what
+/// the search returns.
 impl Default for PidConfig {
     fn default() -> Self {
+        Self {
+            lateral: PidGains {
+                kp: 1.0,
+                ki: 0.15,
+                kd: 0.8,
+            },
+            vertical: PidGains {
+                kp: 2.0,
+                ki: 0.15,
+                kd: 0.8,
+            },
+            depth: PidGains {
+                kp: 0.5,
+                ki: 0.05,
+                kd: 0.2,
+            },
+            max_speed_mps: 0.8,
+            max_integral_mps: 0.2,
+        }
+    }
+}
+
+impl PidConfig {
+    /// The gains `skyhook experiment tune-pid --scenario simple` finds in the simple lab
+    /// (`deploy/scenarios/simple.toml`), which the first wave's experiments flew.
+    pub fn simple_lab() -> Self {
         Self {
             lateral: PidGains {
                 kp: 2.0,

@@ -82,7 +82,7 @@ pub fn cost(scenario: &Scenario, config: &PidConfig, seeds: &[u64]) -> f64 {
 
 /// The gains tried per axis.
 const KP: [f64; 8] = [0.25, 0.5, 0.75, 1.0, 1.5, 2.0, 2.5, 3.0];
-const KD: [f64; 5] = [0.0, 0.05, 0.1, 0.2, 0.4];
+const KD: [f64; 7] = [0.0, 0.05, 0.1, 0.2, 0.4, 0.8, 1.2];
 
 fn axis(config: &mut PidConfig, which: usize) -> &mut PidGains {
     match which {
@@ -92,13 +92,26 @@ fn axis(config: &mut PidConfig, which: usize) -> &mut PidGains {
     }
 }
 
-/// Coordinate search from `start`: each axis' (kp, kd) over the grid with the others held,
-/// `rounds` times. Returns the best configuration and its cost.
-pub fn tune(start: PidConfig, seeds: &[u64], rounds: usize) -> (PidConfig, f64) {
-    let mut scenario = Scenario::default_scenario();
+/// Coordinate search from `start` in `lab`: each axis' (kp, kd) over the grid with the others
+/// held, `rounds` times, with the tuning cable. Returns the best configuration and its cost.
+pub fn tune(lab: &Scenario, start: PidConfig, seeds: &[u64], rounds: usize) -> (PidConfig, f64) {
+    let mut scenario = lab.clone();
     scenario.cable.length_m = Param::Fixed(TUNING_CABLE_M);
     let mut best = start;
     let mut best_cost = cost(&scenario, &best, seeds);
+    // Gains too strong for this lab lose the payload, and a search from ∞ goes nowhere: halve
+    // every gain until the start keeps it in view.
+    for _ in 0..6 {
+        if best_cost.is_finite() {
+            break;
+        }
+        for g in [&mut best.lateral, &mut best.vertical, &mut best.depth] {
+            g.kp *= 0.5;
+            g.ki *= 0.5;
+            g.kd *= 0.5;
+        }
+        best_cost = cost(&scenario, &best, seeds);
+    }
     for _ in 0..rounds {
         for which in 0..3 {
             for kp in KP {
@@ -139,13 +152,25 @@ mod tests {
     }
 
     #[test]
-    fn the_default_gains_are_what_the_tuning_finds() {
-        let (tuned, cost) = tune(PidConfig::default(), &[1, 2, 3], 2);
+    fn the_default_gains_are_what_the_tuning_finds_in_the_realistic_lab() {
+        let (tuned, cost) = tune(&Scenario::realistic(), PidConfig::default(), &[1, 2, 3], 2);
         assert!(cost.is_finite());
         assert_eq!(
             tuned,
             PidConfig::default(),
             "re-tune: `skyhook experiment tune-pid` and put its gains in PidConfig::default"
+        );
+    }
+
+    #[test]
+    fn the_simple_lab_gains_are_what_the_tuning_finds_there() {
+        let (tuned, cost) = tune(&Scenario::simple(), PidConfig::simple_lab(), &[1, 2, 3], 2);
+        assert!(cost.is_finite());
+        assert_eq!(
+            tuned,
+            PidConfig::simple_lab(),
+            "re-tune: `skyhook experiment tune-pid --scenario simple` and put its gains in \
+             PidConfig::simple_lab"
         );
     }
 }

@@ -1,4 +1,5 @@
-//! The data-collection pilot: the authors' step noise on all three axes, the way their human
+//! The data-collection pilot: the authors' step noise on all three axes (scaled to the lab's
+//! drone, see [`PilotBounds::default`]), the way their human
 //! pilot's joystick data looks with the sticks idle, kept away from the image edges and the
 //! floor the way the pilot (and the authors' capture script) kept the payload in view.
 //!
@@ -16,6 +17,7 @@ use skyhook_msgs::{PayloadState, Velocity3};
 use crate::step_noise::StepNoise;
 
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
 pub struct PilotBounds {
     /// u/width kept within [margin, 1 - margin].
     pub edge_margin_frac: f64,
@@ -31,10 +33,32 @@ pub struct PilotBounds {
     pub centring_mps_per_frac: f64,
     /// Every command is clamped to ±this per axis.
     pub max_speed_mps: f64,
+    /// The step noise's size relative to the authors' (1 = theirs).
+    pub noise_scale: f64,
 }
 
+/// The pilot for the realistic lab (`deploy/scenarios/realistic.toml`), whose drone answers a
+/// command about 1.1 s later than the simple lab's 0.3 s. Flown with the authors' full noise
+/// and pull it lost the payload within seconds there (23-104 of 2,400 ticks in view, four
+/// seeds): a pilot of that drone flies more gently. The noise is the largest, in tenths of the
+/// authors', with which the payload stayed in view at least 99 % of ten minutes on each of
+/// four seeds (0.4: 99.75-100 %; 0.5: 36-100 %), the pull and the recovery halved with it;
+/// `the_pilot_keeps_the_payload_in_view_in_its_lab` keeps that true.
 impl Default for PilotBounds {
     fn default() -> Self {
+        Self {
+            recovery_mps: 0.3,
+            centring_mps_per_frac: 0.5,
+            noise_scale: 0.4,
+            ..Self::simple_lab()
+        }
+    }
+}
+
+impl PilotBounds {
+    /// The pilot for the simple lab (`deploy/scenarios/simple.toml`): the authors' step noise
+    /// at full size, which the first wave's training flights used.
+    pub fn simple_lab() -> Self {
         Self {
             edge_margin_frac: 0.2,
             low_limit_frac: 0.75,
@@ -43,7 +67,32 @@ impl Default for PilotBounds {
             recovery_mps: 0.5,
             centring_mps_per_frac: 1.0,
             max_speed_mps: 0.8,
+            noise_scale: 1.0,
         }
+    }
+
+    /// Every bound finite and in its range; errors name the field.
+    pub fn check(&self) -> Result<(), String> {
+        let within = |name: &str, v: f64, lo: f64, hi: f64| {
+            if v.is_finite() && (lo..=hi).contains(&v) {
+                Ok(())
+            } else {
+                Err(format!("{name} = {v} must be within {lo}..={hi}"))
+            }
+        };
+        within("edge_margin_frac", self.edge_margin_frac, 0.0, 0.49)?;
+        within("low_limit_frac", self.low_limit_frac, 0.5, 1.0)?;
+        within("high_limit_frac", self.high_limit_frac, 0.0, 0.5)?;
+        within("area_ratio", self.area_ratio, 1.0, 100.0)?;
+        within("recovery_mps", self.recovery_mps, 0.0, 5.0)?;
+        within(
+            "centring_mps_per_frac",
+            self.centring_mps_per_frac,
+            0.0,
+            10.0,
+        )?;
+        within("max_speed_mps", self.max_speed_mps, 0.0, 5.0)?;
+        within("noise_scale", self.noise_scale, 0.0, 10.0)
     }
 }
 
@@ -74,6 +123,11 @@ impl RandomPilot {
             z_mps: b.centring_mps_per_frac * (state.v_frac - 0.5),
         };
         let noise = self.noise.apply(Velocity3::ZERO, [true; 3], rng);
+        let noise = Velocity3 {
+            x_mps: noise.x_mps * b.noise_scale,
+            y_mps: noise.y_mps * b.noise_scale,
+            z_mps: noise.z_mps * b.noise_scale,
+        };
         let mut v = Velocity3 {
             x_mps: noise.x_mps + pull.x_mps,
             y_mps: noise.y_mps + pull.y_mps,
@@ -141,19 +195,53 @@ mod tests {
     }
 
     #[test]
-    fn at_the_middle_the_commands_are_the_authors_step_noise() {
-        let mut rng = rand::rngs::StdRng::seed_from_u64(4);
-        let mut pilot = RandomPilot::new(PilotBounds::default());
-        let mut max = [0.0f64; 3];
-        for _ in 0..500 {
-            let v = pilot.command(&state(0.5, 0.5, 1e-3), &mut rng).to_array();
-            for i in 0..3 {
-                max[i] = max[i].max(v[i].abs());
+    fn at_the_middle_the_commands_are_the_authors_step_noise_scaled() {
+        for (bounds, scale) in [
+            (PilotBounds::simple_lab(), 1.0),
+            (PilotBounds::default(), 0.4),
+        ] {
+            let mut rng = rand::rngs::StdRng::seed_from_u64(4);
+            let mut pilot = RandomPilot::new(bounds);
+            let mut max = [0.0f64; 3];
+            for _ in 0..500 {
+                let v = pilot.command(&state(0.5, 0.5, 1e-3), &mut rng).to_array();
+                for i in 0..3 {
+                    max[i] = max[i].max(v[i].abs());
+                }
+            }
+            // At the middle there is no pull: ±0.48 + 0.08 jitter horizontally, ±0.32 + 0.24
+            // vertically, times the noise scale.
+            let (h, z) = (0.56 * scale, 0.56 * scale);
+            assert!(max[0] > 0.7 * h && max[0] <= h + 1e-12, "{scale}: {max:?}");
+            assert!(max[2] > 0.5 * z && max[2] <= z + 1e-12, "{scale}: {max:?}");
+        }
+    }
+
+    #[test]
+    fn the_pilot_keeps_the_payload_in_view_in_its_lab() {
+        use skyhook_sim::scenario::{Param, Scenario};
+        // Ten minutes on each of four seeds, both cables, as the bounds' comment says.
+        for (lab, name, bounds) in [
+            (Scenario::realistic(), "realistic", PilotBounds::default()),
+            (Scenario::simple(), "simple", PilotBounds::simple_lab()),
+        ] {
+            for seed in 1..=4u64 {
+                let mut scenario = lab.clone();
+                scenario.seed = seed;
+                scenario.cable.length_m = Param::Fixed(if seed % 2 == 0 { 0.30 } else { 0.18 });
+                let mut pilot = RandomPilot::new(bounds);
+                let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+                let ticks = 2400;
+                let flight = skyhook_sim::offline::fly(&scenario, ticks, |_, s| match s {
+                    Some(s) => pilot.command(s, &mut rng),
+                    None => Velocity3::ZERO,
+                });
+                let seen = flight.iter().filter(|t| t.state.is_some()).count();
+                assert!(
+                    seen * 100 >= 99 * ticks as usize,
+                    "{name} lab, seed {seed}: the payload in view {seen} of {ticks} ticks"
+                );
             }
         }
-        // At the middle there is no pull: ±0.48 + 0.08 jitter horizontally, ±0.32 + 0.24
-        // vertically.
-        assert!(max[0] > 0.4 && max[0] <= 0.56 + 1e-12, "{max:?}");
-        assert!(max[2] > 0.3 && max[2] <= 0.56 + 1e-12, "{max:?}");
     }
 }

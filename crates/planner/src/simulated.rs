@@ -10,19 +10,20 @@ use skyhook_sim::scenario::{Param, Scenario};
 use crate::random_pilot::{PilotBounds, RandomPilot};
 
 /// `minutes` of random-pilot flight in `scenario` with a `cable_length_m` cable, from `seed`
-/// (which replaces the scenario's).
+/// (which replaces the scenario's), flown by a pilot with `bounds`.
 pub fn random_pilot_recording(
     scenario: &Scenario,
     cable_length_m: f64,
     minutes: f64,
     seed: u64,
+    bounds: PilotBounds,
 ) -> Recording {
     let mut scenario = scenario.clone();
     scenario.seed = seed;
     scenario.cable.length_m = Param::Fixed(cable_length_m);
     let period_s = 1.0 / scenario.physics.control_rate_hz;
     let ticks = (minutes * 60.0 / period_s).round() as u64;
-    let mut pilot = RandomPilot::new(PilotBounds::default());
+    let mut pilot = RandomPilot::new(bounds);
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0x5eed);
     let flight = skyhook_sim::offline::fly(&scenario, ticks, |_, state| match state {
         Some(s) => pilot.command(s, &mut rng),

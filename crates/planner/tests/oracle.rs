@@ -12,7 +12,7 @@ use skyhook_sim::Vec3;
 
 /// The default episode with the inner loop's drift and noise off, which the oracle leaves out.
 fn quiet_scenario() -> Scenario {
-    let mut s = Scenario::default_scenario();
+    let mut s = Scenario::simple();
     s.drone.drift_std_mps = Param::Fixed(0.0);
     s.drone.velocity_noise_std_mps = Param::Fixed(0.0);
     s.wind.gust_std_mps = Param::Fixed(0.0);
@@ -94,4 +94,77 @@ fn the_oracle_plans_toward_the_goal() {
         after.u_frac,
         plan.action
     );
+}
+
+/// The realistic lab (dead time 0.25-0.5 s, longer than some ticks) with the noise the oracle
+/// leaves out switched off.
+fn quiet_realistic_scenario() -> Scenario {
+    let mut s = Scenario::realistic();
+    s.drone.drift_std_mps = Param::Fixed(0.0);
+    s.drone.velocity_noise_std_mps = Param::Fixed(0.0);
+    s.wind.gust_std_mps = Param::Fixed(0.0);
+    s.cable.length_m = Param::Fixed(0.30);
+    s
+}
+
+#[test]
+fn the_oracle_replays_the_commands_still_in_the_delay_line() {
+    // With a dead time longer than a tick, the drone is still acting on commands sent one or
+    // two ticks before: the oracle's rollout must carry them, or its first steps are wrong.
+    for seed in [1, 2, 3] {
+        let mut scenario = quiet_realistic_scenario();
+        scenario.seed = seed;
+        let mut world = World::new(&scenario);
+        let delay = world.params.inner_loop.horizontal.transport_delay_s;
+        let period = 1.0 / scenario.physics.control_rate_hz;
+        let mut t = world.time_s() + 4.0;
+        world.advance_to(t);
+        let mut oracle = OraclePlanner::new(&scenario, CemConfig::default()).unwrap();
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let start = world.payload_projection().state;
+        let goal = PayloadState {
+            u_frac: start.u_frac + 0.15,
+            ..start
+        };
+        // Three ticks flown by the oracle's own plans: its delay line now holds them.
+        for _ in 0..3 {
+            let plan = oracle.plan(&truth(&world), &[goal; 5], &mut rng).unwrap();
+            let a = plan.action;
+            world.command_velocity(Vec3::new(a.x_mps, a.y_mps, a.z_mps));
+            t += period;
+            world.advance_to(t);
+        }
+        let actions = [[0.0, 0.0, 0.0], [-0.3, 0.0, 0.0], [0.2, 0.1, 0.0]];
+        let predicted = oracle.rollout(&truth(&world), &actions);
+        // The same rollout from an oracle that forgot its commands: the drone as if hovering.
+        let mut forgetful = OraclePlanner::new(&scenario, CemConfig::default()).unwrap();
+        forgetful.reset();
+        let forgot = forgetful.rollout(&truth(&world), &actions);
+        let mut worst_forgetful_px: f64 = 0.0;
+        for (k, a) in actions.iter().enumerate() {
+            world.command_velocity(Vec3::from(*a));
+            t += period;
+            world.advance_to(t);
+            let actual = world.payload_projection();
+            let p = predicted[k].expect("in view");
+            // Horizontally, where the delay line acts; vertically the altitude integrator,
+            // which the oracle cannot see, has moved with the planned climbs.
+            let du = (p.u_frac - actual.state.u_frac) * 640.0;
+            assert!(
+                du.abs() < 0.5,
+                "seed {seed} (dead time {delay:.3} s), step {k}: predicted u {:.4}, the world \
+                 {:.4} ({du:.2} px)",
+                p.u_frac,
+                actual.state.u_frac
+            );
+            let f = forgot[k].expect("in view");
+            worst_forgetful_px =
+                worst_forgetful_px.max(((f.u_frac - actual.state.u_frac) * 640.0).abs());
+        }
+        assert!(
+            worst_forgetful_px > 2.0,
+            "seed {seed}: without the commands in flight the rollout is {worst_forgetful_px:.2} px \
+             off at worst; the test would not notice a broken replay"
+        );
+    }
 }

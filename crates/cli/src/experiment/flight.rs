@@ -83,6 +83,19 @@ impl Method {
     }
 }
 
+/// A deliberate break of the adapting methods, to show that a check notices when adaptation
+/// does not work (the quick check's negative controls).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum Sabotage {
+    /// The adapter infers the posterior as usual, but the planner plans with z held at the
+    /// prior (`skyhook-planner --posterior prior`): inference works, control ignores it.
+    PosteriorAtPrior,
+    /// No adapter at all: the planner waits for a posterior that never comes, then flies on
+    /// the prior, as after an adapter crash at the start.
+    AdapterDead,
+}
+
 /// What the payload is asked to follow.
 #[derive(Debug, Clone)]
 pub enum Course {
@@ -147,6 +160,10 @@ pub struct FlightSpec {
     pub lead_in_ticks: u64,
     /// Scenario file for the sim (the built-in default when `None`).
     pub scenario: Option<PathBuf>,
+    /// PID gains file for the PID baseline (its built-in gains when `None`).
+    pub pid: Option<PathBuf>,
+    /// Break the adapting methods on purpose (`None`: fly as shipped).
+    pub sabotage: Option<Sabotage>,
     /// Node logs go here.
     pub log: PathBuf,
 }
@@ -344,13 +361,25 @@ fn deployment(
         Method::Latent | Method::Known | Method::Mbrl | Method::History => {
             planner.extend(["--model".into(), model()?]);
         }
-        Method::Oracle => planner.extend([
-            "--oracle-seed".into(),
-            seed.clone(),
-            "--oracle-cable-length-m".into(),
-            cable.clone(),
-        ]),
-        Method::Pid => {}
+        Method::Oracle => {
+            planner.extend([
+                "--oracle-seed".into(),
+                seed.clone(),
+                "--oracle-cable-length-m".into(),
+                cable.clone(),
+            ]);
+            if let Some(scenario) = &spec.scenario {
+                planner.extend(["--oracle-scenario".into(), scenario.display().to_string()]);
+            }
+        }
+        Method::Pid => {
+            if let Some(pid) = &spec.pid {
+                planner.extend(["--pid".into(), pid.display().to_string()]);
+            }
+        }
+    }
+    if spec.method.adapts() && spec.sabotage == Some(Sabotage::PosteriorAtPrior) {
+        planner.extend(["--posterior".into(), "prior".into()]);
     }
     if let (Some(cem), true) = (&spec.cem, spec.method != Method::Pid) {
         planner.extend(["--cem".into(), cem.display().to_string()]);
@@ -373,7 +402,7 @@ fn deployment(
         node("vision", "skyhook-vision", vec![]),
         node("planner", "skyhook-planner", planner),
     ];
-    if spec.method.adapts() {
+    if spec.method.adapts() && spec.sabotage != Some(Sabotage::AdapterDead) {
         nodes.push(node(
             "adapter",
             "skyhook-adapter",

@@ -20,9 +20,9 @@ use anyhow::Context;
 use indicatif::{ProgressBar, ProgressStyle};
 use skyhook_planner::reference::PathShape;
 
-use flight::{Course, FlightRecord, FlightSpec, Method};
+use flight::{Course, FlightRecord, FlightSpec, Method, Sabotage};
 use report::{Cell, Column, PaperCell, Table};
-use training::{DataPlan, ModelJob};
+use training::{DataPlan, Lab, ModelJob, TrainingData};
 
 #[derive(clap::Subcommand, Debug)]
 pub enum ExperimentCommand {
@@ -62,6 +62,9 @@ pub enum ExperimentCommand {
         /// Write the tuned gains here (TOML, for `skyhook-planner --pid`).
         #[arg(long)]
         out: Option<PathBuf>,
+        /// The lab to tune in: `realistic`, `simple` or a scenario file.
+        #[arg(long, default_value = "realistic")]
+        scenario: String,
     },
 }
 
@@ -104,6 +107,42 @@ pub struct RunArgs {
     /// (TOML, as `skyhook-planner --cem`; an ablation).
     #[arg(long)]
     pub cem: Option<PathBuf>,
+    /// The lab the training flights and the trials fly: `realistic` (the delays and noise
+    /// measured on a real Tello and webcam), `simple` (the first, gentler lab) or a scenario
+    /// file. A run in another lab than `realistic` is written to results/<table>-<lab>.
+    #[arg(long, default_value = "realistic")]
+    pub scenario: String,
+    /// What the models are trained on: `tracked`, flights through the renderer and vision as
+    /// `skyhook collect` flies them (what a Tello user has), or `exact`, the camera's exact
+    /// projection (an ablation; written to results/<table>-exact).
+    #[arg(long, value_enum, default_value_t = TrainingData::Tracked)]
+    pub training_data: TrainingData,
+    /// Break the adapting methods on purpose, to see the checks fail: `posterior-at-prior`
+    /// (the planner ignores the adapter's posterior) or `adapter-dead` (no adapter runs).
+    #[arg(long, value_enum)]
+    pub sabotage: Option<Sabotage>,
+}
+
+impl RunArgs {
+    /// The output directory's name for table `base`: the lab and the training data appended
+    /// when they are not the defaults.
+    fn run_name(&self, base: &str) -> String {
+        let mut name = base.to_owned();
+        if self.scenario != "realistic" {
+            let lab = Path::new(&self.scenario)
+                .file_stem()
+                .and_then(|s| s.to_str())
+                .unwrap_or("lab");
+            name += &format!("-{lab}");
+        }
+        if self.training_data == TrainingData::Exact {
+            name += "-exact";
+        }
+        if self.quick {
+            name += "-quick";
+        }
+        name
+    }
 }
 
 /// What one run does.
@@ -122,6 +161,9 @@ struct Plan {
     paper_cables_cm: [u32; 2],
     /// (better, worse) orderings the paper claims; a quick run fails unless they hold.
     claims: Vec<(Method, Method)>,
+    /// The quick check's further conditions on the latent method: its posteriors for the two
+    /// cables separate and leave the prior, and at most this many trials of a cell fail.
+    latent_checks: Option<usize>,
 }
 
 /// Control ticks allowed for reaching a path's first waypoint (15 s).
@@ -197,6 +239,7 @@ fn table1_data(args: &RunArgs) -> DataPlan {
     DataPlan {
         flights: vec![(0.18, minutes), (0.30, minutes)],
         seed: args.seed,
+        source: args.training_data,
     }
 }
 
@@ -205,12 +248,7 @@ fn plan(which: TableKind, args: &RunArgs) -> Plan {
         TableKind::UseCases => {
             let quick = args.quick;
             Plan {
-                name: if quick {
-                    "use-cases-quick"
-                } else {
-                    "use-cases"
-                }
-                .into(),
+                name: args.run_name("use-cases"),
                 title: "Use cases: a moving target and a path around an obstacle (simulation)"
                     .into(),
                 data: table1_data(args),
@@ -227,12 +265,13 @@ fn plan(which: TableKind, args: &RunArgs) -> Plan {
                 paper: |_| None,
                 paper_cables_cm: [18, 30],
                 claims: vec![],
+                latent_checks: None,
             }
         }
         TableKind::One => {
             let quick = args.quick;
             Plan {
-                name: if quick { "table1-quick" } else { "table1" }.into(),
+                name: args.run_name("table1"),
                 title: "Table I: average pixel tracking error (simulation)".into(),
                 data: table1_data(args),
                 small_models: quick,
@@ -260,6 +299,8 @@ fn plan(which: TableKind, args: &RunArgs) -> Plan {
                     (Method::Latent, Method::History),
                     (Method::History, Method::Pid),
                 ],
+                // At most 1 of 5 latent trials may fail in a quick run's cell.
+                latent_checks: quick.then_some(1),
             }
         }
         TableKind::Two => {
@@ -270,11 +311,12 @@ fn plan(which: TableKind, args: &RunArgs) -> Plan {
                 (PAPER_MINUTES_PER_CABLE, 5.0)
             };
             Plan {
-                name: if quick { "table2-quick" } else { "table2" }.into(),
+                name: args.run_name("table2"),
                 title: "Table II: generalisation to 21 cm and 27 cm (simulation)".into(),
                 data: DataPlan {
                     flights: vec![(0.18, main), (0.30, main), (0.24, extra)],
                     seed: args.seed,
+                    source: args.training_data,
                 },
                 small_models: quick,
                 latent_dim: 3,
@@ -285,6 +327,7 @@ fn plan(which: TableKind, args: &RunArgs) -> Plan {
                 paper: report::paper_table2,
                 paper_cables_cm: [21, 27],
                 claims: vec![(Method::Latent, Method::History)],
+                latent_checks: None,
             }
         }
     }
@@ -344,20 +387,28 @@ fn machine() -> String {
     format!("{cores} cores, {cpu}")
 }
 
-fn tune_pid(seeds: u64, rounds: usize, out: Option<&Path>) -> anyhow::Result<()> {
+fn tune_pid(seeds: u64, rounds: usize, out: Option<&Path>, lab: &str) -> anyhow::Result<()> {
     use skyhook_planner::pid::PidConfig;
     use skyhook_planner::pid_tuning;
+    use skyhook_sim::scenario::Scenario;
     anyhow::ensure!(seeds >= 1, "--seeds must be at least 1");
     let seeds: Vec<u64> = (1..=seeds).collect();
     let started = Instant::now();
-    let mut scenario = skyhook_sim::scenario::Scenario::default_scenario();
+    let (lab_scenario, current) = match lab {
+        "realistic" => (Scenario::realistic(), PidConfig::default()),
+        "simple" => (Scenario::simple(), PidConfig::simple_lab()),
+        path => (
+            Scenario::load(Path::new(path)).with_context(|| format!("--scenario {path}"))?,
+            PidConfig::default(),
+        ),
+    };
+    let mut scenario = lab_scenario.clone();
     scenario.cable.length_m = skyhook_sim::scenario::Param::Fixed(pid_tuning::TUNING_CABLE_M);
-    let current = PidConfig::default();
     println!(
-        "current gains: weighted L1 {:.3} on the tuning path",
+        "current gains: weighted L1 {:.3} on the tuning path ({lab} lab)",
         pid_tuning::cost(&scenario, &current, &seeds)
     );
-    let (tuned, cost) = pid_tuning::tune(current, &seeds, rounds);
+    let (tuned, cost) = pid_tuning::tune(&lab_scenario, current, &seeds, rounds);
     let text = toml::to_string(&tuned)?;
     println!(
         "tuned in {:.0} s: weighted L1 {cost:.3}\n{text}",
@@ -382,9 +433,12 @@ pub async fn run(command: ExperimentCommand) -> anyhow::Result<()> {
             println!("wrote {}", out.display());
             Ok(())
         }
-        ExperimentCommand::TunePid { seeds, rounds, out } => {
-            tokio::task::block_in_place(|| tune_pid(seeds, rounds, out.as_deref()))
-        }
+        ExperimentCommand::TunePid {
+            seeds,
+            rounds,
+            out,
+            scenario,
+        } => tokio::task::block_in_place(|| tune_pid(seeds, rounds, out.as_deref(), &scenario)),
     }
 }
 
@@ -397,7 +451,7 @@ async fn run_magnetic(args: &RunArgs) -> anyhow::Result<()> {
     let scenario_text = mission::PICKUP_SCENARIO_TEXT;
     let task = mission::committed_task()?;
     let mut plan = Plan {
-        name: if quick { "magnetic-quick" } else { "magnetic" }.into(),
+        name: args.run_name("magnetic"),
         title: "The pick-up task (simulation)".into(),
         data: table1_data(args),
         small_models: quick,
@@ -413,14 +467,19 @@ async fn run_magnetic(args: &RunArgs) -> anyhow::Result<()> {
         paper: |_| None,
         paper_cables_cm: [18, 30],
         claims: vec![],
+        latent_checks: None,
     };
     if let Some(methods) = &args.methods {
         plan.methods = methods.clone();
     }
     let (out, flights_dir) = output_dirs(&plan, args)?;
-    // The sim reads the scenario from a file: the one this binary was built with.
+    let lab = Lab::write(&args.scenario, &out)?;
+    // The task flies in the lab, with the task's cable, magnet and payloads laid over it.
     let scenario_file = out.join("pickup.toml");
-    std::fs::write(&scenario_file, scenario_text)
+    let lab_text = std::fs::read_to_string(&lab.file)?;
+    let layered = skyhook_sim::scenario::Scenario::layered_toml(&lab_text, scenario_text)
+        .context("laying the pick-up task over the lab")?;
+    std::fs::write(&scenario_file, layered)
         .with_context(|| format!("writing {}", scenario_file.display()))?;
     let mut timings = Timings {
         jobs: args.jobs.max(1),
@@ -434,7 +493,7 @@ async fn run_magnetic(args: &RunArgs) -> anyhow::Result<()> {
         plan.trials,
         cm(PICKUP_CABLE_M)
     );
-    let model_of = prepare_models(&plan, args, &out, &mut timings).await?;
+    let model_of = prepare_models(&plan, args, &lab, &out, &mut timings).await?;
 
     let t = Instant::now();
     let mut specs = Vec::new();
@@ -450,6 +509,8 @@ async fn run_magnetic(args: &RunArgs) -> anyhow::Result<()> {
                 cem: args.cem.clone(),
                 lead_in_ticks: LEAD_IN_TICKS,
                 scenario: Some(scenario_file.clone()),
+                pid: lab.pid_gains.clone(),
+                sabotage: args.sabotage,
                 log: flights_dir.join(format!("{}-pickup-seed{seed}.log", method.name())),
             });
         }
@@ -585,6 +646,7 @@ async fn run_magnetic(args: &RunArgs) -> anyhow::Result<()> {
     #[derive(serde::Serialize)]
     struct Summary<'a> {
         task: &'a PickupTask,
+        lab: &'a str,
         methods: &'a [MethodRow],
         data: &'a DataPlan,
         small_models: bool,
@@ -595,6 +657,7 @@ async fn run_magnetic(args: &RunArgs) -> anyhow::Result<()> {
         &out.join("table.json"),
         &Summary {
             task: &task,
+            lab: &lab.name,
             methods: &rows,
             data: &plan.data,
             small_models: plan.small_models,
@@ -653,13 +716,14 @@ async fn run_table(which: TableKind, args: &RunArgs) -> anyhow::Result<()> {
             .retain(|c| c.shape().is_some_and(|s| paths.contains(&s)));
     }
     let (out, flights_dir) = output_dirs(&plan, args)?;
+    let lab = Lab::write(&args.scenario, &out)?;
     let mut timings = Timings {
         jobs: args.jobs.max(1),
         machine: machine(),
         ..Timings::default()
     };
 
-    let model_of = prepare_models(&plan, args, &out, &mut timings).await?;
+    let model_of = prepare_models(&plan, args, &lab, &out, &mut timings).await?;
 
     // 3. Flights, the same seeds for every method.
     let t = Instant::now();
@@ -677,7 +741,9 @@ async fn run_table(which: TableKind, args: &RunArgs) -> anyhow::Result<()> {
                         model: model_of.get(&method).cloned(),
                         cem: args.cem.clone(),
                         lead_in_ticks: LEAD_IN_TICKS,
-                        scenario: None,
+                        scenario: Some(lab.file.clone()),
+                        pid: lab.pid_gains.clone(),
+                        sabotage: args.sabotage,
                         log: flights_dir.join(format!(
                             "{}-{}-{}cm-seed{seed}.log",
                             method.name(),
@@ -722,6 +788,59 @@ async fn run_table(which: TableKind, args: &RunArgs) -> anyhow::Result<()> {
         );
         claim_failures.extend(failures);
     }
+    // The adapting methods' end posteriors, per path: shown for every run; for the quick
+    // check's latent method also a condition of the verdict.
+    let mut posteriors_md = String::new();
+    let mut end_posteriors = BTreeMap::new();
+    for &method in plan.methods.iter().filter(|m| m.adapts()) {
+        for course in &plan.courses {
+            let ends = report::end_posteriors(&records, method, course.name());
+            for e in &ends {
+                posteriors_md += &format!(
+                    "- {} {} {} cm: last posterior μ {:+.2} (spread σ {:.2}, posterior σ {:.2}) over {} flights{}\n",
+                    method.name(),
+                    course.name(),
+                    e.cable_cm,
+                    e.mean,
+                    e.std,
+                    e.mean_posterior_std,
+                    e.flights,
+                    if e.without > 0 { format!(", {} without any", e.without) } else { String::new() }
+                );
+            }
+            if method == Method::Latent && plan.latent_checks.is_some() {
+                claim_failures.extend(report::posterior_failures(method, course.name(), &ends));
+            }
+            end_posteriors.insert(format!("{}-{}", method.name(), course.name()), ends);
+        }
+    }
+    if let Some(allowed) = plan.latent_checks {
+        claim_failures.extend(report::failure_count_failures(
+            &table,
+            Method::Latent,
+            allowed,
+        ));
+    }
+    if !posteriors_md.is_empty() {
+        claims_md += &format!("\nThe posteriors the flights ended with:\n\n{posteriors_md}");
+    }
+    if plan.latent_checks.is_some() {
+        claims_md += &format!(
+            "\nThe quick check's verdict (the orderings, the latent posteriors separated by more \
+             than {} pooled σ with σ below {}, at most {} failed latent trial per cell): {}\n",
+            report::MIN_SEPARATION_STD,
+            report::MAX_ADAPTED_POSTERIOR_STD,
+            plan.latent_checks.unwrap_or(0),
+            if claim_failures.is_empty() {
+                "pass".to_owned()
+            } else {
+                format!("fail ({})", claim_failures.join("; "))
+            }
+        );
+    }
+    if let Some(s) = args.sabotage {
+        claims_md += &format!("\nSabotaged run: {s:?}.\n");
+    }
     println!("{claims_md}");
     figures_for(&plan, &records, &out)?;
     timings.total_s = started.elapsed().as_secs_f64();
@@ -735,6 +854,9 @@ async fn run_table(which: TableKind, args: &RunArgs) -> anyhow::Result<()> {
     #[derive(serde::Serialize)]
     struct Summary<'a> {
         table: &'a Table,
+        end_posteriors: &'a BTreeMap<String, Vec<report::EndPosterior>>,
+        sabotage: Option<Sabotage>,
+        lab: &'a str,
         data: &'a DataPlan,
         small_models: bool,
         latent_dim: usize,
@@ -746,6 +868,9 @@ async fn run_table(which: TableKind, args: &RunArgs) -> anyhow::Result<()> {
         &out.join("table.json"),
         &Summary {
             table: &table,
+            end_posteriors: &end_posteriors,
+            sabotage: args.sabotage,
+            lab: &lab.name,
             data: &plan.data,
             small_models: plan.small_models,
             latent_dim: plan.latent_dim,
@@ -757,10 +882,7 @@ async fn run_table(which: TableKind, args: &RunArgs) -> anyhow::Result<()> {
     publish(args, &out)?;
     println!("everything is in {}", out.display());
     if args.quick && !claim_failures.is_empty() {
-        anyhow::bail!(
-            "the paper's ordering does not hold: {}",
-            claim_failures.join("; ")
-        );
+        anyhow::bail!("the quick check fails: {}", claim_failures.join("; "));
     }
     Ok(())
 }
@@ -770,15 +892,13 @@ async fn run_table(which: TableKind, args: &RunArgs) -> anyhow::Result<()> {
 async fn prepare_models(
     plan: &Plan,
     args: &RunArgs,
+    lab: &Lab,
     out: &Path,
     timings: &mut Timings,
 ) -> anyhow::Result<BTreeMap<Method, PathBuf>> {
     // 1. Training data.
     let t = Instant::now();
-    let period_s = 1.0
-        / skyhook_sim::scenario::Scenario::default_scenario()
-            .physics
-            .control_rate_hz;
+    let period_s = 1.0 / lab.scenario.physics.control_rate_hz;
     println!(
         "{}: {} training transitions ({}), {} methods, {} paths x {} cables x {} trials",
         plan.name,
@@ -794,7 +914,15 @@ async fn prepare_models(
         plan.test_cables_m.len(),
         plan.trials
     );
-    let dataset = tokio::task::block_in_place(|| training::collect(&plan.data, &out.join("data")))?;
+    println!(
+        "lab: {}; training data: {}",
+        lab.name,
+        match plan.data.source {
+            TrainingData::Tracked => "tracked (renderer and vision, as `skyhook collect`)",
+            TrainingData::Exact => "exact projection (ablation)",
+        }
+    );
+    let dataset = training::collect(&plan.data, lab, &out.join("data"), args.jobs).await?;
     timings.data_s = t.elapsed().as_secs_f64();
 
     // 2. Models.
@@ -882,13 +1010,15 @@ async fn fly_all(specs: &[FlightSpec], jobs: usize) -> anyhow::Result<Vec<Flight
                 return Err(e);
             }
         };
-        let how = match (&spec.course, report::outcome(&record)) {
-            (Course::Mission(task), _) => {
-                mission::score(&record, task).outcome.describe().to_owned()
+        let how = match &spec.course {
+            Course::Mission(task) => mission::score(&record, task).outcome.describe().to_owned(),
+            _ => {
+                let o = report::outcome(&record);
+                match (o.ending, o.flown) {
+                    (report::Ending::Flown, Some(e)) => format!("{:.1} px", e.pixel_error),
+                    (ending, _) => ending.describe().to_owned(),
+                }
             }
-            (_, report::Outcome::Flown { pixel_error, .. }) => format!("{pixel_error:.1} px"),
-            (_, report::Outcome::LeftView) => "left the view".into(),
-            (_, report::Outcome::NeverStarted) => "never reached the start".into(),
         };
         bar.inc(1);
         let line = format!(

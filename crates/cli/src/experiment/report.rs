@@ -2,29 +2,86 @@
 //!
 //! A trial's tracking error is the mean over the path's ticks of the distance between the
 //! payload the planner saw and the waypoint it was aiming for (the authors' time-indexed
-//! scoring, [`tracking_errors`]): in pixels (u, v) as the paper's tables, and the authors'
-//! weighted L1 over (u, v, area) beside it. A trial fails when the payload leaves the camera's
-//! view, or never reaches the path's first waypoint; a cell is ∞ when every trial failed, and
-//! otherwise the mean ± standard deviation over the trials that did not.
+//! scoring): in pixels (u, v) as the paper's tables, and the authors' weighted L1 over
+//! (u, v, area) beside it. A tick without an observation is scored too, with the payload where
+//! it was last seen (the planner hovers meanwhile and its reference waits).
+//!
+//! A trial fails when the payload leaves the camera's view (the paper's failure), when it
+//! never reaches the path's first waypoint, or when the flight ends before the path does. Every
+//! cell reports its successes, the mean over them, and a headline over **all** its trials in
+//! which a failed trial scores the worse of what it flew and the failure penalty: the error of
+//! a drone that holds the path's first waypoint for the whole path ([`hold_start_penalty`]),
+//! which is what doing nothing useful earns. Orderings and verdicts use the headline.
 
 use std::collections::BTreeMap;
 
 use serde::Serialize;
 use skyhook_planner::mpc::TrackingCost;
-use skyhook_planner::reference::{tracking_errors, weighted_l1, PathShape};
+use skyhook_planner::reference::{weighted_l1, PathShape, ReferenceFollower};
 
 use super::flight::{FlightRecord, Method};
 
 pub const IMAGE_WIDTH_PX: f64 = 640.0;
 pub const IMAGE_HEIGHT_PX: f64 = 480.0;
 
-/// How a trial went.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+/// How a trial ended.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
 #[serde(rename_all = "snake_case")]
-pub enum Outcome {
-    Flown { pixel_error: f64, weighted_l1: f64 },
+pub enum Ending {
+    /// The whole path flown with the payload in view.
+    Flown,
+    /// The payload's centre left the image.
     LeftView,
+    /// The path's first waypoint was never reached.
     NeverStarted,
+    /// The flight ended (its time ran out, or the nodes stopped) before the path did.
+    Incomplete,
+}
+
+impl Ending {
+    pub fn describe(self) -> &'static str {
+        match self {
+            Ending::Flown => "flown",
+            Ending::LeftView => "left the view",
+            Ending::NeverStarted => "never reached the start",
+            Ending::Incomplete => "did not finish",
+        }
+    }
+}
+
+/// A pair of error figures: pixels and the authors' weighted L1.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct Errors {
+    pub pixel_error: f64,
+    pub weighted_l1: f64,
+}
+
+impl Errors {
+    fn worse(self, other: Errors) -> Errors {
+        Errors {
+            pixel_error: self.pixel_error.max(other.pixel_error),
+            weighted_l1: self.weighted_l1.max(other.weighted_l1),
+        }
+    }
+}
+
+/// One trial's scores.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct Outcome {
+    pub ending: Ending,
+    /// The mean over the ticks of the path it flew; `None` when it flew none.
+    pub flown: Option<Errors>,
+    /// Ticks of the path flown without an observation (scored with the last seen state).
+    pub unseen_ticks: usize,
+    /// What it counts in its cell's headline: `flown` for a success, the worse of `flown` and
+    /// the failure penalty otherwise.
+    pub scored: Errors,
+}
+
+impl Outcome {
+    pub fn succeeded(&self) -> bool {
+        self.ending == Ending::Flown
+    }
 }
 
 pub fn pixel_distance(a: &skyhook_msgs::PayloadState, b: &skyhook_msgs::PayloadState) -> f64 {
@@ -37,51 +94,114 @@ pub fn pixel_distance(a: &skyhook_msgs::PayloadState, b: &skyhook_msgs::PayloadS
 
 /// The per-tick errors along what was followed (tick, error): a path's time-indexed from
 /// the tick its first waypoint was reached, a moving target's from tick 0 (the payload's
-/// distance to where the target is at the same tick).
+/// distance to where the target is at the same tick), a mission's against the goal of the tick
+/// before. Ticks without an observation between the first and the last observed one are
+/// scored with the payload where it was last seen; the second value counts them.
 pub fn errors_with(
     record: &FlightRecord,
     distance: impl Fn(&skyhook_msgs::PayloadState, &skyhook_msgs::PayloadState) -> f64,
-) -> Vec<(u64, f64)> {
+) -> (Vec<(u64, f64)>, usize) {
+    let states = &record.states;
+    let (Some(&first), Some(&last)) = (states.keys().next(), states.keys().next_back()) else {
+        return (Vec::new(), 0);
+    };
+    // The state at each tick of the span: observed, or carried from the last observation.
+    let seen = (first..=last).scan(None, |last_seen, tick| {
+        Some(match states.get(&tick) {
+            Some(s) => {
+                *last_seen = Some(*s);
+                (tick, *s, true)
+            }
+            None => (tick, last_seen.expect("the span starts observed"), false),
+        })
+    });
+    let mut errors = Vec::new();
+    let mut unseen = 0;
     if !record.goals.is_empty() {
-        // Each state against the goal aimed at the tick before.
-        record
-            .states
-            .iter()
-            .filter_map(|(&tick, state)| {
-                let goal = record.goals.get(&tick.checked_sub(1)?)?;
-                Some((tick, distance(state, goal)))
-            })
-            .collect()
+        for (tick, state, observed) in seen {
+            let Some(goal) = tick.checked_sub(1).and_then(|t| record.goals.get(&t)) else {
+                continue;
+            };
+            errors.push((tick, distance(&state, goal)));
+            unseen += usize::from(!observed);
+        }
     } else if record.time_indexed_from_zero {
-        let n = record.waypoints.len();
-        record
-            .states
-            .range(1..n as u64)
-            .map(|(&tick, state)| (tick, distance(state, &record.waypoints[tick as usize])))
-            .collect()
+        let n = record.waypoints.len() as u64;
+        for (tick, state, observed) in seen.filter(|(t, _, _)| (1..n).contains(t)) {
+            errors.push((tick, distance(&state, &record.waypoints[tick as usize])));
+            unseen += usize::from(!observed);
+        }
     } else {
-        tracking_errors(record.waypoints.clone(), false, &record.states, distance)
+        // The follower replayed over what the planner saw; it waits while nothing is seen,
+        // as the planner's does, so the goal aimed at stays the same.
+        let mut follower = ReferenceFollower::new(record.waypoints.clone(), false);
+        let mut aimed = None;
+        for (tick, state, observed) in seen {
+            let previous = aimed.take();
+            if let Some(goal) = previous {
+                errors.push((tick, distance(&state, &goal)));
+                unseen += usize::from(!observed);
+            }
+            if observed {
+                if follower.started() && !follower.finished() {
+                    aimed = Some(follower.goal(0));
+                }
+                follower.step(&state);
+            } else {
+                aimed = previous;
+            }
+        }
     }
+    (errors, unseen)
 }
 
 /// The per-tick pixel errors.
 pub fn errors_over_time(record: &FlightRecord) -> Vec<(u64, f64)> {
-    errors_with(record, pixel_distance)
+    errors_with(record, pixel_distance).0
+}
+
+/// A failed trial's penalty: the mean error of a drone that holds the first waypoint (the
+/// first position of a moving target) for the whole path.
+pub fn hold_start_penalty(waypoints: &[skyhook_msgs::PayloadState]) -> Errors {
+    let start = waypoints[0];
+    let mean = |d: fn(&skyhook_msgs::PayloadState, &skyhook_msgs::PayloadState) -> f64| {
+        let rest = &waypoints[1.min(waypoints.len() - 1)..];
+        rest.iter().map(|w| d(&start, w)).sum::<f64>() / rest.len() as f64
+    };
+    Errors {
+        pixel_error: mean(pixel_distance),
+        weighted_l1: mean(weighted_l1),
+    }
 }
 
 pub fn outcome(record: &FlightRecord) -> Outcome {
-    if record.left_view_at.is_some() {
-        return Outcome::LeftView;
-    }
-    let pixels = errors_over_time(record);
-    if record.started_at.is_none() || pixels.is_empty() {
-        return Outcome::NeverStarted;
-    }
-    let l1 = errors_with(record, weighted_l1);
+    let (pixels, unseen_ticks) = errors_with(record, pixel_distance);
+    let (l1, _) = errors_with(record, weighted_l1);
     let mean = |v: &[(u64, f64)]| v.iter().map(|e| e.1).sum::<f64>() / v.len() as f64;
-    Outcome::Flown {
+    let flown = (!pixels.is_empty()).then(|| Errors {
         pixel_error: mean(&pixels),
         weighted_l1: mean(&l1),
+    });
+    let ending = if record.left_view_at.is_some() {
+        Ending::LeftView
+    } else if record.started_at.is_none() || pixels.is_empty() {
+        Ending::NeverStarted
+    } else if !record.finished {
+        Ending::Incomplete
+    } else {
+        Ending::Flown
+    };
+    let penalty = hold_start_penalty(&record.waypoints);
+    let scored = match (ending, flown) {
+        (Ending::Flown, Some(f)) => f,
+        (_, Some(f)) => f.worse(penalty),
+        (_, None) => penalty,
+    };
+    Outcome {
+        ending,
+        flown,
+        unseen_ticks,
+        scored,
     }
 }
 
@@ -115,8 +235,13 @@ impl Stat {
 #[derive(Debug, Clone, Serialize)]
 pub struct Cell {
     pub trials: usize,
+    /// Trials flown to the end with the payload in view.
+    pub succeeded: usize,
     pub failed: usize,
-    /// `None` = ∞ (every trial failed).
+    /// The headline: every trial, a failure at its penalty (see the module's comment).
+    pub all_trials_pixel_error: Option<Stat>,
+    pub all_trials_weighted_l1: Option<Stat>,
+    /// Over the successes only; `None` (∞) when every trial failed.
     pub pixel_error: Option<Stat>,
     pub weighted_l1: Option<Stat>,
     pub outcomes: Vec<Outcome>,
@@ -124,30 +249,43 @@ pub struct Cell {
 
 impl Cell {
     pub fn of(outcomes: Vec<Outcome>) -> Self {
-        let flown: Vec<(f64, f64)> = outcomes
+        let successes: Vec<Errors> = outcomes
             .iter()
-            .filter_map(|o| match *o {
-                Outcome::Flown {
-                    pixel_error,
-                    weighted_l1,
-                } => Some((pixel_error, weighted_l1)),
-                _ => None,
-            })
+            .filter(|o| o.succeeded())
+            .filter_map(|o| o.flown)
             .collect();
-        let px: Vec<f64> = flown.iter().map(|f| f.0).collect();
-        let l1: Vec<f64> = flown.iter().map(|f| f.1).collect();
+        let stat =
+            |v: &[Errors], f: fn(&Errors) -> f64| Stat::of(&v.iter().map(f).collect::<Vec<_>>());
+        let scored: Vec<Errors> = outcomes.iter().map(|o| o.scored).collect();
         Self {
             trials: outcomes.len(),
-            failed: outcomes.len() - flown.len(),
-            pixel_error: Stat::of(&px),
-            weighted_l1: Stat::of(&l1),
+            succeeded: successes.len(),
+            failed: outcomes.len() - successes.len(),
+            all_trials_pixel_error: stat(&scored, |e| e.pixel_error),
+            all_trials_weighted_l1: stat(&scored, |e| e.weighted_l1),
+            pixel_error: stat(&successes, |e| e.pixel_error),
+            weighted_l1: stat(&successes, |e| e.weighted_l1),
             outcomes,
         }
     }
 
-    /// The mean pixel error, ∞ when every trial failed (for orderings).
-    pub fn mean_or_infinity(&self) -> f64 {
-        self.pixel_error.map_or(f64::INFINITY, |s| s.mean)
+    /// The headline pixel error, over all trials (for orderings).
+    pub fn headline_px(&self) -> f64 {
+        self.all_trials_pixel_error
+            .map_or(f64::INFINITY, |s| s.mean)
+    }
+
+    /// How many trials ended each way but flown, as "1 left the view, 2 did not finish".
+    pub fn failures(&self) -> String {
+        let mut counts: BTreeMap<&str, usize> = BTreeMap::new();
+        for o in self.outcomes.iter().filter(|o| !o.succeeded()) {
+            *counts.entry(o.ending.describe()).or_default() += 1;
+        }
+        counts
+            .iter()
+            .map(|(what, n)| format!("{n} {what}"))
+            .collect::<Vec<_>>()
+            .join(", ")
     }
 }
 
@@ -272,9 +410,14 @@ impl Table {
         self.cells.get(&method)?.get(&column.key())
     }
 
-    /// Markdown: ours (pixels, failures, weighted L1), then the paper's.
+    /// Markdown: ours (the all-trials pixels, successes and failures, the successes' pixels,
+    /// the all-trials weighted L1), then the paper's.
     pub fn markdown(&self) -> String {
         let mut out = format!("### {}\n\n", self.title);
+        out += "Bold: the mean ± std over all trials, a failed trial at the worse of what it flew \
+                and the error of holding the path's first waypoint throughout; then the trials \
+                flown to the end, the mean over them alone (∞ when none), and the all-trials \
+                weighted L1.\n\n";
         let header: Vec<String> = self
             .columns
             .iter()
@@ -288,25 +431,19 @@ impl Table {
                 .iter()
                 .map(|c| match self.cell(method, c) {
                     Some(cell) => {
-                        let count = |o: Outcome| cell.outcomes.iter().filter(|x| **x == o).count();
-                        let (left, never) =
-                            (count(Outcome::LeftView), count(Outcome::NeverStarted));
-                        let mut failed = Vec::new();
-                        if left > 0 {
-                            failed.push(format!("{left}/{} left the view", cell.trials));
-                        }
-                        if never > 0 {
-                            failed.push(format!("{never}/{} never reached the start", cell.trials));
-                        }
-                        let failed = if failed.is_empty() {
+                        let failures = cell.failures();
+                        let failures = if failures.is_empty() {
                             String::new()
                         } else {
-                            format!(" ({})", failed.join(", "))
+                            format!("; {failures}")
                         };
                         format!(
-                            "{} px{failed}<br>L1 {}",
+                            "**{}** px ({}/{} flown{failures})<br>flown {} px · L1 {}",
+                            fmt_stat(cell.all_trials_pixel_error, 1),
+                            cell.succeeded,
+                            cell.trials,
                             fmt_stat(cell.pixel_error, 1),
-                            fmt_stat(cell.weighted_l1, 2)
+                            fmt_stat(cell.all_trials_weighted_l1, 2)
                         )
                     }
                     None => "—".into(),
@@ -335,22 +472,158 @@ impl Table {
 }
 
 /// The orderings the paper claims, checked on every column: `better` beats `worse` when its
-/// mean pixel error is lower (∞ loses to anything finite).
+/// all-trials pixel error (failures at their penalty) is lower. A cell missing from either
+/// method is a failure of the claim, not a pass.
 pub fn ordering_failures(table: &Table, better: Method, worse: Method) -> Vec<String> {
     table
         .columns
         .iter()
         .filter_map(|c| {
-            let (b, w) = (table.cell(better, c)?, table.cell(worse, c)?);
-            let (bm, wm) = (b.mean_or_infinity(), w.mean_or_infinity());
-            (bm >= wm).then(|| {
+            let (b, w) = match (table.cell(better, c), table.cell(worse, c)) {
+                (Some(b), Some(w)) => (b, w),
+                (b, _) => {
+                    let missing = if b.is_none() { better } else { worse };
+                    return Some(format!("{}: no {} cell", c.key(), missing.name()));
+                }
+            };
+            (b.headline_px() >= w.headline_px()).then(|| {
                 format!(
-                    "{}: {} {} px is not below {} {} px",
+                    "{}: {} {} px ({}/{} flown) is not below {} {} px ({}/{} flown)",
                     c.key(),
                     better.name(),
-                    fmt_stat(b.pixel_error, 1),
+                    fmt_stat(b.all_trials_pixel_error, 1),
+                    b.succeeded,
+                    b.trials,
                     worse.name(),
-                    fmt_stat(w.pixel_error, 1)
+                    fmt_stat(w.all_trials_pixel_error, 1),
+                    w.succeeded,
+                    w.trials
+                )
+            })
+        })
+        .collect()
+}
+
+/// The posteriors an adapting method ended its flights with, for one cable.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct EndPosterior {
+    pub cable_cm: u32,
+    pub flights: usize,
+    /// Flights that published no posterior at all.
+    pub without: usize,
+    /// Mean over the flights of the last posterior's mean (first dimension).
+    pub mean: f64,
+    /// The group's spread: √(mean posterior variance + variance of the means across flights).
+    pub std: f64,
+    /// Mean of the last posterior's standard deviation (the prior's is 1).
+    pub mean_posterior_std: f64,
+}
+
+/// The last posterior of each of `method`'s flights on `path`, grouped by cable.
+pub fn end_posteriors(records: &[FlightRecord], method: Method, path: &str) -> Vec<EndPosterior> {
+    let mut by_cable: BTreeMap<u32, Vec<Option<(f64, f64)>>> = BTreeMap::new();
+    for r in records
+        .iter()
+        .filter(|r| r.method == method && r.path == path)
+    {
+        let cable_cm = (r.cable_length_m * 100.0).round() as u32;
+        let last = r
+            .posteriors
+            .last()
+            .and_then(|(_, mean, var)| Some((*mean.first()?, *var.first()?)));
+        by_cable.entry(cable_cm).or_default().push(last);
+    }
+    by_cable
+        .into_iter()
+        .map(|(cable_cm, ends)| {
+            let flights = ends.len();
+            let seen: Vec<(f64, f64)> = ends.into_iter().flatten().collect();
+            let n = seen.len().max(1) as f64;
+            let mean = seen.iter().map(|e| e.0).sum::<f64>() / n;
+            let spread = seen.iter().map(|e| (e.0 - mean).powi(2)).sum::<f64>() / n;
+            let variance = seen.iter().map(|e| e.1).sum::<f64>() / n;
+            EndPosterior {
+                cable_cm,
+                flights,
+                without: flights - seen.len(),
+                mean,
+                std: (variance + spread).sqrt(),
+                mean_posterior_std: seen.iter().map(|e| e.1.sqrt()).sum::<f64>() / n,
+            }
+        })
+        .collect()
+}
+
+/// Separation in pooled standard deviations that two payloads' posteriors must show.
+pub const MIN_SEPARATION_STD: f64 = 3.0;
+/// A posterior narrower than this (the prior's is 1) has learned from the flight.
+pub const MAX_ADAPTED_POSTERIOR_STD: f64 = 0.5;
+
+/// What the adaptation check finds wrong with two cables' end posteriors: every flight must
+/// have published one, each cable's must have narrowed from the prior, and the two must lie
+/// apart by [`MIN_SEPARATION_STD`] pooled standard deviations.
+pub fn posterior_failures(method: Method, path: &str, ends: &[EndPosterior]) -> Vec<String> {
+    let mut failures = Vec::new();
+    for e in ends {
+        if e.without > 0 {
+            failures.push(format!(
+                "{path} {} cm: {} of {} {} flights published no posterior",
+                e.cable_cm,
+                e.without,
+                e.flights,
+                method.name()
+            ));
+        } else if e.mean_posterior_std > MAX_ADAPTED_POSTERIOR_STD {
+            failures.push(format!(
+                "{path} {} cm: {}'s posterior stayed near the prior (σ {:.2} > {MAX_ADAPTED_POSTERIOR_STD})",
+                e.cable_cm,
+                method.name(),
+                e.mean_posterior_std
+            ));
+        }
+    }
+    match ends {
+        [a, b] if a.without == 0 && b.without == 0 => {
+            let pooled = ((a.std.powi(2) + b.std.powi(2)) / 2.0).sqrt();
+            let gap = (a.mean - b.mean).abs();
+            if gap <= MIN_SEPARATION_STD * pooled {
+                failures.push(format!(
+                    "{path}: {}'s posteriors for {} and {} cm are {gap:.2} apart, not more than \
+                     {MIN_SEPARATION_STD} pooled σ ({:.2})",
+                    method.name(),
+                    a.cable_cm,
+                    b.cable_cm,
+                    MIN_SEPARATION_STD * pooled
+                ));
+            }
+        }
+        [_, _] => {}
+        _ => failures.push(format!(
+            "{path}: {} has posteriors for {} cables, not 2",
+            method.name(),
+            ends.len()
+        )),
+    }
+    failures
+}
+
+/// Cells of `method` with more failed trials than `allowed`.
+pub fn failure_count_failures(table: &Table, method: Method, allowed: usize) -> Vec<String> {
+    table
+        .columns
+        .iter()
+        .filter_map(|c| {
+            let Some(cell) = table.cell(method, c) else {
+                return Some(format!("{}: no {} cell", c.key(), method.name()));
+            };
+            (cell.failed > allowed).then(|| {
+                format!(
+                    "{}: {} failed {} of {} trials ({}), more than {allowed}",
+                    c.key(),
+                    method.name(),
+                    cell.failed,
+                    cell.trials,
+                    cell.failures()
                 )
             })
         })
@@ -369,18 +642,154 @@ mod tests {
         assert_eq!(Stat::of(&[]), None);
     }
 
-    #[test]
-    fn a_cell_of_failures_is_infinite_and_partial_failures_are_counted() {
-        let flown = Outcome::Flown {
-            pixel_error: 20.0,
-            weighted_l1: 1.0,
+    fn flown(px: f64) -> Outcome {
+        let e = Errors {
+            pixel_error: px,
+            weighted_l1: px / 50.0,
         };
-        let all_failed = Cell::of(vec![Outcome::LeftView, Outcome::NeverStarted]);
-        assert_eq!(all_failed.pixel_error, None);
-        assert_eq!(all_failed.mean_or_infinity(), f64::INFINITY);
-        let some = Cell::of(vec![flown, Outcome::LeftView]);
-        assert_eq!((some.trials, some.failed), (2, 1));
+        Outcome {
+            ending: Ending::Flown,
+            flown: Some(e),
+            unseen_ticks: 0,
+            scored: e,
+        }
+    }
+
+    fn failed(ending: Ending, px: f64) -> Outcome {
+        let e = Errors {
+            pixel_error: px,
+            weighted_l1: px / 50.0,
+        };
+        Outcome {
+            ending,
+            flown: None,
+            unseen_ticks: 0,
+            scored: e,
+        }
+    }
+
+    #[test]
+    fn a_cell_counts_successes_and_its_headline_counts_every_trial() {
+        let all_failed = Cell::of(vec![
+            failed(Ending::LeftView, 90.0),
+            failed(Ending::NeverStarted, 90.0),
+        ]);
+        assert_eq!(all_failed.pixel_error, None, "no success: ∞ over successes");
+        assert_eq!(
+            all_failed.headline_px(),
+            90.0,
+            "the headline is the penalty"
+        );
+        let some = Cell::of(vec![flown(20.0), failed(Ending::Incomplete, 60.0)]);
+        assert_eq!((some.trials, some.succeeded, some.failed), (2, 1, 1));
         assert_eq!(some.pixel_error.unwrap().mean, 20.0);
+        assert_eq!(some.headline_px(), 40.0);
+        assert_eq!(some.failures(), "1 did not finish");
+    }
+
+    #[test]
+    fn one_survivor_does_not_beat_five_successes() {
+        // The survivor's own figure is better, but four of its trials failed.
+        let survivor = Cell::of(vec![
+            flown(15.0),
+            failed(Ending::LeftView, 90.0),
+            failed(Ending::LeftView, 90.0),
+            failed(Ending::LeftView, 90.0),
+            failed(Ending::LeftView, 90.0),
+        ]);
+        let steady = Cell::of(vec![flown(25.0); 5]);
+        let column = Column {
+            path: "circle".into(),
+            cable_cm: 18,
+        };
+        let table = Table {
+            title: "t".into(),
+            columns: vec![column.clone()],
+            methods: vec![Method::Latent, Method::Pid],
+            cells: [
+                (Method::Latent, [(column.key(), survivor)].into()),
+                (Method::Pid, [(column.key(), steady)].into()),
+            ]
+            .into(),
+            paper: BTreeMap::new(),
+        };
+        assert_eq!(
+            ordering_failures(&table, Method::Latent, Method::Pid).len(),
+            1
+        );
+        assert!(ordering_failures(&table, Method::Pid, Method::Latent).is_empty());
+        // A method without a cell fails the claim instead of passing it silently.
+        let missing = ordering_failures(&table, Method::Latent, Method::History);
+        assert_eq!(missing, vec!["circle-18cm: no history cell".to_string()]);
+    }
+
+    fn record_of(waypoints: Vec<skyhook_msgs::PayloadState>) -> FlightRecord {
+        FlightRecord {
+            method: Method::Pid,
+            path: "test".into(),
+            cable_length_m: 0.18,
+            seed: 0,
+            states: BTreeMap::new(),
+            truth: BTreeMap::new(),
+            posteriors: Vec::new(),
+            started_at: None,
+            left_view_at: None,
+            finished: false,
+            wall_s: 0.0,
+            waypoints,
+            time_indexed_from_zero: false,
+            goals: BTreeMap::new(),
+            phases: Vec::new(),
+            legs: Vec::new(),
+        }
+    }
+
+    #[test]
+    fn a_tick_without_an_observation_is_scored_where_the_payload_was_last_seen() {
+        let at = |u: f64| skyhook_msgs::PayloadState {
+            u_frac: u,
+            v_frac: 0.5,
+            area_frac: 7e-4,
+        };
+        // Waypoints at u = 0.5, 0.6, 0.7; the payload sits at the first throughout.
+        let mut record = record_of(vec![at(0.5), at(0.6), at(0.7)]);
+        for tick in 0..6 {
+            record.states.insert(tick, at(0.5));
+        }
+        let (full, unseen) = errors_with(&record, pixel_distance);
+        assert_eq!(unseen, 0);
+        // Reached at tick 0; tick 2 against waypoint 1 (aimed at tick 1), tick 3 against
+        // waypoint 2, then the path is done.
+        let px = |du: f64| du * IMAGE_WIDTH_PX;
+        assert_eq!(full.len(), 2);
+        assert!((full[0].1 - px(0.1)).abs() < 1e-9 && (full[1].1 - px(0.2)).abs() < 1e-9);
+        // Tick 2 unseen: scored with the state of tick 1 against the goal aimed at (waypoint
+        // 1); the reference waits while nothing is seen, so tick 3 is scored against waypoint
+        // 1 again and tick 4 against waypoint 2.
+        record.states.remove(&2);
+        let (gap, unseen) = errors_with(&record, pixel_distance);
+        assert_eq!(unseen, 1);
+        assert_eq!(
+            gap.iter().map(|e| e.0).collect::<Vec<_>>(),
+            vec![2, 3, 4],
+            "{gap:?}"
+        );
+        assert!((gap[0].1 - px(0.1)).abs() < 1e-9, "{gap:?}");
+        assert!((gap[1].1 - px(0.1)).abs() < 1e-9, "{gap:?}");
+        assert!((gap[2].1 - px(0.2)).abs() < 1e-9, "{gap:?}");
+    }
+
+    #[test]
+    fn holding_the_start_of_the_circle_costs_its_mean_chord() {
+        let circle = PathShape::Circle.waypoints();
+        let p = hold_start_penalty(&circle);
+        let expected = circle[1..]
+            .iter()
+            .map(|w| pixel_distance(&circle[0], w))
+            .sum::<f64>()
+            / (circle.len() - 1) as f64;
+        assert_eq!(p.pixel_error, expected);
+        assert!(p.pixel_error > 10.0, "{p:?}");
     }
 
     #[test]

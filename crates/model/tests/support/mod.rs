@@ -3,13 +3,14 @@
 use skyhook_model::{Dataset, Recording};
 use skyhook_sim::scenario::Scenario;
 
-/// `minutes` of random-pilot flight with a `cable_length_m` cable in the default scenario.
+/// `minutes` of random-pilot flight with a `cable_length_m` cable in the simple lab.
 pub fn sim_recording(cable_length_m: f64, minutes: f64, seed: u64) -> Recording {
     skyhook_planner::simulated::random_pilot_recording(
-        &Scenario::default_scenario(),
+        &Scenario::simple(),
         cable_length_m,
         minutes,
         seed,
+        skyhook_planner::random_pilot::PilotBounds::simple_lab(),
     )
 }
 
