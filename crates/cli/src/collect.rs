@@ -9,7 +9,7 @@ use std::time::{Duration, Instant};
 use anyhow::Context;
 use skyhook_bus::{Bus, BusArgs, ClockMode, ClockRole, Delivery};
 use skyhook_model::{Recording, RecordingWriter, TaskLabel};
-use skyhook_msgs::keys::TRANSITION;
+use skyhook_msgs::keys::{CLOCK, TRANSITION};
 use skyhook_msgs::DroneId;
 
 use crate::launcher::{self, Deployment, LogSink, NodeSpec, Restart};
@@ -45,6 +45,11 @@ pub struct CollectArgs {
 
 /// Give up when no transition arrives for this long (wall clock).
 const SILENCE_LIMIT: Duration = Duration::from_secs(60);
+
+/// Control ticks without a transition after which the payload counts as lost for good: the
+/// pilot looked for it and gave up, and the flight ends there with what it recorded, as a
+/// person would land (40 s at 4 Hz).
+const LOST_TICKS: u64 = 160;
 
 /// One data-collection flight through the processes.
 #[derive(Clone)]
@@ -211,6 +216,7 @@ pub async fn fly(flight: &CollectFlight, source: &str) -> anyhow::Result<Recordi
     .await
     .context("joining the bus")?;
     let mut transitions = bus.subscriber(TRANSITION, Delivery::FIFO).await?;
+    let mut clock = bus.subscriber(CLOCK, Delivery::FIFO).await?;
     let mut writer = RecordingWriter::create(
         &flight.out,
         Recording::new(task, control_period_s, source.to_owned()),
@@ -246,7 +252,7 @@ pub async fn fly(flight: &CollectFlight, source: &str) -> anyhow::Result<Recordi
     ));
     let started = Instant::now();
     let mut last = Instant::now();
-    let mut last_tick = None;
+    let mut last_tick: Option<u64> = None;
     let mut next_report = 1;
     let outcome: anyhow::Result<()> = async {
         loop {
@@ -254,6 +260,16 @@ pub async fn fly(flight: &CollectFlight, source: &str) -> anyhow::Result<Recordi
                 _ = skyhook_bus::shutdown_signal() => {
                     progress.println("interrupted: keeping what was recorded");
                     return Ok(());
+                }
+                Some(c) = clock.recv() => {
+                    let now = c.message.tick;
+                    if now > last_tick.unwrap_or(0) + LOST_TICKS {
+                        progress.println(format!(
+                            "the payload has been out of view since tick {}: ending the flight at tick {now} with what was recorded",
+                            last_tick.unwrap_or(0)
+                        ));
+                        return Ok(());
+                    }
                 }
                 received = transitions.recv_timeout(Duration::from_millis(500)) => match received {
                     // The same transition again is a planner asking its adapter to answer

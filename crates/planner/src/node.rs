@@ -421,16 +421,19 @@ impl Planner {
                 tracing::warn!(tick, "no fresh valid observation: hovering");
             }
             self.hovering = true;
+            // Every controller hovers, but the data-collection pilot, which stands in for a
+            // person who sees the drone and brings the payload back into view.
+            let mut velocity = Velocity3::ZERO;
             match &mut self.pilot {
                 Pilot::Pid(pid) => pid.reset(),
                 Pilot::Model { cem, .. } => cem.reset(),
                 Pilot::Oracle { planner, .. } => planner.reset(),
-                Pilot::Random(..) => {}
+                Pilot::Random(pilot, _) => velocity = pilot.search(),
             }
             self.previous = None;
             self.history.clear();
             return Decision {
-                velocity: Velocity3::ZERO,
+                velocity,
                 transition: None,
                 actions: Vec::new(),
                 reference_changed: false,

@@ -40,15 +40,18 @@ pub struct PilotBounds {
 /// The pilot for the realistic lab (`deploy/scenarios/realistic.toml`), whose drone answers a
 /// command about 1.1 s later than the simple lab's 0.3 s. Flown with the authors' full noise
 /// and pull it lost the payload within seconds there (23-104 of 2,400 ticks in view, four
-/// seeds): a pilot of that drone flies more gently. The noise is the largest, in tenths of the
-/// authors', with which the payload stayed in view at least 99 % of ten minutes on each of
-/// four seeds (0.4: 99.75-100 %; 0.5: 36-100 %), the pull and the recovery halved with it;
-/// `the_pilot_keeps_the_payload_in_view_in_its_lab` keeps that true.
+/// seeds): a pilot of that drone flies more gently, and over the lab's whole range of drones
+/// (a slow, strong one is the hardest: τ 0.86 s, 0.39 s dead time, 0.0174 m/s per unit made a
+/// pull of 0.5 oscillate until the payload was lost). Measured offline on 24 seeds of 11
+/// minutes (both cables), with the pilot looking for a lost payload ([`RandomPilot::search`]):
+/// a pull of 0.3 and recovery at 0.2 m/s keep the payload in view at least 99 % of every
+/// flight with 0.4 of the authors' noise (worst 99.4 %); 0.5 lost it (36 % in view on one of
+/// four seeds). `the_pilot_keeps_the_payload_in_view_in_its_lab` keeps that true.
 impl Default for PilotBounds {
     fn default() -> Self {
         Self {
-            recovery_mps: 0.3,
-            centring_mps_per_frac: 0.5,
+            recovery_mps: 0.2,
+            centring_mps_per_frac: 0.3,
             noise_scale: 0.4,
             ..Self::simple_lab()
         }
@@ -101,7 +104,13 @@ pub struct RandomPilot {
     noise: StepNoise,
     bounds: PilotBounds,
     reference_area: Option<f64>,
+    /// The last state seen, and how many ticks ago.
+    last_seen: Option<(PayloadState, u32)>,
 }
+
+/// Ticks the pilot flies back toward where the payload left the view before it gives up and
+/// hovers (4 s at 4 Hz).
+const SEARCH_TICKS: u32 = 16;
 
 impl RandomPilot {
     pub fn new(bounds: PilotBounds) -> Self {
@@ -109,11 +118,41 @@ impl RandomPilot {
             noise: StepNoise::authors(),
             bounds,
             reference_area: None,
+            last_seen: None,
+        }
+    }
+
+    /// The command while the payload is out of view: a person collecting data sees the drone,
+    /// not only the picture, and flies it back the way the payload left (toward the middle
+    /// of the image from where it was last seen) at the recovery speed, for up to
+    /// [`SEARCH_TICKS`]; then hovers. Nothing seen yet: hover.
+    pub fn search(&mut self) -> Velocity3 {
+        let Some((state, ticks)) = self.last_seen.as_mut() else {
+            return Velocity3::ZERO;
+        };
+        *ticks += 1;
+        if *ticks > SEARCH_TICKS {
+            return Velocity3::ZERO;
+        }
+        let b = self.bounds;
+        let reference_area = self.reference_area.unwrap_or(state.area_frac);
+        let toward = |offset: f64| {
+            if offset.abs() < 0.05 {
+                0.0
+            } else {
+                b.recovery_mps * offset.signum()
+            }
+        };
+        Velocity3 {
+            x_mps: toward(0.5 - state.u_frac),
+            y_mps: toward((state.area_frac / reference_area.max(1e-12)).ln()),
+            z_mps: toward(state.v_frac - 0.5),
         }
     }
 
     /// The next command for the payload seen at `state`.
     pub fn command(&mut self, state: &PayloadState, rng: &mut impl Rng) -> Velocity3 {
+        self.last_seen = Some((*state, 0));
         let b = self.bounds;
         let reference_area = *self.reference_area.get_or_insert(state.area_frac.max(1e-9));
         let ratio = state.area_frac / reference_area;
@@ -218,14 +257,31 @@ mod tests {
     }
 
     #[test]
+    fn a_lost_payload_is_looked_for_the_way_it_left_then_the_pilot_hovers() {
+        let mut rng = rand::rngs::StdRng::seed_from_u64(5);
+        let mut pilot = RandomPilot::new(PilotBounds::default());
+        assert_eq!(pilot.search(), Velocity3::ZERO, "nothing seen yet: hover");
+        pilot.command(&state(0.5, 0.5, 1e-3), &mut rng);
+        // Last seen near the left edge, low in the image: fly right and up.
+        pilot.command(&state(0.04, 0.9, 1e-3), &mut rng);
+        let r = PilotBounds::default().recovery_mps;
+        for _ in 0..SEARCH_TICKS {
+            let v = pilot.search();
+            assert_eq!((v.x_mps, v.y_mps, v.z_mps), (r, 0.0, r));
+        }
+        assert_eq!(pilot.search(), Velocity3::ZERO, "given up after the search");
+    }
+
+    #[test]
     fn the_pilot_keeps_the_payload_in_view_in_its_lab() {
         use skyhook_sim::scenario::{Param, Scenario};
-        // Ten minutes on each of four seeds, both cables, as the bounds' comment says.
+        // Ten minutes on each of eight seeds, both cables: at least 99 % in view (the bounds'
+        // comment has the measurements).
         for (lab, name, bounds) in [
             (Scenario::realistic(), "realistic", PilotBounds::default()),
             (Scenario::simple(), "simple", PilotBounds::simple_lab()),
         ] {
-            for seed in 1..=4u64 {
+            for seed in 1..=8u64 {
                 let mut scenario = lab.clone();
                 scenario.seed = seed;
                 scenario.cable.length_m = Param::Fixed(if seed % 2 == 0 { 0.30 } else { 0.18 });
@@ -234,7 +290,7 @@ mod tests {
                 let ticks = 2400;
                 let flight = skyhook_sim::offline::fly(&scenario, ticks, |_, s| match s {
                     Some(s) => pilot.command(s, &mut rng),
-                    None => Velocity3::ZERO,
+                    None => pilot.search(),
                 });
                 let seen = flight.iter().filter(|t| t.state.is_some()).count();
                 assert!(

@@ -27,7 +27,7 @@ pub fn random_pilot_recording(
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0x5eed);
     let flight = skyhook_sim::offline::fly(&scenario, ticks, |_, state| match state {
         Some(s) => pilot.command(s, &mut rng),
-        None => skyhook_msgs::Velocity3::ZERO,
+        None => pilot.search(),
     });
     let mut recording = Recording::new(
         TaskLabel::for_cable(cable_length_m),

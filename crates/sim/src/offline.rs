@@ -20,9 +20,9 @@ pub struct ControlTick {
     pub action: Velocity3,
 }
 
-/// Flies `ticks` control ticks. At each tick the policy sees the payload's state (or `None`)
-/// and returns a velocity; out of view the drone is told to hover whatever the policy says,
-/// as the planner node does.
+/// Flies `ticks` control ticks. At each tick the policy sees the payload's state (or `None`,
+/// out of view) and returns a velocity, which the drone is sent either way (the planner node
+/// hovers out of view, except the data-collection pilot, which looks for the payload).
 pub fn fly(
     scenario: &Scenario,
     ticks: u64,
@@ -37,13 +37,7 @@ pub fn fly(
         world.advance_to(now_s);
         let projection = world.payload_projection_at(now_s - world.frame_latency_s(0.5));
         let state = projection.in_view.then_some(projection.state);
-        let action = match &state {
-            Some(s) => policy(tick, Some(s)),
-            None => {
-                let _ = policy(tick, None);
-                Velocity3::ZERO
-            }
-        };
+        let action = policy(tick, state.as_ref());
         world.command_velocity(Vec3::new(action.x_mps, action.y_mps, action.z_mps));
         out.push(ControlTick {
             tick,
