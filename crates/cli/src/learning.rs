@@ -85,6 +85,7 @@ pub fn eval(
     data: &Path,
     horizon: usize,
     adapt_transitions: usize,
+    test_time: bool,
 ) -> anyhow::Result<()> {
     anyhow::ensure!(horizon >= 1, "--horizon must be at least 1");
     let model = DynamicsModel::load(model_path)?;
@@ -115,6 +116,9 @@ pub fn eval(
             .iter()
             .find(|t| t.name == task.label.name)
             .and_then(|t| t.posterior.clone());
+        // Held-out flights of a training task are still new flights: with `test_time` their
+        // posterior is inferred from their own first transitions, as the adapter would.
+        let known = known.filter(|_| !test_time);
         let (choice, note) = match (model.latent_dim(), known) {
             (0, _) => (LatentChoice::TaskPosterior, String::new()),
             (_, Some(q)) => (
@@ -152,6 +156,24 @@ pub fn eval(
             e.rows,
             e.rmse_by_horizon[0],
             e.rmse_by_horizon[horizon - 1]
+        );
+        let channels = |v: &[f64; 3], digits: usize| {
+            format!(
+                "u {:.digits$}  v {:.digits$}  area {:.digits$}",
+                v[0], v[1], v[2]
+            )
+        };
+        println!(
+            "{:>14}  per channel: 1-step {}; {horizon}-step {}",
+            "",
+            channels(&e.rmse_first_by_channel, 3),
+            channels(&e.rmse_last_by_channel, 3)
+        );
+        println!(
+            "{:>14}  calibration, 1-step: error / predictive σ RMS {}; within 2σ {}",
+            "",
+            channels(&e.z_rms_by_channel, 2),
+            channels(&e.within_2_std_by_channel, 3)
         );
     }
     Ok(())

@@ -212,9 +212,15 @@ enum ModelCommand {
         /// Steps ahead for the multi-step error.
         #[arg(long, default_value_t = 5)]
         horizon: usize,
-        /// For a task the model was not trained on: transitions to infer its posterior from.
+        /// For a task the model was not trained on (or every task, with --test-time):
+        /// transitions to infer its posterior from.
         #[arg(long, default_value_t = 20)]
         adapt_transitions: usize,
+        /// Infer every task's posterior from its first transitions, as the adapter would on a
+        /// new flight, instead of using the training posterior of a task with the same name
+        /// (for held-out flights of the training payloads).
+        #[arg(long)]
+        test_time: bool,
     },
 }
 
@@ -375,8 +381,9 @@ async fn main() -> anyhow::Result<()> {
                     data,
                     horizon,
                     adapt_transitions,
+                    test_time,
                 },
-        } => learning::eval(&model, &data, horizon, adapt_transitions),
+        } => learning::eval(&model, &data, horizon, adapt_transitions, test_time),
         Command::Collect(args) => collect::run(args).await,
         Command::Record {
             bus,

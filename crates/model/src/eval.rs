@@ -25,6 +25,16 @@ pub struct TaskError {
     /// Root mean square of the error at each horizon 1..=k, in units of the training state
     /// standard deviation, averaged over the three state dimensions.
     pub rmse_by_horizon: Vec<f64>,
+    /// The same per channel (u, v, area): one step ahead, and at the last horizon.
+    pub rmse_first_by_channel: [f64; STATE_DIM],
+    pub rmse_last_by_channel: [f64; STATE_DIM],
+    /// One step ahead, per channel: the RMS of the error over the ensemble's predictive
+    /// standard deviation (members' mixture: aleatoric and epistemic). 1 is calibrated, above
+    /// is overconfident.
+    pub z_rms_by_channel: [f64; STATE_DIM],
+    /// One step ahead, per channel: the fraction of next states within two predictive
+    /// standard deviations (0.954 for a calibrated Gaussian).
+    pub within_2_std_by_channel: [f64; STATE_DIM],
 }
 
 impl DynamicsModel {
@@ -86,6 +96,10 @@ impl DynamicsModel {
                 .collect();
             let latent_rows: Vec<f32> = (0..m * n).flat_map(|_| z.iter().copied()).collect();
             let mut sq = vec![0.0; horizon];
+            let mut sq_first = [0.0; STATE_DIM];
+            let mut sq_last = [0.0; STATE_DIM];
+            let mut z_sq = [0.0; STATE_DIM];
+            let mut within = [0usize; STATE_DIM];
             let mut observed = Vec::with_capacity(n * layout.observed_dim());
             for j in 0..horizon {
                 observed.clear();
@@ -107,16 +121,36 @@ impl DynamicsModel {
                     let action = steps[i + j].action;
                     histories[r].insert(0, (states[r], action));
                     histories[r].truncate(layout.history_steps);
+                    let truth = steps[i + j].next_state;
+                    if j == 0 {
+                        // The mixture's variance: E[σ² + μ²] − (E μ)² over the members.
+                        for c in 0..STATE_DIM {
+                            let second: f64 = (0..m)
+                                .map(|k| pred.variance(k, r)[c] + pred.mean(k, r)[c].powi(2))
+                                .sum::<f64>()
+                                / m as f64;
+                            let std = (second - delta[c].powi(2)).max(1e-30).sqrt();
+                            let z = (states[r][c] + delta[c] - truth[c]) / std;
+                            z_sq[c] += z * z;
+                            within[c] += usize::from(z.abs() <= 2.0);
+                        }
+                    }
                     for c in 0..STATE_DIM {
                         states[r][c] += delta[c];
                     }
-                    let truth = steps[i + j].next_state;
                     for c in 0..STATE_DIM {
                         let e = (states[r][c] - truth[c]) / state_std[c];
                         sq[j] += e * e;
+                        if j == 0 {
+                            sq_first[c] += e * e;
+                        }
+                        if j + 1 == horizon {
+                            sq_last[c] += e * e;
+                        }
                     }
                 }
             }
+            let per_row = |v: [f64; STATE_DIM]| v.map(|s| (s / n.max(1) as f64).sqrt());
             out.push(TaskError {
                 task: task.label.name.clone(),
                 rows: n,
@@ -124,6 +158,10 @@ impl DynamicsModel {
                     .iter()
                     .map(|s| (s / (n.max(1) * STATE_DIM) as f64).sqrt())
                     .collect(),
+                rmse_first_by_channel: per_row(sq_first),
+                rmse_last_by_channel: per_row(sq_last),
+                z_rms_by_channel: per_row(z_sq),
+                within_2_std_by_channel: within.map(|w| w as f64 / n.max(1) as f64),
             });
         }
         Ok(out)
