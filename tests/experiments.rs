@@ -1,11 +1,22 @@
-//! `skyhook experiment table1 --quick`: Table I's machinery end to end (training flights,
-//! models, every trial through the real processes, the table and the figures), and the
-//! latent model's part of it once more on the same seeds to show it is reproducible.
+//! `skyhook experiment table1 --quick`: the user's whole pipeline, end to end, and a check of
+//! the paper's method that fails when the method is broken.
 //!
-//! The paper's ordering is checked by the command itself: it exits non-zero, naming the
-//! columns, when latent does not beat history or history does not beat PID on the circle
-//! with either cable. This test asserts that the verdict matches the table and that it holds
-//! (5 trials per cell on seed 0; docs/RESULTS.md has the margins and the other seeds).
+//! One run collects training flights through the processes as `skyhook collect` does (the sim
+//! in the realistic lab, the renderer, vision and the data-collection pilot), trains the
+//! paper-size models on them, and flies every trial through the real processes (latent with
+//! its adapter, the same latent model with z held at the prior, history, PID on the circle
+//! with 18 and 30 cm cables, 5 trials each). Its verdict: on the all-trials figure (failures
+//! at their penalty) latent beats itself at the prior (adaptation pays), latent and history
+//! beat the PID; the latent posteriors of the two cables end separated and narrowed from the
+//! prior; at most one failed latent trial per cell; no missing cell. Latent against history is
+//! shown, not asserted: in the realistic lab the two are within the trials' spread (the data
+//! seeds in docs/RESULTS.md, the quick CI check; the full Table I has latent ahead on 5 of 6
+//! columns by 0.2-3.4 px). The test asserts that the verdict is the table's and that it
+//! passes; then that the same seeds give the same flights; then that the verdict is *fail*,
+//! for the reason the break causes, when the latent controller ignores its posterior and when
+//! no adapter runs (one trial per cell is enough: broken that way latent flies exactly as
+//! latent-prior does). That training is a pure function of its data and seed is
+//! `crates/model/tests/reproducible.rs`.
 
 use std::path::Path;
 use std::process::Stdio;
@@ -13,10 +24,10 @@ use std::time::Duration;
 
 use skyhook_integration_tests::*;
 
-/// Runs the quick Table I into `out` with `extra` arguments; its exit status and stdout.
+/// Runs the quick Table I into `out` with `extra` arguments; its exit status and output.
 async fn quick_table1(out: &Path, extra: &[&str]) -> (bool, String) {
     let output = tokio::time::timeout(
-        Duration::from_secs(300),
+        Duration::from_secs(900),
         tokio::process::Command::new(bin_path("skyhook"))
             .args(["experiment", "table1", "--quick"])
             .args(extra)
@@ -29,7 +40,7 @@ async fn quick_table1(out: &Path, extra: &[&str]) -> (bool, String) {
             .output(),
     )
     .await
-    .expect("the quick Table I finished within 5 minutes")
+    .expect("the quick Table I finished within 15 minutes")
     .unwrap();
     let text = format!(
         "{}{}",
@@ -39,70 +50,111 @@ async fn quick_table1(out: &Path, extra: &[&str]) -> (bool, String) {
     (output.status.success(), text)
 }
 
+fn read_summary(dir: &Path, log: &str) -> serde_json::Value {
+    let text = std::fs::read_to_string(dir.join("table.json"))
+        .unwrap_or_else(|e| panic!("no table.json in {}: {e}\n{log}", dir.display()));
+    serde_json::from_str(&text).unwrap()
+}
+
 fn cells(summary: &serde_json::Value) -> &serde_json::Value {
     &summary["table"]["cells"]
 }
 
+/// Copies the files of `from/sub` into `to/sub`.
+fn copy_dir(from: &Path, to: &Path, sub: &str) {
+    let (from, to) = (from.join(sub), to.join(sub));
+    std::fs::create_dir_all(&to).unwrap();
+    for entry in std::fs::read_dir(&from).unwrap() {
+        let path = entry.unwrap().path();
+        if path.is_file() {
+            std::fs::copy(&path, to.join(path.file_name().unwrap())).unwrap();
+        }
+    }
+}
+
+fn failed_claims(summary: &serde_json::Value) -> Vec<String> {
+    summary["claims_failed"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|c| c.as_str().unwrap().to_owned())
+        .collect()
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn quick_table1_is_complete_reproducible_and_its_verdict_matches_the_table() {
+async fn quick_table1_passes_as_shipped_reproduces_and_fails_when_adaptation_is_broken() {
     let first = fresh_temp_dir("table1-a");
-    let second = fresh_temp_dir("table1-b");
     let (ok, log) = quick_table1(&first, &[]).await;
-    let read = |dir: &Path| -> serde_json::Value {
-        let text = std::fs::read_to_string(dir.join("table.json"))
-            .unwrap_or_else(|e| panic!("no table.json in {}: {e}\n{log}", dir.display()));
-        serde_json::from_str(&text).unwrap()
-    };
-    let summary = read(&first);
+    let summary = read_summary(&first, &log);
     println!(
         "{}",
         std::fs::read_to_string(first.join("table.md")).unwrap()
     );
 
-    // Every method on the circle with both cables, five trials each.
-    for method in ["latent", "history", "pid"] {
+    // The training data went through the processes, as `skyhook collect` records it.
+    let data: Vec<_> = std::fs::read_dir(first.join("data"))
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.extension().is_some_and(|e| e == "npz"))
+        .collect();
+    assert_eq!(data.len(), 2, "{data:?}");
+    for path in &data {
+        let recording = skyhook_model::Recording::load(path).unwrap();
+        assert!(
+            recording.source.starts_with("skyhook collect"),
+            "{}: {}",
+            path.display(),
+            recording.source
+        );
+        assert!(recording.steps.len() > 7000, "{}", recording.steps.len());
+    }
+    assert_eq!(summary["lab"], "realistic");
+    assert_eq!(summary["data"]["source"], "tracked");
+
+    // Every method on the circle with both cables, five trials each, each trial scored.
+    for method in ["latent", "latent-prior", "history", "pid"] {
         for column in ["circle-18cm", "circle-30cm"] {
             let cell = &cells(&summary)[method][column];
             assert_eq!(cell["trials"], 5, "{method} {column}: {cell}");
-            for outcome in cell["outcomes"].as_array().unwrap() {
-                if let Some(px) = outcome["flown"]["pixel_error"].as_f64() {
-                    // Between a perfect track and the image's diagonal.
-                    assert!(px > 0.0 && px < 800.0, "{method} {column}: {px} px");
+            let outcomes = cell["outcomes"].as_array().unwrap();
+            assert_eq!(outcomes.len(), 5);
+            let succeeded = outcomes.iter().filter(|o| o["ending"] == "flown").count();
+            assert_eq!(cell["succeeded"], succeeded, "{method} {column}");
+            // The headline counts every trial: it is at least the successes' mean when a
+            // trial failed (a failure scores no better than the penalty or what it flew).
+            let headline = cell["all_trials_pixel_error"]["mean"].as_f64().unwrap();
+            if let Some(flown) = cell["pixel_error"]["mean"].as_f64() {
+                if succeeded < 5 {
+                    assert!(headline >= flown, "{method} {column}: {headline} < {flown}");
                 } else {
-                    assert!(
-                        outcome == "left_view" || outcome == "never_started",
-                        "{outcome}"
-                    );
+                    assert!((headline - flown).abs() < 1e-9, "{method} {column}");
                 }
             }
         }
     }
-    // The command's verdict is the table's.
-    let failed = summary["claims_failed"].as_array().unwrap();
-    assert_eq!(
-        ok,
-        failed.is_empty(),
-        "exit status vs claims {failed:?}\n{log}"
-    );
-    for claim in failed {
-        assert!(
-            log.contains(claim.as_str().unwrap()),
-            "{claim} not reported\n{log}"
-        );
+    // The command's verdict is the table's, and it is the paper's.
+    let failed = failed_claims(&summary);
+    assert_eq!(ok, failed.is_empty(), "exit status vs {failed:?}\n{log}");
+    for claim in &failed {
+        assert!(log.contains(claim.as_str()), "{claim} not reported\n{log}");
     }
-    // And it is the paper's: latent beats history, history beats PID, both cables.
-    assert!(ok, "the paper's ordering does not hold: {failed:?}\n{log}");
-    // The figures, as PNG.
+    assert!(ok, "the quick check fails as shipped: {failed:?}\n{log}");
     for figure in ["paths.png", "test-time.png", "circle-thumbnail.png"] {
         let bytes = std::fs::read(first.join(figure)).unwrap();
         assert!(bytes.starts_with(b"\x89PNG"), "{figure} is not a PNG");
     }
 
-    // The same seeds give the same table: the latent model trained again from the same data
-    // seed flies its first trial of each column identically (a cheaper second run than the
-    // whole table: one model, two flights).
-    let (_, log) = quick_table1(&second, &["--methods", "latent", "--trials", "1"]).await;
-    let again = read(&second);
+    // The same seeds give the same flights: the latent model flies its first trial of each
+    // column again through fresh processes, identically.
+    let second = fresh_temp_dir("table1-b");
+    copy_dir(&first, &second, "data");
+    copy_dir(&first, &second, "models");
+    let (_, log) = quick_table1(
+        &second,
+        &["--methods", "latent", "--trials", "1", "--reuse-models"],
+    )
+    .await;
+    let again = read_summary(&second, &log);
     for column in ["circle-18cm", "circle-30cm"] {
         assert_eq!(
             cells(&again)["latent"][column]["outcomes"][0],
@@ -110,4 +162,47 @@ async fn quick_table1_is_complete_reproducible_and_its_verdict_matches_the_table
             "latent {column} not reproducible\n{log}"
         );
     }
+
+    // Broken on purpose, on the same models: the check must say so.
+    // Only the methods each break needs fly (the cells of the others are missing, which the
+    // verdict counts as failures too): what is asserted is the failure the break causes.
+    for (sabotage, methods, expect) in [
+        (
+            "posterior-at-prior",
+            "latent,latent-prior",
+            "is not below latent-prior",
+        ),
+        ("adapter-dead", "latent", "published no posterior"),
+    ] {
+        let broken = fresh_temp_dir(&format!("table1-{sabotage}"));
+        copy_dir(&first, &broken, "data");
+        copy_dir(&first, &broken, "models");
+        let (ok, log) = quick_table1(
+            &broken,
+            &[
+                "--methods",
+                methods,
+                "--trials",
+                "1",
+                "--reuse-models",
+                "--sabotage",
+                sabotage,
+            ],
+        )
+        .await;
+        let summary = read_summary(&broken, &log);
+        let failed = failed_claims(&summary);
+        println!("{sabotage}: {failed:?}");
+        assert!(
+            !ok && !failed.is_empty(),
+            "the quick check passed with the adaptation broken ({sabotage})\n{log}"
+        );
+        assert!(
+            failed.iter().any(|f| f.contains(expect)),
+            "{sabotage}: not failed for its reason ({expect:?}): {failed:?}"
+        );
+        let _ = std::fs::remove_dir_all(&broken);
+    }
+    let _ = std::fs::remove_dir_all(&first);
+    let _ = std::fs::remove_dir_all(&second);
 }

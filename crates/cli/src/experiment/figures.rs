@@ -44,6 +44,7 @@ fn font() -> anyhow::Result<()> {
 fn colour(method: Method) -> RGBColor {
     match method {
         Method::Latent => RGBColor(214, 39, 40),
+        Method::LatentPrior => RGBColor(255, 152, 150),
         Method::Known => RGBColor(148, 103, 189),
         Method::Mbrl => RGBColor(23, 190, 207),
         Method::History => RGBColor(31, 119, 180),

@@ -31,9 +31,12 @@ use crate::launcher::{self, Deployment, LogSink, NodeSpec, Restart};
     Deserialize,
     clap::ValueEnum,
 )]
-#[serde(rename_all = "lowercase")]
+#[serde(rename_all = "kebab-case")]
 pub enum Method {
     Latent,
+    /// The latent model with z held at the prior N(0, I): the same controller without
+    /// adaptation, which the quick check requires latent to beat.
+    LatentPrior,
     Known,
     Mbrl,
     History,
@@ -45,6 +48,7 @@ impl Method {
     pub fn name(self) -> &'static str {
         match self {
             Method::Latent => "latent",
+            Method::LatentPrior => "latent-prior",
             Method::Known => "known",
             Method::Mbrl => "mbrl",
             Method::History => "history",
@@ -57,6 +61,7 @@ impl Method {
     pub fn label(self) -> &'static str {
         match self {
             Method::Latent => "Ours (unknown variable)",
+            Method::LatentPrior => "Ours, z held at the prior (no adaptation)",
             Method::Known => "Ours (known variable)",
             Method::Mbrl => "MBRL",
             Method::History => "MBRL with history",
@@ -69,7 +74,7 @@ impl Method {
     pub fn variant(self) -> Option<skyhook_model::Variant> {
         use skyhook_model::Variant;
         match self {
-            Method::Latent => Some(Variant::Latent),
+            Method::Latent | Method::LatentPrior => Some(Variant::Latent),
             Method::Known => Some(Variant::Known),
             Method::Mbrl => Some(Variant::Mbrl),
             Method::History => Some(Variant::History),
@@ -80,6 +85,19 @@ impl Method {
     /// Whether the adapter infers its dynamics variable during the flight.
     pub fn adapts(self) -> bool {
         matches!(self, Method::Latent | Method::Known)
+    }
+
+    /// The method whose checkpoint this one flies (itself, or latent for latent-prior).
+    pub fn model_owner(self) -> Method {
+        match self {
+            Method::LatentPrior => Method::Latent,
+            m => m,
+        }
+    }
+
+    /// The planner's `--controller` for this method.
+    pub fn controller(self) -> &'static str {
+        self.model_owner().name()
     }
 }
 
@@ -320,7 +338,7 @@ fn deployment(
     };
     let mut planner: Vec<String> = vec![
         "--controller".into(),
-        spec.method.name().into(),
+        spec.method.controller().into(),
         "--once".into(),
         "--seed".into(),
         seed.clone(),
@@ -360,6 +378,14 @@ fn deployment(
     match spec.method {
         Method::Latent | Method::Known | Method::Mbrl | Method::History => {
             planner.extend(["--model".into(), model()?]);
+        }
+        Method::LatentPrior => {
+            planner.extend([
+                "--model".into(),
+                model()?,
+                "--posterior".into(),
+                "prior".into(),
+            ]);
         }
         Method::Oracle => {
             planner.extend([

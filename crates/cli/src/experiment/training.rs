@@ -39,7 +39,24 @@ pub struct DataPlan {
     pub source: TrainingData,
 }
 
+/// The longest a training flight lasts: a Tello's battery gives 13 minutes (the paper,
+/// section V), so a payload's data comes from several flights, each its own episode (the
+/// simulator draws the drone's response, the camera's latency and the rest afresh).
+pub const BATTERY_MINUTES: f64 = 13.0;
+
 impl DataPlan {
+    /// The plan's flights as flown: each cable's minutes in as few equal flights as one
+    /// battery each allows.
+    pub fn battery_flights(&self) -> Vec<(f64, f64)> {
+        self.flights
+            .iter()
+            .flat_map(|&(cable, minutes)| {
+                let n = (minutes / BATTERY_MINUTES).ceil().max(1.0) as usize;
+                std::iter::repeat_n((cable, minutes / n as f64), n)
+            })
+            .collect()
+    }
+
     pub fn transitions(&self, control_period_s: f64) -> usize {
         self.flights
             .iter()
@@ -130,10 +147,10 @@ pub async fn collect(
         fnv1a(pilot_text.as_bytes())
     );
     let flights: Vec<(u64, f64, f64, PathBuf, CollectFlight)> = plan
-        .flights
-        .iter()
+        .battery_flights()
+        .into_iter()
         .enumerate()
-        .map(|(i, &(cable, minutes))| {
+        .map(|(i, (cable, minutes))| {
             let seed = plan.seed * 100 + i as u64 + 1;
             let task = skyhook_model::TaskLabel::for_cable(cable);
             let path = dir.join(format!("{}-seed{seed}.npz", task.name));

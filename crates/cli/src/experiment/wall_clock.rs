@@ -1,0 +1,303 @@
+//! `skyhook experiment wall-clock`: the default deployment (`deploy/sim.toml`: the latent
+//! controller and its adapter on the realistic lab's simulated drone, lap after lap of the
+//! circle) on the wall clock, as `just up` runs it, against the same seed in simulation time: tracking error, how
+//! soon the posterior leaves the prior, the adapter's gradient steps per round and, on the wall
+//! clock, how late after its tick each command went out. On the wall clock the renderer,
+//! vision, the adapter and the planner share the machine's cores in real time; in simulation
+//! time every turn waits for the others.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+use anyhow::Context;
+use serde::Serialize;
+use skyhook_bus::{Bus, BusArgs, ClockMode, ClockRole, Delivery};
+use skyhook_msgs::keys::{CMD_VEL, POSTERIOR, SIM_TRUTH, TRANSITION};
+use skyhook_msgs::{DroneId, PayloadState};
+use skyhook_planner::reference::{tracking_errors, PathShape};
+
+use crate::launcher::{self, Deployment, LogSink, Restart};
+
+#[derive(clap::Args, Debug, Clone)]
+pub struct WallClockArgs {
+    /// The deployment to fly (its nodes, their arguments; the clock, hub and drone id are set
+    /// here).
+    #[arg(long, default_value = "deploy/sim.toml")]
+    pub deployment: PathBuf,
+    /// Minutes of flight in each clock mode.
+    #[arg(long, default_value_t = 5.0)]
+    pub minutes: f64,
+    /// Seed of the episode and of the nodes' sampling (given to the sim, the adapter and the
+    /// planner).
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Output directory (the report, the node logs).
+    #[arg(long, default_value = "results/wall-clock")]
+    pub out: PathBuf,
+}
+
+/// What one flight showed.
+#[derive(Debug, Clone, Serialize)]
+pub struct ClockRun {
+    pub clock: String,
+    pub ticks_planned: u64,
+    /// Ticks with an observed state (from the planner's transitions).
+    pub ticks_observed: usize,
+    pub frames: usize,
+    pub frames_out_of_view: usize,
+    /// Mean pixel error against the circle, lap after lap, as the planner saw it.
+    pub tracking_error_px: Option<f64>,
+    /// Seconds of flight until the posterior first had σ below 0.5 and |μ| above 2σ.
+    pub left_prior_after_s: Option<f64>,
+    /// (seconds, μ, σ) of the posterior every 30 s of flight.
+    pub posterior_every_30_s: Vec<(f64, f64, f64)>,
+    /// Gradient steps between consecutive posteriors: median, p10, p90.
+    pub adapter_steps_per_round: Option<(u64, u64, u64)>,
+    /// How long after its tick each command was sent (wall clock only): p50, p99, ms.
+    pub command_delay_ms: Option<(f64, f64)>,
+    pub wall_s: f64,
+}
+
+fn percentile<T: Copy + PartialOrd>(sorted: &[T], p: f64) -> Option<T> {
+    if sorted.is_empty() {
+        return None;
+    }
+    let i = ((p / 100.0) * (sorted.len() - 1) as f64).round() as usize;
+    Some(sorted[i.min(sorted.len() - 1)])
+}
+
+/// The deployment as `just up` runs it, in `clock` mode on `hub`, with the seed given to the
+/// nodes that take one and, in simulation time, the sim's tick budget.
+fn deployment(
+    args: &WallClockArgs,
+    clock: ClockMode,
+    hub: &str,
+    ticks: u64,
+) -> anyhow::Result<Deployment> {
+    let mut deployment = Deployment::load(&args.deployment)?;
+    deployment.clock = clock;
+    deployment.hub = hub.to_owned();
+    deployment.drone = format!("wall-clock-{}", std::process::id());
+    for node in &mut deployment.nodes {
+        node.restart = Restart::Never;
+        if matches!(node.name.as_str(), "sim" | "adapter" | "planner") {
+            node.args.extend(["--seed".into(), args.seed.to_string()]);
+        }
+        if node.name == "sim" && clock == ClockMode::Sim {
+            node.args.extend(["--ticks".into(), ticks.to_string()]);
+        }
+    }
+    Ok(deployment)
+}
+
+async fn fly(args: &WallClockArgs, clock: ClockMode, log: &Path) -> anyhow::Result<ClockRun> {
+    let period_s = 0.25;
+    let ticks = (args.minutes * 60.0 / period_s).round() as u64;
+    let hub = format!(
+        "tcp/127.0.0.1:{}",
+        std::net::TcpListener::bind("127.0.0.1:0")?
+            .local_addr()?
+            .port()
+    );
+    let deployment = deployment(args, clock, &hub, ticks)?;
+    let drone = DroneId::new(deployment.drone.clone()).context("drone id")?;
+    let hub_session = launcher::open_hub(&hub, Path::new("")).await?;
+    let bus = Bus::open(
+        &BusArgs::connecting_to(drone, &hub, clock),
+        "wall-clock",
+        ClockRole::Follower,
+    )
+    .await?;
+    let mut transitions = bus
+        .subscriber(TRANSITION, Delivery::Fifo { capacity: 4096 })
+        .await?;
+    let mut posteriors = bus
+        .subscriber(POSTERIOR, Delivery::Fifo { capacity: 8192 })
+        .await?;
+    let mut commands = bus
+        .subscriber(CMD_VEL, Delivery::Fifo { capacity: 4096 })
+        .await?;
+    let mut truths = bus
+        .subscriber(SIM_TRUTH, Delivery::Fifo { capacity: 16384 })
+        .await?;
+    let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
+    let nodes = tokio::spawn(launcher::run_logged(
+        deployment,
+        hub_session,
+        async move {
+            let _ = stop_rx.await;
+        },
+        LogSink::file(log)?,
+    ));
+    let started = Instant::now();
+    let wall_limit = Duration::from_secs_f64(args.minutes * 60.0);
+    let mut states: BTreeMap<u64, PayloadState> = BTreeMap::new();
+    let mut posterior: Vec<(u64, f64, f64, u64)> = Vec::new();
+    let mut delays_ms: Vec<f64> = Vec::new();
+    let (mut frames, mut out_of_view) = (0usize, 0usize);
+    let mut last_tick = 0u64;
+    let mut last_activity = Instant::now();
+    loop {
+        if clock == ClockMode::Wall && started.elapsed() >= wall_limit {
+            break;
+        }
+        if clock == ClockMode::Sim && last_tick + 1 >= ticks {
+            break;
+        }
+        anyhow::ensure!(
+            last_activity.elapsed() < Duration::from_secs(60),
+            "nothing on the bus for 60 s; see {}",
+            log.display()
+        );
+        tokio::select! {
+            Some(t) = transitions.recv() => {
+                let t = t.message;
+                states.insert(t.tick, t.state);
+                states.insert(t.tick + 1, t.next_state);
+                last_activity = Instant::now();
+            }
+            Some(p) = posteriors.recv() => {
+                let p = p.message;
+                if let (Some(&m), Some(&v)) = (p.mean.first(), p.variance.first()) {
+                    posterior.push((p.tick, m, v.sqrt(), p.steps));
+                }
+            }
+            Some(c) = commands.recv() => {
+                let c = c.message;
+                last_tick = last_tick.max(c.tick);
+                if clock == ClockMode::Wall {
+                    // The planner's tick k is due at k periods of its own clock; the command's
+                    // stamp is that clock when it went out.
+                    let due_ns = c.tick as f64 * period_s * 1e9;
+                    delays_ms.push((c.header.stamp.sim_time_ns as f64 - due_ns) / 1e6);
+                }
+            }
+            Some(g) = truths.recv() => {
+                frames += 1;
+                out_of_view += usize::from(!g.message.projection.in_view);
+                last_tick = last_tick.max(g.message.tick);
+                last_activity = Instant::now();
+            }
+            _ = tokio::time::sleep(Duration::from_millis(200)) => {}
+        }
+    }
+    let wall_s = started.elapsed().as_secs_f64();
+    let _ = stop_tx.send(());
+    let _ = nodes.await;
+    bus.close().await;
+
+    let errors = tracking_errors(PathShape::Circle.waypoints(), true, &states, |a, b| {
+        super::report::pixel_distance(a, b)
+    });
+    let left_prior_after_s = posterior
+        .iter()
+        .find(|(_, m, s, _)| *s < super::report::MAX_ADAPTED_POSTERIOR_STD && m.abs() > 2.0 * s)
+        .map(|(tick, ..)| *tick as f64 * period_s);
+    let mut every_30_s = Vec::new();
+    let mut next_s = 30.0;
+    for &(tick, m, s, _) in &posterior {
+        let t = tick as f64 * period_s;
+        if t >= next_s {
+            every_30_s.push((t, m, s));
+            next_s += 30.0;
+        }
+    }
+    let mut rounds: Vec<u64> = posterior
+        .windows(2)
+        .filter(|w| w[1].3 >= w[0].3 && w[1].0 > w[0].0)
+        .map(|w| w[1].3 - w[0].3)
+        .collect();
+    rounds.sort_unstable();
+    delays_ms.sort_by(f64::total_cmp);
+    Ok(ClockRun {
+        clock: format!("{clock:?}").to_lowercase(),
+        ticks_planned: last_tick + 1,
+        ticks_observed: states.len(),
+        frames,
+        frames_out_of_view: out_of_view,
+        tracking_error_px: (!errors.is_empty())
+            .then(|| errors.iter().map(|e| e.1).sum::<f64>() / errors.len() as f64),
+        left_prior_after_s,
+        posterior_every_30_s: every_30_s,
+        adapter_steps_per_round: percentile(&rounds, 50.0)
+            .zip(percentile(&rounds, 10.0))
+            .zip(percentile(&rounds, 90.0))
+            .map(|((a, b), c)| (a, b, c)),
+        command_delay_ms: percentile(&delays_ms, 50.0).zip(percentile(&delays_ms, 99.0)),
+        wall_s,
+    })
+}
+
+fn markdown(args: &WallClockArgs, runs: &[ClockRun]) -> String {
+    let mut out = format!(
+        "## The default deployment on the wall clock and in simulation time\n\n\
+         `{}`, seed {}, {:.1} minutes of flight each.\n\n\
+         | clock | ticks (observed) | frames out of view | tracking error | posterior left the prior after | posterior every 30 s (μ, σ) | adapter steps per round (p10, p50, p90) | command after its tick (p50, p99) | wall time |\n\
+         |---|---|---|---|---|---|---|---|---|\n",
+        args.deployment.display(),
+        args.seed,
+        args.minutes
+    );
+    for r in runs {
+        let posterior = r
+            .posterior_every_30_s
+            .iter()
+            .map(|(t, m, s)| format!("{t:.0} s: {m:+.2}, {s:.2}"))
+            .collect::<Vec<_>>()
+            .join("; ");
+        out += &format!(
+            "| {} | {} ({}) | {} of {} | {} | {} | {} | {} | {} | {:.0} s |\n",
+            r.clock,
+            r.ticks_planned,
+            r.ticks_observed,
+            r.frames_out_of_view,
+            r.frames,
+            r.tracking_error_px
+                .map_or("—".into(), |e| format!("{e:.1} px")),
+            r.left_prior_after_s
+                .map_or("never".into(), |s| format!("{s:.1} s")),
+            posterior,
+            r.adapter_steps_per_round
+                .map_or("—".into(), |(p50, p10, p90)| format!(
+                    "{p10}, {p50}, {p90}"
+                )),
+            r.command_delay_ms
+                .map_or("— (lockstep)".into(), |(p50, p99)| format!(
+                    "{p50:.0} ms, {p99:.0} ms"
+                )),
+            r.wall_s
+        );
+    }
+    out
+}
+
+pub async fn run(args: WallClockArgs) -> anyhow::Result<()> {
+    anyhow::ensure!(
+        args.minutes.is_finite() && args.minutes > 0.0,
+        "--minutes must be positive"
+    );
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("creating {}", args.out.display()))?;
+    let mut runs = Vec::new();
+    for clock in [ClockMode::Wall, ClockMode::Sim] {
+        let name = format!("{clock:?}").to_lowercase();
+        println!(
+            "flying {:.1} minutes on the {name} clock (logs: {})",
+            args.minutes,
+            args.out.join(format!("{name}.log")).display()
+        );
+        let run = fly(&args, clock, &args.out.join(format!("{name}.log"))).await?;
+        println!("{run:?}");
+        runs.push(run);
+    }
+    let md = markdown(&args, &runs);
+    println!("\n{md}");
+    std::fs::write(args.out.join("report.md"), &md)?;
+    std::fs::write(
+        args.out.join("report.json"),
+        serde_json::to_string_pretty(&runs)?,
+    )?;
+    println!("everything is in {}", args.out.display());
+    Ok(())
+}
