@@ -517,7 +517,8 @@ pub struct PayloadProjection {
 pub struct SimGroundTruth {
     pub header: Header,
     pub tick: u64,
-    /// `header.seq` of the camera frame rendered at this instant.
+    /// `header.seq` of the camera frame published at this instant (a camera with capture
+    /// latency shows in it the scene of that much earlier; this message is the world now).
     pub frame_seq: u64,
     pub drone_position_m: [f64; 3],
     pub drone_velocity_mps: [f64; 3],
