@@ -369,11 +369,15 @@ async fn adapting_the_posterior_online_tracks_the_circle_better_than_the_prior()
         let (lo, hi) = tail
             .iter()
             .fold((f64::MAX, f64::MIN), |(lo, hi), v| (lo.min(*v), hi.max(*v)));
-        // Settled: over the last quarter of the flight μ stays within a quarter of the
-        // distance it travelled from the prior.
+        // Settled: over the last quarter of the flight μ wanders less than a quarter of the
+        // way from one task to the other (the distance between the two tasks' training
+        // posteriors), so it stays identified with its task. (A bound relative to the distance
+        // μ travelled from the prior was stricter the nearer μ landed to a task near the prior.)
+        let task_gap = (m.mu30 - m.mu18).abs();
         assert!(
-            hi - lo < 0.25 * final_mu.abs(),
-            "seed {seed}: μ has not settled over the last quarter of the flight: {lo:.2}..{hi:.2}, final {final_mu:.2}"
+            hi - lo < 0.25 * task_gap,
+            "seed {seed}: μ has not settled over the last quarter of the flight: {lo:.2}..{hi:.2} \
+             (more than a quarter of the {task_gap:.2} between the tasks), final {final_mu:.2}"
         );
 
         adapted_px += a;
