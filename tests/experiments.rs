@@ -24,10 +24,18 @@ use std::time::Duration;
 
 use skyhook_integration_tests::*;
 
-/// Runs the quick Table I into `out` with `extra` arguments; its exit status and output.
-async fn quick_table1(out: &Path, extra: &[&str]) -> (bool, String) {
+/// How long a quick Table I from scratch may take: 18 min measured on a 2-core AMD EPYC
+/// (collecting the data 8.4 min, training 4, the 40 flights about 5.5), about 12 on a 2-core
+/// Intel Xeon (from its parts' times there), with room for a slower machine.
+const FROM_SCRATCH: Duration = Duration::from_secs(45 * 60);
+/// A rerun on the first run's data and models: a few flights.
+const RERUN: Duration = Duration::from_secs(10 * 60);
+
+/// Runs the quick Table I into `out` with `extra` arguments, allowing it `limit`; its exit
+/// status and output.
+async fn quick_table1(out: &Path, extra: &[&str], limit: Duration) -> (bool, String) {
     let output = tokio::time::timeout(
-        Duration::from_secs(900),
+        limit,
         tokio::process::Command::new(bin_path("skyhook"))
             .args(["experiment", "table1", "--quick"])
             .args(extra)
@@ -40,7 +48,7 @@ async fn quick_table1(out: &Path, extra: &[&str]) -> (bool, String) {
             .output(),
     )
     .await
-    .expect("the quick Table I finished within 15 minutes")
+    .unwrap_or_else(|_| panic!("the quick Table I did not finish within {limit:?}"))
     .unwrap();
     let text = format!(
         "{}{}",
@@ -84,7 +92,7 @@ fn failed_claims(summary: &serde_json::Value) -> Vec<String> {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn quick_table1_passes_as_shipped_reproduces_and_fails_when_adaptation_is_broken() {
     let first = fresh_temp_dir("table1-a");
-    let (ok, log) = quick_table1(&first, &[]).await;
+    let (ok, log) = quick_table1(&first, &[], FROM_SCRATCH).await;
     let summary = read_summary(&first, &log);
     println!(
         "{}",
@@ -152,6 +160,7 @@ async fn quick_table1_passes_as_shipped_reproduces_and_fails_when_adaptation_is_
     let (_, log) = quick_table1(
         &second,
         &["--methods", "latent", "--trials", "1", "--reuse-models"],
+        RERUN,
     )
     .await;
     let again = read_summary(&second, &log);
@@ -188,6 +197,7 @@ async fn quick_table1_passes_as_shipped_reproduces_and_fails_when_adaptation_is_
                 "--sabotage",
                 sabotage,
             ],
+            RERUN,
         )
         .await;
         let summary = read_summary(&broken, &log);
