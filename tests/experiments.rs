@@ -105,16 +105,28 @@ async fn quick_table1_passes_as_shipped_reproduces_and_fails_when_adaptation_is_
         .map(|e| e.unwrap().path())
         .filter(|p| p.extension().is_some_and(|e| e == "npz"))
         .collect();
-    assert_eq!(data.len(), 2, "{data:?}");
-    for path in &data {
-        let recording = skyhook_model::Recording::load(path).unwrap();
-        assert!(
-            recording.source.starts_with("skyhook collect"),
-            "{}: {}",
-            path.display(),
-            recording.source
-        );
-        assert!(recording.steps.len() > 7000, "{}", recording.steps.len());
+    // Three battery flights per cable (13 minutes a battery: 33.3 minutes in three), together
+    // at least three quarters of the 8,000 transitions planned per cable (a flight whose payload
+    // stayed lost ends early, and frames the tracker missed give no transition).
+    assert_eq!(data.len(), 6, "{data:?}");
+    for cable in ["cable-0.18m", "cable-0.30m"] {
+        let flights: Vec<_> = data
+            .iter()
+            .filter(|p| p.file_name().unwrap().to_string_lossy().starts_with(cable))
+            .collect();
+        assert_eq!(flights.len(), 3, "{cable}: {flights:?}");
+        let mut steps = 0;
+        for path in flights {
+            let recording = skyhook_model::Recording::load(path).unwrap();
+            assert!(
+                recording.source.starts_with("skyhook collect"),
+                "{}: {}",
+                path.display(),
+                recording.source
+            );
+            steps += recording.steps.len();
+        }
+        assert!(steps > 6000, "{cable}: {steps} transitions");
     }
     assert_eq!(summary["lab"], "realistic");
     assert_eq!(summary["data"]["source"], "tracked");
