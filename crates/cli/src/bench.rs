@@ -12,12 +12,17 @@ pub fn figure(name: &str, value: f64, unit: &str) {
     println!("{name}: {value:.3} {unit}");
 }
 
-fn percentile(sorted: &[f64], p: f64) -> f64 {
+/// The nearest-rank `p`-th percentile of sorted samples; `None` when there are none.
+pub fn nearest_rank_percentile<T: Copy + PartialOrd>(sorted: &[T], p: f64) -> Option<T> {
     if sorted.is_empty() {
-        return f64::NAN;
+        return None;
     }
     let rank = (p / 100.0 * (sorted.len() - 1) as f64).round() as usize;
-    sorted[rank.min(sorted.len() - 1)]
+    Some(sorted[rank.min(sorted.len() - 1)])
+}
+
+fn percentile(sorted: &[f64], p: f64) -> f64 {
+    nearest_rank_percentile(sorted, p).unwrap_or(f64::NAN)
 }
 
 const BENCH_DRONE: &str = "bench";

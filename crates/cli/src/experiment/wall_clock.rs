@@ -17,6 +17,7 @@ use skyhook_msgs::keys::{CMD_VEL, POSTERIOR, SIM_TRUTH, TRANSITION};
 use skyhook_msgs::{DroneId, PayloadState};
 use skyhook_planner::reference::{tracking_errors, PathShape};
 
+use crate::bench::nearest_rank_percentile as percentile;
 use crate::launcher::{self, Deployment, LogSink, Restart};
 
 #[derive(clap::Args, Debug, Clone)]
@@ -57,14 +58,6 @@ pub struct ClockRun {
     /// How long after its tick each command was sent (wall clock only): p50, p99, ms.
     pub command_delay_ms: Option<(f64, f64)>,
     pub wall_s: f64,
-}
-
-fn percentile<T: Copy + PartialOrd>(sorted: &[T], p: f64) -> Option<T> {
-    if sorted.is_empty() {
-        return None;
-    }
-    let i = ((p / 100.0) * (sorted.len() - 1) as f64).round() as usize;
-    Some(sorted[i.min(sorted.len() - 1)])
 }
 
 /// The deployment as `just up` runs it, in `clock` mode on `hub`, with the seed given to the
