@@ -144,8 +144,17 @@ impl Default for PlannerOptions {
 /// Ticks between status lines in the log.
 const STATUS_EVERY_TICKS: u64 = 16;
 
-/// How long, in wall time, a simulation-time tick waits for its observation before hovering.
-const OBSERVATION_WAIT: Duration = Duration::from_millis(1500);
+/// In simulation time an observation lost on its way (the frame to vision, or the state from
+/// it) comes again when the sim, its command late, resends the tick's frame and clock. A tick
+/// waits for its observation through this many of those resends before it hovers: with 30% of
+/// every node's input lost an ask brings the observation with probability 0.7² = 0.49 (the
+/// frame to vision, the state from it), and nine asks all fail with probability 0.51⁹ ≈ 0.2%
+/// (the `in_simulation_time_…_30_percent_is_lost` test in `tests/adaptation.rs`; a wait of
+/// 1.5 s, one or two asks on a loaded machine, hovered on a quarter of its ticks). Waiting
+/// costs wall time only: simulation time stands still.
+const OBSERVATION_RESENDS: u32 = 8;
+/// ... or this long in wall time, if the resends stop coming (the sim gone).
+const OBSERVATION_WAIT: Duration = Duration::from_secs(10);
 
 struct Step {
     tick: u64,
@@ -1004,7 +1013,16 @@ async fn run_lockstep(
 ) -> anyhow::Result<()> {
     let mut answered: Option<(u64, Velocity3)> = None;
     let mut reference_sent = false;
-    while let Some(r) = clock.recv().await {
+    // A clock of another tick that arrived while a tick waited for its observation.
+    let mut next_clock = None;
+    loop {
+        let r = match next_clock.take() {
+            Some(r) => r,
+            None => match clock.recv().await {
+                Some(r) => r,
+                None => break,
+            },
+        };
         let tick = r.message.tick;
         let t_k = r.message.header.stamp.sim_time_ns;
         let stamp = Stamp {
@@ -1028,14 +1046,9 @@ async fn run_lockstep(
             }
         }
         let deadline = tokio::time::Instant::now() + OBSERVATION_WAIT;
-        let mut observation = None;
-        while let Ok(Some(o)) = tokio::time::timeout_at(deadline, states.recv()).await {
-            let o = o.message;
-            if o.frame_stamp.sim_time_ns == t_k {
-                observation = Some(o);
-                break;
-            }
-        }
+        let (observation, other_clock) =
+            await_observation(&mut states, &mut clock, tick, t_k, deadline).await;
+        next_clock = other_clock;
         inputs.await_posterior(&mut planner, io).await?;
         if planner.needs_truth() {
             let truth = inputs.truth_at(t_k, deadline).await;
@@ -1057,6 +1070,46 @@ async fn run_lockstep(
         answered = Some((tick, velocity));
     }
     Ok(())
+}
+
+/// Waits for the observation of the frame at `t_k` (tick `tick`) through
+/// [`OBSERVATION_RESENDS`] resends of the tick's clock, until `deadline` at the latest. Also
+/// returns a clock of another tick if one came meanwhile (a new episode), for the caller to
+/// handle next.
+async fn await_observation(
+    states: &mut TypedSubscriber<PayloadObservation>,
+    clock: &mut TypedSubscriber<Clock>,
+    tick: u64,
+    t_k: u64,
+    deadline: tokio::time::Instant,
+) -> (
+    Option<PayloadObservation>,
+    Option<skyhook_bus::Received<Clock>>,
+) {
+    let mut resends = 0;
+    loop {
+        tokio::select! {
+            o = states.recv() => match o {
+                Some(o) if o.message.frame_stamp.sim_time_ns == t_k => return (Some(o.message), None),
+                Some(_) => {}
+                None => return (None, None),
+            },
+            c = clock.recv() => match c {
+                Some(c) if c.message.tick == tick => {
+                    resends += 1;
+                    if resends > OBSERVATION_RESENDS {
+                        tracing::warn!(tick, "no observation through {OBSERVATION_RESENDS} resends of the frame: hovering");
+                        return (None, None);
+                    }
+                }
+                other => return (None, other),
+            },
+            _ = tokio::time::sleep_until(deadline) => {
+                tracing::warn!(tick, "no observation within {OBSERVATION_WAIT:?}: hovering");
+                return (None, None);
+            }
+        }
+    }
 }
 
 #[cfg(test)]
