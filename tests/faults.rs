@@ -301,10 +301,13 @@ async fn every_node_killed_mid_flight_is_restarted_and_the_drone_hovers_until_it
         "velocity commands refused: {stale_flown} stale, {superseded} sent before the one in force"
     );
 
+    // Each node dies once, so the launcher waits its first back-off (250 ms,
+    // `crates/cli/src/launcher.rs`) before it starts the node again.
+    let first_backoff = Duration::from_millis(250);
     for f in &figures {
         assert!(
-            f.restart < Duration::from_secs(2),
-            "{} restarted after {:?}",
+            f.restart <= first_backoff + SLACK,
+            "{} restarted after {:?} (bound: the first back-off {first_backoff:?} + {SLACK:?})",
             f.node,
             f.restart
         );

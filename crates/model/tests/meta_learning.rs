@@ -123,8 +123,14 @@ fn a_latent_model_separates_the_tasks_and_infers_a_new_flight() {
         q18.mean[0],
         q30.mean[0]
     );
-    // Twenty transitions tighten the posterior from the prior.
-    assert!(outcome.posterior.std[0] < 1.0, "{outcome:?}");
+    // Twenty transitions identify the task: the 18 cm task's mean lies outside the posterior's
+    // two-standard-deviation interval (the prior's, σ = 1, covers both tasks).
+    let sigma = outcome.posterior.std[0];
+    assert!(
+        (mu - q18.mean[0]).abs() > 2.0 * sigma,
+        "the posterior N({mu:.2}, {sigma:.2}²) does not exclude the 18 cm task ({:.2})",
+        q18.mean[0]
+    );
 
     // Anytime: until a deadline, at least one step, starting from the last posterior.
     let deadline = std::time::Instant::now() + std::time::Duration::from_millis(20);
