@@ -1,20 +1,19 @@
-//! Online adaptation through the real processes (issue 6): a small latent model trained on
-//! simulated 18 cm and 30 cm flights, then `sim` (30 cm cable), `vision`, `adapter` and
+//! Online adaptation through the real processes (issue 6), as shipped: the default
+//! deployment's model (`deploy/models/latent.skm`, Table I's latent, trained on tracked flights
+//! of 18 and 30 cm cables), the realistic lab (`deploy/scenarios/realistic.toml`) and the
+//! planner's default CEM (kept elites), with `sim` (30 cm cable), `vision`, `adapter` and
 //! `planner --controller latent` flying the circle over Zenoh in simulation time.
-//!
-//! These flights are in the simple lab (`deploy/scenarios/simple.toml`): three minutes of
-//! training flight per cable and a small model are enough to fly its quick drone, not the
-//! realistic lab's, whose 1.1 s response needs the quick Table I's data and models
-//! (`tests/experiments.rs` checks adaptation there, as shipped). What these tests check is the
-//! machinery: the posterior moving, the adapter dying or freezing, messages lost.
 //!
 //! - The posterior's mean leaves the prior toward the 30 cm task and settles, and the same
 //!   controller tracks better with it than with z held at the prior, on the same seeds.
 //! - Killing the adapter mid-flight leaves the planner flying on its last posterior; a new
-//!   adapter starts from the prior and adapts again.
+//!   adapter starts from the prior and adapts again. Freezing it, the same.
+//! - With every node losing 10% or 30% of what it receives (in simulation time, the lockstep
+//!   asking again), the payload stays in view and follows the circle within 1.5 times the
+//!   fault-free flight's error.
 //! - On the wall clock, with every node losing 10% or 30% of what it receives, or receiving 30%
-//!   of it 100 ms late (out of order): whether the latent controller keeps the payload in view
-//!   on the circle. Ignored tests, run by hand: the requirement does not hold reliably yet.
+//!   of it 100 ms late (out of order): the same requirements. Ignored tests, run by hand: a
+//!   wall-clock flight races real time on a shared machine (docs/RELIABILITY.md has counts).
 
 use std::collections::BTreeMap;
 use std::path::PathBuf;
@@ -23,23 +22,22 @@ use std::time::Duration;
 
 use skyhook_bus::ClockMode;
 use skyhook_integration_tests::*;
-use skyhook_model::{train, Dataset, ModelConfig, TrainConfig, Variant};
 use skyhook_msgs::keys::{CMD_VEL, POSTERIOR, SIM_TRUTH, STATE, TRANSITION};
 use skyhook_msgs::{LatentPosterior, PayloadState};
 use skyhook_planner::mpc::TrackingCost;
 use skyhook_planner::reference::{tracking_errors, PathShape};
-use skyhook_sim::scenario::Scenario;
 
 const TICKS: u64 = 200;
 const CABLE_M: f64 = 0.30;
+const LAB: &str = "deploy/scenarios/realistic.toml";
 
 /// One flight at a time: they share two cores, and each is lockstep.
 static FLIGHTS: tokio::sync::Mutex<()> = tokio::sync::Mutex::const_new(());
 
-/// The simple lab's scenario file, for `skyhook-sim --scenario`.
-fn simple_lab() -> String {
+/// The lab's scenario file, for `skyhook-sim --scenario`.
+fn lab() -> String {
     workspace_root()
-        .join("deploy/scenarios/simple.toml")
+        .join(LAB)
         .to_str()
         .expect("a UTF-8 path")
         .to_owned()
@@ -52,50 +50,25 @@ struct Trained {
     mu30: f64,
 }
 
-/// Three minutes of random-pilot flight per cable, a small latent model, saved once per run.
+/// The model the default deployment flies (`deploy/models/latent.skm`, Table I's latent: 16,000
+/// tracked transitions of the realistic lab), with its 18 cm and 30 cm training posteriors.
 fn model() -> &'static Trained {
     static MODEL: OnceLock<Trained> = OnceLock::new();
     MODEL.get_or_init(|| {
-        let scenario = Scenario::simple();
-        let recordings = [(0.18, 1), (0.30, 2)]
-            .iter()
-            .map(|&(cable, seed)| {
-                let r = skyhook_planner::simulated::random_pilot_recording(
-                    &scenario,
-                    cable,
-                    3.0,
-                    seed,
-                    skyhook_planner::random_pilot::PilotBounds::simple_lab(),
-                );
-                (PathBuf::from(format!("cable-{cable}.npz")), r)
-            })
-            .collect();
-        let data = Dataset::from_recordings(recordings).unwrap();
-        // Two past steps, not the default 8: on 3 minutes per cable a long history lets the
-        // network read the cable itself and z separates the tasks less (as in
-        // crates/model/tests/meta_learning.rs); at full size 8 separates them cleanly.
-        let config = ModelConfig {
-            hidden_width: 64,
-            hidden_layers: 3,
-            history_steps: 2,
-            ..ModelConfig::paper(Variant::Latent)
+        let path = workspace_root().join("deploy/models/latent.skm");
+        let model = skyhook_model::DynamicsModel::load(&path).unwrap();
+        let mu = |name: &str| {
+            let task = model
+                .tasks
+                .iter()
+                .find(|t| t.name == name)
+                .unwrap_or_else(|| panic!("{} has no task {name}", path.display()));
+            task.posterior.as_ref().unwrap().mean[0]
         };
-        let options = TrainConfig {
-            batch_size: 64,
-            max_epochs: 100,
-            steps_per_epoch: Some(40),
-            ..TrainConfig::default()
-        };
-        let model = train(&data, &config, &options, |_| {}).unwrap();
-        let dir = std::env::temp_dir().join(format!("skyhook-adaptation-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).unwrap();
-        let path = dir.join("latent.skyhook");
-        model.save(&path).unwrap();
-        let mu = |i: usize| model.tasks[i].posterior.as_ref().unwrap().mean[0];
         Trained {
+            mu18: mu("cable-0.18m"),
+            mu30: mu("cable-0.30m"),
             path,
-            mu18: mu(0),
-            mu30: mu(1),
         }
     })
 }
@@ -111,20 +84,49 @@ struct Flight {
 impl Flight {
     /// Mean pixel distance to the reference, as the planner's follower saw it.
     fn tracking_error_px(&self) -> f64 {
-        let px = TrackingCost::Pixels {
-            width_px: 640.0,
-            height_px: 480.0,
-        };
-        let errors = tracking_errors(PathShape::Circle.waypoints(), true, &self.states, |a, b| {
-            px.of(a, b)
-        });
+        let (error_px, scored) = circle_tracking_error_px(&self.states);
         assert!(
-            errors.len() > TICKS as usize / 2,
-            "only {} ticks scored: the path never started or the payload left the view",
-            errors.len()
+            scored > TICKS as usize / 2,
+            "only {scored} ticks scored: the path never started or the payload left the view"
         );
-        errors.iter().map(|e| e.1).sum::<f64>() / errors.len() as f64
+        error_px
     }
+}
+
+/// The mean pixel distance of the payload to the circle's waypoint it was sent to, one tick
+/// later, as the planner's follower saw it, and the number of ticks that scored (a tick without
+/// an observation does not). NaN when none did.
+fn circle_tracking_error_px(states: &BTreeMap<u64, PayloadState>) -> (f64, usize) {
+    let px = TrackingCost::Pixels {
+        width_px: 640.0,
+        height_px: 480.0,
+    };
+    let errors = tracking_errors(PathShape::Circle.waypoints(), true, states, |a, b| {
+        px.of(a, b)
+    });
+    let mean = errors.iter().map(|e| e.1).sum::<f64>() / errors.len() as f64;
+    (mean, errors.len())
+}
+
+/// Records each transition's two states by tick.
+fn add_transition(states: &mut BTreeMap<u64, PayloadState>, t: &skyhook_msgs::Transition) {
+    states.insert(t.tick, t.state);
+    states.insert(t.tick + 1, t.next_state);
+}
+
+/// How far a flight under faults may fall behind the same flight without them: its mean
+/// tracking error at most 1.5 times the fault-free flight's (issue 19). A controller that kept
+/// the payload in view but stopped following the path fails it: holding the circle's first
+/// waypoint scores 191.5 px (the failure penalty in docs/results/table1), the latent controller
+/// flying it 13–21 px.
+const LOSS_PROGRESS_FACTOR: f64 = 1.5;
+
+fn assert_progress(what: &str, faulty_px: f64, fault_free_px: f64) {
+    assert!(
+        faulty_px <= LOSS_PROGRESS_FACTOR * fault_free_px,
+        "{what}: tracking error {faulty_px:.1} px, more than {LOSS_PROGRESS_FACTOR} × the \
+         fault-free flight's {fault_free_px:.1} px"
+    );
 }
 
 /// What happens to the adapter during a flight.
@@ -175,14 +177,8 @@ async fn fly(seed: u64, pilot: Pilot, fate: AdapterFate) -> Flight {
     ));
     let seed_arg = seed.to_string();
     let cable_arg = CABLE_M.to_string();
-    let lab = simple_lab();
-    // Plain CEM: with kept elites (the default) the payload swings so little that after 200
-    // ticks this small model's posterior had not left the prior by two standard deviations
-    // (N(-0.38, 0.36²) on seed 11); these tests are about adaptation, which needs the motion
-    // to tell the cables apart (docs/RESULTS.md, "Not done").
-    let cem_plain = workspace_root().join("deploy/cem-plain.toml");
-    let cem_arg = cem_plain.to_str().expect("a UTF-8 path").to_owned();
-    let mut planner_args = vec!["--seed", &seed_arg, "--cem", &cem_arg];
+    let lab = lab();
+    let mut planner_args = vec!["--seed", &seed_arg];
     match pilot {
         Pilot::Adapted | Pilot::Prior => planner_args.extend([
             "--controller",
@@ -262,8 +258,7 @@ async fn fly(seed: u64, pilot: Pilot, fate: AdapterFate) -> Flight {
             }
             Some(t) = transitions.recv() => {
                 let t = t.message;
-                flight.states.insert(t.tick, t.state);
-                flight.states.insert(t.tick + 1, t.next_state);
+                add_transition(&mut flight.states, &t);
                 if matches!(fate, AdapterFate::FrozenAt { .. }) && restart_at.is_some_and(|at| t.tick >= at) {
                     restart_at = Some(u64::MAX);
                     signal(adapter.as_ref().unwrap(), nix::sys::signal::Signal::SIGCONT);
@@ -288,10 +283,7 @@ async fn fly(seed: u64, pilot: Pilot, fate: AdapterFate) -> Flight {
         flight.posteriors.push(p.message);
     }
     while let Some(t) = transitions.recv_timeout(Duration::from_millis(100)).await {
-        flight.states.insert(t.message.tick, t.message.state);
-        flight
-            .states
-            .insert(t.message.tick + 1, t.message.next_state);
+        add_transition(&mut flight.states, &t.message);
     }
     while commands.try_recv().is_some() {
         flight.commands += 1;
@@ -410,9 +402,12 @@ async fn the_planner_flies_on_when_the_adapter_dies_and_a_new_one_re_adapts() {
         .expect("the restarted adapter published");
     let before = &flight.posteriors[..restart];
     let after = &flight.posteriors[restart..];
+    let killed = before.last().unwrap();
+    let (mu, sigma) = (killed.mean[0], killed.variance[0].sqrt());
     assert!(
-        before.last().unwrap().mean[0].abs() > 0.3,
-        "the first adapter had adapted before it was killed"
+        mu.abs() > 2.0 * sigma,
+        "the first adapter had adapted before it was killed: its last posterior \
+         N({mu:.2}, {sigma:.2}²) still covers the prior's mean"
     );
     assert_eq!(after[0].mean, vec![0.0]);
     assert_eq!(after[0].variance, vec![1.0]);
@@ -514,6 +509,8 @@ struct LossyFlight {
     out_of_view: usize,
     valid_states: usize,
     commands: usize,
+    /// [`circle_tracking_error_px`] of the planner's transitions: (mean px, ticks scored).
+    tracking: (f64, usize),
 }
 
 /// 20 s of the latent controller on the circle, on the wall clock, with `env` (fault
@@ -526,13 +523,14 @@ async fn fly_lossy(env: &[(&str, &str)]) -> LossyFlight {
     let mut truths = record(&bus, SIM_TRUTH).await;
     let mut states = record(&bus, STATE).await;
     let mut commands = record(&bus, CMD_VEL).await;
+    let mut transitions = record(&bus, TRANSITION).await;
     let cable = CABLE_M.to_string();
     let start = |program: &str, args: &[&str]| {
         NodeProcess::start_with_env(program, args, env, &hub, &drone, ClockMode::Wall)
     };
     let [vision, adapter, planner] =
         start_latent_nodes(&bus, &drone, start, &["--path", "circle"]).await;
-    let lab = simple_lab();
+    let lab = lab();
     let sim = start(
         "skyhook-sim",
         &[
@@ -549,7 +547,9 @@ async fn fly_lossy(env: &[(&str, &str)]) -> LossyFlight {
         out_of_view: 0,
         valid_states: 0,
         commands: 0,
+        tracking: (f64::NAN, 0),
     };
+    let mut flown = BTreeMap::new();
     let until = tokio::time::Instant::now() + Duration::from_secs(20);
     loop {
         tokio::select! {
@@ -559,9 +559,11 @@ async fn fly_lossy(env: &[(&str, &str)]) -> LossyFlight {
             }
             Some(s) = states.recv() => flight.valid_states += usize::from(s.message.valid),
             Some(_) = commands.recv() => flight.commands += 1,
+            Some(t) = transitions.recv() => add_transition(&mut flown, &t.message),
             _ = tokio::time::sleep_until(until) => break,
         }
     }
+    flight.tracking = circle_tracking_error_px(&flown);
     for node in [sim, planner, adapter, vision] {
         node.stop().await;
     }
@@ -570,12 +572,33 @@ async fn fly_lossy(env: &[(&str, &str)]) -> LossyFlight {
     flight
 }
 
-/// Flies with `env` and checks the payload stayed in view and the system kept working.
+/// The fault-free wall-clock flight's tracking error, flown once per run.
+async fn wall_clock_fault_free_px() -> f64 {
+    static FAULT_FREE: tokio::sync::OnceCell<f64> = tokio::sync::OnceCell::const_new();
+    *FAULT_FREE
+        .get_or_init(|| async { fly_lossy(&[]).await.tracking.0 })
+        .await
+}
+
+/// Flies with `env` and checks the payload stayed in view, the system kept working and the
+/// payload followed the circle nearly as well as without the faults.
 async fn stays_in_view(what: &str, env: &[(&str, &str)]) {
+    let fault_free_px = if env.is_empty() {
+        None
+    } else {
+        Some(wall_clock_fault_free_px().await)
+    };
     let f = fly_lossy(env).await;
     println!(
-        "{what}: {} frames, {} out of view, {} valid states, {} commands",
-        f.frames, f.out_of_view, f.valid_states, f.commands
+        "{what}: {} frames, {} out of view, {} valid states, {} commands, tracking error \
+         {:.1} px over {} ticks (fault-free: {})",
+        f.frames,
+        f.out_of_view,
+        f.valid_states,
+        f.commands,
+        f.tracking.0,
+        f.tracking.1,
+        fault_free_px.map_or("this flight".into(), |p| format!("{p:.1} px"))
     );
     // 20 s at 30 frames/s seen by this (fault-free) subscriber, less start-up.
     assert!(f.frames > 300, "{what}: the sim ran ({} frames)", f.frames);
@@ -587,6 +610,9 @@ async fn stays_in_view(what: &str, env: &[(&str, &str)]) {
         "{what}: {} valid states",
         f.valid_states
     );
+    if let Some(fault_free_px) = fault_free_px {
+        assert_progress(what, f.tracking.0, fault_free_px);
+    }
 }
 
 // The wall-clock flights below are not reproducible (they race real time on a shared
@@ -626,21 +652,31 @@ async fn the_latent_controller_keeps_the_payload_in_view_when_30_percent_is_lost
     stays_in_view("30% lost", &[("SKYHOOK_FAULT_DROP", "0.3")]).await;
 }
 
+/// What a simulation-time flight under injected faults saw.
+#[derive(Clone, Copy)]
+struct SimTimeFlight {
+    frames: usize,
+    out_of_view: usize,
+    /// [`circle_tracking_error_px`] of the planner's transitions: (mean px, ticks scored).
+    tracking: (f64, usize),
+}
+
 /// `ticks` control ticks of the latent controller on the circle in simulation time, with `env`
-/// (fault injection) given to every node, the sim included: (frames, frames out of view).
-async fn fly_lossy_in_sim_time(env: &[(&str, &str)], ticks: u64) -> (usize, usize) {
+/// (fault injection) given to every node, the sim included.
+async fn fly_lossy_in_sim_time(env: &[(&str, &str)], ticks: u64) -> SimTimeFlight {
     let _one_at_a_time = FLIGHTS.lock().await;
     let hub = Hub::start().await;
     let drone = unique_drone("lossy-sim");
     let bus = hub.join(&drone, ClockMode::Sim).await;
     let mut truths = record(&bus, SIM_TRUTH).await;
+    let mut transitions = record(&bus, TRANSITION).await;
     let start = |program: &str, args: &[&str]| {
         NodeProcess::start_with_env(program, args, env, &hub, &drone, ClockMode::Sim)
     };
     let [vision, adapter, planner] =
         start_latent_nodes(&bus, &drone, start, &["--seed", "21"]).await;
     let (cable, ticks) = (CABLE_M.to_string(), ticks.to_string());
-    let lab = simple_lab();
+    let lab = lab();
     let mut sim = start(
         "skyhook-sim",
         &[
@@ -657,6 +693,7 @@ async fn fly_lossy_in_sim_time(env: &[(&str, &str)], ticks: u64) -> (usize, usiz
         ],
     );
     let (mut frames, mut out) = (0, 0);
+    let mut flown = BTreeMap::new();
     let deadline = tokio::time::Instant::now() + Duration::from_secs(400);
     loop {
         tokio::select! {
@@ -668,6 +705,7 @@ async fn fly_lossy_in_sim_time(env: &[(&str, &str)], ticks: u64) -> (usize, usiz
                 frames += 1;
                 out += usize::from(!t.message.projection.in_view);
             }
+            Some(t) = transitions.recv() => add_transition(&mut flown, &t.message),
             _ = tokio::time::sleep_until(deadline) => panic!("the flight did not finish in 400 s"),
         }
     }
@@ -675,27 +713,63 @@ async fn fly_lossy_in_sim_time(env: &[(&str, &str)], ticks: u64) -> (usize, usiz
         frames += 1;
         out += usize::from(!t.message.projection.in_view);
     }
+    while let Some(t) = transitions.recv_timeout(Duration::from_millis(100)).await {
+        add_transition(&mut flown, &t.message);
+    }
     for node in [planner, adapter, vision] {
         node.stop().await;
     }
     bus.close().await;
     hub.close().await;
-    (frames, out)
+    SimTimeFlight {
+        frames,
+        out_of_view: out,
+        tracking: circle_tracking_error_px(&flown),
+    }
+}
+
+/// Control ticks of the simulation-time loss flights: 20 s of flight.
+const LOSSY_TICKS: u64 = 80;
+
+/// The same flight without faults, flown once per run.
+async fn sim_time_fault_free() -> SimTimeFlight {
+    static FAULT_FREE: tokio::sync::OnceCell<SimTimeFlight> = tokio::sync::OnceCell::const_new();
+    *FAULT_FREE
+        .get_or_init(|| fly_lossy_in_sim_time(&[], LOSSY_TICKS))
+        .await
 }
 
 /// 80 ticks (20 s) of the latent controller on the circle in simulation time, with `drop` of
-/// every node's input lost (the sim's too), stay in view: the lockstep turns ask again for
-/// what was lost (docs/RELIABILITY.md).
+/// every node's input lost (the sim's too), stay in view and follow the circle nearly as well
+/// as without the loss: the lockstep turns ask again for what was lost (docs/RELIABILITY.md).
 async fn stays_in_view_in_sim_time(what: &str, drop: &str) {
+    let fault_free = sim_time_fault_free().await;
     let started = std::time::Instant::now();
-    let (frames, out) = fly_lossy_in_sim_time(&[("SKYHOOK_FAULT_DROP", drop)], 80).await;
+    let f = fly_lossy_in_sim_time(&[("SKYHOOK_FAULT_DROP", drop)], LOSSY_TICKS).await;
     println!(
-        "sim time, {what}: {frames} frames, {out} out of view, {:.0} s of wall time",
+        "sim time, {what}: {} frames, {} out of view, tracking error {:.1} px over {} ticks \
+         (fault-free {:.1} px over {}), {:.0} s of wall time",
+        f.frames,
+        f.out_of_view,
+        f.tracking.0,
+        f.tracking.1,
+        fault_free.tracking.0,
+        fault_free.tracking.1,
         started.elapsed().as_secs_f64()
     );
     // 8 frames a tick, resends on top.
-    assert!(frames >= 80 * 8, "{what}: {frames} frames");
-    assert_eq!(out, 0, "{what}: the payload left the view");
+    assert!(
+        f.frames >= LOSSY_TICKS as usize * 8,
+        "{what}: {} frames",
+        f.frames
+    );
+    assert_eq!(f.out_of_view, 0, "{what}: the payload left the view");
+    assert!(
+        f.tracking.1 > LOSSY_TICKS as usize / 2,
+        "{what}: only {} ticks scored",
+        f.tracking.1
+    );
+    assert_progress(what, f.tracking.0, fault_free.tracking.0);
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
