@@ -627,13 +627,14 @@ async fn baseline_the_latent_controller_on_the_wall_clock_without_faults() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 #[ignore = "not met reliably: with 10% of every node's input lost the payload left the view \
-            (11 of 600 frames) in 1 of 4 runs here (docs/RELIABILITY.md)"]
+            (14 of 596 frames) in 1 of 2 runs here (docs/RELIABILITY.md)"]
 async fn the_latent_controller_keeps_the_payload_in_view_when_10_percent_is_lost() {
     stays_in_view("10% lost", &[("SKYHOOK_FAULT_DROP", "0.1")]).await;
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-#[ignore = "wall clock, not reproducible; in view in every run so far (docs/RELIABILITY.md)"]
+#[ignore = "not met reliably: with 30% of every node's input 100 ms late the payload left the \
+            view (18 of 597 frames) in 1 of 2 runs here (docs/RELIABILITY.md)"]
 async fn the_latent_controller_keeps_the_payload_in_view_when_30_percent_is_late() {
     stays_in_view(
         "30% late by 100 ms",
@@ -646,8 +647,8 @@ async fn the_latent_controller_keeps_the_payload_in_view_when_30_percent_is_late
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-#[ignore = "not met: with 30% of every node's input lost the payload left the view in 1 of 3 \
-            runs here (docs/RELIABILITY.md)"]
+#[ignore = "not met: with 30% of every node's input lost the payload left the view in 2 of 2 \
+            runs here, for 152 and 330 of 596 frames (docs/RELIABILITY.md)"]
 async fn the_latent_controller_keeps_the_payload_in_view_when_30_percent_is_lost() {
     stays_in_view("30% lost", &[("SKYHOOK_FAULT_DROP", "0.3")]).await;
 }
