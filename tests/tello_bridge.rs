@@ -788,10 +788,11 @@ async fn tello_video_is_decoded_onto_the_bus_with_each_frames_latency() {
     }
     assert!(pass < PASSES, "frames out of order");
 
-    // The bridge's figure for each frame (first datagram in → frame published) cannot exceed
-    // what this test sees (first datagram sent → frame received), bar the moments between the
-    // bridge's publish returning and its clock read: a pairing off by one picture would be off
-    // by a whole frame period (33 ms).
+    // The bridge's figure for each frame (first datagram in → frame handed to the bus) cannot
+    // exceed what this test sees (first datagram sent → frame received); 10 ms of slack, far
+    // below a whole frame period (33 ms), which a pairing off by one picture would add. (Once,
+    // on a loaded machine, frame 10 exceeded it by 29 ms while the bridge read its clock after
+    // the publish returned; a thread descheduled there is the likely cause, not proven.)
     assert!(
         measured.len() + 12 >= decoded.len(),
         "{} latencies for {} frames",
@@ -800,6 +801,8 @@ async fn tello_video_is_decoded_onto_the_bus_with_each_frames_latency() {
     );
     let mut bridge_ms = Vec::new();
     let mut end_to_end_ms = Vec::new();
+    // (frame, the bridge's figure, this test's, the bridge's resynchronisations) for each.
+    let mut pairs = Vec::new();
     for latency in &measured {
         let i = (latency.frame - 1) as usize;
         assert!(latency.latency_ms.is_finite() && latency.latency_ms >= 0.0);
@@ -810,15 +813,29 @@ async fn tello_video_is_decoded_onto_the_bus_with_each_frames_latency() {
             .duration_since(sent_at[sent_index[i]])
             .as_secs_f64()
             * 1e3;
-        assert!(
-            latency.latency_ms <= end_to_end + 10.0,
-            "frame {}: the bridge says {:.1} ms, but it reached this test {:.1} ms after it was sent",
+        pairs.push((
             latency.frame,
             latency.latency_ms,
-            end_to_end
-        );
+            end_to_end,
+            latency.resynchronised,
+        ));
         bridge_ms.push(latency.latency_ms);
         end_to_end_ms.push(end_to_end);
+    }
+    if let Some(bad) = pairs.iter().find(|p| p.1 > p.2 + 10.0) {
+        let around: Vec<String> = pairs
+            .iter()
+            .filter(|p| p.0.abs_diff(bad.0) <= 5)
+            .map(|p| format!("#{} {:.1}/{:.1} ms (resync {})", p.0, p.1, p.2, p.3))
+            .collect();
+        panic!(
+            "frame {}: the bridge says {:.1} ms, but it reached this test {:.1} ms after it was \
+             sent; bridge/test around it: {}",
+            bad.0,
+            bad.1,
+            bad.2,
+            around.join(", ")
+        );
     }
     let median = |v: &mut Vec<f64>| {
         v.sort_by(f64::total_cmp);

@@ -430,7 +430,7 @@ pub struct FrameLatency {
     /// Frames decoded since the stream (re)opened, counting from 1.
     pub frame: u64,
     /// From the first datagram of the frame's picture reaching this host to its decoded image
-    /// being published.
+    /// being handed to the bus.
     pub latency_ms: f64,
     /// Pictures given up on so far because the decoder fell behind or dropped them.
     pub resynchronised: u64,

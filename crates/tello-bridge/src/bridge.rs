@@ -355,13 +355,15 @@ fn spawn_video(
             match frame {
                 Ok(Ok(frame)) => {
                     decoded += 1;
+                    // Read as the frame is handed to the bus, not after the publish returns:
+                    // a thread descheduled in between would add that wait to the figure.
+                    let handed_over = std::time::Instant::now();
                     if let Err(e) = runtime.block_on(frames.publish(frame)) {
                         tracing::warn!("publishing a video frame: {e}");
                     }
-                    let published = std::time::Instant::now();
                     let mut clock = clock.lock().unwrap_or_else(|p| p.into_inner());
                     let resynchronised = clock.resynchronised;
-                    let latency = clock.decoded(published);
+                    let latency = clock.decoded(handed_over);
                     let frame = clock.frames();
                     drop(clock);
                     if let Some(latency) = latency {
