@@ -790,9 +790,7 @@ async fn tello_video_is_decoded_onto_the_bus_with_each_frames_latency() {
 
     // The bridge's figure for each frame (first datagram in → frame handed to the bus) cannot
     // exceed what this test sees (first datagram sent → frame received); 10 ms of slack, far
-    // below a whole frame period (33 ms), which a pairing off by one picture would add. (Once,
-    // on a loaded machine, frame 10 exceeded it by 29 ms while the bridge read its clock after
-    // the publish returned; a thread descheduled there is the likely cause, not proven.)
+    // below a whole frame period (33 ms), which a pairing off by one picture would add.
     assert!(
         measured.len() + 12 >= decoded.len(),
         "{} latencies for {} frames",
@@ -803,12 +801,21 @@ async fn tello_video_is_decoded_onto_the_bus_with_each_frames_latency() {
     let mut end_to_end_ms = Vec::new();
     // (frame, the bridge's figure, this test's, the bridge's resynchronisations) for each.
     let mut pairs = Vec::new();
+    // The bridge's frame n (counted from 1; its decoder opens once here) is the n-th frame it
+    // published: header seq n - 1. Paired by seq, not by the order this test received them, so
+    // a frame the subscriber missed (the first ones can go out before the bridge's session has
+    // heard of it) does not shift every later pair by one.
+    let by_seq: std::collections::HashMap<u64, usize> = decoded
+        .iter()
+        .enumerate()
+        .map(|(i, (_, frame))| (frame.header.seq, i))
+        .collect();
     for latency in &measured {
-        let i = (latency.frame - 1) as usize;
         assert!(latency.latency_ms.is_finite() && latency.latency_ms >= 0.0);
-        let Some((received_at, _)) = decoded.get(i) else {
+        let Some(&i) = by_seq.get(&(latency.frame - 1)) else {
             continue;
         };
+        let (received_at, _) = &decoded[i];
         let end_to_end = received_at
             .duration_since(sent_at[sent_index[i]])
             .as_secs_f64()
@@ -822,6 +829,12 @@ async fn tello_video_is_decoded_onto_the_bus_with_each_frames_latency() {
         bridge_ms.push(latency.latency_ms);
         end_to_end_ms.push(end_to_end);
     }
+    assert!(
+        pairs.len() + 12 >= decoded.len(),
+        "only {} of {} frames paired with the bridge's latency",
+        pairs.len(),
+        decoded.len()
+    );
     if let Some(bad) = pairs.iter().find(|p| p.1 > p.2 + 10.0) {
         let around: Vec<String> = pairs
             .iter()
@@ -830,11 +843,14 @@ async fn tello_video_is_decoded_onto_the_bus_with_each_frames_latency() {
             .collect();
         panic!(
             "frame {}: the bridge says {:.1} ms, but it reached this test {:.1} ms after it was \
-             sent; bridge/test around it: {}",
+             sent; bridge/test around it: {}; {} frames received, seq {:?}..{:?}",
             bad.0,
             bad.1,
             bad.2,
-            around.join(", ")
+            around.join(", "),
+            decoded.len(),
+            decoded.first().map(|d| d.1.header.seq),
+            decoded.last().map(|d| d.1.header.seq),
         );
     }
     let median = |v: &mut Vec<f64>| {
