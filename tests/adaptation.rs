@@ -43,7 +43,7 @@ fn lab() -> String {
         .to_owned()
 }
 
-struct Trained {
+struct ShippedModel {
     path: PathBuf,
     /// Meta-training posteriors' means of the 18 cm and 30 cm tasks.
     mu18: f64,
@@ -52,8 +52,8 @@ struct Trained {
 
 /// The model the default deployment flies (`deploy/models/latent.skm`, Table I's latent: 16,000
 /// tracked transitions of the realistic lab), with its 18 cm and 30 cm training posteriors.
-fn model() -> &'static Trained {
-    static MODEL: OnceLock<Trained> = OnceLock::new();
+fn model() -> &'static ShippedModel {
+    static MODEL: OnceLock<ShippedModel> = OnceLock::new();
     MODEL.get_or_init(|| {
         let path = workspace_root().join("deploy/models/latent.skm");
         let model = skyhook_model::DynamicsModel::load(&path).unwrap();
@@ -65,7 +65,7 @@ fn model() -> &'static Trained {
                 .unwrap_or_else(|| panic!("{} has no task {name}", path.display()));
             task.posterior.as_ref().unwrap().mean[0]
         };
-        Trained {
+        ShippedModel {
             mu18: mu("cable-0.18m"),
             mu30: mu("cable-0.30m"),
             path,
