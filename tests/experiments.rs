@@ -163,6 +163,24 @@ async fn quick_table1_passes_as_shipped_reproduces_and_fails_when_adaptation_is_
         let bytes = std::fs::read(first.join(figure)).unwrap();
         assert!(bytes.starts_with(b"\x89PNG"), "{figure} is not a PNG");
     }
+    // Vision watched for a cargo in every flight, as the pick-up deployment does, and saw no
+    // pick-up where none happens (a false one would also fail the verdict above).
+    let watched = std::fs::read_dir(first.join("flights"))
+        .unwrap()
+        .filter(|e| {
+            e.as_ref()
+                .unwrap()
+                .file_name()
+                .to_string_lossy()
+                .ends_with(".cargo.toml")
+        })
+        .count();
+    assert_eq!(watched, 40, "every flight's vision ran the cargo detector");
+    let table = std::fs::read_to_string(first.join("table.md")).unwrap();
+    assert!(
+        table.contains("0 false detections over 40 flights"),
+        "{table}"
+    );
 
     // The same seeds give the same flights: the latent model flies its first trial of each
     // column again through fresh processes, identically.

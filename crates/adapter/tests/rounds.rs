@@ -108,6 +108,8 @@ fn rounds_move_off_the_prior_and_a_flush_resets() {
         header: Header::default(),
         tick: flush_tick,
         phase: Phase::PayloadDetached,
+        confidence: 1.0,
+        evidence: String::new(),
     });
     let message = adapter.message();
     assert_eq!(

@@ -286,6 +286,17 @@ impl Bus {
         TypedSubscriber::declare(&self.session, topic.key(&self.drone), delivery).await
     }
 
+    /// A subscriber to another drone id's key: a device that is on the bus under a name of its
+    /// own (the lab's camera, or the simulator standing in for it beside a bridged drone).
+    pub async fn subscriber_of<T: Message>(
+        &self,
+        drone: &DroneId,
+        topic: Topic<T>,
+        delivery: Delivery,
+    ) -> Result<TypedSubscriber<T>, BusError> {
+        TypedSubscriber::declare(&self.session, topic.key(drone), delivery).await
+    }
+
     /// Leaves the bus: the liveliness token goes, then the session closes.
     pub async fn close(self) {
         if let Some(task) = &self.clock_task {

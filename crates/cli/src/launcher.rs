@@ -460,7 +460,6 @@ fn forward_output(child: &mut Child, prefix: &str, log: &LogSink) {
 mod tests {
     use super::*;
 
-    /// Every deployment in `deploy/` loads, names only nodes that exist, and the Zenoh configs
     /// This package's directory, as cargo gives it when running the test (read at run time: a
     /// test binary reused from a clone at another path would otherwise look in that clone).
     fn manifest_dir() -> std::path::PathBuf {
@@ -469,7 +468,9 @@ mod tests {
             .unwrap_or_else(|| env!("CARGO_MANIFEST_DIR").into())
     }
 
-    /// and mission or scenario files it points at are there.
+    /// Every deployment in `deploy/` loads, names only nodes that exist, and the Zenoh configs
+    /// and mission or scenario files it points at are there; one that flies a mission detects
+    /// its phases.
     #[test]
     fn every_deployment_in_deploy_loads() {
         let deploy = manifest_dir().join("../../deploy");
@@ -505,6 +506,21 @@ mod tests {
                     let on_disk = deploy.join("..").join(file);
                     assert!(on_disk.exists(), "{}: {file} is missing", path.display());
                 }
+            }
+            // A mission's legs end on phase events: something must detect them.
+            let flies_mission = d
+                .nodes
+                .iter()
+                .any(|n| n.program == "skyhook-planner" && n.args.iter().any(|a| a == "--mission"));
+            if flies_mission {
+                assert!(
+                    d.nodes
+                        .iter()
+                        .any(|n| n.program == "skyhook-vision"
+                            && n.args.iter().any(|a| a == "--cargo")),
+                    "{}: flies a mission, but no vision node detects its phases (--cargo)",
+                    path.display()
+                );
             }
             checked += 1;
         }

@@ -130,8 +130,12 @@ pub const CMD_FLIGHT: Topic<FlightCommand> = Topic::new("cmd/flight");
 pub const REFERENCE: Topic<Reference> = Topic::new("reference");
 /// A new reference for the planner, from an operator or a live target.
 pub const REFERENCE_SET: Topic<Reference> = Topic::new("reference/set");
-/// Payload attached / detached / flush events.
+/// Payload attached / detached / flush events, as the deployment decides them (vision's phase
+/// detector, an operator): what the planner's mission and the adapter act on.
 pub const PHASE: Topic<PhaseEvent> = Topic::new("phase");
+/// What the simulator's physics did to the payload (simulated deployments only): the truth
+/// detections are scored against, never acted on.
+pub const SIM_PHASE: Topic<PhaseEvent> = Topic::new("sim/phase");
 /// What the drone reports about itself.
 pub const TELEMETRY: Topic<Telemetry> = Topic::new("telemetry");
 /// The simulator's exact state (simulated deployments only).
@@ -168,6 +172,7 @@ pub const ALL_TOPICS: &[TopicInfo] = &[
     info(PHASE),
     info(TELEMETRY),
     info(SIM_TRUTH),
+    info(SIM_PHASE),
     info(CLOCK),
 ];
 

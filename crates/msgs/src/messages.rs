@@ -410,16 +410,35 @@ pub enum Phase {
     Flush,
 }
 
+/// Longest [`PhaseEvent::evidence`], bytes.
+pub const MAX_PHASE_EVIDENCE_BYTES: usize = 256;
+
+/// A phase change: decided from the camera by vision's phase detector (on `phase`), or the
+/// simulator's own record of what its physics did (on `sim/phase`, for scoring only).
 #[derive(Serialize, Deserialize, Debug, Clone, PartialEq)]
 pub struct PhaseEvent {
     pub header: Header,
+    /// Tick of the frame the change was decided on (a detector), or of the control period
+    /// whose physics it happened in (the simulator).
     pub tick: u64,
     pub phase: Phase,
+    /// How sure the publisher is, 0..=1: the share of the detector's recent frames that show
+    /// the new phase; 1 for the simulator and an operator.
+    pub confidence: f64,
+    /// What the decision rests on, for people and logs: at most
+    /// [`MAX_PHASE_EVIDENCE_BYTES`] bytes of UTF-8.
+    pub evidence: String,
 }
 
 impl Validate for PhaseEvent {
     fn validate(&self) -> Result<(), InvalidField> {
-        Ok(())
+        if !(self.confidence.is_finite() && (0.0..=1.0).contains(&self.confidence)) {
+            return Err(InvalidField::new(
+                "confidence",
+                format!("{} is not within 0..=1", self.confidence),
+            ));
+        }
+        length_within("evidence", self.evidence.len(), 0, MAX_PHASE_EVIDENCE_BYTES)
     }
 }
 

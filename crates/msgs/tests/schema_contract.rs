@@ -324,6 +324,8 @@ fn samples() -> Vec<(&'static str, AnyMessage)> {
                 header: header(8),
                 tick: 11,
                 phase: Phase::PayloadAttached,
+                confidence: 0.75,
+                evidence: "cargo 14 px below the magnet, 11 px from where it rested".into(),
             }),
         ),
         (

@@ -706,11 +706,7 @@ impl Inputs {
                 self.adapter_answering = true;
             }
         }
-        if let Some(phases) = &mut self.phases {
-            while let Some(p) = phases.try_recv() {
-                planner.on_phase(p.message.phase);
-            }
-        }
+        self.drain_phases(planner);
         let mut changed = false;
         while let Some(r) = self.references.try_recv() {
             planner.set_reference(&r.message, tick);
@@ -718,6 +714,23 @@ impl Inputs {
             changed = true;
         }
         changed
+    }
+
+    /// The phase events that have come (vision publishes a frame's before its observation).
+    fn drain_phases(&mut self, planner: &mut Planner) {
+        if let Some(phases) = &mut self.phases {
+            while let Some(p) = phases.try_recv() {
+                let p = p.message;
+                tracing::info!(
+                    tick = p.tick,
+                    phase = ?p.phase,
+                    confidence = p.confidence,
+                    evidence = %p.evidence,
+                    "phase event"
+                );
+                planner.on_phase(p.phase);
+            }
+        }
     }
 
     /// Simulation time: a live target's position for this tick is waited for (at most
@@ -1049,6 +1062,8 @@ async fn run_lockstep(
         let (observation, other_clock) =
             await_observation(&mut states, &mut clock, tick, t_k, deadline).await;
         next_clock = other_clock;
+        // A phase change seen in this tick's frame came before its observation.
+        inputs.drain_phases(&mut planner);
         inputs.await_posterior(&mut planner, io).await?;
         if planner.needs_truth() {
             let truth = inputs.truth_at(t_k, deadline).await;

@@ -18,8 +18,10 @@
 use std::time::Duration;
 
 use anyhow::{bail, Context};
-use skyhook_bus::{Bus, CommandGate, Delivery, Publisher, ResendTimer};
-use skyhook_msgs::keys::{CAMERA_FRAME, CLOCK, CMD_FLIGHT, CMD_VEL, PHASE, SIM_TRUTH, TELEMETRY};
+use skyhook_bus::{unix_time_ns, Bus, CommandGate, Delivery, Publisher, ResendTimer};
+use skyhook_msgs::keys::{
+    CAMERA_FRAME, CLOCK, CMD_FLIGHT, CMD_VEL, SIM_PHASE, SIM_TRUTH, TELEMETRY,
+};
 use skyhook_msgs::*;
 
 use crate::camera::Renderer;
@@ -119,7 +121,7 @@ impl SimNode {
             truth: bus.publisher(SIM_TRUTH).await?,
             telemetry: bus.lossy_publisher(TELEMETRY).await?,
             clock: bus.publisher(CLOCK).await?,
-            phase: bus.publisher(PHASE).await?,
+            phase: bus.publisher(SIM_PHASE).await?,
         };
         let commands = bus.subscriber(CMD_VEL, Delivery::FIFO).await?;
         let flight = bus.subscriber(CMD_FLIGHT, Delivery::FIFO).await?;
@@ -491,30 +493,50 @@ impl SimNode {
             self.gate.clear();
         }
         if let Some(event) = self.world.flight_action(action) {
-            self.publish_events(&[event], tick).await?;
+            self.publish_events(&[(self.world.time_s(), event)], tick)
+                .await?;
         }
         Ok(())
     }
 
-    async fn publish_events(&mut self, events: &[WorldEvent], tick: u64) -> anyhow::Result<()> {
-        for event in events {
-            let phase = match event {
+    /// The world's events on `sim/phase`, stamped with the simulation time of the physics step
+    /// they happened in: the truth that the deployment's own phase detection is scored
+    /// against. No node acts on them.
+    async fn publish_events(
+        &mut self,
+        events: &[(f64, WorldEvent)],
+        tick: u64,
+    ) -> anyhow::Result<()> {
+        for &(time_s, event) in events {
+            let (phase, evidence) = match event {
                 WorldEvent::PayloadAttached(i) => {
-                    tracing::info!(payload = i, "payload attached");
-                    Phase::PayloadAttached
+                    tracing::info!(payload = i, time_s, "payload attached");
+                    (
+                        Phase::PayloadAttached,
+                        format!("payload {i} caught by the magnet"),
+                    )
                 }
                 WorldEvent::PayloadDetached(i) => {
-                    tracing::info!(payload = i, "payload detached");
-                    Phase::PayloadDetached
+                    tracing::info!(payload = i, time_s, "payload detached");
+                    (Phase::PayloadDetached, format!("payload {i} released"))
                 }
+            };
+            let stamp = Stamp {
+                wall_time_ns: unix_time_ns(),
+                sim_time_ns: (time_s * 1e9).round() as u64,
             };
             self.outputs
                 .phase
-                .publish(PhaseEvent {
-                    header: Header::default(),
-                    tick,
-                    phase,
-                })
+                .publish_stamped(
+                    PhaseEvent {
+                        header: Header::default(),
+                        tick,
+                        phase,
+                        confidence: 1.0,
+                        evidence,
+                    },
+                    stamp,
+                )
                 .await?;
         }
         Ok(())

@@ -522,11 +522,14 @@ impl World {
         event
     }
 
-    /// Steps until the clock reaches `t_s`; returns the events on the way.
-    pub fn advance_to(&mut self, t_s: f64) -> Vec<WorldEvent> {
+    /// Steps until the clock reaches `t_s`; returns the events on the way, each with the
+    /// simulation time (seconds) of the step it happened in.
+    pub fn advance_to(&mut self, t_s: f64) -> Vec<(f64, WorldEvent)> {
         let mut events = Vec::new();
         while self.time_s + self.dt_s * 0.5 <= t_s {
-            events.extend(self.step());
+            if let Some(event) = self.step() {
+                events.push((self.time_s, event));
+            }
         }
         events
     }

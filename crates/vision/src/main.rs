@@ -4,7 +4,7 @@ use anyhow::Context;
 use clap::Parser;
 use skyhook_bus::{init_tracing, shutdown_signal, Bus, BusArgs, ClockRole};
 use skyhook_vision::gating::GatingConfig;
-use skyhook_vision::node::VisionOptions;
+use skyhook_vision::node::{CargoConfig, CargoWatch, VisionOptions};
 use skyhook_vision::source::SourceSpec;
 use skyhook_vision::tracker::{Tracker, TrackerConfig};
 
@@ -18,8 +18,14 @@ struct Args {
     /// Tracker settings (TOML: colour_ranges, blur_px, open_px, min_area_px2, max_area_px2).
     #[arg(long)]
     tracker: Option<std::path::PathBuf>,
-    /// Frame source: bus (skyhook/<drone>/camera/frame), device:N, file:PATH or url:URL
-    /// (e.g. url:udp://0.0.0.0:11111 for the Tello's own camera).
+    /// Also track a cargo of another colour and publish pick-ups and releases on
+    /// skyhook/<drone>/phase (TOML: a [tracker] table as --tracker's, and an optional
+    /// [detector] table; e.g. deploy/vision/cargo-green.toml).
+    #[arg(long)]
+    cargo: Option<std::path::PathBuf>,
+    /// Frame source: bus (skyhook/<drone>/camera/frame), bus:CAMERA (skyhook/<CAMERA>/camera/frame:
+    /// a camera on the bus under an id of its own), device:N, file:PATH or url:URL (e.g.
+    /// url:udp://0.0.0.0:11111 for the Tello's own camera).
     #[arg(long, default_value = "bus")]
     source: SourceSpec,
     /// Consistent frames (strictly more than this) before a track is trusted.
@@ -57,6 +63,16 @@ async fn main() -> anyhow::Result<()> {
         "--jump-gate-px must be positive"
     );
     let tracker = Tracker::new(config)?;
+    let cargo = match &args.cargo {
+        Some(path) => {
+            let text = std::fs::read_to_string(path)
+                .with_context(|| format!("reading {}", path.display()))?;
+            let config: CargoConfig = toml::from_str(&text)
+                .with_context(|| format!("parsing cargo settings {}", path.display()))?;
+            Some(CargoWatch::new(config).with_context(|| path.display().to_string())?)
+        }
+        None => None,
+    };
     let options = VisionOptions {
         source: args.source,
         gating: GatingConfig {
@@ -70,5 +86,5 @@ async fn main() -> anyhow::Result<()> {
     let bus = Bus::open(&args.bus, "vision", ClockRole::Follower)
         .await
         .context("joining the bus")?;
-    skyhook_vision::node::run(bus, tracker, options, shutdown_signal()).await
+    skyhook_vision::node::run(bus, tracker, cargo, options, shutdown_signal()).await
 }

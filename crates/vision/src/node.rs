@@ -3,13 +3,14 @@
 use anyhow::Context;
 use opencv::core::Mat;
 use skyhook_bus::{Bus, Delivery};
-use skyhook_msgs::keys::{CAMERA_DEBUG, CAMERA_FRAME, STATE};
-use skyhook_msgs::{CameraFrame, Header, PayloadObservation, PayloadState};
+use skyhook_msgs::keys::{CAMERA_DEBUG, CAMERA_FRAME, PHASE, STATE};
+use skyhook_msgs::{CameraFrame, Header, PayloadObservation, PayloadState, PhaseEvent};
 
 use crate::annotate::annotate;
 use crate::gating::{Gated, GatingConfig, StableTrack};
+use crate::phase::{FrameBlobs, PhaseDetector, PhaseDetectorConfig};
 use crate::source::{CaptureSource, SourceError, SourceSpec};
-use crate::tracker::{Blob, TrackError, Tracker};
+use crate::tracker::{Blob, TrackError, Tracker, TrackerConfig};
 use skyhook_frames::mat_to_frame;
 
 /// An OpenCV copy of a bus frame, as the tracker takes it.
@@ -98,14 +99,101 @@ impl Pipeline {
     }
 }
 
-/// Tracks every frame of the source until `shutdown`.
+/// The cargo's tracker and the phase detector that watches it beside the magnet; from a
+/// TOML file with a `[tracker]` table (as `--tracker`'s) and a `[detector]` table
+/// ([`PhaseDetectorConfig`]).
+#[derive(Debug, Clone, PartialEq, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CargoConfig {
+    pub tracker: TrackerConfig,
+    #[serde(default)]
+    pub detector: PhaseDetectorConfig,
+}
+
+/// Detects pick-ups and releases from the magnet's and the cargo's blobs.
+pub struct CargoWatch {
+    tracker: Tracker,
+    detector: PhaseDetector,
+    untrackable: u64,
+}
+
+impl CargoWatch {
+    pub fn new(config: CargoConfig) -> anyhow::Result<Self> {
+        config
+            .detector
+            .validate()
+            .map_err(|e| anyhow::anyhow!("cargo detector settings: {e}"))?;
+        Ok(Self {
+            tracker: Tracker::new(config.tracker)?,
+            detector: PhaseDetector::new(config.detector),
+            untrackable: 0,
+        })
+    }
+
+    /// The phase event `frame` completes, if any; `magnet` is the tracker that has just
+    /// looked at the frame, `gated` the magnet's track this frame.
+    pub fn watch(
+        &mut self,
+        frame: &CameraFrame,
+        mat: Result<&Mat, &TrackError>,
+        magnet: &Tracker,
+        gated: &Gated,
+    ) -> Option<PhaseEvent> {
+        let cargo = match mat.map(|m| self.tracker.detect_after(magnet, m)) {
+            Ok(Ok(blob)) => blob,
+            // The frame itself could not be read: the magnet's pipeline has said so already.
+            Err(_) => return None,
+            Ok(Err(e)) => {
+                self.untrackable += 1;
+                if self.untrackable % 100 == 1 {
+                    tracing::warn!(frame = frame.header.seq, "cannot track the cargo: {e}");
+                }
+                return None;
+            }
+        };
+        let magnet = match gated {
+            Gated::Tracked(b) => Some(*b),
+            Gated::Held(_) | Gated::Invalid => None,
+        };
+        let detection = self.detector.update(&FrameBlobs {
+            magnet,
+            cargo,
+            image_width_px: f64::from(frame.width),
+            image_height_px: f64::from(frame.height),
+        })?;
+        tracing::info!(
+            tick = frame.tick,
+            frame = frame.header.seq,
+            phase = ?detection.phase,
+            confidence = detection.confidence,
+            "{}",
+            detection.evidence
+        );
+        Some(PhaseEvent {
+            header: Header::default(),
+            tick: frame.tick,
+            phase: detection.phase,
+            confidence: detection.confidence,
+            evidence: detection.evidence,
+        })
+    }
+}
+
+/// Tracks every frame of the source until `shutdown`; with `cargo`, also decides from each
+/// frame whether the magnet holds the cargo, and publishes each change on `phase` before the
+/// frame's observation (so a subscriber that has a frame's observation has its phase event).
 pub async fn run(
     bus: Bus,
     tracker: Tracker,
+    mut cargo: Option<CargoWatch>,
     options: VisionOptions,
     shutdown: impl std::future::Future<Output = ()>,
 ) -> anyhow::Result<()> {
     let state = bus.publisher(STATE).await?;
+    let phase = match cargo {
+        Some(_) => Some(bus.publisher(PHASE).await?),
+        None => None,
+    };
     let debug = if options.debug_frames {
         Some(bus.lossy_publisher(CAMERA_DEBUG).await?)
     } else {
@@ -122,6 +210,14 @@ pub async fn run(
                 bus.subscriber(CAMERA_FRAME, Delivery::Fifo { capacity: 64 })
                     .await
                     .context("subscribing to camera frames")?,
+            );
+            None
+        }
+        SourceSpec::BusOf(camera) => {
+            bus_frames = Some(
+                bus.subscriber_of(camera, CAMERA_FRAME, Delivery::Fifo { capacity: 64 })
+                    .await
+                    .with_context(|| format!("subscribing to {camera}'s camera frames"))?,
             );
             None
         }
@@ -193,6 +289,11 @@ pub async fn run(
                     untrackable,
                     "cannot track this frame: {e}"
                 );
+            }
+        }
+        if let (Some(watch), Some(phase)) = (cargo.as_mut(), phase.as_ref()) {
+            if let Some(event) = watch.watch(&frame, mat.as_ref(), &pipeline.tracker, &gated) {
+                phase.publish_stamped(event, made_now()).await?;
             }
         }
         last = Some((frame.header.stamp, observation.clone()));

@@ -13,6 +13,9 @@ use opencv::videoio::{self, VideoCapture};
 pub enum SourceSpec {
     /// `skyhook/<drone>/camera/frame`.
     Bus,
+    /// `bus:OTHER`: `skyhook/<OTHER>/camera/frame`, a camera on the bus under a drone id of its
+    /// own (the simulator standing in for the lab's webcam beside a bridged drone).
+    BusOf(skyhook_msgs::DroneId),
     /// `device:N`: a V4L2 camera.
     Device(i32),
     /// `file:PATH`: a video file; the node stops at its end.
@@ -27,10 +30,14 @@ impl FromStr for SourceSpec {
         if s == "bus" {
             return Ok(SourceSpec::Bus);
         }
-        let (kind, rest) = s
-            .split_once(':')
-            .ok_or_else(|| format!("source `{s}`: expected bus, device:N, file:PATH or url:URL"))?;
+        let (kind, rest) = s.split_once(':').ok_or_else(|| {
+            format!("source `{s}`: expected bus, bus:DRONE, device:N, file:PATH or url:URL")
+        })?;
         match kind {
+            "bus" => rest
+                .parse()
+                .map(SourceSpec::BusOf)
+                .map_err(|e| format!("source `{s}`: {e}")),
             "device" => rest
                 .parse()
                 .map(SourceSpec::Device)
@@ -38,7 +45,7 @@ impl FromStr for SourceSpec {
             "file" if !rest.is_empty() => Ok(SourceSpec::File(rest.to_owned())),
             "url" if !rest.is_empty() => Ok(SourceSpec::Url(rest.to_owned())),
             _ => Err(format!(
-                "source `{s}`: expected bus, device:N, file:PATH or url:URL"
+                "source `{s}`: expected bus, bus:DRONE, device:N, file:PATH or url:URL"
             )),
         }
     }
@@ -106,7 +113,9 @@ impl CaptureSource {
             SourceSpec::Device(i) => VideoCapture::new(*i, videoio::CAP_ANY)?,
             SourceSpec::File(path) => VideoCapture::from_file(path, videoio::CAP_ANY)?,
             SourceSpec::Url(url) => VideoCapture::from_file(url, videoio::CAP_FFMPEG)?,
-            SourceSpec::Bus => return Err(SourceError::CannotOpen(self.spec.clone())),
+            SourceSpec::Bus | SourceSpec::BusOf(_) => {
+                return Err(SourceError::CannotOpen(self.spec.clone()))
+            }
         };
         if capture.is_opened()? {
             Ok(capture)
@@ -170,6 +179,14 @@ mod tests {
     #[test]
     fn source_specs_parse_and_bad_ones_say_what_is_expected() {
         assert_eq!("bus".parse(), Ok(SourceSpec::Bus));
+        assert_eq!(
+            "bus:lab-camera".parse(),
+            Ok(SourceSpec::BusOf(
+                skyhook_msgs::DroneId::new("lab-camera").unwrap()
+            ))
+        );
+        let e = "bus:Lab".parse::<SourceSpec>().unwrap_err();
+        assert!(e.contains("lowercase"), "{e}");
         assert_eq!("device:0".parse(), Ok(SourceSpec::Device(0)));
         assert_eq!(
             "file:/tmp/a.avi".parse(),

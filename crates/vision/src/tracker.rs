@@ -110,6 +110,27 @@ impl Tracker {
         let k = self.config.blur_px.max(1) | 1;
         imgproc::gaussian_blur_def(bgr, &mut self.blurred, Size::new(k, k), 0.0)?;
         imgproc::cvt_color_def(&self.blurred, &mut self.hsv, imgproc::COLOR_BGR2HSV)?;
+        let hsv = std::mem::take(&mut self.hsv);
+        let found = self.find_in_hsv(&hsv);
+        self.hsv = hsv;
+        found
+    }
+
+    /// As [`Tracker::detect`] on the frame `primary` has just detected in, reusing its blurred
+    /// HSV image when both blur alike (a second colour in the same frame then costs its mask
+    /// and contours only).
+    pub fn detect_after(&mut self, primary: &Tracker, bgr: &Mat) -> Result<Option<Blob>, TrackError> {
+        let shared = primary.config.blur_px.max(1) | 1 == self.config.blur_px.max(1) | 1
+            && !primary.hsv.empty()
+            && primary.hsv.size()? == bgr.size()?;
+        if shared {
+            self.find_in_hsv(&primary.hsv)
+        } else {
+            self.detect(bgr)
+        }
+    }
+
+    fn find_in_hsv(&mut self, hsv: &Mat) -> Result<Option<Blob>, TrackError> {
         for (i, band) in self.config.colour_ranges.iter().enumerate() {
             let lo = Scalar::new(
                 band.low[0].into(),
@@ -124,9 +145,9 @@ impl Tracker {
                 0.0,
             );
             if i == 0 {
-                core::in_range(&self.hsv, &lo, &hi, &mut self.mask)?;
+                core::in_range(hsv, &lo, &hi, &mut self.mask)?;
             } else {
-                core::in_range(&self.hsv, &lo, &hi, &mut self.band)?;
+                core::in_range(hsv, &lo, &hi, &mut self.band)?;
                 let mut union = Mat::default();
                 core::bitwise_or_def(&self.mask, &self.band, &mut union)?;
                 self.mask = union;

@@ -10,7 +10,9 @@ use std::time::{Duration, Instant};
 use anyhow::Context;
 use serde::{Deserialize, Serialize};
 use skyhook_bus::{Bus, BusArgs, ClockMode, ClockRole, Delivery};
-use skyhook_msgs::keys::{CLOCK, POSTERIOR, REFERENCE_SET, SIM_TRUTH, TRANSITION};
+use skyhook_msgs::keys::{
+    CLOCK, PHASE, POSTERIOR, REFERENCE_SET, SIM_PHASE, SIM_TRUTH, TRANSITION,
+};
 use skyhook_msgs::{DroneId, PayloadState, Reference};
 use skyhook_planner::reference::{PathShape, ReferenceFollower};
 
@@ -199,6 +201,36 @@ pub struct TruthSample {
     pub body_position_m: [f64; 3],
 }
 
+/// One phase event as a flight record keeps it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PhaseMark {
+    pub tick: u64,
+    /// `attached`, `detached` or `flush`.
+    pub phase: String,
+    /// When: the frame it was decided on (a detection), the physics step (the truth).
+    pub sim_time_s: f64,
+    pub confidence: f64,
+    pub evidence: String,
+}
+
+impl PhaseMark {
+    pub fn of(p: &skyhook_msgs::PhaseEvent) -> Self {
+        use skyhook_msgs::Phase;
+        Self {
+            tick: p.tick,
+            phase: match p.phase {
+                Phase::PayloadAttached => "attached",
+                Phase::PayloadDetached => "detached",
+                Phase::Flush => "flush",
+            }
+            .into(),
+            sim_time_s: p.header.stamp.sim_time_ns as f64 * 1e-9,
+            confidence: p.confidence,
+            evidence: p.evidence.clone(),
+        }
+    }
+}
+
 /// Everything kept from a flight.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct FlightRecord {
@@ -226,9 +258,17 @@ pub struct FlightRecord {
     /// mission); empty otherwise, the goals then follow from `waypoints`.
     #[serde(default)]
     pub goals: BTreeMap<u64, PayloadState>,
-    /// Ticks at which the task changed phase (pick-up, release), with what happened.
+    /// Ticks at which the task changed phase (pick-up, release) as the deployment detected
+    /// it (vision's phase detector, on `phase`), with what happened.
     #[serde(default)]
     pub phases: Vec<(u64, String)>,
+    /// The phase events the deployment acted on (`phase`), in full.
+    #[serde(default)]
+    pub detected_phases: Vec<PhaseMark>,
+    /// What the simulator's physics did (`sim/phase`): the truth the detections are scored
+    /// against.
+    #[serde(default)]
+    pub true_phases: Vec<PhaseMark>,
     /// A mission's legs as the planner announced them.
     #[serde(default)]
     pub legs: Vec<LegFlown>,
@@ -253,7 +293,21 @@ impl FlightRecord {
             time_indexed_from_zero: matches!(spec.course, Course::MovingTarget { .. }),
             goals: BTreeMap::new(),
             phases: Vec::new(),
+            detected_phases: Vec::new(),
+            true_phases: Vec::new(),
             legs: Vec::new(),
+        }
+    }
+
+    /// Keeps a phase event: one the deployment detected (`phase`), or the simulator's truth
+    /// (`sim/phase`).
+    pub fn take_phase(&mut self, p: &skyhook_msgs::PhaseEvent, detected: bool) {
+        let mark = PhaseMark::of(p);
+        if detected {
+            self.phases.push((p.tick, mark.phase.clone()));
+            self.detected_phases.push(mark);
+        } else {
+            self.true_phases.push(mark);
         }
     }
 
@@ -319,6 +373,9 @@ fn node(name: &str, program: &str, args: Vec<String>) -> NodeSpec {
 }
 
 /// The nodes of `spec`'s flight; the sim stops after `ticks` control ticks.
+/// The cargo tracker and phase detector every flight's vision runs, as this binary was built.
+pub const CARGO_CONFIG_TEXT: &str = include_str!("../../../../deploy/vision/cargo-green.toml");
+
 fn deployment(
     spec: &FlightSpec,
     drone: &str,
@@ -410,6 +467,11 @@ fn deployment(
     if let (Some(cem), true) = (&spec.cem, spec.method != Method::Pid) {
         planner.extend(["--cem".into(), cem.display().to_string()]);
     }
+    // Every flight watches for a cargo as the pick-up deployment does: on the paths, where
+    // no pick-up happens, any phase event is a false detection.
+    let cargo_file = spec.log.with_extension("cargo.toml");
+    std::fs::write(&cargo_file, CARGO_CONFIG_TEXT)
+        .with_context(|| format!("writing {}", cargo_file.display()))?;
     let mut sim = vec![
         "--seed".into(),
         seed.clone(),
@@ -425,7 +487,11 @@ fn deployment(
     }
     let mut nodes = vec![
         node("sim", "skyhook-sim", sim),
-        node("vision", "skyhook-vision", vec![]),
+        node(
+            "vision",
+            "skyhook-vision",
+            vec!["--cargo".into(), cargo_file.display().to_string()],
+        ),
         node("planner", "skyhook-planner", planner),
     ];
     if spec.method.adapts() && spec.sabotage != Some(Sabotage::AdapterDead) {
@@ -537,6 +603,12 @@ pub async fn fly(spec: &FlightSpec, drone: &str) -> anyhow::Result<FlightRecord>
     let mut clock = bus
         .subscriber(CLOCK, Delivery::Fifo { capacity: 4096 })
         .await?;
+    let mut phases = bus
+        .subscriber(PHASE, Delivery::Fifo { capacity: 64 })
+        .await?;
+    let mut true_phases = bus
+        .subscriber(SIM_PHASE, Delivery::Fifo { capacity: 64 })
+        .await?;
     let target = bus.publisher(REFERENCE_SET).await?;
     let path_len = spec.course.waypoints().len() as u64;
     // Lead-in, one lap, and the tick that closes the last transition.
@@ -603,6 +675,8 @@ pub async fn fly(spec: &FlightSpec, drone: &str) -> anyhow::Result<FlightRecord>
                         .await?;
                 }
                 Some(p) = posteriors.recv() => record.take_posterior(&p.message),
+                Some(p) = phases.recv() => record.take_phase(&p.message, true),
+                Some(p) = true_phases.recv() => record.take_phase(&p.message, false),
                 Some(g) = truths.recv() => {
                     if !record.take_truth(&g.message, last_tick) {
                         return Ok(());

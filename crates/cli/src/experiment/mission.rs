@@ -13,14 +13,15 @@ use std::time::{Duration, Instant};
 use anyhow::Context;
 use serde::Serialize;
 use skyhook_bus::Delivery;
-use skyhook_msgs::keys::{PHASE, POSTERIOR, REFERENCE, SIM_TRUTH, TRANSITION};
-use skyhook_msgs::{PayloadState, Phase};
+use skyhook_msgs::keys::{PHASE, POSTERIOR, REFERENCE, SIM_PHASE, SIM_TRUTH, TRANSITION};
+use skyhook_msgs::PayloadState;
 use skyhook_planner::reference::ReferenceFollower;
 use skyhook_sim::scenario::Scenario;
 use skyhook_sim::Vec3;
 
+use super::detection::DetectionScore;
 use super::flight::{FlightRecord, FlightSession, FlightSpec, SILENCE_LIMIT};
-use super::report::pixel_distance;
+use super::report::{pixel_distance, IMAGE_HEIGHT_PX, IMAGE_WIDTH_PX};
 
 /// The scenario of the task.
 pub const PICKUP_SCENARIO: &str = "deploy/scenarios/pickup.toml";
@@ -220,6 +221,8 @@ pub enum TaskOutcome {
     NeverStarted,
     /// The magnet never caught the payload.
     MissedPickup,
+    /// The magnet caught the payload, but the deployment never saw it: the approach timed out.
+    PickupUndetected,
     /// Carried, but the goal was never reached: not released.
     MissedGoal,
     /// The magnet left the camera's view.
@@ -234,6 +237,7 @@ impl TaskOutcome {
             TaskOutcome::Delivered => "delivered",
             TaskOutcome::NeverStarted => "never reached the start",
             TaskOutcome::MissedPickup => "missed the pick-up",
+            TaskOutcome::PickupUndetected => "picked up unseen",
             TaskOutcome::MissedGoal => "never reached the goal",
             TaskOutcome::LeftView => "left the view",
             TaskOutcome::Unfinished => "ran out of time",
@@ -241,26 +245,32 @@ impl TaskOutcome {
     }
 }
 
-/// The tick a phase event was seen at, by name.
-fn phase_tick(record: &FlightRecord, what: &str) -> Option<u64> {
+/// The tick of the simulator's first `what` event (`attached`, `detached`): what really
+/// happened, whatever the deployment saw.
+fn true_tick(record: &FlightRecord, what: &str) -> Option<u64> {
     record
-        .phases
+        .true_phases
         .iter()
-        .find(|(_, name)| name == what)
-        .map(|(t, _)| *t)
+        .find(|p| p.phase == what)
+        .map(|p| p.tick)
 }
 
 pub fn outcome(record: &FlightRecord, legs: &[LegFlown]) -> TaskOutcome {
     let last = legs.last().map(|l| l.name.as_str()).unwrap_or("");
+    let aborted_in = legs
+        .iter()
+        .rev()
+        .map(|l| l.name.as_str())
+        .find(|n| !n.ends_with("/aborted") && !n.ends_with("/complete"));
     if record.left_view_at.is_some() {
         TaskOutcome::LeftView
     } else if last == "pickup/complete" {
         TaskOutcome::Delivered
     } else if last == "pickup/aborted" {
-        if phase_tick(record, "attached").is_none() {
-            TaskOutcome::MissedPickup
-        } else {
-            TaskOutcome::MissedGoal
+        match (aborted_in, true_tick(record, "attached")) {
+            (Some("pickup/approach"), Some(_)) => TaskOutcome::PickupUndetected,
+            (_, None) => TaskOutcome::MissedPickup,
+            _ => TaskOutcome::MissedGoal,
         }
     } else if record.started_at.is_none() {
         TaskOutcome::NeverStarted
@@ -324,6 +334,9 @@ pub async fn fly(
     let mut phases = bus
         .subscriber(PHASE, Delivery::Fifo { capacity: 64 })
         .await?;
+    let mut true_phases = bus
+        .subscriber(SIM_PHASE, Delivery::Fifo { capacity: 64 })
+        .await?;
     let mut references = bus
         .subscriber(REFERENCE, Delivery::Fifo { capacity: 64 })
         .await?;
@@ -375,15 +388,8 @@ pub async fn fly(
                         return Ok(());
                     }
                 }
-                Some(p) = phases.recv() => {
-                    let p = p.message;
-                    let name = match p.phase {
-                        Phase::PayloadAttached => "attached",
-                        Phase::PayloadDetached => "detached",
-                        _ => "phase",
-                    };
-                    record.phases.push((p.tick, name.into()));
-                }
+                Some(p) = phases.recv() => record.take_phase(&p.message, true),
+                Some(p) = true_phases.recv() => record.take_phase(&p.message, false),
                 Some(p) = posteriors.recv() => record.take_posterior(&p.message),
                 Some(g) = truths.recv() => {
                     if !record.take_truth(&g.message, budget) {
@@ -409,7 +415,8 @@ pub async fn fly(
     Ok(record)
 }
 
-/// One task's figures of merit.
+/// One task's figures of merit. What happened to the payload is the simulator's truth
+/// (`sim/phase`); what the deployment saw of it is scored in `detection`.
 #[derive(Debug, Clone, Serialize)]
 pub struct TaskScore {
     pub outcome: TaskOutcome,
@@ -417,28 +424,53 @@ pub struct TaskScore {
     pub pickup_s: Option<f64>,
     /// Distance from the magnet to the release point when it let go, metres.
     pub release_error_m: Option<f64>,
+    /// Released with the magnet's image at the goal by the authors' rule for reaching a
+    /// waypoint (the carry leg's end condition).
+    pub released_at_goal: bool,
+    /// The return leg flown to its end, the magnet in view all along.
+    pub returned: bool,
     /// Mean pixel tracking error of each leg (approach from its start).
     pub leg_errors_px: Vec<(String, f64)>,
+    pub detection: DetectionScore,
 }
 
 pub fn score(record: &FlightRecord, task: &PickupTask) -> TaskScore {
     let outcome = outcome(record, &record.legs);
-    let attached = phase_tick(record, "attached");
-    let detached = phase_tick(record, "detached");
+    let attached = true_tick(record, "attached");
+    let detached = true_tick(record, "detached");
     let pickup_s = match (record.started_at, attached) {
         (Some(s), Some(a)) => Some(a.saturating_sub(s) as f64 / RATE_HZ),
         _ => None,
     };
-    let release_error_m = detached.and_then(|t| {
-        let at = record.truth.get(&t)?.body_position_m;
+    let released = detached.and_then(|t| record.truth.get(&t));
+    let release_error_m = released.map(|at| {
         let goal = task.release_point_m;
-        Some(
-            (0..3)
-                .map(|i| (at[i] - goal[i]).powi(2))
-                .sum::<f64>()
-                .sqrt(),
-        )
+        (0..3)
+            .map(|i| (at.body_position_m[i] - goal[i]).powi(2))
+            .sum::<f64>()
+            .sqrt()
     });
+    let goal = task
+        .legs
+        .iter()
+        .find(|l| l.then == Some("release"))
+        .and_then(|l| l.waypoints.last());
+    let released_at_goal = match (released, goal) {
+        (Some(at), Some(goal)) => {
+            let image = PayloadState {
+                u_frac: at.u_px / IMAGE_WIDTH_PX,
+                v_frac: at.v_px / IMAGE_HEIGHT_PX,
+                area_frac: at.area_px2 / (IMAGE_WIDTH_PX * IMAGE_HEIGHT_PX),
+            };
+            skyhook_planner::reference::reached(&image, goal)
+        }
+        _ => false,
+    };
+    let returned = record.left_view_at.is_none()
+        && record
+            .legs
+            .last()
+            .is_some_and(|l| l.name == "pickup/complete");
     let mut leg_errors_px = Vec::new();
     let starts: Vec<(String, u64)> = record
         .legs
@@ -471,7 +503,10 @@ pub fn score(record: &FlightRecord, task: &PickupTask) -> TaskScore {
         outcome,
         pickup_s,
         release_error_m,
+        released_at_goal,
+        returned,
         leg_errors_px,
+        detection: DetectionScore::of(record),
     }
 }
 

@@ -6,6 +6,7 @@
 //! drawn ([`figures`]). Everything lands in the output directory: the data, the checkpoints,
 //! each flight's record (JSON) and node logs, `table.md`, `table.json` and the PNGs.
 
+pub mod detection;
 pub mod figures;
 pub mod flight;
 pub mod mission;
@@ -481,6 +482,64 @@ pub async fn run(command: ExperimentCommand) -> anyhow::Result<()> {
 
 use mission::PICKUP_CABLE_M;
 
+/// The detection table of a pick-up run: per method, each phase's events, latency p50 and
+/// p95, misses, and the false detections.
+fn detection_markdown(methods: &[(Method, &[mission::TaskScore])]) -> String {
+    let ms = |v: Option<f64>| v.map_or("–".into(), |v| format!("{:.0}", v * 1e3));
+    let mut text = String::from(
+        "\n### Phase detection (vision's detector against the simulator's truth)\n\n\
+         | method | attaches detected | attach latency p50 / p95 (ms) | releases detected \
+         | release latency p50 / p95 (ms) | false detections |\n|---|---|---|---|---|---|\n",
+    );
+    let mut all: Vec<f64> = Vec::new();
+    let mut total_missed = 0;
+    let mut total_false = 0;
+    for (method, scores) in methods {
+        let mut cells = Vec::new();
+        for phase in ["attached", "detached"] {
+            let latencies: Vec<f64> = scores
+                .iter()
+                .flat_map(|s| s.detection.latencies_of(phase).collect::<Vec<_>>())
+                .collect();
+            let missed: usize = scores
+                .iter()
+                .map(|s| {
+                    s.detection
+                        .missed
+                        .iter()
+                        .filter(|m| m.phase == phase)
+                        .count()
+                })
+                .sum();
+            total_missed += missed;
+            all.extend(&latencies);
+            cells.push(format!("{}/{}", latencies.len(), latencies.len() + missed));
+            cells.push(format!(
+                "{} / {}",
+                ms(detection::quantile(&latencies, 0.5)),
+                ms(detection::quantile(&latencies, 0.95))
+            ));
+        }
+        let false_detections: usize = scores
+            .iter()
+            .map(|s| s.detection.false_detections.len())
+            .sum();
+        total_false += false_detections;
+        text += &format!(
+            "| {} | {} | {false_detections} |\n",
+            method.label(),
+            cells.join(" | ")
+        );
+    }
+    text += &format!(
+        "\nEvery attach and release: {} detected, {total_missed} missed, latency p95 {} ms \
+         (issue 20 asks for all within 500 ms); {total_false} false detections.\n",
+        all.len(),
+        ms(detection::quantile(&all, 0.95)),
+    );
+    text
+}
+
 async fn run_magnetic(args: &RunArgs) -> anyhow::Result<()> {
     use mission::{PickupTask, TaskOutcome, TaskScore};
     let started = Instant::now();
@@ -569,10 +628,13 @@ async fn run_magnetic(args: &RunArgs) -> anyhow::Result<()> {
         None => "–".into(),
     };
     let mut markdown = format!(
-        "## {}\n\n{} trials per method, {} cm cable, seeds {}..{}.\n\n\
-         | method | delivered | picked up | pick-up time (s) | release error (cm) \
+        "## {}\n\n{} trials per method, {} cm cable, seeds {}..{}. The mission's legs end and \
+         the adapter flushes on the phases vision detects; the simulator's own events \
+         (`sim/phase`) only score them.\n\n\
+         | method | delivered | picked up | released at the goal | returned \
+         | pick-up time (s) | release error (cm) \
          | approach (px) | carry (px) | return (px) | failures |\n\
-         |---|---|---|---|---|---|---|---|---|\n",
+         |---|---|---|---|---|---|---|---|---|---|---|\n",
         plan.title,
         plan.trials,
         cm(PICKUP_CABLE_M),
@@ -585,6 +647,8 @@ async fn run_magnetic(args: &RunArgs) -> anyhow::Result<()> {
         trials: usize,
         delivered: usize,
         picked_up: usize,
+        released_at_goal: usize,
+        returned: usize,
         scores: Vec<TaskScore>,
     }
     let mut rows = Vec::new();
@@ -600,6 +664,8 @@ async fn run_magnetic(args: &RunArgs) -> anyhow::Result<()> {
             .filter(|s| s.outcome == TaskOutcome::Delivered)
             .count();
         let picked_up = mine.iter().filter(|s| s.pickup_s.is_some()).count();
+        let released_at_goal = mine.iter().filter(|s| s.released_at_goal).count();
+        let returned = mine.iter().filter(|s| s.returned).count();
         let leg = |name: &str| {
             mean(
                 mine.iter()
@@ -617,8 +683,11 @@ async fn run_magnetic(args: &RunArgs) -> anyhow::Result<()> {
             .collect::<Vec<_>>()
             .join(", ");
         markdown += &format!(
-            "| {} | {delivered}/{} | {picked_up}/{} | {} | {} | {} | {} | {} | {} |\n",
+            "| {} | {delivered}/{} | {picked_up}/{} | {released_at_goal}/{} | {returned}/{} \
+             | {} | {} | {} | {} | {} | {} |\n",
             method.label(),
+            mine.len(),
+            mine.len(),
             mine.len(),
             mine.len(),
             fmt(mean(mine.iter().filter_map(|s| s.pickup_s).collect()), 1.0),
@@ -640,14 +709,28 @@ async fn run_magnetic(args: &RunArgs) -> anyhow::Result<()> {
             trials: mine.len(),
             delivered,
             picked_up,
+            released_at_goal,
+            returned,
             scores: mine.into_iter().cloned().collect(),
         });
     }
+    markdown += &detection_markdown(
+        &rows
+            .iter()
+            .map(|r| (r.method, &r.scores[..]))
+            .collect::<Vec<_>>(),
+    );
     markdown += "\nDelivered: picked up, carried to the goal, released there (the planner's leg \
                  ends when the magnet's image reaches the goal by the authors' rule) and flown \
-                 back, never leaving the view. Release error: the magnet's distance from the \
-                 release point when it let go. Leg errors: mean pixel distance to the goal of the \
-                 tick before, over the trials that flew the leg.\n";
+                 back, never leaving the view. Picked up, released at the goal (the magnet's \
+                 true image within the authors' rule of the goal when the payload came off) and \
+                 returned (the return leg flown to its end in view) are the simulator's truth. \
+                 Release error: the magnet's distance from the release point when it let go. Leg \
+                 errors: mean pixel distance to the goal of the tick before, over the trials \
+                 that flew the leg. Detection latency: from the physics step of the event to the \
+                 frame vision decided on (its capture latency included); missed: true events \
+                 never detected before the flight ended; false: detections with no event behind \
+                 them.\n";
     println!("\n{markdown}");
 
     // Figures: each method's first delivered flight (or its first), the latent method's
@@ -873,11 +956,46 @@ async fn run_table(which: TableKind, args: &RunArgs) -> anyhow::Result<()> {
     if !posteriors_md.is_empty() {
         claims_md += &format!("\nThe posteriors the flights ended with:\n\n{posteriors_md}");
     }
+    // Every flight's vision watches for a cargo as the pick-up deployment does; on these
+    // paths no pick-up happens, so every phase event is false.
+    let false_phases: Vec<String> = records
+        .iter()
+        .flat_map(|r| {
+            r.detected_phases.iter().map(move |p| {
+                format!(
+                    "{} {} seed {} tick {}: {} ({})",
+                    r.method.name(),
+                    r.path,
+                    r.seed,
+                    p.tick,
+                    p.phase,
+                    p.evidence
+                )
+            })
+        })
+        .collect();
+    claims_md += &format!(
+        "\nPhase detection (vision's cargo detector, on in every flight; no pick-up happens \
+         here): {} false detections over {} flights{}\n",
+        false_phases.len(),
+        records.len(),
+        if false_phases.is_empty() {
+            String::new()
+        } else {
+            format!(": {}", false_phases.join("; "))
+        }
+    );
+    if plan.latent_checks.is_some() && !false_phases.is_empty() {
+        claim_failures.push(format!(
+            "{} false phase detections on the paths",
+            false_phases.len()
+        ));
+    }
     if plan.latent_checks.is_some() {
         claims_md += &format!(
             "\nThe quick check's verdict (the orderings above that are part of it, the latent \
              posteriors separated by more than {} pooled posterior σ with σ below {}, at most \
-             {} failed latent trial per cell): {}\n",
+             {} failed latent trial per cell, no phase detected): {}\n",
             report::MIN_SEPARATION_STD,
             report::MAX_ADAPTED_POSTERIOR_STD,
             plan.latent_checks.unwrap_or(0),

@@ -744,6 +744,8 @@ mod tests {
             time_indexed_from_zero: false,
             goals: BTreeMap::new(),
             phases: Vec::new(),
+            detected_phases: Vec::new(),
+            true_phases: Vec::new(),
             legs: Vec::new(),
         }
     }
