@@ -119,7 +119,11 @@ impl Tracker {
     /// As [`Tracker::detect`] on the frame `primary` has just detected in, reusing its blurred
     /// HSV image when both blur alike (a second colour in the same frame then costs its mask
     /// and contours only).
-    pub fn detect_after(&mut self, primary: &Tracker, bgr: &Mat) -> Result<Option<Blob>, TrackError> {
+    pub fn detect_after(
+        &mut self,
+        primary: &Tracker,
+        bgr: &Mat,
+    ) -> Result<Option<Blob>, TrackError> {
         let shared = primary.config.blur_px.max(1) | 1 == self.config.blur_px.max(1) | 1
             && !primary.hsv.empty()
             && primary.hsv.size()? == bgr.size()?;

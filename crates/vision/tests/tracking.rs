@@ -352,3 +352,42 @@ fn realistic_lab_frames_are_tracked_and_the_tracker_noise_is_measured() {
     );
     assert!(detected + 10 >= in_view, "tracked {detected} of {in_view}");
 }
+
+#[test]
+fn the_pickup_cargo_is_tracked_beside_the_magnet_sharing_its_colour_conversion() {
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../..");
+    let scenario =
+        Scenario::for_episode(Some(&root.join("deploy/scenarios/pickup.toml")), None, None)
+            .unwrap();
+    let config: skyhook_vision::node::CargoConfig = toml::from_str(
+        &std::fs::read_to_string(root.join("deploy/vision/cargo-green.toml")).unwrap(),
+    )
+    .unwrap();
+    let world = World::new(&scenario);
+    let payload = &world.payloads()[0];
+    let cargo_truth = world
+        .camera
+        .payload_projection(payload.position_m, payload.radius_m);
+    for seed in 0..5 {
+        let (frame, magnet_truth) = first_frame(&scenario, seed);
+        let mut magnet = Tracker::new(TrackerConfig::default()).unwrap();
+        let m = magnet.detect(&frame).unwrap().expect("the magnet");
+        let mut cargo = Tracker::new(config.tracker.clone()).unwrap();
+        let shared = cargo.detect_after(&magnet, &frame).unwrap();
+        let alone = cargo.detect(&frame).unwrap();
+        assert_eq!(
+            shared, alone,
+            "seed {seed}: sharing the HSV image changed the blob"
+        );
+        let c = shared.expect("the cargo");
+        // Within the realistic lab's blur, noise and JPEG: a pixel or two.
+        assert!(
+            (c.u_px - cargo_truth.u_px).hypot(c.v_px - cargo_truth.v_px) < 2.0,
+            "seed {seed}: cargo {c:?} vs {cargo_truth:?}"
+        );
+        assert!(
+            (m.u_px - magnet_truth.u_px).hypot(m.v_px - magnet_truth.v_px) < 2.0,
+            "seed {seed}: magnet {m:?} vs {magnet_truth:?}"
+        );
+    }
+}
