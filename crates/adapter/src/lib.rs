@@ -14,7 +14,9 @@
 //! A round whose posterior is not finite, strays beyond [`MAX_ABS_MEAN`] or lowers the ELBO
 //! by more than `divergence_nats` per transition (estimated for both posteriors on the same
 //! draws) is discarded and the last good posterior kept. A phase event flushes D_test and
-//! resets the posterior to the prior N(0, I). Without a model the node publishes the prior.
+//! resets the posterior to the prior N(0, I) (or keeps it: [`AfterFlush`]), optionally leaving
+//! out the transitions of the change's settling (`settle_transitions`). Without a model the
+//! node publishes the prior.
 
 use std::collections::VecDeque;
 use std::sync::Arc;
@@ -47,6 +49,39 @@ pub struct AdapterOptions {
     pub steps_per_transition: usize,
     /// A round that lowers the ELBO by more than this (nats per transition) is discarded.
     pub divergence_nats: f64,
+    /// What a phase event leaves of the posterior.
+    pub after_flush: AfterFlush,
+    /// Transitions after a phase event that are not taken in: the change's own transient (a
+    /// drone settling under a new load), which no training flight shows.
+    pub settle_transitions: u64,
+}
+
+/// Transitions left out after a phase event by default: 2 s at 4 Hz. Chosen by measurement
+/// (the pick-up task, latent, 20 trials, docs/RESULTS.md): with none the posterior ran off
+/// explaining the attach transient and 8 of 20 were delivered; leaving out 4 or 8 delivered 13
+/// (every flight that kept the magnet in view), 8 releasing nearer the goal (2.6 cm against
+/// 3.0); keeping the last posterior instead of the prior delivered 9.
+pub const DEFAULT_SETTLE_TRANSITIONS: u64 = 8;
+
+/// Where inference starts again after a phase event.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum AfterFlush {
+    /// The prior N(0, I): the new phase is a new task.
+    #[default]
+    Prior,
+    /// The last posterior: the new phase starts from what the old one had learnt.
+    KeepPosterior,
+}
+
+impl std::str::FromStr for AfterFlush {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        match s {
+            "prior" => Ok(Self::Prior),
+            "keep" => Ok(Self::KeepPosterior),
+            other => Err(format!("`{other}`: expected prior or keep")),
+        }
+    }
 }
 
 impl Default for AdapterOptions {
@@ -61,6 +96,8 @@ impl Default for AdapterOptions {
             },
             steps_per_transition: 20,
             divergence_nats: 1.0,
+            after_flush: AfterFlush::Prior,
+            settle_transitions: DEFAULT_SETTLE_TRANSITIONS,
         }
     }
 }
@@ -128,6 +165,9 @@ pub struct Adapter {
     newest_tick: u64,
     /// Transitions with a tick below this belong to a phase already flushed.
     flushed_before: u64,
+    /// Transitions with a tick below this (and from `flushed_before`) are the settling after
+    /// the last flush.
+    settled_from: u64,
     pub discarded_rounds: u64,
     pub accepted_rounds: u64,
 }
@@ -156,6 +196,7 @@ impl Adapter {
             steps_since_reset: 0,
             newest_tick: 0,
             flushed_before: 0,
+            settled_from: 0,
             discarded_rounds: 0,
             accepted_rounds: 0,
         })
@@ -169,22 +210,44 @@ impl Adapter {
         self.data.len()
     }
 
-    /// Takes in a transition; one from before the last flush is dropped.
+    /// Takes in a transition; one from before the last flush, or of the settling after it,
+    /// is dropped.
     pub fn push(&mut self, t: Transition) {
         if t.tick < self.flushed_before {
             tracing::debug!(tick = t.tick, "dropping a transition from before the flush");
             return;
         }
         self.newest_tick = self.newest_tick.max(t.tick);
+        if t.tick < self.settled_from {
+            tracing::debug!(
+                tick = t.tick,
+                "dropping a transition of the settling after a flush"
+            );
+            return;
+        }
         self.data.push(t);
     }
 
-    /// A phase event: forget D_test and return to the prior.
+    /// A phase event: forget D_test, start again from the prior (or the last posterior, as
+    /// the options say), and leave out the settling transitions that follow.
     pub fn flush(&mut self, event: &PhaseEvent) {
-        tracing::info!(phase = ?event.phase, tick = event.tick, dropped = self.data.len(), "flushing the test-time data, back to the prior");
+        tracing::info!(
+            phase = ?event.phase,
+            tick = event.tick,
+            dropped = self.data.len(),
+            after = ?self.options.after_flush,
+            settle = self.options.settle_transitions,
+            "flushing the test-time data"
+        );
         self.data.flush();
         self.flushed_before = event.tick;
-        self.posterior = Posterior::prior(self.posterior.dim());
+        // The new phase's first transition: the event's tick, or the next one to come when
+        // it is older (a wall-clock detector's events carry no control tick).
+        let first = event.tick.max(self.newest_tick + 1);
+        self.settled_from = first + self.options.settle_transitions;
+        if self.options.after_flush == AfterFlush::Prior {
+            self.posterior = Posterior::prior(self.posterior.dim());
+        }
         self.elbo = 0.0;
         self.steps_since_reset = 0;
     }

@@ -6,7 +6,7 @@ use std::time::Duration;
 
 use anyhow::Context;
 use clap::Parser;
-use skyhook_adapter::AdapterOptions;
+use skyhook_adapter::{AdapterOptions, AfterFlush};
 use skyhook_bus::{init_tracing, shutdown_signal, Bus, BusArgs, ClockRole};
 use skyhook_model::inference::InferenceOptions;
 use skyhook_model::DynamicsModel;
@@ -48,6 +48,14 @@ struct Args {
     /// Discard a round that lowers the ELBO by more than this many nats per transition.
     #[arg(long, default_value_t = 1.0)]
     divergence_nats: f64,
+    /// Where inference starts again after a phase event: prior (N(0, I)) or keep (the last
+    /// posterior).
+    #[arg(long, default_value = "prior")]
+    after_flush: AfterFlush,
+    /// Transitions after a phase event left out of D_test: the change's own transient (the
+    /// drone settling under a new load), which no training flight has.
+    #[arg(long, default_value_t = skyhook_adapter::DEFAULT_SETTLE_TRANSITIONS)]
+    settle_transitions: u64,
     #[arg(long, default_value_t = 0)]
     seed: u64,
 }
@@ -95,6 +103,8 @@ async fn main() -> anyhow::Result<()> {
         },
         steps_per_transition: args.steps_per_transition,
         divergence_nats: args.divergence_nats,
+        after_flush: args.after_flush,
+        settle_transitions: args.settle_transitions,
     };
     let bus = Bus::open(&args.bus, "adapter", ClockRole::Follower)
         .await

@@ -4,7 +4,7 @@
 
 use std::sync::{Arc, OnceLock};
 
-use skyhook_adapter::{Adapter, AdapterOptions, Round};
+use skyhook_adapter::{Adapter, AdapterOptions, AfterFlush, Round};
 use skyhook_model::inference::Budget;
 use skyhook_model::{train, Dataset, DynamicsModel, ModelConfig, TrainConfig, Variant};
 use skyhook_msgs::{Header, HistoryStep, Phase, PhaseEvent, Transition, Velocity3};
@@ -188,4 +188,56 @@ fn a_model_without_a_dynamics_variable_is_refused() {
     )
     .unwrap();
     assert_eq!(adapter.message().mean, vec![0.0; 3]);
+}
+
+#[test]
+fn after_a_flush_the_settling_transitions_are_left_out_and_keep_starts_from_the_last_posterior() {
+    let data = flight(60);
+    let event = |tick| PhaseEvent {
+        header: Header::default(),
+        tick,
+        phase: Phase::PayloadAttached,
+        confidence: 1.0,
+        evidence: String::new(),
+    };
+    let options = AdapterOptions {
+        after_flush: AfterFlush::KeepPosterior,
+        settle_transitions: 4,
+        ..AdapterOptions::default()
+    };
+    let mut adapter = Adapter::new(Some(model()), options).unwrap();
+    for t in &data[..30] {
+        adapter.push(t.clone());
+    }
+    adapter.round(Budget::Steps(300), 2).unwrap();
+    let learnt = adapter.posterior().clone();
+    assert!(learnt.mean[0] != 0.0, "{learnt:?}");
+    adapter.flush(&event(data[30].tick));
+    assert_eq!(adapter.posterior(), &learnt, "kept across the flush");
+    // The event's tick and the three after it settle; the fifth is the new phase's first.
+    for t in &data[30..34] {
+        adapter.push(t.clone());
+    }
+    assert_eq!(adapter.transitions(), 0, "the settling is left out");
+    adapter.push(data[34].clone());
+    assert_eq!(adapter.transitions(), 1);
+
+    // A wall-clock detector's event (tick 0) settles from the next transition on.
+    let mut adapter = Adapter::new(
+        Some(model()),
+        AdapterOptions {
+            settle_transitions: 2,
+            ..AdapterOptions::default()
+        },
+    )
+    .unwrap();
+    for t in &data[..10] {
+        adapter.push(t.clone());
+    }
+    adapter.flush(&event(0));
+    assert_eq!(adapter.posterior().mean, vec![0.0], "back to the prior");
+    for t in &data[10..13] {
+        adapter.push(t.clone());
+    }
+    assert_eq!(adapter.transitions(), 1, "two settled, the third taken");
 }

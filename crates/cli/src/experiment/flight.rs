@@ -184,6 +184,8 @@ pub struct FlightSpec {
     pub pid: Option<PathBuf>,
     /// Break the adapting methods on purpose (`None`: fly as shipped).
     pub sabotage: Option<Sabotage>,
+    /// Appended to the adapter's command line (an ablation; empty: as shipped).
+    pub adapter_args: Vec<String>,
     /// Node logs go here.
     pub log: PathBuf,
 }
@@ -498,7 +500,11 @@ fn deployment(
         nodes.push(node(
             "adapter",
             "skyhook-adapter",
-            vec!["--model".into(), model()?, "--seed".into(), seed],
+            [
+                vec!["--model".into(), model()?, "--seed".into(), seed],
+                spec.adapter_args.clone(),
+            ]
+            .concat(),
         ));
     }
     Ok(Deployment {

@@ -129,6 +129,10 @@ pub struct RunArgs {
     /// (the planner ignores the adapter's posterior) or `adapter-dead` (no adapter runs).
     #[arg(long, value_enum)]
     pub sabotage: Option<Sabotage>,
+    /// An argument for every flight's adapter, appended to its command line (an ablation;
+    /// repeat for several: `--adapter-arg=--settle-transitions=8`).
+    #[arg(long = "adapter-arg", allow_hyphen_values = true)]
+    pub adapter_args: Vec<String>,
 }
 
 impl RunArgs {
@@ -608,6 +612,7 @@ async fn run_magnetic(args: &RunArgs) -> anyhow::Result<()> {
                 scenario: Some(scenario_file.clone()),
                 pid: lab.pid_gains.clone(),
                 sabotage: args.sabotage,
+                adapter_args: args.adapter_args.clone(),
                 log: flights_dir.join(format!("{}-pickup-seed{seed}.log", method.name())),
             });
         }
@@ -865,6 +870,7 @@ async fn run_table(which: TableKind, args: &RunArgs) -> anyhow::Result<()> {
                         scenario: Some(lab.file.clone()),
                         pid: lab.pid_gains.clone(),
                         sabotage: args.sabotage,
+                        adapter_args: args.adapter_args.clone(),
                         log: flights_dir.join(format!(
                             "{}-{}-{}cm-seed{seed}.log",
                             method.name(),
