@@ -77,7 +77,10 @@ pub fn summarise(message: &AnyMessage) -> String {
         ),
         AnyMessage::FlightCommand(c) => format!("{:?}", c.action),
         AnyMessage::Reference(r) => format!("{} ({} waypoints)", r.path_name, r.waypoints.len()),
-        AnyMessage::PhaseEvent(p) => format!("{:?} at tick {}", p.phase, p.tick),
+        AnyMessage::PhaseEvent(p) => format!(
+            "{:?} at tick {} (confidence {:.2}: {})",
+            p.phase, p.tick, p.confidence, p.evidence
+        ),
         AnyMessage::FrameLatency(l) => format!(
             "frame {} {:.1} ms ({} resynchronised)",
             l.frame, l.latency_ms, l.resynchronised
