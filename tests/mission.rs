@@ -31,9 +31,25 @@ struct Flown {
     release: Option<FlightAction>,
 }
 
+/// The PID planner flying `deploy/missions/pickup.toml`.
+fn pid_on_the_mission(hub: &Hub, drone: &DroneId, clock: ClockMode) -> NodeProcess {
+    let mission = workspace_root().join("deploy/missions/pickup.toml");
+    NodeProcess::start(
+        "skyhook-planner",
+        &[
+            "--controller",
+            "pid",
+            "--mission",
+            mission.to_str().unwrap(),
+        ],
+        hub,
+        drone,
+        clock,
+    )
+}
+
 async fn fly_pickup(seed: u64) -> Flown {
     let root = workspace_root();
-    let mission = root.join("deploy/missions/pickup.toml");
     let scenario = root.join("deploy/scenarios/pickup.toml");
     let hub = Hub::start().await;
     let drone = unique_drone("mission");
@@ -50,18 +66,7 @@ async fn fly_pickup(seed: u64) -> Flown {
         &drone,
         ClockMode::Sim,
     );
-    let planner = NodeProcess::start(
-        "skyhook-planner",
-        &[
-            "--controller",
-            "pid",
-            "--mission",
-            mission.to_str().unwrap(),
-        ],
-        &hub,
-        &drone,
-        ClockMode::Sim,
-    );
+    let planner = pid_on_the_mission(&hub, &drone, ClockMode::Sim);
     wait_alive(&bus, &drone, "vision", Duration::from_secs(10)).await;
     wait_alive(&bus, &drone, "planner", Duration::from_secs(10)).await;
     let sim = start_sim_episode(
@@ -198,27 +203,8 @@ async fn the_bridge_deployment_flies_the_first_two_legs_on_the_phases_vision_det
     let hub = Hub::start().await;
     let drone = unique_drone("tello-pickup");
     let camera = DroneId::new(format!("{}-lab", drone.as_str())).unwrap();
-    let command_port = free_udp_port();
-    let state_port = free_udp_port();
-    let peer = format!("127.0.0.1:{command_port}");
     let scenario = root.join("deploy/scenarios/pickup.toml");
-    let sim = NodeProcess::start(
-        "skyhook-sim",
-        &[
-            "--tello-peer",
-            "--tello-command-addr",
-            &peer,
-            "--tello-state-port",
-            &state_port.to_string(),
-            "--scenario",
-            scenario.to_str().unwrap(),
-            "--seed",
-            "100",
-        ],
-        &hub,
-        &camera,
-        ClockMode::Wall,
-    );
+    let tello = SimulatedTello::start(&hub, &camera, &scenario, &["--seed", "100"]);
     let bus = hub.join(&drone, ClockMode::Wall).await;
     let camera_bus = hub.join(&camera, ClockMode::Wall).await;
     let mut true_phases = camera_bus
@@ -233,17 +219,9 @@ async fn the_bridge_deployment_flies_the_first_two_legs_on_the_phases_vision_det
         .await
         .unwrap();
     wait_alive(&camera_bus, &camera, "sim", Duration::from_secs(10)).await;
-    let state_bind = format!("127.0.0.1:{state_port}");
     let bridge = NodeProcess::start(
         "skyhook-tello-bridge",
-        &[
-            "--tello",
-            &peer,
-            "--state-bind",
-            &state_bind,
-            "--command-bind",
-            "127.0.0.1:0",
-        ],
+        &tello.bridge_args(),
         &hub,
         &drone,
         ClockMode::Wall,
@@ -259,19 +237,7 @@ async fn the_bridge_deployment_flies_the_first_two_legs_on_the_phases_vision_det
     );
     wait_alive(&bus, &drone, "tello-bridge", Duration::from_secs(10)).await;
     wait_alive(&bus, &drone, "vision", Duration::from_secs(10)).await;
-    let mission = root.join("deploy/missions/pickup.toml");
-    let planner = NodeProcess::start(
-        "skyhook-planner",
-        &[
-            "--controller",
-            "pid",
-            "--mission",
-            mission.to_str().unwrap(),
-        ],
-        &hub,
-        &drone,
-        ClockMode::Wall,
-    );
+    let planner = pid_on_the_mission(&hub, &drone, ClockMode::Wall);
 
     // The legs as the planner announces them, until the carry leg has ended.
     let mut legs: Vec<String> = Vec::new();
@@ -305,7 +271,7 @@ async fn the_bridge_deployment_flies_the_first_two_legs_on_the_phases_vision_det
     planner.stop().await;
     vision.stop().await;
     bridge.stop().await;
-    sim.stop().await;
+    tello.sim.stop().await;
     bus.close().await;
     camera_bus.close().await;
     hub.close().await;

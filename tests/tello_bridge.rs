@@ -381,38 +381,13 @@ async fn bridge_flies_the_simulated_tello_end_to_end() {
     let drone = unique_drone("e2e");
     // The sim is the drone, not a bus node of this drone: its own keys stay apart.
     let sim_drone = DroneId::new(format!("{}-sim", drone.as_str())).unwrap();
-    let command_port = free_udp_port();
-    let state_port = free_udp_port();
-    let peer = format!("127.0.0.1:{command_port}");
     let scenario = workspace_root().join("tests/scenarios/landed.toml");
-    let sim = NodeProcess::start(
-        "skyhook-sim",
-        &[
-            "--tello-peer",
-            "--tello-command-addr",
-            &peer,
-            "--tello-state-port",
-            &state_port.to_string(),
-            "--scenario",
-            scenario.to_str().unwrap(),
-        ],
-        &hub,
-        &sim_drone,
-        ClockMode::Wall,
-    );
+    let tello = SimulatedTello::start(&hub, &sim_drone, &scenario, &[]);
     let bus = hub.join(&drone, ClockMode::Wall).await;
     wait_alive(&bus, &sim_drone, "sim", Duration::from_secs(10)).await;
-    let state_bind = format!("127.0.0.1:{state_port}");
     let bridge = NodeProcess::start_logged(
         "skyhook-tello-bridge",
-        &[
-            "--tello",
-            &peer,
-            "--state-bind",
-            &state_bind,
-            "--command-bind",
-            "127.0.0.1:0",
-        ],
+        &tello.bridge_args(),
         &hub,
         &drone,
         ClockMode::Wall,
@@ -469,7 +444,7 @@ async fn bridge_flies_the_simulated_tello_end_to_end() {
     assert!(log.contains("landed"), "{log}");
     let z = truth.latest().unwrap().message.drone_position_m[2];
     assert!(z < 0.05, "on the floor after landing: z = {z}");
-    sim.stop().await;
+    tello.sim.stop().await;
     bus.close().await;
     sim_bus.close().await;
     hub.close().await;

@@ -69,27 +69,16 @@ impl Client {
 async fn start(extra: &[&str], handshake: bool) -> (Hub, NodeProcess, Client) {
     let hub = Hub::start().await;
     let drone = unique_drone("peer");
-    let command_port = free_udp_port();
     let state = UdpSocket::bind("127.0.0.1:0").await.unwrap();
-    let state_port = state.local_addr().unwrap().port().to_string();
-    let command_addr = format!("127.0.0.1:{command_port}");
+    let state_port = state.local_addr().unwrap().port();
     let scenario = workspace_root().join("tests/scenarios/landed.toml");
-    let mut args = vec![
-        "--tello-peer",
-        "--tello-command-addr",
-        &command_addr,
-        "--tello-state-port",
-        &state_port,
-        "--scenario",
-        scenario.to_str().unwrap(),
-    ];
-    args.extend_from_slice(extra);
-    let sim = NodeProcess::start("skyhook-sim", &args, &hub, &drone, ClockMode::Wall);
+    let tello = SimulatedTello::sending_state_to(&hub, &drone, &scenario, state_port, extra);
     let client = Client {
         socket: UdpSocket::bind("127.0.0.1:0").await.unwrap(),
-        drone: command_addr.parse().unwrap(),
+        drone: tello.command_addr().parse().unwrap(),
         state,
     };
+    let sim = tello.sim;
     let bus = hub.join(&drone, ClockMode::Wall).await;
     wait_alive(&bus, &drone, "sim", Duration::from_secs(10)).await;
     bus.close().await;

@@ -281,6 +281,73 @@ impl NodeProcess {
     }
 }
 
+/// The simulator as a DJI Tello on loopback UDP (its SDK peer, `--tello-peer`), on a drone id
+/// of its own so its keys stay apart from the bridged drone's, and the arguments that point a
+/// `skyhook-tello-bridge` at it.
+pub struct SimulatedTello {
+    pub sim: NodeProcess,
+    command_addr: String,
+    state_bind: String,
+}
+
+impl SimulatedTello {
+    /// Starts it on the wall clock with `scenario` and `extra` sim arguments.
+    pub fn start(
+        hub: &Hub,
+        sim_drone: &DroneId,
+        scenario: &std::path::Path,
+        extra: &[&str],
+    ) -> Self {
+        Self::sending_state_to(hub, sim_drone, scenario, free_udp_port(), extra)
+    }
+
+    /// As [`SimulatedTello::start`], sending its state string to `state_port` on loopback (a
+    /// port the caller may already hold).
+    pub fn sending_state_to(
+        hub: &Hub,
+        sim_drone: &DroneId,
+        scenario: &std::path::Path,
+        state_port: u16,
+        extra: &[&str],
+    ) -> Self {
+        let command_addr = format!("127.0.0.1:{}", free_udp_port());
+        let state_port = state_port.to_string();
+        let mut args = vec![
+            "--tello-peer",
+            "--tello-command-addr",
+            &command_addr,
+            "--tello-state-port",
+            &state_port,
+            "--scenario",
+            scenario.to_str().expect("a UTF-8 path"),
+        ];
+        args.extend_from_slice(extra);
+        let sim = NodeProcess::start("skyhook-sim", &args, hub, sim_drone, ClockMode::Wall);
+        Self {
+            sim,
+            state_bind: format!("127.0.0.1:{state_port}"),
+            command_addr,
+        }
+    }
+
+    /// Where the peer listens for SDK commands.
+    pub fn command_addr(&self) -> &str {
+        &self.command_addr
+    }
+
+    /// The bridge's arguments: this peer, its state port, any free command port.
+    pub fn bridge_args(&self) -> [&str; 6] {
+        [
+            "--tello",
+            &self.command_addr,
+            "--state-bind",
+            &self.state_bind,
+            "--command-bind",
+            "127.0.0.1:0",
+        ]
+    }
+}
+
 /// A simulation-time episode of `ticks` control ticks from `seed`, with `extra` sim options,
 /// failing if a command is missing for `command_timeout_s`.
 pub fn start_sim_episode(

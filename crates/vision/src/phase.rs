@@ -162,7 +162,7 @@ pub struct PhaseDetector {
     streak: u32,
     /// The last frames with evidence: did each show the cargo attached?
     recent: VecDeque<bool>,
-    /// The evidence of the frame that completed the streak's first frame.
+    /// What the first frame of the current streak showed (the event's evidence).
     streak_evidence: Option<FrameEvidence>,
 }
 
@@ -177,10 +177,6 @@ impl PhaseDetector {
             recent: VecDeque::new(),
             streak_evidence: None,
         }
-    }
-
-    pub fn config(&self) -> &PhaseDetectorConfig {
-        &self.config
     }
 
     /// Whether the cargo is on the magnet, as last declared.

@@ -68,6 +68,17 @@ pub enum TrackError {
     OpenCv(#[from] opencv::Error),
 }
 
+/// Refuses what the tracker cannot read: an empty frame, or one that is not 8-bit BGR.
+fn check_frame(bgr: &Mat) -> Result<(), TrackError> {
+    if bgr.empty() {
+        return Err(TrackError::Empty);
+    }
+    if bgr.typ() != core::CV_8UC3 {
+        return Err(TrackError::WrongType(bgr.typ()));
+    }
+    Ok(())
+}
+
 pub struct Tracker {
     config: TrackerConfig,
     kernel: Mat,
@@ -101,12 +112,7 @@ impl Tracker {
 
     /// The largest plausible payload blob in a BGR frame, if any.
     pub fn detect(&mut self, bgr: &Mat) -> Result<Option<Blob>, TrackError> {
-        if bgr.empty() {
-            return Err(TrackError::Empty);
-        }
-        if bgr.typ() != core::CV_8UC3 {
-            return Err(TrackError::WrongType(bgr.typ()));
-        }
+        check_frame(bgr)?;
         let k = self.config.blur_px.max(1) | 1;
         imgproc::gaussian_blur_def(bgr, &mut self.blurred, Size::new(k, k), 0.0)?;
         imgproc::cvt_color_def(&self.blurred, &mut self.hsv, imgproc::COLOR_BGR2HSV)?;
@@ -124,6 +130,8 @@ impl Tracker {
         primary: &Tracker,
         bgr: &Mat,
     ) -> Result<Option<Blob>, TrackError> {
+        // A frame the primary refused left it an HSV image of an earlier frame.
+        check_frame(bgr)?;
         let shared = primary.config.blur_px.max(1) | 1 == self.config.blur_px.max(1) | 1
             && !primary.hsv.empty()
             && primary.hsv.size()? == bgr.size()?;

@@ -245,8 +245,8 @@ fn phase_lines<'a, 'b: 'a>(
     lo: f64,
     hi: f64,
 ) -> anyhow::Result<()> {
-    for (tick, _) in &flight.phases {
-        let x = *tick as f64 * PERIOD_S;
+    for mark in &flight.detected_phases {
+        let x = mark.tick as f64 * PERIOD_S;
         chart
             .draw_series(LineSeries::new([(x, lo), (x, hi)], BLACK.stroke_width(2)))
             .map_err(draw_err)?;
@@ -464,10 +464,12 @@ pub fn task(out: &Path, flights: &[FlightRecord], task: &PickupTask) -> anyhow::
             .map_err(draw_err)?
             .label(f.method.name())
             .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], c));
-        for (tick, what) in &f.phases {
-            let Some(t) = f.truth.get(tick) else { continue };
+        for mark in &f.detected_phases {
+            let Some(t) = f.truth.get(&mark.tick) else {
+                continue;
+            };
             let at = (t.u_px, t.v_px);
-            if what == "attached" {
+            if mark.phase == "attached" {
                 chart
                     .draw_series(std::iter::once(Circle::new(at, 7, c.stroke_width(3))))
                     .map_err(draw_err)?;

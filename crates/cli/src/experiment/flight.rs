@@ -9,11 +9,11 @@ use std::time::{Duration, Instant};
 
 use anyhow::Context;
 use serde::{Deserialize, Serialize};
-use skyhook_bus::{Bus, BusArgs, ClockMode, ClockRole, Delivery};
+use skyhook_bus::{Bus, BusArgs, ClockMode, ClockRole, Delivery, TypedSubscriber};
 use skyhook_msgs::keys::{
     CLOCK, PHASE, POSTERIOR, REFERENCE_SET, SIM_PHASE, SIM_TRUTH, TRANSITION,
 };
-use skyhook_msgs::{DroneId, PayloadState, Reference};
+use skyhook_msgs::{DroneId, PayloadState, PhaseEvent, Reference};
 use skyhook_planner::reference::{PathShape, ReferenceFollower};
 
 use super::mission::{LegFlown, PickupTask};
@@ -203,6 +203,20 @@ pub struct TruthSample {
     pub body_position_m: [f64; 3],
 }
 
+/// Subscribes to the phase events a flight's record keeps: the deployment's (`phase`) and the
+/// simulator's truth (`sim/phase`).
+pub async fn phase_subscribers(
+    bus: &Bus,
+) -> anyhow::Result<(TypedSubscriber<PhaseEvent>, TypedSubscriber<PhaseEvent>)> {
+    let detected = bus
+        .subscriber(PHASE, Delivery::Fifo { capacity: 64 })
+        .await?;
+    let truth = bus
+        .subscriber(SIM_PHASE, Delivery::Fifo { capacity: 64 })
+        .await?;
+    Ok((detected, truth))
+}
+
 /// One phase event as a flight record keeps it.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct PhaseMark {
@@ -260,11 +274,7 @@ pub struct FlightRecord {
     /// mission); empty otherwise, the goals then follow from `waypoints`.
     #[serde(default)]
     pub goals: BTreeMap<u64, PayloadState>,
-    /// Ticks at which the task changed phase (pick-up, release) as the deployment detected
-    /// it (vision's phase detector, on `phase`), with what happened.
-    #[serde(default)]
-    pub phases: Vec<(u64, String)>,
-    /// The phase events the deployment acted on (`phase`), in full.
+    /// The phase events the deployment acted on (`phase`: vision's phase detector).
     #[serde(default)]
     pub detected_phases: Vec<PhaseMark>,
     /// What the simulator's physics did (`sim/phase`): the truth the detections are scored
@@ -294,7 +304,6 @@ impl FlightRecord {
             waypoints: spec.course.waypoints(),
             time_indexed_from_zero: matches!(spec.course, Course::MovingTarget { .. }),
             goals: BTreeMap::new(),
-            phases: Vec::new(),
             detected_phases: Vec::new(),
             true_phases: Vec::new(),
             legs: Vec::new(),
@@ -306,7 +315,6 @@ impl FlightRecord {
     pub fn take_phase(&mut self, p: &skyhook_msgs::PhaseEvent, detected: bool) {
         let mark = PhaseMark::of(p);
         if detected {
-            self.phases.push((p.tick, mark.phase.clone()));
             self.detected_phases.push(mark);
         } else {
             self.true_phases.push(mark);
@@ -609,12 +617,7 @@ pub async fn fly(spec: &FlightSpec, drone: &str) -> anyhow::Result<FlightRecord>
     let mut clock = bus
         .subscriber(CLOCK, Delivery::Fifo { capacity: 4096 })
         .await?;
-    let mut phases = bus
-        .subscriber(PHASE, Delivery::Fifo { capacity: 64 })
-        .await?;
-    let mut true_phases = bus
-        .subscriber(SIM_PHASE, Delivery::Fifo { capacity: 64 })
-        .await?;
+    let (mut phases, mut true_phases) = phase_subscribers(bus).await?;
     let target = bus.publisher(REFERENCE_SET).await?;
     let path_len = spec.course.waypoints().len() as u64;
     // Lead-in, one lap, and the tick that closes the last transition.

@@ -13,14 +13,14 @@ use std::time::{Duration, Instant};
 use anyhow::Context;
 use serde::Serialize;
 use skyhook_bus::Delivery;
-use skyhook_msgs::keys::{PHASE, POSTERIOR, REFERENCE, SIM_PHASE, SIM_TRUTH, TRANSITION};
+use skyhook_msgs::keys::{POSTERIOR, REFERENCE, SIM_TRUTH, TRANSITION};
 use skyhook_msgs::PayloadState;
 use skyhook_planner::reference::ReferenceFollower;
 use skyhook_sim::scenario::Scenario;
 use skyhook_sim::Vec3;
 
 use super::detection::DetectionScore;
-use super::flight::{FlightRecord, FlightSession, FlightSpec, SILENCE_LIMIT};
+use super::flight::{phase_subscribers, FlightRecord, FlightSession, FlightSpec, SILENCE_LIMIT};
 use super::report::{pixel_distance, IMAGE_HEIGHT_PX, IMAGE_WIDTH_PX};
 
 /// The scenario of the task.
@@ -331,12 +331,7 @@ pub async fn fly(
     let mut truths = bus
         .subscriber(SIM_TRUTH, Delivery::Fifo { capacity: 16384 })
         .await?;
-    let mut phases = bus
-        .subscriber(PHASE, Delivery::Fifo { capacity: 64 })
-        .await?;
-    let mut true_phases = bus
-        .subscriber(SIM_PHASE, Delivery::Fifo { capacity: 64 })
-        .await?;
+    let (mut phases, mut true_phases) = phase_subscribers(bus).await?;
     let mut references = bus
         .subscriber(REFERENCE, Delivery::Fifo { capacity: 64 })
         .await?;

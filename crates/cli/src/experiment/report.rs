@@ -743,7 +743,6 @@ mod tests {
             waypoints,
             time_indexed_from_zero: false,
             goals: BTreeMap::new(),
-            phases: Vec::new(),
             detected_phases: Vec::new(),
             true_phases: Vec::new(),
             legs: Vec::new(),
