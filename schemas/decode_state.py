@@ -12,7 +12,7 @@ import pathlib
 import struct
 import sys
 
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3
 
 
 class Reader:

@@ -60,6 +60,7 @@ async fn command_and_watch(
                 },
                 yaw_rate_radps: 0.0,
                 ttl_ms: 500,
+                sender: "test/0".to_owned(),
             })
             .await
             .unwrap();

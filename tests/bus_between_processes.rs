@@ -123,6 +123,7 @@ async fn a_latest_reader_is_not_set_back_by_a_late_older_message() {
         velocity: Velocity3::ZERO,
         yaw_rate_radps: 0.0,
         ttl_ms: 500,
+        sender: "test/0".to_owned(),
     };
     let now = skyhook_bus::unix_time_ns();
     let at = |offset_ms: i64| Stamp {

@@ -275,7 +275,7 @@ async fn every_node_killed_mid_flight_is_restarted_and_the_drone_hovers_until_it
     let refused = |what: &str| {
         out.all
             .iter()
-            .filter(|(_, l)| l.contains("ignored a velocity command") && l.contains(what))
+            .filter(|(_, l)| l.contains("velocity command refused") && l.contains(what))
             .count()
     };
     let stale_flown = refused("time-to-live");

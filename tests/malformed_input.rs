@@ -18,6 +18,7 @@ fn command(tick: u64) -> VelocityCommand {
         },
         yaw_rate_radps: 0.0,
         ttl_ms: 500,
+        sender: "test/0".to_owned(),
     }
 }
 

@@ -137,6 +137,7 @@ fn command(x: f64, y: f64, z: f64, ttl_ms: u32) -> VelocityCommand {
         },
         yaw_rate_radps: 0.0,
         ttl_ms,
+        sender: "test/0".to_owned(),
     }
 }
 
@@ -146,6 +147,7 @@ impl Rig {
         let takeoff = FlightCommand {
             header: Header::default(),
             action: FlightAction::Takeoff,
+            sender: "test/0".to_owned(),
         };
         self.flight.publish(takeoff).await.unwrap();
         let deadline = Instant::now() + Duration::from_secs(5);
@@ -407,6 +409,7 @@ async fn bridge_flies_the_simulated_tello_end_to_end() {
         .publish(FlightCommand {
             header: Header::default(),
             action: FlightAction::Takeoff,
+            sender: "test/0".to_owned(),
         })
         .await
         .unwrap();

@@ -7,16 +7,20 @@
 //! subscriber never panics or stops on bad input.
 
 pub mod clock;
+pub mod envelope;
 pub mod fault;
 pub mod lockstep;
 pub mod node;
 pub mod staleness;
 mod typed;
+pub mod warning;
 
 pub use clock::{unix_time_ns, Clock, ClockMode};
+pub use envelope::{DroneFix, Envelope, EnvelopeArgs, EnvelopeGuard, Geofence, Limit};
 pub use lockstep::ResendTimer;
 pub use node::{
     init_tracing, read_zenoh_config, shutdown_signal, Bus, BusArgs, BusError, ClockRole,
 };
 pub use staleness::{CommandGate, Rejected};
 pub use typed::{Delivery, Publisher, Received, SubscriberStats, TypedSubscriber};
+pub use warning::RateLimited;

@@ -244,6 +244,15 @@ impl Bus {
         &self.node
     }
 
+    /// The name this node's commands carry (`VelocityCommand::sender`): its node name and its
+    /// bus session's id, so that two instances of one node (a restarted planner, a second
+    /// teleop) are two senders.
+    pub fn sender(&self) -> String {
+        let zid = self.session.zid().to_string();
+        let short: String = zid.chars().take(8).collect();
+        format!("{}/{short}", self.node)
+    }
+
     pub fn clock(&self) -> &Clock {
         &self.clock
     }

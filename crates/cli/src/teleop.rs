@@ -150,6 +150,17 @@ async fn fly(
     };
     let mut pad = PadState::default();
     let flight = bus.publisher(CMD_FLIGHT).await?;
+    let sender = bus.sender();
+    let flight_command = |action| FlightCommand {
+        header: Header::default(),
+        action,
+        sender: sender.clone(),
+    };
+    // A person at the sticks flies the drone: teleop takes control from whoever has it (the
+    // planner's commands are refused until teleop quits and hands control back).
+    flight
+        .publish(flight_command(FlightAction::TakeControl))
+        .await?;
     let (keys_tx, mut keys) = tokio::sync::mpsc::unbounded_channel();
     let raw = RawMode::enter()?;
     std::thread::spawn(move || {
@@ -161,7 +172,7 @@ async fn fly(
             }
         }
     });
-    print!("skyhook teleop on {}: a/d w/s ↑/↓ move, space stop, t takeoff, l land, e EMERGENCY, n noise, q quit\r\n", bus.drone());
+    print!("skyhook teleop on {}: a/d w/s ↑/↓ move, space stop, t takeoff, l land, e EMERGENCY, n noise, q quit (control goes back to the planner)\r\n", bus.drone());
     if let Some(name) = &pad_name {
         print!("gamepad {name}: left stick move, right stick up/down, A takeoff, B land, Y stop, Back EMERGENCY\r\n");
     }
@@ -178,7 +189,7 @@ async fn fly(
                     Some(Intent::Move { axis, sign }) => held[axis] = Some((sign * speed_mps, Instant::now() + HOLD)),
                     Some(Intent::Stop) => held = [None; 3],
                     Some(Intent::Flight(action)) => {
-                        flight.publish(FlightCommand { header: Header::default(), action }).await?;
+                        flight.publish(flight_command(action)).await?;
                         print!("\r\n{action:?} sent\r\n");
                     }
                     Some(Intent::ToggleNoise) => noise_on = !noise_on,
@@ -189,7 +200,7 @@ async fn fly(
             Some(event) = pad_events.recv() => {
                 match pad.apply(event) {
                     Some(PadAction::Flight(action)) => {
-                        flight.publish(FlightCommand { header: Header::default(), action }).await?;
+                        flight.publish(flight_command(action)).await?;
                         print!("\r\n{action:?} sent\r\n");
                     }
                     Some(PadAction::Stop) => held = [None; 3],
@@ -217,7 +228,7 @@ async fn fly(
                 let pilot = Velocity3::from_array(pilot);
                 let command = if noise_on { noise.apply(pilot, idle, &mut rng) } else { pilot };
                 velocity
-                    .publish(VelocityCommand { header: Header::default(), tick, velocity: command, yaw_rate_radps: 0.0, ttl_ms: COMMAND_TTL_MS })
+                    .publish(VelocityCommand { header: Header::default(), tick, velocity: command, yaw_rate_radps: 0.0, ttl_ms: COMMAND_TTL_MS, sender: sender.clone() })
                     .await?;
                 tick += 1;
                 print!(
@@ -239,7 +250,11 @@ async fn fly(
             velocity: Velocity3::ZERO,
             yaw_rate_radps: 0.0,
             ttl_ms: COMMAND_TTL_MS,
+            sender: sender.clone(),
         })
+        .await?;
+    flight
+        .publish(flight_command(FlightAction::ReleaseControl))
         .await?;
     drop(raw);
     Ok(())

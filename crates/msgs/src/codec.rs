@@ -128,6 +128,7 @@ mod tests {
             },
             yaw_rate_radps: 0.0,
             ttl_ms: 500,
+            sender: "planner/0".to_owned(),
         }
     }
 

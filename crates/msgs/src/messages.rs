@@ -331,6 +331,9 @@ pub struct VelocityCommand {
     /// The command must not be acted on later than this many milliseconds after
     /// `header.stamp`; after that the drone hovers.
     pub ttl_ms: u32,
+    /// Who sent it (a node's name and its bus session, e.g. `planner/5f1c0e2a`): the drone
+    /// follows one sender at a time (see [`FlightAction::TakeControl`]).
+    pub sender: String,
 }
 
 impl Validate for VelocityCommand {
@@ -343,8 +346,20 @@ impl Validate for VelocityCommand {
                 format!("{} outside 1..={MAX_COMMAND_TTL_MS}", self.ttl_ms),
             ));
         }
-        Ok(())
+        sender_name(&self.sender)
     }
+}
+
+/// Longest sender name a command may carry.
+pub const MAX_SENDER_BYTES: usize = 64;
+
+/// A command's sender: 1..=[`MAX_SENDER_BYTES`] bytes of printable text (it is named in logs).
+fn sender_name(sender: &str) -> Result<(), InvalidField> {
+    length_within("sender", sender.len(), 1, MAX_SENDER_BYTES)?;
+    if sender.chars().any(char::is_control) {
+        return Err(InvalidField::new("sender", "contains a control character"));
+    }
+    Ok(())
 }
 
 /// Discrete flight actions.
@@ -356,17 +371,25 @@ pub enum FlightAction {
     Emergency,
     /// Open the external detacher: drop the payload.
     ReleasePayload,
+    /// The sender becomes the drone's one commander at once: velocity commands from anyone
+    /// else are refused until it releases control or falls silent past its commands' TTL.
+    TakeControl,
+    /// The sender, if it is the commander, gives control up: the drone hovers, and the next
+    /// sender heard takes over.
+    ReleaseControl,
 }
 
 #[derive(Serialize, Deserialize, Debug, Clone, PartialEq)]
 pub struct FlightCommand {
     pub header: Header,
     pub action: FlightAction,
+    /// Who sent it, as in [`VelocityCommand::sender`].
+    pub sender: String,
 }
 
 impl Validate for FlightCommand {
     fn validate(&self) -> Result<(), InvalidField> {
-        Ok(())
+        sender_name(&self.sender)
     }
 }
 

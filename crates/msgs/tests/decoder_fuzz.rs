@@ -18,21 +18,25 @@ fn velocity_command() -> impl Strategy<Value = VelocityCommand> {
         finite(),
         finite(),
         1u32..=MAX_COMMAND_TTL_MS,
+        "[a-z]{1,16}/[0-9a-f]{1,16}",
     )
-        .prop_map(|(seq, tick, x, y, z, yaw, ttl_ms)| VelocityCommand {
-            header: Header {
-                seq,
-                ..Header::default()
+        .prop_map(
+            |(seq, tick, x, y, z, yaw, ttl_ms, sender)| VelocityCommand {
+                header: Header {
+                    seq,
+                    ..Header::default()
+                },
+                tick,
+                velocity: Velocity3 {
+                    x_mps: x,
+                    y_mps: y,
+                    z_mps: z,
+                },
+                yaw_rate_radps: yaw,
+                ttl_ms,
+                sender,
             },
-            tick,
-            velocity: Velocity3 {
-                x_mps: x,
-                y_mps: y,
-                z_mps: z,
-            },
-            yaw_rate_radps: yaw,
-            ttl_ms,
-        })
+        )
 }
 
 fn posterior() -> impl Strategy<Value = LatentPosterior> {

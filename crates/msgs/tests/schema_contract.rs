@@ -5,7 +5,7 @@
 //!   encode to them, byte for byte.
 //!
 //! After an intentional layout change, bump `SCHEMA_VERSION`, edit `schemas/messages.toml`
-//! and rewrite the golden files with `SKYHOOK_BLESS=1 cargo test -p skyhook-msgs`.
+//! and rewrite the golden files with `SKYHOOK_BLESS=1 cargo test --workspace --test schema_contract`.
 
 use std::collections::BTreeMap;
 use std::path::PathBuf;
@@ -300,6 +300,7 @@ fn samples() -> Vec<(&'static str, AnyMessage)> {
                 velocity: ACTION,
                 yaw_rate_radps: 0.0,
                 ttl_ms: 500,
+                sender: "planner/5f1c0e2a".to_owned(),
             }),
         ),
         (
@@ -307,6 +308,7 @@ fn samples() -> Vec<(&'static str, AnyMessage)> {
             AnyMessage::FlightCommand(FlightCommand {
                 header: header(6),
                 action: FlightAction::ReleasePayload,
+                sender: "planner/5f1c0e2a".to_owned(),
             }),
         ),
         (

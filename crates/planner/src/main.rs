@@ -98,6 +98,10 @@ struct Args {
     /// (milliseconds; wall clock): vision or its camera has gone silent.
     #[arg(long, default_value_t = 300)]
     silence_after_ms: u64,
+    /// Failsafe: once the payload has been seen, land when it has then been out of view (no
+    /// fresh valid observation) for this long, seconds; 0 turns the failsafe off.
+    #[arg(long, default_value_t = 3.0)]
+    failsafe_after_s: f64,
 }
 
 #[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
@@ -241,6 +245,15 @@ async fn main() -> anyhow::Result<()> {
         command_ttl_ms: args.ttl_ms,
         stale_after: Duration::from_millis(args.stale_after_ms),
         silence_after: Duration::from_millis(args.silence_after_ms),
+        failsafe_after: if args.failsafe_after_s == 0.0 {
+            None
+        } else {
+            anyhow::ensure!(
+                args.failsafe_after_s.is_finite() && args.failsafe_after_s > 0.0,
+                "--failsafe-after-s must be a positive number of seconds, or 0 for none"
+            );
+            Some(Duration::from_secs_f64(args.failsafe_after_s))
+        },
         ..PlannerOptions::default()
     };
     let bus = Bus::open(&args.bus, "planner", ClockRole::Follower)

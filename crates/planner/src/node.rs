@@ -124,6 +124,9 @@ pub struct PlannerOptions {
     pub history_steps: usize,
     /// A mission to fly instead of `reference` (legs with end conditions and actions).
     pub mission: Option<Mission>,
+    /// Failsafe: once the payload has been seen, land when it has been out of view (no fresh
+    /// valid observation) for this long. Not for the data-collection pilot, which searches.
+    pub failsafe_after: Option<Duration>,
 }
 
 impl Default for PlannerOptions {
@@ -137,6 +140,7 @@ impl Default for PlannerOptions {
             silence_after: Duration::from_millis(300),
             history_steps: 8,
             mission: None,
+            failsafe_after: Some(Duration::from_secs(3)),
         }
     }
 }
@@ -213,6 +217,10 @@ pub struct Planner {
     previous: Option<Step>,
     history: VecDeque<HistoryStep>,
     hovering: bool,
+    /// The last tick with a fresh valid observation (the failsafe is armed once there is one).
+    last_seen_tick: Option<u64>,
+    /// The failsafe has landed the drone since the payload was last seen.
+    failed_safe: bool,
     /// The adapter's newest posterior and the tick of the newest transition behind it.
     posterior: Option<(Posterior, u64)>,
     /// The simulator's exact state at this tick (the oracle only).
@@ -292,6 +300,8 @@ impl Planner {
             previous: None,
             history: VecDeque::new(),
             hovering: false,
+            last_seen_tick: None,
+            failed_safe: false,
             posterior: None,
             truth: None,
             live_through: None,
@@ -444,10 +454,12 @@ impl Planner {
             return Decision {
                 velocity,
                 transition: None,
-                actions: Vec::new(),
+                actions: self.failsafe(tick).into_iter().collect(),
                 reference_changed: false,
             };
         };
+        self.last_seen_tick = Some(tick);
+        self.failed_safe = false;
         if self.hovering {
             tracing::info!(tick, "observations are back: resuming");
             self.hovering = false;
@@ -574,6 +586,30 @@ impl Planner {
         }
     }
 
+    /// The failsafe's action at a tick without a fresh valid observation: `Land`, once, when
+    /// the payload was seen before and has been out of view for `failsafe_after`.
+    fn failsafe(&mut self, tick: u64) -> Option<FlightAction> {
+        let after = self.options.failsafe_after?;
+        let seen = self.last_seen_tick?;
+        if self.failed_safe || matches!(self.pilot, Pilot::Random(..)) {
+            return None;
+        }
+        let unseen = self
+            .options
+            .control_period
+            .mul_f64(tick.saturating_sub(seen) as f64);
+        if unseen < after {
+            return None;
+        }
+        tracing::error!(
+            tick,
+            unseen_s = unseen.as_secs_f64(),
+            "failsafe: the payload has been out of view for {unseen:?} (limit {after:?}): landing"
+        );
+        self.failed_safe = true;
+        Some(FlightAction::Land)
+    }
+
     pub fn reference_message(&self) -> Reference {
         match &self.guide {
             Guide::Reference { name, follower } => Reference {
@@ -602,6 +638,8 @@ struct Io {
     transitions: Publisher<Transition>,
     reference: Publisher<Reference>,
     flight: Publisher<FlightCommand>,
+    /// Who the commands say sent them (`Bus::sender`).
+    sender: String,
 }
 
 impl Io {
@@ -621,6 +659,7 @@ impl Io {
                     FlightCommand {
                         header: Header::default(),
                         action: *action,
+                        sender: self.sender.clone(),
                     },
                     stamp,
                 )
@@ -655,6 +694,7 @@ impl Io {
             velocity,
             yaw_rate_radps: 0.0,
             ttl_ms,
+            sender: self.sender.clone(),
         };
         self.commands.publish_stamped(command, stamp).await?;
         if let Some(t) = transition {
@@ -873,6 +913,7 @@ pub async fn run(
         transitions: bus.publisher(TRANSITION).await?,
         reference: bus.publisher(REFERENCE).await?,
         flight: bus.publisher(CMD_FLIGHT).await?,
+        sender: bus.sender(),
     };
     let planner = Planner::new(options)?;
     let mode = bus.clock().mode();

@@ -169,6 +169,7 @@ mod tests {
             },
             yaw_rate_radps: 0.0,
             ttl_ms,
+            sender: "planner/0".to_owned(),
         };
         RecordedMessage {
             key: "skyhook/d/cmd/vel".into(),

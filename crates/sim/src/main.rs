@@ -5,7 +5,7 @@ use std::time::Duration;
 
 use anyhow::Context;
 use clap::Parser;
-use skyhook_bus::{init_tracing, shutdown_signal, Bus, BusArgs, ClockRole};
+use skyhook_bus::{init_tracing, shutdown_signal, Bus, BusArgs, ClockRole, EnvelopeArgs};
 use skyhook_sim::node::{SimNode, SimNodeOptions};
 use skyhook_sim::scenario::Scenario;
 use skyhook_sim::tello_peer::TelloPeerConfig;
@@ -18,6 +18,10 @@ use skyhook_sim::tello_peer::TelloPeerConfig;
 struct Args {
     #[command(flatten)]
     bus: BusArgs,
+    /// The flight envelope bus commands pass (not applied with --tello-peer: there the bridge
+    /// applies it, as for a real Tello).
+    #[command(flatten)]
+    envelope: EnvelopeArgs,
     /// Scenario file (TOML); default: the built-in deploy/scenarios/realistic.toml.
     #[arg(long, env = "SKYHOOK_SCENARIO")]
     scenario: Option<PathBuf>,
@@ -88,6 +92,7 @@ async fn main() -> anyhow::Result<()> {
         ticks: args.ticks,
         command_timeout: Duration::from_secs_f64(args.command_timeout_s),
         tello_peer,
+        envelope: args.envelope.envelope()?,
     };
     let node = SimNode::new(bus, &scenario, options).await?;
     node.run(shutdown_signal()).await

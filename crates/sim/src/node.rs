@@ -18,7 +18,10 @@
 use std::time::Duration;
 
 use anyhow::{bail, Context};
-use skyhook_bus::{unix_time_ns, Bus, CommandGate, Delivery, Publisher, ResendTimer};
+use skyhook_bus::{
+    unix_time_ns, Bus, CommandGate, Delivery, DroneFix, Envelope, EnvelopeGuard, Publisher,
+    ResendTimer,
+};
 use skyhook_msgs::keys::{
     CAMERA_FRAME, CLOCK, CMD_FLIGHT, CMD_VEL, SIM_PHASE, SIM_TRUTH, TELEMETRY,
 };
@@ -41,6 +44,9 @@ pub struct SimNodeOptions {
     /// Present the drone as a Tello on UDP (wall-clock mode only). The SDK is then the only
     /// way to command it, as with the real drone: bus commands are ignored.
     pub tello_peer: Option<TelloPeerConfig>,
+    /// The flight envelope bus commands pass before the inner loop, as on `tello-bridge`
+    /// (with the Tello SDK peer it is the bridge's to apply: a Tello has none).
+    pub envelope: Envelope,
 }
 
 impl Default for SimNodeOptions {
@@ -49,6 +55,7 @@ impl Default for SimNodeOptions {
             ticks: None,
             command_timeout: Duration::from_secs(30),
             tello_peer: None,
+            envelope: Envelope::default(),
         }
     }
 }
@@ -79,6 +86,10 @@ pub struct SimNode {
     commands: skyhook_bus::TypedSubscriber<VelocityCommand>,
     flight: skyhook_bus::TypedSubscriber<FlightCommand>,
     gate: CommandGate,
+    envelope: EnvelopeGuard,
+    /// The velocity command of the tick in flight (simulation time), passed through the
+    /// envelope again at every frame.
+    tick_velocity: Velocity3,
     /// When to resend a tick's frame and clock (simulation time).
     resend: ResendTimer,
     /// Whether a live velocity command was in force at the last frame (wall clock).
@@ -173,6 +184,8 @@ impl SimNode {
             commands,
             flight,
             gate: CommandGate::new(),
+            envelope: EnvelopeGuard::new(options.envelope),
+            tick_velocity: Velocity3::ZERO,
             resend: ResendTimer::new(RESEND_FLOOR, RESEND_CEILING),
             commanded: false,
             options,
@@ -226,9 +239,7 @@ impl SimNode {
             } else {
                 self.take_flight_commands().await?;
                 while let Some(r) = self.commands.try_recv() {
-                    if let Err(e) = self.gate.offer(r.message, &clock) {
-                        tracing::warn!("ignored a velocity command: {e}");
-                    }
+                    self.gate.offer_or_warn(r.message, &clock);
                 }
                 // Physics runs to now in steps; the gate is re-read at every frame, so a
                 // command stops acting within one frame period of its expiry.
@@ -242,7 +253,7 @@ impl SimNode {
                 }
                 self.commanded = live;
                 let velocity = self.gate.velocity(&clock);
-                self.apply_velocity(velocity);
+                self.fly(velocity);
             }
             let events = self.world.advance_to(now_s);
             self.publish_events(&events, self.tick_of(now_s)).await?;
@@ -284,11 +295,14 @@ impl SimNode {
             // A flight command sent before this tick's velocity (a mission's release) is in
             // by now: act on it in this tick, whichever of the two was read first.
             self.take_flight_commands_at(tick).await?;
-            self.apply_velocity(command);
+            self.tick_velocity = command;
+            self.fly(command);
             for j in 1..frames_per_tick {
                 let t = t_k + j as f64 * self.frame_period_s;
                 let events = self.world.advance_to(t);
                 clock.advance_to_ns((t * 1e9).round() as u64);
+                // The envelope looks at the drone at every frame, as the bridge does at every rc.
+                self.fly(self.tick_velocity);
                 self.publish_events(&events, tick).await?;
                 self.publish_frame(tick).await?;
                 self.publish_telemetry_if_due().await?;
@@ -314,14 +328,18 @@ impl SimNode {
                 received = self.commands.recv_timeout(self.resend.interval()) => {
                     match received {
                         Some(r) if r.message.tick == tick => {
-                            self.resend.answered(started.elapsed());
-                            return match self.gate.offer(r.message, &clock) {
-                                Ok(()) => Ok(self.gate.velocity(&clock)),
-                                Err(e) => {
-                                    tracing::warn!(tick, "command refused, hovering: {e}");
-                                    Ok(Velocity3::ZERO)
-                                }
-                            };
+                            let from_commander = self.gate.commander(&clock).is_none_or(|c| c == r.message.sender);
+                            if self.gate.offer_or_warn(r.message, &clock) {
+                                self.resend.answered(started.elapsed());
+                                return Ok(self.gate.velocity(&clock));
+                            }
+                            // Another sender's command for this tick: refused; the tick
+                            // still waits for its commander's. The commander's own refused
+                            // (stale) command: hover.
+                            if from_commander {
+                                self.resend.answered(started.elapsed());
+                                return Ok(Velocity3::ZERO);
+                            }
                         }
                         Some(r) => tracing::debug!(tick, got = r.message.tick, "command for another tick ignored"),
                         None => {
@@ -340,7 +358,7 @@ impl SimNode {
                 }
                 flight = self.flight.recv() => {
                     if let Some(f) = flight {
-                        self.handle_flight(f.message.action, tick).await?;
+                        self.handle_flight(f.message, tick).await?;
                     }
                 }
             }
@@ -482,15 +500,38 @@ impl SimNode {
 
     async fn take_flight_commands_at(&mut self, tick: u64) -> anyhow::Result<()> {
         while let Some(r) = self.flight.try_recv() {
-            self.handle_flight(r.message.action, tick).await?;
+            self.handle_flight(r.message, tick).await?;
         }
         Ok(())
     }
 
-    async fn handle_flight(&mut self, action: FlightAction, tick: u64) -> anyhow::Result<()> {
-        tracing::info!(?action, "flight command");
-        if matches!(action, FlightAction::Land | FlightAction::Emergency) {
-            self.gate.clear();
+    /// The velocity command `velocity` through the envelope, to the inner loop.
+    fn fly(&mut self, velocity: Velocity3) {
+        let system = self.world.system();
+        let p = system.drone_position_m();
+        let v = system.drone_velocity_mps();
+        let fix = DroneFix {
+            height_m: Some(p.z),
+            horizontal_m: Some([p.x, p.y]),
+            velocity_mps: Velocity3::from_array([v.x, v.y, v.z]),
+        };
+        let clock = self.bus.clock().clone();
+        let sender = self.gate.commander(&clock).map(str::to_owned);
+        let flown = self.envelope.apply(velocity, &fix, sender.as_deref());
+        self.apply_velocity(flown);
+    }
+
+    async fn handle_flight(&mut self, command: FlightCommand, tick: u64) -> anyhow::Result<()> {
+        let action = command.action;
+        tracing::info!(?action, sender = %command.sender, "flight command");
+        let clock = self.bus.clock().clone();
+        match action {
+            FlightAction::Land | FlightAction::Emergency => self.gate.clear(),
+            FlightAction::TakeControl => self.gate.take_control(&command.sender, &clock),
+            FlightAction::ReleaseControl => {
+                self.gate.release_control(&command.sender);
+            }
+            FlightAction::Takeoff | FlightAction::ReleasePayload => {}
         }
         if let Some(event) = self.world.flight_action(action) {
             self.publish_events(&[(self.world.time_s(), event)], tick)

@@ -1,9 +1,12 @@
 //! The bridge's loop: bus commands → SDK, SDK state → bus telemetry, with the safety rules.
 //!
-//! - Velocity commands pass the [`CommandGate`]: a command past its time-to-live, or none for
+//! - Velocity commands pass the [`CommandGate`]: one commander at a time (`TakeControl` and
+//!   `ReleaseControl` hand it over); a command past its time-to-live, or none for
 //!   `silence_hover_after`, becomes hover (`rc 0 0 0 0`). The current rc goes out every
 //!   `rc_period` whatever happens, which also keeps the drone's 15 s auto-land watchdog quiet.
-//! - Every rc passes the [`Envelope`] (speed cap, height floor and ceiling).
+//! - Every rc passes the [`Envelope`] (speed cap, height floor and ceiling on the
+//!   time-of-flight height, geofence on the velocity odometry of [`Odometry`]), the same
+//!   envelope the simulated drone applies.
 //! - `takeoff` and `land` are sent without blocking the loop (their `ok` comes seconds later);
 //!   `emergency` goes out at once, three times, whatever else is pending.
 //! - No state string for `link_timeout`: the link is reported lost and `command` is retried
@@ -15,15 +18,15 @@ use std::net::SocketAddr;
 use std::time::Duration;
 
 use anyhow::Context;
-use skyhook_bus::{Bus, CommandGate, Delivery};
+use skyhook_bus::{Bus, CommandGate, Delivery, DroneFix, Envelope, EnvelopeGuard};
 use skyhook_msgs::keys::{CAMERA_FRAME, CAMERA_LATENCY, CMD_FLIGHT, CMD_VEL, TELEMETRY};
 use skyhook_msgs::{FlightAction, LinkState};
 use tokio::net::UdpSocket;
 use tokio::time::Instant;
 
-use crate::envelope::Envelope;
 use crate::sdk::{LinkError, Retry, SdkClient};
 use crate::state::{parse_state, TelloState};
+use crate::sticks::{rc, Odometry};
 use crate::video;
 
 #[derive(Debug, Clone)]
@@ -45,6 +48,11 @@ pub struct BridgeOptions {
     pub link_timeout: Duration,
     pub low_battery_pct: u8,
     pub envelope: Envelope,
+    /// rc units per m/s (the authors' lab convention: 100).
+    pub rc_per_mps: f64,
+    /// World-frame x, y of the take-off point: where the odometry the geofence is judged on
+    /// starts.
+    pub takeoff_position_m: [f64; 2],
     /// Land a flying drone before exiting.
     pub land_on_exit: bool,
     /// Turn the drone's camera on and publish its frames on `camera/frame` (and each frame's
@@ -70,6 +78,8 @@ impl Default for BridgeOptions {
             link_timeout: Duration::from_secs(1),
             low_battery_pct: 15,
             envelope: Envelope::default(),
+            rc_per_mps: 100.0,
+            takeoff_position_m: [0.0, 0.0],
             land_on_exit: true,
             video: None,
         }
@@ -141,6 +151,8 @@ pub async fn run(
     let mut flights = bus.subscriber(CMD_FLIGHT, Delivery::FIFO).await?;
     let clock = bus.clock().clone();
     let mut gate = CommandGate::new();
+    let mut envelope = EnvelopeGuard::new(options.envelope);
+    let mut odometry = Odometry::new(options.takeoff_position_m);
     let mut last_command_at = Instant::now();
     let mut last_state_at = Instant::now();
     let mut link = LinkState::Connected;
@@ -161,14 +173,17 @@ pub async fn run(
             v = velocities.recv() => {
                 let Some(v) = v else { break };
                 last_command_at = Instant::now();
-                if let Err(e) = gate.offer(v.message, &clock) {
-                    tracing::warn!("velocity command refused: {e}");
-                }
+                gate.offer_or_warn(v.message, &clock);
             }
             f = flights.recv() => {
                 let Some(f) = f else { break };
                 let action = f.message.action;
+                let sender = f.message.sender;
                 match action {
+                    FlightAction::TakeControl => gate.take_control(&sender, &clock),
+                    FlightAction::ReleaseControl => {
+                        gate.release_control(&sender);
+                    }
                     FlightAction::Emergency => {
                         tracing::warn!("emergency stop");
                         for _ in 0..3 {
@@ -176,6 +191,7 @@ pub async fn run(
                         }
                         pending = None;
                         flying = false;
+                        odometry.landed();
                         gate.clear();
                     }
                     FlightAction::Takeoff | FlightAction::Land => {
@@ -196,6 +212,11 @@ pub async fn run(
                 match pending.take() {
                     Some(p) if reply.eq_ignore_ascii_case("ok") => {
                         flying = p.action == FlightAction::Takeoff;
+                        if flying {
+                            odometry.took_off(Instant::now().into_std());
+                        } else {
+                            odometry.landed();
+                        }
                         tracing::info!(action = ?p.action, "done");
                     }
                     Some(p) => tracing::error!(action = ?p.action, "the Tello answered `{reply}`"),
@@ -222,6 +243,7 @@ pub async fn run(
                             sent(client.rc(HOVER).await, &mut send_failures);
                         }
                         latest_state = Some(state);
+                        odometry.report(state.telemetry(link, flying).velocity, Instant::now().into_std());
                         if let Err(e) = telemetry.publish(state.telemetry(link, flying)).await {
                             tracing::warn!("publishing telemetry: {e}");
                         }
@@ -271,9 +293,20 @@ pub async fn run(
                 } else {
                     gate.velocity(&clock)
                 };
-                let height = latest_state.map(|s| s.tof_cm / 100.0);
-                let rc = if pending.is_some() { HOVER } else { options.envelope.rc(velocity, height) };
-                sent(client.rc(rc).await, &mut send_failures);
+                let fix = DroneFix {
+                    height_m: latest_state.map(|s| s.tof_cm / 100.0),
+                    horizontal_m: odometry.position_m(),
+                    velocity_mps: latest_state
+                        .map(|s| s.telemetry(link, flying).velocity)
+                        .unwrap_or(skyhook_msgs::Velocity3::ZERO),
+                };
+                let sticks = if pending.is_some() {
+                    HOVER
+                } else {
+                    let flown = envelope.apply(velocity, &fix, gate.commander(&clock));
+                    rc(flown, options.rc_per_mps)
+                };
+                sent(client.rc(sticks).await, &mut send_failures);
             }
         }
     }

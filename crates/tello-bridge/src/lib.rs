@@ -3,14 +3,15 @@
 //!
 //! - [`sdk`]: the UDP client, a timeout on every reply.
 //! - [`state`]: the state string parser.
-//! - [`envelope`]: speed cap, height floor and ceiling, m/s → rc.
+//! - [`sticks`]: m/s → rc, and the odometry the geofence is judged on (the envelope itself is
+//!   `skyhook_bus::Envelope`, shared with the simulated drone).
 //! - [`video`]: the camera's H.264 stream, relayed to the decoder with per-frame latency.
 //! - [`bridge`]: the loop and its safety rules.
 
 pub mod bridge;
-pub mod envelope;
 pub mod sdk;
 pub mod state;
+pub mod sticks;
 pub mod video;
 
 pub use bridge::{run, BridgeOptions};

@@ -5,8 +5,7 @@ use std::time::Duration;
 
 use anyhow::Context;
 use clap::Parser;
-use skyhook_bus::{init_tracing, shutdown_signal, Bus, BusArgs, ClockRole};
-use skyhook_tello_bridge::envelope::Envelope;
+use skyhook_bus::{init_tracing, shutdown_signal, Bus, BusArgs, ClockRole, EnvelopeArgs};
 use skyhook_tello_bridge::sdk::Retry;
 use skyhook_tello_bridge::BridgeOptions;
 
@@ -39,15 +38,13 @@ struct Args {
     /// rc units per m/s.
     #[arg(long, default_value_t = 100.0)]
     rc_per_mps: f64,
-    /// Speed cap per axis, m/s.
-    #[arg(long, default_value_t = 0.8)]
-    max_speed_mps: f64,
-    /// No descending below this time-of-flight height, m.
-    #[arg(long, default_value_t = 0.2)]
-    height_floor_m: f64,
-    /// No climbing above this height, m.
-    #[arg(long, default_value_t = 1.8)]
-    height_ceiling_m: f64,
+    /// The flight envelope every rc passes (the same flags as the simulated drone's).
+    #[command(flatten)]
+    envelope: EnvelopeArgs,
+    /// World-frame x,y of the take-off point (m): where the velocity odometry that the
+    /// geofence is judged on starts.
+    #[arg(long, value_delimiter = ',', allow_hyphen_values = true, default_values_t = [0.0, 0.0])]
+    takeoff_position_m: Vec<f64>,
     /// Land when the battery falls below this, %.
     #[arg(long, default_value_t = 15)]
     low_battery_pct: u8,
@@ -69,6 +66,13 @@ const FFMPEG_OPTIONS: &str = "OPENCV_FFMPEG_CAPTURE_OPTIONS";
 fn positive(v: f64, flag: &str) -> anyhow::Result<f64> {
     anyhow::ensure!(v.is_finite() && v > 0.0, "{flag} must be a positive number");
     Ok(v)
+}
+
+fn takeoff(xy: &[f64]) -> anyhow::Result<[f64; 2]> {
+    match *xy {
+        [x, y] if x.is_finite() && y.is_finite() => Ok([x, y]),
+        _ => anyhow::bail!("--takeoff-position-m must be two finite numbers x,y (m), got {xy:?}"),
+    }
 }
 
 #[tokio::main]
@@ -95,20 +99,13 @@ async fn main() -> anyhow::Result<()> {
         },
         rc_period: Duration::from_secs_f64(1.0 / positive(args.rc_rate_hz, "--rc-rate-hz")?),
         low_battery_pct: args.low_battery_pct,
-        envelope: Envelope {
-            max_speed_mps: positive(args.max_speed_mps, "--max-speed-mps")?,
-            height_floor_m: args.height_floor_m,
-            height_ceiling_m: positive(args.height_ceiling_m, "--height-ceiling-m")?,
-            rc_per_mps: positive(args.rc_per_mps, "--rc-per-mps")?,
-        },
+        envelope: args.envelope.envelope()?,
+        rc_per_mps: positive(args.rc_per_mps, "--rc-per-mps")?,
+        takeoff_position_m: takeoff(&args.takeoff_position_m)?,
         land_on_exit: !args.no_land_on_exit,
         video: args.video.then_some(args.video_bind),
         ..BridgeOptions::default()
     };
-    anyhow::ensure!(
-        options.envelope.height_floor_m < options.envelope.height_ceiling_m,
-        "--height-floor-m must be below --height-ceiling-m"
-    );
     let bus = Bus::open(&args.bus, "tello-bridge", ClockRole::Follower)
         .await
         .context("joining the bus")?;
