@@ -24,8 +24,6 @@ use skyhook_bus::ClockMode;
 use skyhook_integration_tests::*;
 use skyhook_msgs::keys::{CMD_VEL, POSTERIOR, SIM_TRUTH, STATE, TRANSITION};
 use skyhook_msgs::{LatentPosterior, PayloadState};
-use skyhook_planner::mpc::TrackingCost;
-use skyhook_planner::reference::{tracking_errors, PathShape};
 
 const TICKS: u64 = 200;
 const CABLE_M: f64 = 0.30;
@@ -91,27 +89,6 @@ impl Flight {
         );
         error_px
     }
-}
-
-/// The mean pixel distance of the payload to the circle's waypoint it was sent to, one tick
-/// later, as the planner's follower saw it, and the number of ticks that scored (a tick without
-/// an observation does not). NaN when none did.
-fn circle_tracking_error_px(states: &BTreeMap<u64, PayloadState>) -> (f64, usize) {
-    let px = TrackingCost::Pixels {
-        width_px: 640.0,
-        height_px: 480.0,
-    };
-    let errors = tracking_errors(PathShape::Circle.waypoints(), true, states, |a, b| {
-        px.of(a, b)
-    });
-    let mean = errors.iter().map(|e| e.1).sum::<f64>() / errors.len() as f64;
-    (mean, errors.len())
-}
-
-/// Records each transition's two states by tick.
-fn add_transition(states: &mut BTreeMap<u64, PayloadState>, t: &skyhook_msgs::Transition) {
-    states.insert(t.tick, t.state);
-    states.insert(t.tick + 1, t.next_state);
 }
 
 /// How far a flight under faults may fall behind the same flight without them: its mean

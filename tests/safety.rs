@@ -8,7 +8,8 @@
 //! 3. the second sender takes control with a `FlightCommand` (its commands fly at once) and
 //!    asks for 50 m/s sideways and up: the drone keeps to the envelope's speed cap, ceiling and
 //!    geofence;
-//! 4. the push has taken the payload out of view: the planner's failsafe lands the drone.
+//! 4. the push has taken the payload out of view: the planner's failsafe lands the drone;
+//!    with `--failsafe return` it flies back until the payload is in view again.
 
 use std::time::{Duration, Instant};
 
@@ -89,8 +90,46 @@ async fn watch(
     }
 }
 
+/// The flights run one at a time: two at once would share the machine's two cores.
+static SERIAL: tokio::sync::Mutex<()> = tokio::sync::Mutex::const_new(());
+
+async fn take_control(flight: &skyhook_bus::Publisher<FlightCommand>, action: FlightAction) {
+    flight
+        .publish(FlightCommand {
+            header: Header::default(),
+            action,
+            sender: ROGUE.to_owned(),
+        })
+        .await
+        .unwrap();
+}
+
+/// Waits until the planner flies: a valid observation, then a moving command from it.
+async fn until_tracking(
+    states: &skyhook_bus::TypedSubscriber<PayloadObservation>,
+    planner_commands: &mut skyhook_bus::TypedSubscriber<VelocityCommand>,
+) {
+    let deadline = Instant::now() + Duration::from_secs(30);
+    loop {
+        assert!(
+            Instant::now() < deadline,
+            "the planner never started tracking"
+        );
+        let valid = states.latest().is_some_and(|s| s.message.valid);
+        if let Some(c) = planner_commands
+            .recv_timeout(Duration::from_millis(200))
+            .await
+        {
+            if valid && c.message.velocity != Velocity3::ZERO {
+                return;
+            }
+        }
+    }
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn wrong_commands_from_a_second_process_never_leave_the_envelope_and_a_lost_payload_lands() {
+    let _serial = SERIAL.lock().await;
     let hub = Hub::start().await;
     let drone = unique_drone("safety");
     let sim = NodeProcess::start_logged("skyhook-sim", &[GEOFENCE], &hub, &drone, ClockMode::Wall);
@@ -171,14 +210,7 @@ async fn wrong_commands_from_a_second_process_never_leave_the_envelope_and_a_los
     );
 
     // 3. The second sender takes control and asks for 50 m/s right and up for 4 s.
-    flight
-        .publish(FlightCommand {
-            header: Header::default(),
-            action: FlightAction::TakeControl,
-            sender: ROGUE.to_owned(),
-        })
-        .await
-        .unwrap();
+    take_control(&flight, FlightAction::TakeControl).await;
     let taken = Instant::now();
     let mut pushed = Seen::default();
     let mut obeyed_after = None;
@@ -205,14 +237,7 @@ async fn wrong_commands_from_a_second_process_never_leave_the_envelope_and_a_los
         pushed.frames += stretch.frames;
         pushed.out_of_view += stretch.out_of_view;
     }
-    flight
-        .publish(FlightCommand {
-            header: Header::default(),
-            action: FlightAction::ReleaseControl,
-            sender: ROGUE.to_owned(),
-        })
-        .await
-        .unwrap();
+    take_control(&flight, FlightAction::ReleaseControl).await;
     println!("pushed for 4 s (obeyed after {obeyed_after:?}): {pushed:?}");
     // The realistic lab's dead time (≤ 0.5 s) and lag (τ ≤ 0.9 s) to reach 0.3 m/s of ≥ 1.1.
     let mut broken = Vec::new();
@@ -326,4 +351,99 @@ async fn wrong_commands_from_a_second_process_never_leave_the_envelope_and_a_los
     }
     bus.close().await;
     hub.close().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_return_failsafe_brings_a_pushed_payload_back_into_view() {
+    let _serial = SERIAL.lock().await;
+    let hub = Hub::start().await;
+    let drone = unique_drone("safety-return");
+    let sim = NodeProcess::start("skyhook-sim", &[GEOFENCE], &hub, &drone, ClockMode::Wall);
+    let _vision = NodeProcess::start("skyhook-vision", &[], &hub, &drone, ClockMode::Wall);
+    let planner = NodeProcess::start_logged(
+        "skyhook-planner",
+        &[
+            "--controller",
+            "pid",
+            "--path",
+            "circle",
+            "--failsafe",
+            "return",
+        ],
+        &hub,
+        &drone,
+        ClockMode::Wall,
+    );
+    let bus = hub.join(&drone, ClockMode::Wall).await;
+    let mut truths = bus.subscriber(SIM_TRUTH, Delivery::FIFO).await.unwrap();
+    let states = bus.subscriber(STATE, Delivery::Latest).await.unwrap();
+    let mut planner_commands = bus.subscriber(CMD_VEL, Delivery::FIFO).await.unwrap();
+    let velocity = bus.publisher(CMD_VEL).await.unwrap();
+    let flight = bus.publisher(CMD_FLIGHT).await.unwrap();
+    until_tracking(&states, &mut planner_commands).await;
+
+    // Pushed right at the cap for 3 s, then control handed back.
+    take_control(&flight, FlightAction::TakeControl).await;
+    let push = Velocity3 {
+        x_mps: 0.8,
+        y_mps: 0.0,
+        z_mps: 0.0,
+    };
+    let mut pushed = Seen::default();
+    let started = Instant::now();
+    while started.elapsed() < Duration::from_secs(3) {
+        velocity.publish(command(push)).await.unwrap();
+        watch(
+            &mut truths,
+            &mut pushed,
+            Instant::now() + Duration::from_millis(100),
+        )
+        .await;
+    }
+    take_control(&flight, FlightAction::ReleaseControl).await;
+    println!("pushed for 3 s: {pushed:?}");
+    assert!(
+        pushed.out_of_view > 0,
+        "the push never took the payload out of view: {pushed:?}"
+    );
+
+    // Out of view for the failsafe's 3 s, then flown back: in view again within its 10 s.
+    let released = Instant::now();
+    let mut back_after = None;
+    let mut away = Seen::default();
+    while released.elapsed() < Duration::from_secs(3 + 10 + 2) {
+        let Some(t) = truths.recv_timeout(Duration::from_secs(1)).await else {
+            continue;
+        };
+        away.take(&t.message);
+        if t.message.projection.in_view && away.out_of_view > 0 {
+            back_after = Some(released.elapsed());
+            break;
+        }
+    }
+    planner.interrupt();
+    let (_, planner_log) = planner.finish(Duration::from_secs(10)).await;
+    sim.stop().await;
+    bus.close().await;
+    hub.close().await;
+    println!("back in view {back_after:?} after control was handed back: {away:?}");
+    for line in planner_log
+        .lines()
+        .filter(|l| l.contains("failsafe") || l.contains("resuming") || l.contains("hovering"))
+    {
+        println!("planner: {line}");
+    }
+    assert!(
+        planner_log.contains("flying back to where it was last well in view"),
+        "the return failsafe did not run:\n{planner_log}"
+    );
+    // Out of view for 3 s before the failsafe acts, then at most its 10 s.
+    assert!(
+        back_after.is_some_and(|d| d <= Duration::from_secs(13)),
+        "the payload was not back in view within the failsafe's 10 s: {back_after:?}, {away:?}"
+    );
+    assert!(
+        away.last_z_m > 0.05,
+        "it landed instead of flying back: {away:?}"
+    );
 }

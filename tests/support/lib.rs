@@ -12,6 +12,8 @@ use skyhook_bus::{Bus, BusArgs, ClockMode, ClockRole};
 use skyhook_msgs::DroneId;
 use tokio::process::{Child, Command};
 
+pub mod wifi;
+
 /// Where the workspace's binaries are: beside the directory holding this test executable.
 pub fn bin_path(name: &str) -> PathBuf {
     let exe = std::env::current_exe().expect("test executable path");
@@ -310,7 +312,20 @@ impl SimulatedTello {
         state_port: u16,
         extra: &[&str],
     ) -> Self {
-        let command_addr = format!("127.0.0.1:{}", free_udp_port());
+        Self::on_ports(hub, sim_drone, scenario, free_udp_port(), state_port, extra)
+    }
+
+    /// As [`SimulatedTello::start`], listening for commands on `command_port` and sending its
+    /// state string to `state_port` on loopback (a relay's, see [`wifi::WifiRelay`]).
+    pub fn on_ports(
+        hub: &Hub,
+        sim_drone: &DroneId,
+        scenario: &std::path::Path,
+        command_port: u16,
+        state_port: u16,
+        extra: &[&str],
+    ) -> Self {
+        let command_addr = format!("127.0.0.1:{command_port}");
         let state_port = state_port.to_string();
         let mut args = vec![
             "--tello-peer",
@@ -411,4 +426,33 @@ pub async fn is_alive(bus: &Bus, drone: &DroneId, node: &str) -> bool {
         found |= reply.result().is_ok();
     }
     found
+}
+
+/// The mean pixel distance of the payload to the circle's waypoint it was sent to, one tick
+/// later, as the planner's follower saw it, and the number of ticks that scored (a tick without
+/// an observation does not). NaN when none did.
+pub fn circle_tracking_error_px(
+    states: &std::collections::BTreeMap<u64, skyhook_msgs::PayloadState>,
+) -> (f64, usize) {
+    let px = skyhook_planner::mpc::TrackingCost::Pixels {
+        width_px: 640.0,
+        height_px: 480.0,
+    };
+    let errors = skyhook_planner::reference::tracking_errors(
+        skyhook_planner::reference::PathShape::Circle.waypoints(),
+        true,
+        states,
+        |a, b| px.of(a, b),
+    );
+    let mean = errors.iter().map(|e| e.1).sum::<f64>() / errors.len() as f64;
+    (mean, errors.len())
+}
+
+/// Records each transition's two states by tick.
+pub fn add_transition(
+    states: &mut std::collections::BTreeMap<u64, skyhook_msgs::PayloadState>,
+    t: &skyhook_msgs::Transition,
+) {
+    states.insert(t.tick, t.state);
+    states.insert(t.tick + 1, t.next_state);
 }

@@ -11,7 +11,7 @@ use skyhook_model::{DynamicsModel, Posterior, Variant};
 use skyhook_planner::mission::Mission;
 use skyhook_planner::mpc::CemConfig;
 use skyhook_planner::node::{
-    Controller, LatentSource, ModelControl, PlannerOptions, ReferenceSpec,
+    Controller, Failsafe, FailsafeAction, LatentSource, ModelControl, PlannerOptions, ReferenceSpec,
 };
 use skyhook_planner::pid::PidConfig;
 use skyhook_planner::random_pilot::PilotBounds;
@@ -98,10 +98,15 @@ struct Args {
     /// (milliseconds; wall clock): vision or its camera has gone silent.
     #[arg(long, default_value_t = 300)]
     silence_after_ms: u64,
-    /// Failsafe: once the payload has been seen, land when it has then been out of view (no
+    /// Failsafe: once the payload has been seen, act when it has then been out of view (no
     /// fresh valid observation) for this long, seconds; 0 turns the failsafe off.
     #[arg(long, default_value_t = 3.0)]
     failsafe_after_s: f64,
+    /// The failsafe's action: land where it is, or fly back to where the payload was last well
+    /// in view (by the drone's telemetry) and hover there, landing if it is not back in view
+    /// within 10 s.
+    #[arg(long, value_enum, default_value_t = FailsafeAction::Land)]
+    failsafe: FailsafeAction,
 }
 
 #[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
@@ -245,14 +250,17 @@ async fn main() -> anyhow::Result<()> {
         command_ttl_ms: args.ttl_ms,
         stale_after: Duration::from_millis(args.stale_after_ms),
         silence_after: Duration::from_millis(args.silence_after_ms),
-        failsafe_after: if args.failsafe_after_s == 0.0 {
+        failsafe: if args.failsafe_after_s == 0.0 {
             None
         } else {
             anyhow::ensure!(
                 args.failsafe_after_s.is_finite() && args.failsafe_after_s > 0.0,
                 "--failsafe-after-s must be a positive number of seconds, or 0 for none"
             );
-            Some(Duration::from_secs_f64(args.failsafe_after_s))
+            Some(Failsafe {
+                after: Duration::from_secs_f64(args.failsafe_after_s),
+                action: args.failsafe,
+            })
         },
         ..PlannerOptions::default()
     };

@@ -25,7 +25,7 @@ use skyhook_bus::{
 use skyhook_model::{DynamicsModel, Posterior};
 use skyhook_msgs::keys::{
     CLOCK, CMD_FLIGHT, CMD_VEL, PHASE, POSTERIOR, REFERENCE, REFERENCE_SET, SIM_TRUTH, STATE,
-    TRANSITION,
+    TELEMETRY, TRANSITION,
 };
 use skyhook_msgs::*;
 
@@ -124,10 +124,38 @@ pub struct PlannerOptions {
     pub history_steps: usize,
     /// A mission to fly instead of `reference` (legs with end conditions and actions).
     pub mission: Option<Mission>,
-    /// Failsafe: once the payload has been seen, land when it has been out of view (no fresh
-    /// valid observation) for this long. Not for the data-collection pilot, which searches.
-    pub failsafe_after: Option<Duration>,
+    /// What to do once the payload, seen before, has been out of view for a while. Not for
+    /// the data-collection pilot, which searches.
+    pub failsafe: Option<Failsafe>,
 }
+
+/// The failsafe for a lost payload.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Failsafe {
+    /// Out of view (no fresh valid observation) for this long: act.
+    pub after: Duration,
+    pub action: FailsafeAction,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum FailsafeAction {
+    /// Land where it is (a Tello's default: its own landing is the safest manoeuvre it has).
+    Land,
+    /// Fly back toward where the payload was last well in view, by the drone's own velocity
+    /// (telemetry) integrated since, then hover; land if it is not back in view after
+    /// [`RETURN_LIMIT`].
+    Return,
+}
+
+/// The return failsafe gives up and lands after this long without the payload back in view.
+pub const RETURN_LIMIT: Duration = Duration::from_secs(10);
+/// Return: command per metre still to go (per second), and the most it commands.
+const RETURN_GAIN_PER_S: f64 = 0.3;
+const RETURN_MAX_MPS: f64 = 0.3;
+/// Return: this close to where the payload was last well in view, hover.
+const RETURN_ARRIVED_M: f64 = 0.05;
+/// The payload counts as well in view this far (image fraction) inside every edge.
+const WELL_IN_VIEW_MARGIN: f64 = 0.15;
 
 impl Default for PlannerOptions {
     fn default() -> Self {
@@ -140,7 +168,10 @@ impl Default for PlannerOptions {
             silence_after: Duration::from_millis(300),
             history_steps: 8,
             mission: None,
-            failsafe_after: Some(Duration::from_secs(3)),
+            failsafe: Some(Failsafe {
+                after: Duration::from_secs(3),
+                action: FailsafeAction::Land,
+            }),
         }
     }
 }
@@ -221,6 +252,11 @@ pub struct Planner {
     last_seen_tick: Option<u64>,
     /// The failsafe has landed the drone since the payload was last seen.
     failed_safe: bool,
+    /// The drone's displacement since the payload was last seen, m (world frame), from its
+    /// telemetry: where the return failsafe flies back from.
+    displaced_m: [f64; 3],
+    /// The drone's velocity from its newest telemetry, m/s.
+    telemetry_velocity_mps: Option<Velocity3>,
     /// The adapter's newest posterior and the tick of the newest transition behind it.
     posterior: Option<(Posterior, u64)>,
     /// The simulator's exact state at this tick (the oracle only).
@@ -302,6 +338,8 @@ impl Planner {
             hovering: false,
             last_seen_tick: None,
             failed_safe: false,
+            displaced_m: [0.0; 3],
+            telemetry_velocity_mps: None,
             posterior: None,
             truth: None,
             live_through: None,
@@ -435,6 +473,7 @@ impl Planner {
     /// Returns the velocity and the transition that this observation completes.
     pub fn decide(&mut self, tick: u64, fresh_state: Option<PayloadState>) -> Decision {
         let dt = self.options.control_period.as_secs_f64();
+        self.track_displacement(fresh_state.as_ref(), dt);
         let Some(state) = fresh_state else {
             if !self.hovering {
                 tracing::warn!(tick, "no fresh valid observation: hovering");
@@ -451,10 +490,11 @@ impl Planner {
             }
             self.previous = None;
             self.history.clear();
+            let (back, action) = self.failsafe(tick);
             return Decision {
-                velocity,
+                velocity: back.unwrap_or(velocity),
                 transition: None,
-                actions: self.failsafe(tick).into_iter().collect(),
+                actions: action.into_iter().collect(),
                 reference_changed: false,
             };
         };
@@ -586,28 +626,81 @@ impl Planner {
         }
     }
 
-    /// The failsafe's action at a tick without a fresh valid observation: `Land`, once, when
-    /// the payload was seen before and has been out of view for `failsafe_after`.
-    fn failsafe(&mut self, tick: u64) -> Option<FlightAction> {
-        let after = self.options.failsafe_after?;
-        let seen = self.last_seen_tick?;
+    /// The drone's displacement since the payload was last well inside the image (a margin of
+    /// [`WELL_IN_VIEW_MARGIN`] from every edge), by its telemetry: where the return failsafe
+    /// flies back from. Not since it was last seen at all: that is at the image's edge, and a
+    /// drone hovering there may hold the payload just outside.
+    fn track_displacement(&mut self, state: Option<&PayloadState>, dt: f64) {
+        let inside = |x: f64| (WELL_IN_VIEW_MARGIN..=1.0 - WELL_IN_VIEW_MARGIN).contains(&x);
+        if state.is_some_and(|s| inside(s.u_frac) && inside(s.v_frac)) {
+            self.displaced_m = [0.0; 3];
+        } else if let Some(v) = self.telemetry_velocity_mps {
+            for (d, v) in self.displaced_m.iter_mut().zip(v.to_array()) {
+                *d += v * dt;
+            }
+        }
+    }
+
+    /// The drone's velocity from its telemetry, for the return failsafe.
+    pub fn set_telemetry_velocity(&mut self, velocity: Option<Velocity3>) {
+        self.telemetry_velocity_mps = velocity;
+    }
+
+    /// The failsafe at a tick without a fresh valid observation, once the payload was seen and
+    /// has been out of view for the failsafe's time: `Land` (once), or a velocity back toward
+    /// where it was last seen (then `Land` if it is not back in view after [`RETURN_LIMIT`]).
+    fn failsafe(&mut self, tick: u64) -> (Option<Velocity3>, Option<FlightAction>) {
+        let (Some(failsafe), Some(seen)) = (self.options.failsafe, self.last_seen_tick) else {
+            return (None, None);
+        };
         if self.failed_safe || matches!(self.pilot, Pilot::Random(..)) {
-            return None;
+            return (None, None);
         }
         let unseen = self
             .options
             .control_period
             .mul_f64(tick.saturating_sub(seen) as f64);
-        if unseen < after {
-            return None;
+        if unseen < failsafe.after {
+            return (None, None);
         }
-        tracing::error!(
-            tick,
-            unseen_s = unseen.as_secs_f64(),
-            "failsafe: the payload has been out of view for {unseen:?} (limit {after:?}): landing"
-        );
-        self.failed_safe = true;
-        Some(FlightAction::Land)
+        let land = |why: &str| {
+            tracing::error!(
+                tick,
+                unseen_s = unseen.as_secs_f64(),
+                "failsafe: the payload has been out of view for {unseen:?} (limit {:?}){why}: landing",
+                failsafe.after
+            );
+        };
+        match failsafe.action {
+            FailsafeAction::Land => {
+                land("");
+                self.failed_safe = true;
+                (None, Some(FlightAction::Land))
+            }
+            FailsafeAction::Return if unseen >= failsafe.after + RETURN_LIMIT => {
+                land(" and flying back did not bring it into view");
+                self.failed_safe = true;
+                (None, Some(FlightAction::Land))
+            }
+            FailsafeAction::Return => {
+                let d = self.displaced_m;
+                let distance = d.iter().map(|x| x * x).sum::<f64>().sqrt();
+                if unseen < failsafe.after + self.options.control_period {
+                    tracing::error!(
+                        tick,
+                        unseen_s = unseen.as_secs_f64(),
+                        distance_m = distance,
+                        "failsafe: the payload has been out of view for {unseen:?}: flying back to where it was last well in view"
+                    );
+                }
+                if distance < RETURN_ARRIVED_M {
+                    return (Some(Velocity3::ZERO), None);
+                }
+                let back =
+                    d.map(|x| (-RETURN_GAIN_PER_S * x).clamp(-RETURN_MAX_MPS, RETURN_MAX_MPS));
+                (Some(Velocity3::from_array(back)), None)
+            }
+        }
     }
 
     pub fn reference_message(&self) -> Reference {
@@ -712,6 +805,8 @@ struct Inputs {
     references: TypedSubscriber<Reference>,
     /// Payload attached / detached, for a mission.
     phases: Option<TypedSubscriber<PhaseEvent>>,
+    /// The drone's telemetry, for the return failsafe's odometry.
+    telemetry: TypedSubscriber<Telemetry>,
     /// False once a simulation-time tick waited for the adapter in vain; true again when it
     /// publishes. While false, ticks fly on the last posterior without waiting.
     adapter_answering: bool,
@@ -733,6 +828,14 @@ struct PendingTransition {
 }
 
 impl Inputs {
+    /// The drone's velocity from its newest telemetry, if it is at most a second old.
+    fn telemetry_velocity(&self) -> Option<Velocity3> {
+        self.telemetry
+            .latest()
+            .filter(|t| t.received_at.elapsed() < Duration::from_secs(1))
+            .map(|t| t.message.velocity)
+    }
+
     /// Takes in whatever arrived since the last tick. Returns true when the reference changed.
     fn drain(&mut self, planner: &mut Planner, tick: u64) -> bool {
         if let Some(posteriors) = &mut self.posteriors {
@@ -959,6 +1062,10 @@ pub async fn run(
         } else {
             None
         },
+        telemetry: bus
+            .subscriber(TELEMETRY, Delivery::Latest)
+            .await
+            .context("subscribing to the telemetry")?,
         adapter_answering: true,
         live_reference_answering: true,
         pending: None,
@@ -1046,6 +1153,7 @@ async fn run_wall_clock(
         if let Some(truths) = &inputs.truths {
             planner.set_truth(truths.latest().map(|r| r.message));
         }
+        planner.set_telemetry_velocity(inputs.telemetry_velocity());
         let decision = planner.decide(tick, fresh.map(|o| o.state));
         io.send_decision(&planner, tick, decision, clock.stamp())
             .await?;
@@ -1111,6 +1219,7 @@ async fn run_lockstep(
             planner.set_truth(truth);
         }
         let fresh = observation.filter(|o| o.valid).map(|o| o.state);
+        planner.set_telemetry_velocity(inputs.telemetry_velocity());
         let decision = planner.decide(tick, fresh);
         let transition = decision.transition.clone();
         let velocity = decision.velocity;
@@ -1202,5 +1311,71 @@ mod tests {
         // A path (start_tick 0) ends the live target.
         planner.set_reference(&live(0, 4), 10);
         assert!(!planner.awaits_live_reference(100));
+    }
+
+    const SEEN: PayloadState = PayloadState {
+        u_frac: 0.5,
+        v_frac: 0.45,
+        area_frac: 7e-4,
+    };
+
+    fn with_failsafe(action: FailsafeAction) -> Planner {
+        Planner::new(PlannerOptions {
+            failsafe: Some(Failsafe {
+                after: Duration::from_secs(3),
+                action,
+            }),
+            ..PlannerOptions::default()
+        })
+        .unwrap()
+    }
+
+    #[test]
+    fn a_payload_out_of_view_for_the_failsafe_time_lands_the_drone_once() {
+        let mut planner = with_failsafe(FailsafeAction::Land);
+        // Never seen (start-up): no failsafe, however long.
+        for tick in 0..40 {
+            assert!(planner.decide(tick, None).actions.is_empty());
+        }
+        planner.decide(40, Some(SEEN));
+        // 3 s at 4 Hz: the twelfth tick without it lands, and only that one.
+        let landed: Vec<u64> = (41..80)
+            .filter(|&tick| planner.decide(tick, None).actions == [FlightAction::Land])
+            .collect();
+        assert_eq!(landed, [52]);
+        // Seen again, then lost again: armed again.
+        planner.decide(80, Some(SEEN));
+        assert!((81..92).all(|tick| planner.decide(tick, None).actions.is_empty()));
+        assert_eq!(planner.decide(92, None).actions, [FlightAction::Land]);
+    }
+
+    #[test]
+    fn the_return_failsafe_flies_back_by_the_telemetry_then_lands_if_still_lost() {
+        let mut planner = with_failsafe(FailsafeAction::Return);
+        planner.decide(0, Some(SEEN));
+        // Pushed right at 0.4 m/s for 11 ticks (1.1 m); the planner hovers meanwhile.
+        planner.set_telemetry_velocity(Some(Velocity3 {
+            x_mps: 0.4,
+            y_mps: 0.0,
+            z_mps: 0.0,
+        }));
+        for tick in 1..12 {
+            assert_eq!(planner.decide(tick, None).velocity, Velocity3::ZERO);
+        }
+        planner.set_telemetry_velocity(Some(Velocity3::ZERO));
+        let back = planner.decide(12, None);
+        assert!(back.actions.is_empty());
+        // 1.1 m to go: 0.3 /s × 1.1 m = 0.33, capped at 0.3 m/s, to the left.
+        assert!(
+            (back.velocity.x_mps + RETURN_MAX_MPS).abs() < 1e-9,
+            "{back:?}"
+        );
+        assert_eq!((back.velocity.y_mps, back.velocity.z_mps), (0.0, 0.0));
+        // Never back in view: it lands when the return's time is up.
+        let limit_ticks = (RETURN_LIMIT.as_secs_f64() / 0.25) as u64;
+        let landed: Vec<u64> = (13..12 + limit_ticks + 4)
+            .filter(|&tick| planner.decide(tick, None).actions == [FlightAction::Land])
+            .collect();
+        assert_eq!(landed, [12 + limit_ticks]);
     }
 }

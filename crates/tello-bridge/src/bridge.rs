@@ -9,8 +9,10 @@
 //!   envelope the simulated drone applies.
 //! - `takeoff` and `land` are sent without blocking the loop (their `ok` comes seconds later);
 //!   `emergency` goes out at once, three times, whatever else is pending.
-//! - No state string for `link_timeout`: the link is reported lost and `command` is retried
-//!   every second; when the drone answers again, hover is sent first.
+//! - No state string for `link_timeout`: the link is reported lost, hover goes out at the rc
+//!   rate (a Tello flies its last rc until a new one arrives: the first that gets through
+//!   stops it) and `command` is retried every second; when the drone answers again, hover is
+//!   sent first.
 //! - Battery below `low_battery_pct` while flying: land.
 //! - On shutdown, a flying drone is landed before the bridge exits.
 
@@ -278,6 +280,9 @@ pub async fn run(
                         }
                 }
                 if link == LinkState::Lost {
+                    // A Tello flies its last rc until a new one arrives: hover at the rc rate,
+                    // so the first datagram that gets through stops it.
+                    sent(client.rc(HOVER).await, &mut send_failures);
                     if now >= next_reconnect {
                         next_reconnect = now + Duration::from_secs(1);
                         sent(client.send("command").await, &mut send_failures);
