@@ -5,7 +5,9 @@
 //! own is the mapping to stick values and the position the geofence is judged on: a Tello
 //! reports no position, so the bridge integrates the velocities of its state string from the
 //! take-off point (odometry: it drifts with the Tello's velocity error, cm/s integers, and
-//! knows nothing of a push the drone did not measure).
+//! knows nothing of a push the drone did not measure). It starts at a take-off the bridge sent:
+//! a bridge started while the drone is already in the air has no geofence until it lands and
+//! takes off again (the speed cap, floor and ceiling still hold).
 
 use std::time::Instant;
 
