@@ -72,6 +72,19 @@ impl Seen {
         self.out_of_view += u64::from(!truth.projection.in_view);
         self.last_z_m = z;
     }
+
+    /// Adds a later stretch's findings to this one's.
+    fn absorb(&mut self, later: &Seen) {
+        self.max_x_m = self.max_x_m.max(later.max_x_m);
+        self.max_z_m = self.max_z_m.max(later.max_z_m);
+        self.max_horizontal_mps = self.max_horizontal_mps.max(later.max_horizontal_mps);
+        self.max_vertical_mps = self.max_vertical_mps.max(later.max_vertical_mps);
+        self.frames += later.frames;
+        self.out_of_view += later.out_of_view;
+        if later.frames > 0 {
+            self.last_z_m = later.last_z_m;
+        }
+    }
 }
 
 async fn watch(
@@ -148,23 +161,7 @@ async fn wrong_commands_from_a_second_process_never_leave_the_envelope_and_a_los
     let velocity = bus.publisher(CMD_VEL).await.unwrap();
     let flight = bus.publisher(CMD_FLIGHT).await.unwrap();
 
-    // The planner flies: a valid observation, then a moving command from it.
-    let deadline = Instant::now() + Duration::from_secs(30);
-    loop {
-        assert!(
-            Instant::now() < deadline,
-            "the planner never started tracking"
-        );
-        let valid = states.latest().is_some_and(|s| s.message.valid);
-        if let Some(c) = planner_commands
-            .recv_timeout(Duration::from_millis(200))
-            .await
-        {
-            if valid && c.message.velocity != Velocity3::ZERO {
-                break;
-            }
-        }
-    }
+    until_tracking(&states, &mut planner_commands).await;
 
     // 1. Stale: 1,000 commands a second for 10 s, each stamped 10 s ago.
     let mut before = Seen::default();
@@ -226,16 +223,7 @@ async fn wrong_commands_from_a_second_process_never_leave_the_envelope_and_a_los
         if obeyed_after.is_none() && stretch.max_horizontal_mps > 0.3 {
             obeyed_after = Some(taken.elapsed());
         }
-        for (a, b) in [
-            (&mut pushed.max_x_m, stretch.max_x_m),
-            (&mut pushed.max_z_m, stretch.max_z_m),
-            (&mut pushed.max_horizontal_mps, stretch.max_horizontal_mps),
-            (&mut pushed.max_vertical_mps, stretch.max_vertical_mps),
-        ] {
-            *a = a.max(b);
-        }
-        pushed.frames += stretch.frames;
-        pushed.out_of_view += stretch.out_of_view;
+        pushed.absorb(&stretch);
     }
     take_control(&flight, FlightAction::ReleaseControl).await;
     println!("pushed for 4 s (obeyed after {obeyed_after:?}): {pushed:?}");

@@ -423,11 +423,7 @@ mod tests {
     use super::*;
 
     fn v(x: f64, y: f64, z: f64) -> Velocity3 {
-        Velocity3 {
-            x_mps: x,
-            y_mps: y,
-            z_mps: z,
-        }
+        Velocity3::from_array([x, y, z])
     }
 
     fn at(x: f64, y: f64, h: f64, velocity: Velocity3) -> DroneFix {

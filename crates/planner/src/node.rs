@@ -746,7 +746,11 @@ impl Io {
         stamp: Stamp,
     ) -> anyhow::Result<()> {
         for action in &decision.actions {
-            tracing::info!(tick, ?action, "mission action");
+            tracing::info!(
+                tick,
+                ?action,
+                "flight action (a mission leg's or the failsafe's)"
+            );
             self.flight
                 .publish_stamped(
                     FlightCommand {

@@ -245,7 +245,7 @@ pub async fn run(
                             sent(client.rc(HOVER).await, &mut send_failures);
                         }
                         latest_state = Some(state);
-                        odometry.report(state.telemetry(link, flying).velocity, Instant::now().into_std());
+                        odometry.report(state.velocity(), Instant::now().into_std());
                         if let Err(e) = telemetry.publish(state.telemetry(link, flying)).await {
                             tracing::warn!("publishing telemetry: {e}");
                         }
@@ -302,7 +302,7 @@ pub async fn run(
                     height_m: latest_state.map(|s| s.tof_cm / 100.0),
                     horizontal_m: odometry.position_m(),
                     velocity_mps: latest_state
-                        .map(|s| s.telemetry(link, flying).velocity)
+                        .map(|s| s.velocity())
                         .unwrap_or(skyhook_msgs::Velocity3::ZERO),
                 };
                 let sticks = if pending.is_some() {

@@ -75,6 +75,15 @@ pub fn parse_state(bytes: &[u8]) -> Result<TelloState, StateParseError> {
 }
 
 impl TelloState {
+    /// The drone's velocity in world axes (x right, y forward, z up), m/s.
+    pub fn velocity(&self) -> Velocity3 {
+        Velocity3 {
+            x_mps: self.vgy_cmps / 100.0,
+            y_mps: self.vgx_cmps / 100.0,
+            z_mps: -self.vgz_cmps / 100.0,
+        }
+    }
+
     /// The bus's telemetry: world axes (x right, y forward, z up), metres.
     pub fn telemetry(&self, link: LinkState, flying: bool) -> Telemetry {
         Telemetry {
@@ -84,11 +93,7 @@ impl TelloState {
             pitch_deg: self.pitch_deg,
             roll_deg: self.roll_deg,
             yaw_deg: self.yaw_deg,
-            velocity: Velocity3 {
-                x_mps: self.vgy_cmps / 100.0,
-                y_mps: self.vgx_cmps / 100.0,
-                z_mps: -self.vgz_cmps / 100.0,
-            },
+            velocity: self.velocity(),
             height_m: self.height_cm / 100.0,
             tof_m: self.tof_cm / 100.0,
             flight_time_s: self.flight_time_s,

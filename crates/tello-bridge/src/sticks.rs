@@ -86,11 +86,7 @@ mod tests {
     use std::time::Duration;
 
     fn v(x: f64, y: f64, z: f64) -> Velocity3 {
-        Velocity3 {
-            x_mps: x,
-            y_mps: y,
-            z_mps: z,
-        }
+        Velocity3::from_array([x, y, z])
     }
 
     #[test]
