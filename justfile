@@ -46,3 +46,8 @@ lint:
 # Run any `skyhook` command (e.g. `just skyhook --help`).
 skyhook *args: build
     {{bin}}/skyhook {{args}}
+
+# Skyhook's planner and model benchmarks beside the same computations in PyTorch, with ratios
+# (`just bench-compare --install` first creates PyTorch's virtual environment).
+bench-compare *args: build
+    python3 bench/reference/compare.py --skyhook {{bin}}/skyhook {{args}}

@@ -399,47 +399,34 @@ pub fn model(transitions: usize, max_epochs: usize, seed: u64) -> anyhow::Result
     Ok(())
 }
 
-/// Time of one CEM plan over the paper-size latent ensemble (5 members × 4×200; its weights
-/// after a short training on simulated flights: the time does not depend on them), and of
-/// one oracle plan over the simulator.
-pub fn planner(plans: usize, cem_file: Option<&std::path::Path>) -> anyhow::Result<()> {
-    use skyhook_model::{ModelConfig, Posterior, TrainConfig, Variant};
-    use skyhook_planner::mpc::{CemConfig, CemPlanner};
-    use skyhook_planner::reference::PathShape;
-
-    anyhow::ensure!(plans >= 1, "--plans must be at least 1");
-    let scenario = skyhook_sim::scenario::Scenario::default_scenario();
-    let recording = skyhook_planner::simulated::random_pilot_recording(
-        &scenario,
-        0.30,
-        2.0,
-        0,
-        skyhook_planner::random_pilot::PilotBounds::default(),
-    );
-    let dataset = skyhook_model::Dataset::from_recordings(vec![("bench.npz".into(), recording)])?;
-    let options = TrainConfig {
+/// A small model of `config`'s shape trained briefly on a simulated flight: plan times do not
+/// depend on the weights.
+fn bench_model(
+    dataset: &skyhook_model::Dataset,
+    config: &skyhook_model::ModelConfig,
+) -> anyhow::Result<skyhook_model::DynamicsModel> {
+    let options = skyhook_model::TrainConfig {
         max_epochs: 2,
-        ..TrainConfig::default()
+        ..skyhook_model::TrainConfig::default()
     };
-    let model = std::sync::Arc::new(skyhook_model::train(
-        &dataset,
-        &ModelConfig::paper(Variant::Latent),
-        &options,
-        |_| {},
-    )?);
-    let config: CemConfig = match cem_file {
-        Some(p) => toml::from_str(
-            &std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?,
-        )
-        .with_context(|| format!("CEM settings {}", p.display()))?,
-        None => CemConfig::default(),
-    };
-    let mut cem = CemPlanner::new(model, config.clone())?;
-    let steps = &dataset.tasks[0].steps;
+    Ok(skyhook_model::train(dataset, config, &options, |_| {})?)
+}
+
+/// Plan times (ms, sorted) of `plans` CEM plans after 3 untimed ones, from states of
+/// `steps` toward the circle's first waypoints.
+fn plan_times(
+    model: std::sync::Arc<skyhook_model::DynamicsModel>,
+    config: &skyhook_planner::mpc::CemConfig,
+    steps: &[skyhook_model::Step],
+    plans: usize,
+) -> anyhow::Result<Vec<f64>> {
+    use skyhook_planner::reference::PathShape;
+    let dz = model.dynamics_variable_dim();
+    let mut cem = skyhook_planner::mpc::CemPlanner::new(model, config.clone())?;
     let goals: Vec<_> = PathShape::Circle.waypoints()[..config.horizon].to_vec();
-    let posterior = Posterior {
-        mean: vec![0.5],
-        std: vec![0.2],
+    let posterior = skyhook_model::Posterior {
+        mean: vec![0.5; dz],
+        std: vec![0.2; dz],
     };
     let mut rng = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(0);
     let mut times = Vec::with_capacity(plans);
@@ -453,16 +440,188 @@ pub fn planner(plans: usize, cem_file: Option<&std::path::Path>) -> anyhow::Resu
         }
     }
     times.sort_by(f64::total_cmp);
-    figure("planner.cem.plan_p50", percentile(&times, 50.0), "ms");
-    figure("planner.cem.plan_p99", percentile(&times, 99.0), "ms");
+    Ok(times)
+}
+
+/// Member-rows through the network per plan.
+fn member_rows(c: &skyhook_planner::mpc::CemConfig) -> usize {
+    c.samples * c.particles * c.horizon * c.iterations
+}
+
+/// Times of CEM plans over the paper-size latent ensemble (5 members × 4×200; its weights
+/// after a short training on simulated flights: the time does not depend on them) on each
+/// kernel this CPU runs, against the CPU's measured multiply-add peak; the authors'
+/// one-network configuration; the largest population that plans within 50 ms at p99; and one
+/// oracle plan over the simulator.
+pub fn planner(plans: usize, cem_file: Option<&std::path::Path>) -> anyhow::Result<()> {
+    use skyhook_model::{Kernel, ModelConfig, Variant};
+    use skyhook_planner::mpc::CemConfig;
+
+    anyhow::ensure!(plans >= 1, "--plans must be at least 1");
+    let scenario = skyhook_sim::scenario::Scenario::default_scenario();
+    let recording = skyhook_planner::simulated::random_pilot_recording(
+        &scenario,
+        0.30,
+        2.0,
+        0,
+        skyhook_planner::random_pilot::PilotBounds::default(),
+    );
+    let dataset = skyhook_model::Dataset::from_recordings(vec![("bench.npz".into(), recording)])?;
+    let steps = &dataset.tasks[0].steps;
+    let paper = ModelConfig::paper(Variant::Latent);
+    let mut model = bench_model(&dataset, &paper)?;
+    let config: CemConfig = match cem_file {
+        Some(p) => toml::from_str(
+            &std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?,
+        )
+        .with_context(|| format!("CEM settings {}", p.display()))?,
+        None => CemConfig::default(),
+    };
+    let rows = member_rows(&config);
+    // Multiply-adds per member-row: the layers' d_in × d_out.
+    let layout = paper.layout();
+    let widths: Vec<usize> = std::iter::once(layout.input_dim())
+        .chain(std::iter::repeat_n(paper.hidden_width, paper.hidden_layers))
+        .chain(std::iter::once(6))
+        .collect();
+    let flops_per_row: usize = widths.windows(2).map(|w| 2 * w[0] * w[1]).sum();
+    figure("planner.cem.rows_per_plan", rows as f64, "member-rows");
     figure(
-        "planner.cem.rows_per_plan",
-        (config.samples * config.particles * config.horizon * config.iterations) as f64,
-        "member-rows",
+        "planner.cem.gflop_per_plan",
+        (rows * flops_per_row) as f64 / 1e9,
+        "GFLOP (every input column; the planner skips the real past's)",
+    );
+    let detected = Kernel::detect();
+    println!("planner.kernel: {}", detected.name());
+    if let Some(peak) = skyhook_dense::fma_peak_gflops(detected, 300) {
+        let cores = rayon::current_num_threads();
+        figure("planner.fma_peak_one_core", peak, "GFLOP/s");
+        figure(
+            "planner.fma_peak_all_cores",
+            peak * cores as f64,
+            &format!("GFLOP/s ({cores} threads, one core's × threads)"),
+        );
+    }
+    println!(
+        "planner.cem.bf16: not built (no bf16 path; this CPU's AMX/AVX-512 BF16: {})",
+        if cpu_has_bf16() { "present" } else { "absent" }
+    );
+    for kernel in [Kernel::Avx2Fma, Kernel::Portable] {
+        if !kernel.available() {
+            println!("planner.cem.{}: not available on this CPU", kernel.name());
+            continue;
+        }
+        model.set_kernel(kernel)?;
+        let shared = std::sync::Arc::new(model);
+        let times = plan_times(shared.clone(), &config, steps, plans)?;
+        model = std::sync::Arc::try_unwrap(shared).expect("the planner is gone");
+        let name = kernel.name().replace('-', "_");
+        let p50 = percentile(&times, 50.0);
+        figure(&format!("planner.cem.{name}.plan_p50"), p50, "ms");
+        figure(
+            &format!("planner.cem.{name}.plan_p99"),
+            percentile(&times, 99.0),
+            "ms",
+        );
+        figure(
+            &format!("planner.cem.{name}.throughput"),
+            (rows * flops_per_row) as f64 / p50 / 1e6,
+            "GFLOP/s at p50 (whole plan)",
+        );
+        if kernel == detected {
+            // The planner's own figures: the kernel it runs on.
+            figure("planner.cem.plan_p50", p50, "ms");
+            figure("planner.cem.plan_p99", percentile(&times, 99.0), "ms");
+        }
+    }
+    model.set_kernel(detected)?;
+    let model = std::sync::Arc::new(model);
+
+    // The authors' configuration: one deterministic network of 3×200, no particles.
+    let authors = ModelConfig {
+        members: 1,
+        hidden_layers: 3,
+        ..paper.clone()
+    };
+    let authors_model = std::sync::Arc::new(bench_model(&dataset, &authors)?);
+    let authors_cem = CemConfig {
+        particles: 1,
+        sample_next_state: false,
+        ..config.clone()
+    };
+    let times = plan_times(authors_model, &authors_cem, steps, plans)?;
+    figure(
+        "planner.cem.one_network.plan_p50",
+        percentile(&times, 50.0),
+        "ms",
+    );
+    figure(
+        "planner.cem.one_network.plan_p99",
+        percentile(&times, 99.0),
+        "ms",
     );
 
+    // The largest population within 50 ms at p99: samples doubled, then bisected, elites a
+    // fifth of them as in the paper's 50/10, the paper's iterations.
+    let budget_ms = 50.0;
+    let with_samples = |samples: usize| CemConfig {
+        samples,
+        elites: (samples / 5).max(1),
+        ..config.clone()
+    };
+    let p99_of = |samples: usize| -> anyhow::Result<f64> {
+        let times = plan_times(
+            model.clone(),
+            &with_samples(samples),
+            steps,
+            plans.clamp(10, 30),
+        )?;
+        Ok(percentile(&times, 99.0))
+    };
+    let (mut fits, mut over) = (0, config.samples);
+    while p99_of(over)? <= budget_ms {
+        fits = over;
+        over *= 2;
+        if over > skyhook_planner::mpc::MAX_CEM_SAMPLES {
+            break;
+        }
+    }
+    while over - fits > (fits / 10).max(1) {
+        let mid = (fits + over) / 2;
+        if p99_of(mid)? <= budget_ms {
+            fits = mid;
+        } else {
+            over = mid;
+        }
+    }
+    if fits == 0 {
+        println!(
+            "planner.cem.largest_within_50ms: none (the paper's population is over 50 ms at p99)"
+        );
+    } else {
+        let c = with_samples(fits);
+        figure(
+            "planner.cem.largest_within_50ms.samples",
+            fits as f64,
+            "per iteration",
+        );
+        figure(
+            "planner.cem.largest_within_50ms.iterations",
+            c.iterations as f64,
+            "",
+        );
+        figure("planner.cem.largest_within_50ms.p99", p99_of(fits)?, "ms");
+        figure(
+            "planner.cem.largest_within_50ms.rows_per_plan",
+            member_rows(&c) as f64,
+            "member-rows",
+        );
+    }
     let mut scenario = scenario;
     scenario.cable.length_m = skyhook_sim::scenario::Param::Fixed(0.30);
+    let goals: Vec<_> =
+        skyhook_planner::reference::PathShape::Circle.waypoints()[..config.horizon].to_vec();
+    let mut rng = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(0);
     let mut oracle = skyhook_planner::oracle::OraclePlanner::new(&scenario, config)
         .map_err(anyhow::Error::msg)?;
     let mut world = skyhook_sim::world::World::new(&scenario);
@@ -479,4 +638,12 @@ pub fn planner(plans: usize, cem_file: Option<&std::path::Path>) -> anyhow::Resu
     times.sort_by(f64::total_cmp);
     figure("planner.oracle.plan_p50", percentile(&times, 50.0), "ms");
     Ok(())
+}
+
+/// Whether the CPU reports AMX-BF16 or AVX-512 BF16 (Linux's /proc/cpuinfo flags).
+fn cpu_has_bf16() -> bool {
+    std::fs::read_to_string("/proc/cpuinfo").is_ok_and(|info| {
+        info.split_whitespace()
+            .any(|flag| flag == "amx_bf16" || flag == "avx512_bf16")
+    })
 }

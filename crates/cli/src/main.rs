@@ -238,7 +238,9 @@ enum BenchPart {
         seed: u64,
     },
     /// Time of one CEM plan (the paper's horizon 5, 50 samples, 10 elites, 3 iterations, 20
-    /// particles) over the paper-size latent ensemble, and of one oracle plan.
+    /// particles) over the paper-size latent ensemble on each kernel this CPU runs, against its
+    /// measured multiply-add peak; the authors' one-network configuration; the largest
+    /// population within 50 ms at p99; one oracle plan.
     Planner {
         /// Plans to time.
         #[arg(long, default_value_t = 40)]

@@ -8,10 +8,13 @@
 //! inference runs many small steps. Products go through the `gemm` crate, one member per
 //! rayon task.
 
+use std::ops::Range;
+
 use gemm::{gemm, Parallelism};
 use rayon::prelude::*;
 
 use crate::net::EnsembleNet;
+use skyhook_dense::{exp_approx, Activation, DenseLayer, Kernel};
 
 /// Rows per work item.
 const CHUNK_ROWS: usize = 128;
@@ -20,23 +23,39 @@ const CHUNK_ROWS: usize = 128;
 const SUBNORMAL_FLUSH: f32 = 1e-30;
 
 #[derive(Debug, Clone)]
-struct Layer {
-    d_in: usize,
-    d_out: usize,
-    /// `[members][d_in][d_out]`, row-major.
-    weight: Vec<f32>,
-    /// `[members][d_out]`.
-    bias: Vec<f32>,
-}
-
-#[derive(Debug, Clone)]
 pub struct FrozenEnsemble {
     members: usize,
-    layers: Vec<Layer>,
+    layers: Vec<DenseLayer>,
     output_dim: usize,
     /// `[members][output_dim]`.
     max_logvar: Vec<f32>,
     min_logvar: Vec<f32>,
+    kernel: Kernel,
+}
+
+/// What a forward pass reads of the first layer's input: only `columns` of each row, the
+/// share of the others (the same in every row) folded into `bias`, `[members][padded width]`
+/// ([`FrozenEnsemble::fold_first_layer`] computes it).
+#[derive(Debug, Clone, Copy)]
+pub struct FirstLayer<'a> {
+    pub columns: &'a [Range<usize>],
+    pub bias: &'a [f32],
+}
+
+/// A forward pass's work item: `rows` rows of member `member` from row `first_row`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct WorkItem {
+    pub member: usize,
+    pub first_row: usize,
+    pub rows: usize,
+}
+
+/// The buffers of one work item of a forward pass; `out` ends with its raw outputs,
+/// [`FrozenEnsemble::output_stride`] floats a row.
+#[derive(Debug, Default, Clone)]
+pub struct ForwardScratch {
+    act: [Vec<f32>; 2],
+    pub out: Vec<f32>,
 }
 
 /// `dst[m×n] = lhs[m×k] · rhs[k×n]` (row-major), or with `rhs` transposed when `rhs_t`
@@ -83,25 +102,6 @@ fn sigmoid(x: f32) -> f32 {
     1.0 / (1.0 + (-x).exp())
 }
 
-/// e^x for x in f32 range, branch-free so loops over slices vectorise: Cephes' `expf`
-/// (range reduction by ln 2 to |r| ≤ ln 2 / 2, degree-5 polynomial, about 1 ulp) with the exponent built from
-/// bits. Inputs are clamped to ±87 (e^±87 is near f32's limits).
-#[inline(always)]
-fn exp_approx(x: f32) -> f32 {
-    let x = x.clamp(-87.0, 87.0);
-    // Round to nearest by the 1.5·2²³ trick (no `floor` call, which baseline x86-64 lacks as
-    // an instruction and would stop the loop vectorising).
-    const ROUND: f32 = 12_582_912.0;
-    let n = (x * std::f32::consts::LOG2_E + ROUND) - ROUND;
-    let r = x - n * 0.693_359_4 + n * 2.121_944_4e-4;
-    let p = ((((1.987_569_1e-4 * r + 1.398_199_9e-3) * r + 8.333_452e-3) * r + 4.166_579_6e-2) * r
-        + 1.666_666_5e-1)
-        * r
-        + 0.5;
-    let y = p * r * r + r + 1.0;
-    y * f32::from_bits(((n as i32).wrapping_add(127) as u32) << 23)
-}
-
 /// σ(a) for every element, vectorisable.
 fn sigmoid_slice(a: &[f32], out: &mut [f32]) {
     for (o, x) in out.iter_mut().zip(a) {
@@ -138,12 +138,12 @@ impl FrozenEnsemble {
             .iter()
             .map(|l| {
                 let [_, d_in, d_out] = l.weight.dims();
-                Layer {
+                DenseLayer::new(
                     d_in,
                     d_out,
-                    weight: l.weight.val().into_data().iter::<f32>().collect(),
-                    bias: l.bias.val().into_data().iter::<f32>().collect(),
-                }
+                    l.weight.val().into_data().iter::<f32>().collect(),
+                    l.bias.val().into_data().iter::<f32>().collect(),
+                )
             })
             .collect();
         let output_dim = net.max_logvar.dims()[2];
@@ -153,7 +153,22 @@ impl FrozenEnsemble {
             output_dim,
             max_logvar: net.max_logvar.val().into_data().iter::<f32>().collect(),
             min_logvar: net.min_logvar.val().into_data().iter::<f32>().collect(),
+            kernel: Kernel::detect(),
         }
+    }
+
+    /// The kernel the forward passes run on ([`Kernel::detect`]'s unless set).
+    pub fn kernel(&self) -> Kernel {
+        self.kernel
+    }
+
+    /// Runs the forward passes on `kernel`; an error names a kernel this CPU lacks.
+    pub fn set_kernel(&mut self, kernel: Kernel) -> Result<(), String> {
+        if !kernel.available() {
+            return Err(format!("this CPU cannot run the {} kernel", kernel.name()));
+        }
+        self.kernel = kernel;
+        Ok(())
     }
 
     pub fn members(&self) -> usize {
@@ -232,6 +247,130 @@ impl FrozenEnsemble {
         out
     }
 
+    /// Floats per row of a work item's raw output ([`ForwardScratch::out`]): the mean's
+    /// `output_dim` columns, then the raw log-variance's, padded to a panel.
+    pub fn output_stride(&self) -> usize {
+        self.layers.last().map_or(0, DenseLayer::padded_width)
+    }
+
+    /// The first layer's width padded to a panel: a [`FirstLayer::bias`] holds this many
+    /// floats per member.
+    pub fn first_layer_width(&self) -> usize {
+        self.layers[0].padded_width()
+    }
+
+    /// Member `m`'s first-layer bias with the share of `columns` of `x` (one input row)
+    /// folded in, into `out` (`first_layer_width` floats).
+    pub fn fold_first_layer(&self, m: usize, x: &[f32], columns: Range<usize>, out: &mut [f32]) {
+        self.layers[0].fold_into_bias(m, x, columns, out);
+    }
+
+    /// The work items of a pass over `rows` rows per member, in member-major order.
+    pub fn work_items(&self, rows: usize) -> Vec<WorkItem> {
+        self.chunks(rows)
+            .into_iter()
+            .map(|(member, first_row, rows)| WorkItem {
+                member,
+                first_row,
+                rows,
+            })
+            .collect()
+    }
+
+    /// Runs one work item: `x` holds its rows (`x_stride` floats apart, the first layer's
+    /// input in front); the raw outputs land in `s.out`.
+    fn forward_item(
+        &self,
+        m: usize,
+        x: &[f32],
+        x_stride: usize,
+        rows: usize,
+        first: Option<FirstLayer<'_>>,
+        s: &mut ForwardScratch,
+    ) {
+        let all_columns = 0..self.input_dim();
+        let last = self.layers.len() - 1;
+        for (l, layer) in self.layers.iter().enumerate() {
+            let width = layer.padded_width();
+            let mut dst = if l == last {
+                std::mem::take(&mut s.out)
+            } else {
+                std::mem::take(&mut s.act[l % 2])
+            };
+            dst.resize(rows * width, 0.0);
+            let hidden_columns = 0..layer.d_in;
+            let (input, stride, columns, bias) = match (l, first) {
+                (0, Some(f)) => (x, x_stride, f.columns, Some(&f.bias[m * width..][..width])),
+                (0, None) => (x, x_stride, std::slice::from_ref(&all_columns), None),
+                _ => (
+                    &s.act[(l - 1) % 2][..],
+                    self.layers[l - 1].padded_width(),
+                    std::slice::from_ref(&hidden_columns),
+                    None,
+                ),
+            };
+            let activation = if l == last {
+                Activation::Identity
+            } else {
+                Activation::Silu
+            };
+            layer.apply(
+                self.kernel,
+                m,
+                input,
+                stride,
+                rows,
+                columns,
+                bias,
+                activation,
+                &mut dst,
+                width,
+            );
+            if l == last {
+                s.out = dst;
+            } else {
+                s.act[l % 2] = dst;
+            }
+        }
+    }
+
+    /// The forward pass of `items` over `x` (`[members][rows][x_stride]`), in parallel, each
+    /// item's raw outputs left in its scratch (`scratch.len() == items.len()`): the planner's
+    /// pass, which allocates nothing once the scratch has grown.
+    pub fn forward_items(
+        &self,
+        x: &[f32],
+        x_stride: usize,
+        rows: usize,
+        first: Option<FirstLayer<'_>>,
+        items: &[WorkItem],
+        scratch: &mut [ForwardScratch],
+    ) {
+        assert_eq!(items.len(), scratch.len(), "one scratch per work item");
+        assert!(x_stride >= self.input_dim());
+        assert!(
+            x.len() >= self.members * rows * x_stride,
+            "input of the wrong size"
+        );
+        if let Some(f) = first {
+            assert!(f.bias.len() >= self.members * self.first_layer_width());
+        }
+        scratch
+            .par_iter_mut()
+            .zip(items.par_iter())
+            .for_each(|(s, item)| {
+                let start = (item.member * rows + item.first_row) * x_stride;
+                let x = &x[start..start + item.rows * x_stride];
+                self.forward_item(item.member, x, x_stride, item.rows, first, s);
+            });
+    }
+
+    /// Mean and bounded log-variance of output `d` of a raw output row of member `m`.
+    #[inline]
+    pub fn read_output(&self, m: usize, raw: &[f32], d: usize) -> (f32, f32) {
+        (raw[d], self.logvar(m, d, raw[self.output_dim + d]).0)
+    }
+
     /// Forward pass: `x` is `[members][rows][input_dim]`; returns (mean, log-variance), each
     /// `[members][rows][output_dim]`.
     pub fn forward(&self, x: &[f32], rows: usize) -> (Vec<f32>, Vec<f32>) {
@@ -241,28 +380,20 @@ impl FrozenEnsemble {
             self.members * rows * d_in,
             "input of the wrong size"
         );
-        let parts: Vec<(Vec<f32>, Vec<f32>)> = self
-            .chunks(rows)
-            .into_par_iter()
-            .map_init(MemberScratch::default, |s, (m, r0, n)| {
-                let start = (m * rows + r0) * d_in;
-                self.forward_member(m, &x[start..start + n * d_in], n, s);
-                let mut mean = Vec::with_capacity(n * d);
-                let mut logvar = Vec::with_capacity(n * d);
-                for row in s.out.chunks_exact(2 * d) {
-                    mean.extend_from_slice(&row[..d]);
-                    for (j, raw) in row[d..].iter().enumerate() {
-                        logvar.push(self.logvar(m, j, *raw).0);
-                    }
-                }
-                (mean, logvar)
-            })
-            .collect();
+        let items = self.work_items(rows);
+        let mut scratch = vec![ForwardScratch::default(); items.len()];
+        self.forward_items(x, d_in, rows, None, &items, &mut scratch);
+        let stride = self.output_stride();
         let mut mean = Vec::with_capacity(self.members * rows * d);
         let mut logvar = Vec::with_capacity(self.members * rows * d);
-        for (mu, lv) in parts {
-            mean.extend(mu);
-            logvar.extend(lv);
+        for (item, s) in items.iter().zip(&scratch) {
+            for raw in s.out.chunks_exact(stride).take(item.rows) {
+                for j in 0..d {
+                    let (mu, lv) = self.read_output(item.member, raw, j);
+                    mean.push(mu);
+                    logvar.push(lv);
+                }
+            }
         }
         (mean, logvar)
     }
@@ -400,37 +531,32 @@ mod tests {
     }
 
     #[test]
-    fn exp_approx_is_within_two_ulps_over_the_range_used() {
-        for i in -8700..=8700 {
-            let x = i as f32 * 0.01;
-            let (got, want) = (exp_approx(x), x.exp());
-            assert!(
-                (got - want).abs() <= 2.5e-7 * want,
-                "exp({x}) = {got}, want {want}"
-            );
-        }
-    }
-
-    #[test]
     fn the_forward_pass_agrees_with_burn() {
         let device = Device::flex();
         let net = net(&device);
-        let frozen = FrozenEnsemble::from_net(&net);
         // 300 rows: more than two chunks per member.
         let rows = 300;
         let x = random(3 * rows * 8, 2.0, 1);
-        let (mean, logvar) = frozen.forward(&x, rows);
-        let (bm, blv) = net.forward(Tensor::from_data(TensorData::new(x, [3, rows, 8]), &device));
-        close(
-            &mean,
-            &bm.into_data().iter::<f32>().collect::<Vec<_>>(),
-            "mean",
+        let (bm, blv) = net.forward(Tensor::from_data(
+            TensorData::new(x.clone(), [3, rows, 8]),
+            &device,
+        ));
+        let (bm, blv): (Vec<f32>, Vec<f32>) = (
+            bm.into_data().iter::<f32>().collect(),
+            blv.into_data().iter::<f32>().collect(),
         );
-        close(
-            &logvar,
-            &blv.into_data().iter::<f32>().collect::<Vec<_>>(),
-            "logvar",
-        );
+        let mut ran = Vec::new();
+        for kernel in [Kernel::Avx2Fma, Kernel::Portable] {
+            let mut frozen = FrozenEnsemble::from_net(&net);
+            if frozen.set_kernel(kernel).is_err() {
+                continue;
+            }
+            let (mean, logvar) = frozen.forward(&x, rows);
+            close(&mean, &bm, &format!("{} mean", kernel.name()));
+            close(&logvar, &blv, &format!("{} logvar", kernel.name()));
+            ran.push(kernel);
+        }
+        assert!(ran.contains(&Kernel::detect()) && ran.contains(&Kernel::Portable));
     }
 
     #[test]

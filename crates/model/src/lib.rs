@@ -4,7 +4,9 @@
 //! - [`spec`]: the variants (plain MBRL, history, known and latent dynamics variable) and the
 //!   one input layout they share;
 //! - [`net`]: the probabilistic ensemble as batched matrix products (burn, for training);
-//! - [`frozen`]: the trained ensemble on plain f32 matrices, for prediction and inference;
+//! - [`frozen`]: the trained ensemble on plain f32 matrices, for prediction and inference
+//!   (its dense layers in `skyhook-dense`, on AVX2 + FMA where the CPU has them);
+//! - [`rollout`]: particles carried through the ensemble step by step, as the planner scores;
 //! - [`train`]: maximum likelihood and the meta-training ELBO;
 //! - [`inference`]: test-time inference of q(z) with θ frozen, by steps or until a deadline;
 //! - [`checkpoint`]: saved models with their variant, normalisation and training summary;
@@ -21,11 +23,14 @@ pub mod model;
 pub mod net;
 pub mod normalize;
 pub mod npz;
+pub mod rollout;
 pub mod spec;
 pub mod train;
 
 pub use dataset::{Dataset, Recording, RecordingWriter, Step, TaskLabel};
 pub use model::{DynamicsModel, Posterior, Prediction};
+pub use rollout::Rollout;
+pub use skyhook_dense::Kernel;
 pub use spec::{ModelConfig, Variant};
 pub use train::{train, EpochReport, TrainConfig, TrainDevice};
 

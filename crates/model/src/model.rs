@@ -226,6 +226,16 @@ impl DynamicsModel {
         }
     }
 
+    /// The kernel the forward passes run on.
+    pub fn kernel(&self) -> crate::Kernel {
+        self.frozen.kernel()
+    }
+
+    /// Runs the forward passes on `kernel`; an error names a kernel this CPU lacks.
+    pub fn set_kernel(&mut self, kernel: crate::Kernel) -> Result<(), ModelError> {
+        self.frozen.set_kernel(kernel).map_err(ModelError::Config)
+    }
+
     /// Every weight, for checking that nothing changed them.
     pub fn parameters(&self) -> Vec<f32> {
         self.net.flat_parameters()

@@ -30,7 +30,7 @@ use std::sync::Arc;
 use rand::Rng;
 use rand_distr::StandardNormal;
 use serde::{Deserialize, Serialize};
-use skyhook_model::{DynamicsModel, ModelError, Posterior};
+use skyhook_model::{DynamicsModel, ModelError, Posterior, Rollout};
 use skyhook_msgs::{HistoryStep, PayloadState, Velocity3};
 
 use crate::reference::weighted_l1;
@@ -200,6 +200,12 @@ pub struct CemPlanner {
     model: Arc<DynamicsModel>,
     config: CemConfig,
     warm_start: Option<WarmStart>,
+    /// Buffers kept from plan to plan.
+    rollout: Rollout,
+    particle_z: Vec<f32>,
+    z: Vec<f32>,
+    noise: Vec<f64>,
+    start_row: Vec<f64>,
 }
 
 const STATE: usize = 3;
@@ -221,6 +227,11 @@ impl CemPlanner {
             model,
             config,
             warm_start: None,
+            rollout: Rollout::new(),
+            particle_z: Vec::new(),
+            z: Vec::new(),
+            noise: Vec::new(),
+            start_row: Vec::new(),
         })
     }
 
@@ -273,78 +284,74 @@ impl CemPlanner {
                 posterior.dim()
             )));
         }
-        let hist_steps = model.config.history_steps;
         let cd = model.conditioning_dim();
 
         // Draws shared by every candidate: z per particle, state noise per particle and step.
-        let particle_z: Vec<f32> = (0..members * per_member * dz)
-            .map(|i| {
-                let j = i % dz;
-                let e: f64 = rng.sample(StandardNormal);
-                (posterior.mean[j] + posterior.std[j] * e) as f32
-            })
-            .collect();
-        let mut z = Vec::with_capacity(members * rows * dz);
+        let particle_z = &mut self.particle_z;
+        particle_z.clear();
+        particle_z.extend((0..members * per_member * dz).map(|i| {
+            let j = i % dz;
+            let e: f64 = rng.sample(StandardNormal);
+            (posterior.mean[j] + posterior.std[j] * e) as f32
+        }));
+        let z = &mut self.z;
+        z.clear();
         for m in 0..members {
             for _ in 0..n {
                 let at = m * per_member * dz;
                 z.extend_from_slice(&particle_z[at..at + per_member * dz]);
             }
         }
-        let noise: Vec<f64> = (0..members * per_member * h * STATE)
-            .map(|_| {
-                if c.sample_next_state {
-                    rng.sample(StandardNormal)
-                } else {
-                    0.0
-                }
-            })
-            .collect();
+        let noise = &mut self.noise;
+        noise.clear();
+        noise.extend((0..members * per_member * h * STATE).map(|_| {
+            if c.sample_next_state {
+                rng.sample(StandardNormal)
+            } else {
+                0.0
+            }
+        }));
 
         // The starting history, padded as in training (oldest state, zero action).
-        let mut start_row = Vec::with_capacity(cd);
-        let history: Vec<([f64; 3], [f64; 3])> = history
-            .iter()
-            .map(|s| (s.state.to_array(), s.action.to_array()))
-            .collect();
+        let start_row = &mut self.start_row;
+        start_row.clear();
         model.layout().observed_row(
             state.to_array(),
             [0.0; ACTION],
-            &history,
+            &history
+                .iter()
+                .map(|s| (s.state.to_array(), s.action.to_array()))
+                .collect::<Vec<_>>(),
             None,
-            &mut start_row,
+            start_row,
         );
         start_row.truncate(cd);
 
-        let mut conditioning = vec![0.0f64; members * rows * cd];
+        let (rollout, z, noise, start_row) = (&mut self.rollout, &*z, &*noise, &*start_row);
         let score = |candidates: &[[f64; 3]], cost: &mut [f64]| -> Result<(), ModelError> {
             // Every (member, candidate, particle) row starts at the current state.
-            for row in conditioning.chunks_exact_mut(cd) {
-                row.copy_from_slice(&start_row);
-            }
+            rollout.begin(model, start_row, rows, z, h)?;
             for (t, goal) in goals.iter().enumerate() {
                 for m in 0..members {
                     for cand in 0..n {
                         let a = candidates[cand * h + t];
                         for k in 0..per_member {
-                            let at = ((m * n + cand) * per_member + k) * cd;
-                            conditioning[at + STATE..at + STATE + ACTION].copy_from_slice(&a);
+                            rollout.set_action(m, cand * per_member + k, a);
                         }
                     }
                 }
-                let prediction = model.predict_per_member(&conditioning, &z)?;
+                rollout.predict(model)?;
                 for m in 0..members {
                     for (cand, cand_cost) in cost.iter_mut().enumerate() {
                         for k in 0..per_member {
                             let r = cand * per_member + k;
-                            let at = (m * rows + r) * cd;
-                            let row = &mut conditioning[at..at + cd];
-                            let delta = prediction.mean(m, r);
-                            let var = prediction.variance(m, r);
+                            let now = rollout.state(m, r);
+                            let delta = rollout.mean(m, r);
+                            let var = rollout.variance(m, r);
                             let eps = &noise[((m * per_member + k) * h + t) * STATE..][..STATE];
                             let mut next = [0.0; STATE];
                             for d in 0..STATE {
-                                next[d] = row[d] + delta[d] + var[d].sqrt() * eps[d];
+                                next[d] = now[d] + delta[d] + var[d].sqrt() * eps[d];
                             }
                             // In the image (the authors clip to the observation limits).
                             next[0] = next[0].clamp(0.0, 1.0);
@@ -352,14 +359,11 @@ impl CemPlanner {
                             next[2] = next[2].max(0.0);
                             *cand_cost += c.cost.of(&PayloadState::from_array(next), goal)
                                 / c.particles as f64;
-                            // Shift the history: (s_t, a_t) becomes the most recent step.
-                            if hist_steps > 0 {
-                                row.copy_within(0..(STATE + ACTION) * hist_steps, STATE + ACTION);
-                            }
-                            row[..STATE].copy_from_slice(&next);
+                            rollout.set_next_state(m, r, next);
                         }
                     }
                 }
+                rollout.end_step();
             }
             Ok(())
         };
