@@ -117,18 +117,21 @@ def gaussian_nll(mu, logvar, target):
     return 0.5 * (((mu - target) ** 2) * (-logvar).exp() + logvar).sum(-1)
 
 
-def train_throughput(net, members, steps=60, batch=256, tasks=4):
-    """Meta-training steps: each row's z drawn from its task's q (reparameterised), Gaussian NLL
-    plus the KL of the batch's tasks, Adam over the network and the task posteriors."""
+def train_throughput(net, members, steps=60, batch=256, tasks=2, transitions=4000):
+    """Meta-training steps as Skyhook's: each member draws its own bootstrap batch of 256 rows
+    from the data set, each row's z from its task's q (reparameterised); Gaussian NLL plus the
+    tasks' KL; Adam over the network and the task posteriors."""
     q_mean = torch.zeros(tasks, LATENT, requires_grad=True)
     q_logstd = torch.zeros(tasks, LATENT, requires_grad=True)
     opt = torch.optim.Adam(list(net.parameters()) + [q_mean, q_logstd], lr=1e-3)
-    x = torch.randn(members, batch, IN - LATENT)
-    y = torch.randn(members, batch, STATE)
-    task = torch.randint(0, tasks, (members, batch))
+    data_x = torch.randn(transitions, IN - LATENT)
+    data_y = torch.randn(transitions, STATE)
+    data_task = torch.randint(0, tasks, (transitions,))
     times = []
     for i in range(steps + 5):
         t = time.perf_counter()
+        rows = torch.randint(0, transitions, (members, batch))
+        x, y, task = data_x[rows], data_y[rows], data_task[rows]
         z = q_mean[task] + q_logstd[task].exp() * torch.randn(members, batch, LATENT)
         mu, logvar = net(torch.cat([x, z], -1))
         kl = (0.5 * (q_logstd.exp() ** 2 + q_mean ** 2 - 1) - q_logstd).sum()

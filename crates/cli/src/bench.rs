@@ -562,7 +562,9 @@ pub fn planner(plans: usize, cem_file: Option<&std::path::Path>) -> anyhow::Resu
     );
 
     // The largest population within 50 ms at p99: samples doubled, then bisected, elites a
-    // fifth of them as in the paper's 50/10, the paper's iterations.
+    // fifth of them as in the paper's 50/10, the paper's iterations. Each probe times at least
+    // 50 plans; the figure printed is the chosen probe's own p99 (a p99 of 50 plans moves by
+    // several ms from run to run on this machine).
     let budget_ms = 50.0;
     let with_samples = |samples: usize| CemConfig {
         samples,
@@ -570,17 +572,16 @@ pub fn planner(plans: usize, cem_file: Option<&std::path::Path>) -> anyhow::Resu
         ..config.clone()
     };
     let p99_of = |samples: usize| -> anyhow::Result<f64> {
-        let times = plan_times(
-            model.clone(),
-            &with_samples(samples),
-            steps,
-            plans.clamp(10, 30),
-        )?;
+        let times = plan_times(model.clone(), &with_samples(samples), steps, plans.max(50))?;
         Ok(percentile(&times, 99.0))
     };
-    let (mut fits, mut over) = (0, config.samples);
-    while p99_of(over)? <= budget_ms {
-        fits = over;
+    let (mut fits, mut fits_p99, mut over) = (0, f64::NAN, config.samples);
+    loop {
+        let p99 = p99_of(over)?;
+        if p99 > budget_ms {
+            break;
+        }
+        (fits, fits_p99) = (over, p99);
         over *= 2;
         if over > skyhook_planner::mpc::MAX_CEM_SAMPLES {
             break;
@@ -588,8 +589,9 @@ pub fn planner(plans: usize, cem_file: Option<&std::path::Path>) -> anyhow::Resu
     }
     while over - fits > (fits / 10).max(1) {
         let mid = (fits + over) / 2;
-        if p99_of(mid)? <= budget_ms {
-            fits = mid;
+        let p99 = p99_of(mid)?;
+        if p99 <= budget_ms {
+            (fits, fits_p99) = (mid, p99);
         } else {
             over = mid;
         }
@@ -610,15 +612,14 @@ pub fn planner(plans: usize, cem_file: Option<&std::path::Path>) -> anyhow::Resu
             c.iterations as f64,
             "",
         );
-        figure("planner.cem.largest_within_50ms.p99", p99_of(fits)?, "ms");
+        figure("planner.cem.largest_within_50ms.p99", fits_p99, "ms");
         figure(
             "planner.cem.largest_within_50ms.rows_per_plan",
             member_rows(&c) as f64,
             "member-rows",
         );
     }
-    let mut scenario = scenario;
-    scenario.cable.length_m = skyhook_sim::scenario::Param::Fixed(0.30);
+
     let goals: Vec<_> =
         skyhook_planner::reference::PathShape::Circle.waypoints()[..config.horizon].to_vec();
     let mut rng = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(0);

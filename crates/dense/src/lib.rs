@@ -376,7 +376,9 @@ mod avx2 {
             while r < rows {
                 let n = (rows - r).min(TILE_ROWS);
                 let x = x.add(r.wrapping_mul(x_stride));
-                let o = out.add(r.wrapping_mul(out_stride)).add(p.wrapping_mul(PANEL));
+                let o = out
+                    .add(r.wrapping_mul(out_stride))
+                    .add(p.wrapping_mul(PANEL));
                 match n {
                     5 => tile::<5>(x, x_stride, w, columns, b, silu, o, out_stride),
                     4 => tile::<4>(x, x_stride, w, columns, b, silu, o, out_stride),
