@@ -67,6 +67,7 @@ pub struct TrainingSummary {
     pub seed: u64,
 }
 
+#[derive(Clone)]
 pub struct DynamicsModel {
     pub config: ModelConfig,
     pub input_norm: Standardizer,

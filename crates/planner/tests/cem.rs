@@ -240,3 +240,48 @@ fn bad_settings_are_refused_with_the_reason() {
         .unwrap_err();
     assert!(e.to_string().contains("1 goals for a horizon of 5"), "{e}");
 }
+
+#[test]
+fn both_kernels_choose_the_same_plan() {
+    let mut portable = (*integrator_model()).clone();
+    portable
+        .set_kernel(skyhook_model::Kernel::Portable)
+        .unwrap();
+    let detected = integrator_model();
+    assert_eq!(detected.kernel(), skyhook_model::Kernel::detect());
+    let goals: Vec<PayloadState> = (1..=5).map(|_| state(0.5, 0.5, 0.0008)).collect();
+    let prior = skyhook_model::Posterior::prior(0);
+    let portable = Arc::new(portable);
+    for seed in 0..5 {
+        let start = state(0.3 + 0.08 * seed as f64, 0.6, 0.0008);
+        let plan = |model: &Arc<DynamicsModel>| {
+            CemPlanner::new(model.clone(), cem())
+                .unwrap()
+                .plan(
+                    &start,
+                    &[],
+                    &goals,
+                    &prior,
+                    &mut ChaCha8Rng::seed_from_u64(seed),
+                )
+                .unwrap()
+        };
+        let (a, b) = (plan(&detected), plan(&portable));
+        // The kernels differ in summation order only (f32, 1e-6 relative per product): the
+        // same candidates must rank the same, so the elite means agree to that order too.
+        for (x, y) in a.sequence.iter().flatten().zip(b.sequence.iter().flatten()) {
+            assert!(
+                (x - y).abs() <= 1e-4,
+                "seed {seed}: {:?} vs {:?}",
+                a.sequence,
+                b.sequence
+            );
+        }
+        assert!(
+            (a.predicted_cost - b.predicted_cost).abs() <= 1e-4 * a.predicted_cost.abs(),
+            "seed {seed}: cost {} vs {}",
+            a.predicted_cost,
+            b.predicted_cost
+        );
+    }
+}
