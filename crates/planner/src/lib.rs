@@ -11,6 +11,7 @@
 //! - [`mission`]: tasks in legs (fly to the payload until attached, carry it to the goal and
 //!   release it, fly back), flown by the planner on its control ticks.
 //! - [`node`]: the bus loop in wall-clock and simulation time, with the hover safety rules.
+//! - [`tick_timing`]: a wall-clock tick's plan time and frame-to-command latency, logged.
 //! - [`step_noise`]: the authors' step noise on idle axes, for collecting training data.
 //! - [`random_pilot`]: step noise on every axis, kept in view: the data-collection pilot.
 //! - [`simulated`]: that pilot flying the simulator in process, for quick training data.
@@ -25,3 +26,4 @@ pub mod random_pilot;
 pub mod reference;
 pub mod simulated;
 pub mod step_noise;
+pub mod tick_timing;

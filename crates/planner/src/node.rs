@@ -38,6 +38,7 @@ use crate::oracle::OraclePlanner;
 use crate::pid::{PidConfig, PidController};
 use crate::random_pilot::{PilotBounds, RandomPilot};
 use crate::reference::{PathShape, ReferenceFollower};
+use crate::tick_timing::{TickTiming, TickTimings};
 
 /// What decides the velocity from the state.
 #[derive(Debug, Clone)]
@@ -1120,6 +1121,7 @@ async fn run_wall_clock(
     let ttl_ms = planner.options.command_ttl_ms;
     // The arrival of the observation last declared silent (hover sent between ticks).
     let mut silent_since: Option<std::time::Instant> = None;
+    let mut timings = TickTimings::default();
     let mut tick = 0u64;
     loop {
         // Until the tick, watching for vision to go silent: then hover at once rather than
@@ -1158,9 +1160,31 @@ async fn run_wall_clock(
             planner.set_truth(truths.latest().map(|r| r.message));
         }
         planner.set_telemetry_velocity(inputs.telemetry_velocity());
-        let decision = planner.decide(tick, fresh.map(|o| o.state));
+        let decide_started = std::time::Instant::now();
+        let decision = planner.decide(tick, fresh.as_ref().map(|o| o.state));
+        let decide_ms = decide_started.elapsed().as_secs_f64() * 1e3;
         io.send_decision(&planner, tick, decision, clock.stamp())
             .await?;
+        if let Some(o) = fresh {
+            let age_ns = i128::from(unix_time_ns()) - i128::from(o.frame_stamp.wall_time_ns);
+            timings.record(TickTiming {
+                decide_ms,
+                frame_to_command_ms: age_ns as f64 / 1e6,
+            });
+        }
+        if tick.is_multiple_of(STATUS_EVERY_TICKS) {
+            if let (Some(d), Some(f)) = (timings.decide(), timings.frame_to_command()) {
+                tracing::info!(
+                    tick,
+                    "tick timing over the last {} ticks with an observation: plan p50 {:.1} ms, max {:.1} ms; frame capture → command p50 {:.1} ms, max {:.1} ms",
+                    timings.len(),
+                    d.p50_ms,
+                    d.max_ms,
+                    f.p50_ms,
+                    f.max_ms
+                );
+            }
+        }
         tick += 1;
         // After a stall (suspend, debugger), skip the missed ticks instead of bursting.
         let now_tick = clock.now_ns() / period_ns;
