@@ -443,6 +443,53 @@ fn plan_times(
     Ok(times)
 }
 
+/// Throughput of one hidden layer on the planner's shapes: every member's 200 rows (50
+/// samples × 4 particles) through a `width`×`width` SiLU layer, in the planner's 100-row work
+/// items across the thread pool, timed over repeated passes.
+fn hidden_layer_gflops(kernel: skyhook_model::Kernel, config: &skyhook_model::ModelConfig) -> f64 {
+    use rayon::prelude::*;
+    use skyhook_dense::{Activation, DenseLayer};
+    let (members, width, rows, item_rows) = (config.members, config.hidden_width, 200, 100);
+    let weights: Vec<f32> = (0..members * width * width)
+        .map(|i| ((i * 7919 % 1000) as f32 - 500.0) * 1e-4)
+        .collect();
+    let layer = DenseLayer::new(width, width, weights, vec![0.01; members * width]);
+    let x: Vec<f32> = (0..members * rows * width)
+        .map(|i| ((i * 104_729 % 1000) as f32 - 500.0) * 1e-3)
+        .collect();
+    let stride = layer.padded_width();
+    let items: Vec<(usize, usize)> = (0..members)
+        .flat_map(|m| (0..rows / item_rows).map(move |k| (m, k * item_rows)))
+        .collect();
+    let mut outs = vec![vec![0.0f32; item_rows * stride]; items.len()];
+    let pass = |outs: &mut Vec<Vec<f32>>| {
+        outs.par_iter_mut().zip(&items).for_each(|(out, &(m, r0))| {
+            let x = &x[(m * rows + r0) * width..(m * rows + r0 + item_rows) * width];
+            layer.apply(
+                kernel,
+                m,
+                x,
+                width,
+                item_rows,
+                std::slice::from_ref(&(0..width)),
+                None,
+                Activation::Silu,
+                out,
+                stride,
+            );
+        });
+    };
+    pass(&mut outs);
+    let passes = 400;
+    let started = Instant::now();
+    for _ in 0..passes {
+        pass(&mut outs);
+    }
+    std::hint::black_box(&outs);
+    let flops = (passes * members * rows * width * width * 2) as f64;
+    flops / started.elapsed().as_secs_f64() / 1e9
+}
+
 /// Member-rows through the network per plan.
 fn member_rows(c: &skyhook_planner::mpc::CemConfig) -> usize {
     c.samples * c.particles * c.horizon * c.iterations
@@ -500,6 +547,19 @@ pub fn planner(plans: usize, cem_file: Option<&std::path::Path>) -> anyhow::Resu
             "planner.fma_peak_all_cores",
             peak * cores as f64,
             &format!("GFLOP/s ({cores} threads, one core's × threads)"),
+        );
+    }
+    if let Some(peak) = skyhook_dense::fma_peak_gflops(detected, 300) {
+        let gflops = hidden_layer_gflops(detected, &paper);
+        figure(
+            "planner.kernel.hidden_layer",
+            gflops,
+            &format!(
+                "GFLOP/s ({:.0} % of the FMA peak; {} members x 200 rows x {w}x{w}, SiLU, in 100-row items on all threads)",
+                100.0 * gflops / (peak * rayon::current_num_threads() as f64),
+                paper.members,
+                w = paper.hidden_width
+            ),
         );
     }
     println!(
