@@ -96,6 +96,13 @@ async fn only_the_planner_commands_and_only_the_bridge_reports_telemetry() {
         .subscriber(TELEMETRY, Delivery::Fifo { capacity: 4096 })
         .await
         .unwrap();
+    // Truth must be flowing before speeds are judged on it: once a run saw none at all in
+    // either phase (0.000 m/s twice, where hover noise alone gives about 0.01), the
+    // subscription not yet through the hub while the other test's handshakes loaded the cores.
+    tokio::time::timeout(Duration::from_secs(15), truths.recv())
+        .await
+        .expect("the sim's truth reaches the observer within 15 s")
+        .expect("the truth subscription stays open");
 
     // A node of the deployment (a valid certificate, CN=node) without the planner's right:
     // commands and fake telemetry.
