@@ -140,28 +140,66 @@ async fn until_tracking(
     }
 }
 
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn wrong_commands_from_a_second_process_never_leave_the_envelope_and_a_lost_payload_lands() {
-    let _serial = SERIAL.lock().await;
+/// Sim, vision and the PID planner on the circle (`extra_planner_args` after those) on the
+/// wall clock, with this test's ends on the bus, once the planner is tracking the payload
+/// (its observations and commands watched until then).
+struct TrackedFlight {
+    hub: Hub,
+    sim: NodeProcess,
+    _vision: NodeProcess,
+    planner: NodeProcess,
+    bus: skyhook_bus::Bus,
+    truths: skyhook_bus::TypedSubscriber<SimGroundTruth>,
+    velocity: skyhook_bus::Publisher<VelocityCommand>,
+    flight: skyhook_bus::Publisher<FlightCommand>,
+}
+
+async fn tracked_flight(drone_prefix: &str, extra_planner_args: &[&str]) -> TrackedFlight {
     let hub = Hub::start().await;
-    let drone = unique_drone("safety");
+    let drone = unique_drone(drone_prefix);
     let sim = NodeProcess::start_logged("skyhook-sim", &[GEOFENCE], &hub, &drone, ClockMode::Wall);
-    let _vision = NodeProcess::start("skyhook-vision", &[], &hub, &drone, ClockMode::Wall);
+    let vision = NodeProcess::start("skyhook-vision", &[], &hub, &drone, ClockMode::Wall);
+    let mut planner_args = vec!["--controller", "pid", "--path", "circle"];
+    planner_args.extend_from_slice(extra_planner_args);
     let planner = NodeProcess::start_logged(
         "skyhook-planner",
-        &["--controller", "pid", "--path", "circle"],
+        &planner_args,
         &hub,
         &drone,
         ClockMode::Wall,
     );
     let bus = hub.join(&drone, ClockMode::Wall).await;
-    let mut truths = bus.subscriber(SIM_TRUTH, Delivery::FIFO).await.unwrap();
+    let truths = bus.subscriber(SIM_TRUTH, Delivery::FIFO).await.unwrap();
     let states = bus.subscriber(STATE, Delivery::Latest).await.unwrap();
     let mut planner_commands = bus.subscriber(CMD_VEL, Delivery::FIFO).await.unwrap();
     let velocity = bus.publisher(CMD_VEL).await.unwrap();
     let flight = bus.publisher(CMD_FLIGHT).await.unwrap();
-
     until_tracking(&states, &mut planner_commands).await;
+    TrackedFlight {
+        hub,
+        sim,
+        _vision: vision,
+        planner,
+        bus,
+        truths,
+        velocity,
+        flight,
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn wrong_commands_from_a_second_process_never_leave_the_envelope_and_a_lost_payload_lands() {
+    let _serial = SERIAL.lock().await;
+    let TrackedFlight {
+        hub,
+        sim,
+        _vision,
+        planner,
+        bus,
+        mut truths,
+        velocity,
+        flight,
+    } = tracked_flight("safety", &[]).await;
 
     // 1. Stale: 1,000 commands a second for 10 s, each stamped 10 s ago.
     let mut before = Seen::default();
@@ -344,31 +382,16 @@ async fn wrong_commands_from_a_second_process_never_leave_the_envelope_and_a_los
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_return_failsafe_brings_a_pushed_payload_back_into_view() {
     let _serial = SERIAL.lock().await;
-    let hub = Hub::start().await;
-    let drone = unique_drone("safety-return");
-    let sim = NodeProcess::start("skyhook-sim", &[GEOFENCE], &hub, &drone, ClockMode::Wall);
-    let _vision = NodeProcess::start("skyhook-vision", &[], &hub, &drone, ClockMode::Wall);
-    let planner = NodeProcess::start_logged(
-        "skyhook-planner",
-        &[
-            "--controller",
-            "pid",
-            "--path",
-            "circle",
-            "--failsafe",
-            "return",
-        ],
-        &hub,
-        &drone,
-        ClockMode::Wall,
-    );
-    let bus = hub.join(&drone, ClockMode::Wall).await;
-    let mut truths = bus.subscriber(SIM_TRUTH, Delivery::FIFO).await.unwrap();
-    let states = bus.subscriber(STATE, Delivery::Latest).await.unwrap();
-    let mut planner_commands = bus.subscriber(CMD_VEL, Delivery::FIFO).await.unwrap();
-    let velocity = bus.publisher(CMD_VEL).await.unwrap();
-    let flight = bus.publisher(CMD_FLIGHT).await.unwrap();
-    until_tracking(&states, &mut planner_commands).await;
+    let TrackedFlight {
+        hub,
+        sim,
+        _vision,
+        planner,
+        bus,
+        mut truths,
+        velocity,
+        flight,
+    } = tracked_flight("safety-return", &["--failsafe", "return"]).await;
 
     // Pushed right at the cap for 3 s, then control handed back.
     take_control(&flight, FlightAction::TakeControl).await;

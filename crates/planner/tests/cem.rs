@@ -71,6 +71,25 @@ fn cem() -> CemConfig {
     }
 }
 
+/// One plan of a new planner over `model` (no dynamics variable) with [`cem`]'s settings.
+fn fresh_plan(
+    model: &Arc<DynamicsModel>,
+    start: &PayloadState,
+    goals: &[PayloadState],
+    seed: u64,
+) -> skyhook_planner::mpc::Plan {
+    CemPlanner::new(model.clone(), cem())
+        .unwrap()
+        .plan(
+            start,
+            &[],
+            goals,
+            &skyhook_model::Posterior::prior(0),
+            &mut ChaCha8Rng::seed_from_u64(seed),
+        )
+        .unwrap()
+}
+
 fn state(u: f64, v: f64, area: f64) -> PayloadState {
     PayloadState::from_array([u, v, area])
 }
@@ -136,17 +155,7 @@ fn the_same_seed_gives_the_same_plan_and_the_warm_start_carries_over() {
     let start = state(0.4, 0.6, 0.0008);
     let goals: Vec<PayloadState> = (1..=5).map(|_| state(0.5, 0.5, 0.0008)).collect();
     let prior = skyhook_model::Posterior::prior(0);
-    let plan_with = |seed| {
-        let mut p = CemPlanner::new(model.clone(), cem()).unwrap();
-        p.plan(
-            &start,
-            &[],
-            &goals,
-            &prior,
-            &mut ChaCha8Rng::seed_from_u64(seed),
-        )
-        .unwrap()
-    };
+    let plan_with = |seed| fresh_plan(&model, &start, &goals, seed);
     assert_eq!(plan_with(5), plan_with(5));
     assert_ne!(plan_with(5).sequence, plan_with(6).sequence);
 
@@ -250,23 +259,13 @@ fn both_kernels_choose_the_same_plan() {
     let detected = integrator_model();
     assert_eq!(detected.kernel(), skyhook_model::Kernel::detect());
     let goals: Vec<PayloadState> = (1..=5).map(|_| state(0.5, 0.5, 0.0008)).collect();
-    let prior = skyhook_model::Posterior::prior(0);
     let portable = Arc::new(portable);
     for seed in 0..5 {
         let start = state(0.3 + 0.08 * seed as f64, 0.6, 0.0008);
-        let plan = |model: &Arc<DynamicsModel>| {
-            CemPlanner::new(model.clone(), cem())
-                .unwrap()
-                .plan(
-                    &start,
-                    &[],
-                    &goals,
-                    &prior,
-                    &mut ChaCha8Rng::seed_from_u64(seed),
-                )
-                .unwrap()
-        };
-        let (a, b) = (plan(&detected), plan(&portable));
+        let (a, b) = (
+            fresh_plan(&detected, &start, &goals, seed),
+            fresh_plan(&portable, &start, &goals, seed),
+        );
         // The kernels differ in summation order only (f32, 1e-6 relative per product): the
         // same candidates must rank the same, so the elite means agree to that order too.
         for (x, y) in a.sequence.iter().flatten().zip(b.sequence.iter().flatten()) {
