@@ -229,24 +229,6 @@ impl FrozenEnsemble {
         (lv, sigmoid(max - raw) * sigmoid(lv1 - min))
     }
 
-    /// Work items: (member, first row, rows), at most [`CHUNK_ROWS`] rows each and of equal
-    /// size within a member, in the member-major order of the outputs. Small, even items
-    /// balance the two cores (five members do not split evenly) and keep activations in cache.
-    fn chunks(&self, rows: usize) -> Vec<(usize, usize, usize)> {
-        let pieces = rows.div_ceil(CHUNK_ROWS).max(1);
-        let size = rows.div_ceil(pieces).max(1);
-        let mut out = Vec::new();
-        for m in 0..self.members {
-            let mut r = 0;
-            while r < rows {
-                let n = size.min(rows - r);
-                out.push((m, r, n));
-                r += n;
-            }
-        }
-        out
-    }
-
     /// Floats per row of a work item's raw output ([`ForwardScratch::out`]): the mean's
     /// `output_dim` columns, then the raw log-variance's, padded to a panel.
     pub fn output_stride(&self) -> usize {
@@ -265,16 +247,27 @@ impl FrozenEnsemble {
         self.layers[0].fold_into_bias(m, x, columns, out);
     }
 
-    /// The work items of a pass over `rows` rows per member, in member-major order.
+    /// The work items of a pass over `rows` rows per member: at most [`CHUNK_ROWS`] rows each
+    /// and of equal size within a member, in the member-major order of the outputs. Small, even
+    /// items balance the two cores (five members do not split evenly) and keep activations in
+    /// cache.
     pub fn work_items(&self, rows: usize) -> Vec<WorkItem> {
-        self.chunks(rows)
-            .into_iter()
-            .map(|(member, first_row, rows)| WorkItem {
-                member,
-                first_row,
-                rows,
-            })
-            .collect()
+        let pieces = rows.div_ceil(CHUNK_ROWS).max(1);
+        let size = rows.div_ceil(pieces).max(1);
+        let mut out = Vec::new();
+        for member in 0..self.members {
+            let mut first_row = 0;
+            while first_row < rows {
+                let n = size.min(rows - first_row);
+                out.push(WorkItem {
+                    member,
+                    first_row,
+                    rows: n,
+                });
+                first_row += n;
+            }
+        }
+        out
     }
 
     /// Runs one work item: `x` holds its rows (`x_stride` floats apart, the first layer's
@@ -418,9 +411,10 @@ impl FrozenEnsemble {
         let cols = d_in - grad_from;
         let scale = 1.0 / (self.members * rows) as f32;
         let parts: Vec<(f64, Vec<f32>)> = self
-            .chunks(rows)
+            .work_items(rows)
             .into_par_iter()
-            .map_init(MemberScratch::default, |s, (m, r0, n)| {
+            .map_init(MemberScratch::default, |s, item| {
+                let (m, r0, n) = (item.member, item.first_row, item.rows);
                 let start = (m * rows + r0) * d_in;
                 self.forward_member(m, &x[start..start + n * d_in], n, s);
                 let targets = &targets[r0 * d..(r0 + n) * d];
