@@ -337,7 +337,7 @@ async fn every_node_killed_mid_flight_is_restarted_and_the_drone_hovers_until_it
     )
     .unwrap();
     let _ = launcher.wait().await;
-    let deadline = Instant::now() + Duration::from_secs(10);
+    let launcher_killed = Instant::now();
     let running = |pid: i32| {
         std::fs::read_to_string(format!("/proc/{pid}/stat"))
             .ok()
@@ -347,14 +347,38 @@ async fn every_node_killed_mid_flight_is_restarted_and_the_drone_hovers_until_it
             })
             .unwrap_or(false)
     };
-    while pids.values().any(|&p| running(p)) {
-        assert!(
-            Instant::now() < deadline,
-            "nodes outlived the launcher: {:?}",
-            pids.iter().filter(|(_, &p)| running(p)).collect::<Vec<_>>()
-        );
-        tokio::time::sleep(Duration::from_millis(100)).await;
+    // A node notices within one poll of its parent (100 ms, `skyhook_bus::node::parent_gone`)
+    // and leaves the bus within the close bound (the hub is gone with the launcher); whatever
+    // else its shutdown waits on, it exits by the orphan deadline.
+    let exit_bound = Duration::from_millis(100) + skyhook_bus::node::ORPHAN_EXIT_DEADLINE + SLACK;
+    let mut exited = std::collections::BTreeMap::new();
+    while exited.len() < pids.len() {
+        for (node, &pid) in &pids {
+            if !exited.contains_key(node) && !running(pid) {
+                exited.insert(*node, launcher_killed.elapsed());
+            }
+        }
+        if launcher_killed.elapsed() > exit_bound {
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(20)).await;
     }
+    println!(
+        "after the launcher's SIGKILL, exited: {}",
+        exited
+            .iter()
+            .map(|(n, d)| format!("{n} {:.0} ms", d.as_secs_f64() * 1e3))
+            .collect::<Vec<_>>()
+            .join(", ")
+    );
+    let outlived: Vec<_> = pids
+        .iter()
+        .filter(|(n, _)| !exited.contains_key(*n))
+        .collect();
+    assert!(
+        outlived.is_empty(),
+        "nodes outlived the launcher by more than {exit_bound:?}: {outlived:?}"
+    );
     bus.close().await;
     let _ = std::fs::remove_dir_all(&dir);
 }

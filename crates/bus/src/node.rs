@@ -8,6 +8,14 @@ use skyhook_msgs::{DroneId, Message, Topic};
 use crate::clock::{Clock, ClockMode};
 use crate::typed::{Delivery, Publisher, TypedSubscriber};
 
+/// How long [`Bus::close`] waits for Zenoh's goodbye before it leaves without it. On loopback a
+/// close takes milliseconds; Zenoh's own bound (10 s) is met only when the hub is gone.
+pub const CLOSE_TIMEOUT: std::time::Duration = std::time::Duration::from_secs(2);
+
+/// How long a node whose launcher is gone may take to shut down before it exits regardless
+/// (its files are crash-safe; its last command runs out its TTL: hover).
+pub const ORPHAN_EXIT_DEADLINE: std::time::Duration = std::time::Duration::from_secs(3);
+
 /// The session config every node uses unless told otherwise: `deploy/zenoh/peer.json5`,
 /// built into the binary so a node runs from any directory.
 pub const DEFAULT_PEER_CONFIG: &str = include_str!("../../../deploy/zenoh/peer.json5");
@@ -312,8 +320,14 @@ impl Bus {
             task.abort();
         }
         drop(self._alive);
-        if let Err(e) = self.session.close().await {
-            tracing::debug!("closing the session: {e}");
+        match tokio::time::timeout(CLOSE_TIMEOUT, self.session.close()).await {
+            Ok(Ok(())) => {}
+            Ok(Err(e)) => tracing::debug!("closing the session: {e}"),
+            // The hub is gone (its launcher died with it) and Zenoh waits out its own 10 s:
+            // leave without the goodbye rather than fly on unsupervised that long.
+            Err(_) => tracing::warn!(
+                "closing the session took over {CLOSE_TIMEOUT:?} (is the hub gone?): leaving without it"
+            ),
         }
     }
 }
@@ -336,6 +350,14 @@ pub async fn shutdown_signal() {
             _ = term.recv() => {}
             _ = parent_gone() => {
                 tracing::warn!("the launcher that started this node is gone: stopping");
+                // Whatever the node's own shutdown waits on, it is out by the deadline.
+                std::thread::spawn(|| {
+                    std::thread::sleep(ORPHAN_EXIT_DEADLINE);
+                    eprintln!(
+                        "the launcher is gone and shutting down took over {ORPHAN_EXIT_DEADLINE:?}: exiting now"
+                    );
+                    std::process::exit(1);
+                });
             }
         }
     }
@@ -345,23 +367,32 @@ pub async fn shutdown_signal() {
     }
 }
 
-/// Set by the launcher on the nodes it starts: a node whose launcher dies (even by SIGKILL)
-/// stops, so none flies on unsupervised (its last command then runs out: hover).
+/// Set by the launcher on the nodes it starts, to the launcher's own process id: a node whose
+/// launcher dies (even by SIGKILL) stops, so none flies on unsupervised (its last command then
+/// runs out: hover).
 pub const EXIT_WITH_PARENT_ENV: &str = "SKYHOOK_EXIT_WITH_PARENT";
 
-/// Resolves once this process's parent has gone (it is re-parented), when
-/// [`EXIT_WITH_PARENT_ENV`] is set; never otherwise. Polled every 100 ms.
+/// Resolves once this process's parent is no longer the launcher named in
+/// [`EXIT_WITH_PARENT_ENV`] (it died and this process was re-parented); never when the variable
+/// is unset. Polled every 100 ms. The launcher's id comes from the environment, not from the
+/// parent seen at the first poll, so a launcher that dies while the node is still starting
+/// (before anything polls this) is noticed too. A value that is not a process id (older
+/// launchers set "1") falls back to the parent at the first poll.
 #[cfg(unix)]
 async fn parent_gone() {
-    if std::env::var_os(EXIT_WITH_PARENT_ENV).is_none() {
+    let Some(value) = std::env::var_os(EXIT_WITH_PARENT_ENV) else {
         return std::future::pending().await;
-    }
-    let parent = std::os::unix::process::parent_id();
+    };
+    let launcher = value
+        .to_str()
+        .and_then(|v| v.parse::<u32>().ok())
+        .filter(|&pid| pid > 1)
+        .unwrap_or_else(std::os::unix::process::parent_id);
     loop {
-        tokio::time::sleep(std::time::Duration::from_millis(100)).await;
-        if std::os::unix::process::parent_id() != parent {
+        if std::os::unix::process::parent_id() != launcher {
             return;
         }
+        tokio::time::sleep(std::time::Duration::from_millis(100)).await;
     }
 }
 

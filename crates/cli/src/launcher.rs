@@ -429,7 +429,10 @@ fn spawn(node: &Supervised, deployment: &Deployment) -> anyhow::Result<Child> {
     // (the last command then runs out its TTL: hover). The node watches its parent
     // (`shutdown_signal`); PR_SET_PDEATHSIG would fire when the spawning *thread* exits, which
     // a tokio runtime does at will.
-    command.env(skyhook_bus::node::EXIT_WITH_PARENT_ENV, "1");
+    command.env(
+        skyhook_bus::node::EXIT_WITH_PARENT_ENV,
+        std::process::id().to_string(),
+    );
     command
         .spawn()
         .with_context(|| format!("spawning {}", node.program.display()))
