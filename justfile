@@ -22,11 +22,19 @@ up deployment="sim": build
 monitor *args: build
     {{bin}}/skyhook monitor {{args}}
 
+# Serve a live Foxglove view of a drone on ws://127.0.0.1:8765 (layout: deploy/foxglove/skyhook-layout.json).
+view *args: build
+    {{bin}}/skyhook view {{args}}
+
+# Convert a recording into an MCAP file Foxglove decodes (e.g. `just foxglove-export flight.mcap --foxglove flight.foxglove.mcap`).
+foxglove-export recording *args: build
+    {{bin}}/skyhook export {{recording}} {{args}}
+
 # Run the whole test suite: unit, contract, physics and cross-process tests.
 test: build
     cargo test --workspace
 
-# Performance figures of one part: bus, sim, vision, model, planner.
+# Performance figures of one part: bus, sim, vision, model, planner, view.
 bench part *args: build
     {{bin}}/skyhook bench {{part}} {{args}}
 

@@ -121,6 +121,22 @@ async fn a_recorded_flight_replays_and_builds_into_the_planners_transitions() {
         assert_eq!(step.next_state, t.next_state.to_array());
     }
 
+    // Exported for Foxglove: the view's channels, each decoding with the schema it carries,
+    // read back with the `mcap` crate (not the writer's code).
+    let exported = dir.join("flight.foxglove.mcap");
+    let status = Command::new(bin_path("skyhook"))
+        .args([
+            "export",
+            file.to_str().unwrap(),
+            "--foxglove",
+            exported.to_str().unwrap(),
+        ])
+        .status()
+        .await
+        .unwrap();
+    assert!(status.success());
+    check_foxglove_export(&exported, &recording);
+
     // Replayed as fast as possible onto another drone's keys: every message, byte for byte.
     let other = unique_drone("replayed");
     let listener = hub.join(&other, ClockMode::Wall).await;
@@ -178,4 +194,131 @@ async fn a_recorded_flight_replays_and_builds_into_the_planners_transitions() {
     hub.close().await;
     // The recording holds every camera frame (≈ 280 MB): never leave it behind.
     let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// The export opens as MCAP; its image, annotation, scene and event channels carry Foxglove's
+/// published protobuf schemas (a `FileDescriptorSet` naming the message) and decode with them;
+/// its JSON channels carry JSON schemas and parse; the images are the recorded frames' size;
+/// each drawn detection is where the recorded `state` saw it.
+fn check_foxglove_export(path: &std::path::Path, recording: &skyhook_record::Recording) {
+    use foxglove::messages::{CompressedImage, ImageAnnotations, Log, SceneUpdate};
+    use opencv::core::MatTraitConst;
+    use prost::Message as _;
+    use std::collections::BTreeMap;
+
+    let bytes = std::fs::read(path).unwrap();
+    let mut by_topic: BTreeMap<String, Vec<Vec<u8>>> = BTreeMap::new();
+    let mut schemas = BTreeMap::new();
+    for m in mcap::MessageStream::new(&bytes).unwrap() {
+        let m = m.unwrap();
+        let schema = m
+            .channel
+            .schema
+            .as_ref()
+            .expect("every channel has a schema");
+        schemas.insert(
+            m.channel.topic.clone(),
+            (
+                m.channel.message_encoding.clone(),
+                schema.name.clone(),
+                schema.encoding.clone(),
+                schema.data.to_vec(),
+            ),
+        );
+        by_topic
+            .entry(m.channel.topic.clone())
+            .or_default()
+            .push(m.data.to_vec());
+    }
+    for (topic, name) in [
+        ("/camera/image", "foxglove.CompressedImage"),
+        ("/camera/annotations", "foxglove.ImageAnnotations"),
+        ("/scene", "foxglove.SceneUpdate"),
+    ] {
+        let (encoding, schema_name, schema_encoding, data) =
+            schemas.get(topic).unwrap_or_else(|| panic!("no {topic}"));
+        assert_eq!(
+            (
+                encoding.as_str(),
+                schema_name.as_str(),
+                schema_encoding.as_str()
+            ),
+            ("protobuf", name, "protobuf"),
+            "{topic}"
+        );
+        let descriptors = prost_types::FileDescriptorSet::decode(data.as_slice()).unwrap();
+        let short = name.trim_start_matches("foxglove.");
+        assert!(
+            descriptors
+                .file
+                .iter()
+                .any(|f| f.package() == "foxglove"
+                    && f.message_type.iter().any(|d| d.name() == short)),
+            "{topic}: the schema does not describe {name}"
+        );
+    }
+    for topic in ["/payload", "/cmd/vel", "/truth", "/bus"] {
+        let (encoding, _, schema_encoding, data) =
+            schemas.get(topic).unwrap_or_else(|| panic!("no {topic}"));
+        assert_eq!(
+            (encoding.as_str(), schema_encoding.as_str()),
+            ("json", "jsonschema")
+        );
+        let schema: serde_json::Value = serde_json::from_slice(data).unwrap();
+        assert_eq!(schema["type"], "object", "{topic}");
+        for message in &by_topic[topic] {
+            let value: serde_json::Value = serde_json::from_slice(message).unwrap();
+            for field in schema["required"].as_array().unwrap() {
+                assert!(
+                    value.get(field.as_str().unwrap()).is_some(),
+                    "{topic}: no {field}"
+                );
+            }
+        }
+    }
+
+    let frames: Vec<_> = recording
+        .messages
+        .iter()
+        .filter(|m| m.suffix() == "camera/frame")
+        .collect();
+    let first_frame: skyhook_msgs::CameraFrame = skyhook_msgs::decode(&frames[0].data).unwrap();
+    let images = &by_topic["/camera/image"];
+    assert_eq!(images.len(), frames.len(), "one image per recorded frame");
+    for jpeg in images.iter().step_by(50) {
+        let image = CompressedImage::decode(jpeg.as_slice()).unwrap();
+        let mat = skyhook_view::scene::decode_jpeg(&image.data).unwrap();
+        assert_eq!(
+            (mat.cols() as u32, mat.rows() as u32),
+            (first_frame.width, first_frame.height)
+        );
+    }
+    let states: Vec<skyhook_msgs::PayloadObservation> = recording
+        .messages
+        .iter()
+        .filter(|m| m.suffix() == "state")
+        .map(|m| skyhook_msgs::decode(&m.data).unwrap())
+        .collect();
+    let annotations = &by_topic["/camera/annotations"];
+    assert_eq!(
+        annotations.len(),
+        states.len(),
+        "one annotation per observation"
+    );
+    for (a, o) in annotations.iter().zip(&states) {
+        let a = ImageAnnotations::decode(a.as_slice()).unwrap();
+        if o.valid {
+            let p = a.circles[0].position.as_ref().unwrap();
+            assert!((p.x - o.u_px).hypot(p.y - o.v_px) <= 2.0);
+        }
+    }
+    let scenes = &by_topic["/scene"];
+    let scene = SceneUpdate::decode(scenes[scenes.len() / 2].as_slice()).unwrap();
+    let ids: Vec<_> = scene.entities.iter().map(|e| e.id.as_str()).collect();
+    assert_eq!(ids, ["drone", "cable", "payload"]);
+    if let Some(events) = by_topic.get("/events") {
+        for e in events {
+            Log::decode(e.as_slice()).unwrap();
+        }
+    }
 }

@@ -16,6 +16,7 @@ mod launcher;
 mod learning;
 mod monitor;
 mod teleop;
+mod viewer_load;
 
 /// Skyhook: adaptive flight with suspended payloads.
 #[derive(Parser, Debug)]
@@ -116,6 +117,43 @@ enum Command {
         /// Stop after this many seconds.
         #[arg(long)]
         duration_s: Option<f64>,
+    },
+    /// Serve a live view of a drone to Foxglove (WebSocket): the camera image with the
+    /// detection and the reference drawn on it, the payload, posterior, commands and telemetry
+    /// as plots, the simulated drone in 3-D, nodes and key rates, phase events as log lines.
+    /// In Foxglove: "Open connection", "Foxglove WebSocket", ws://HOST:PORT; the layout is
+    /// deploy/foxglove/skyhook-layout.json.
+    View {
+        #[command(flatten)]
+        bus: BusArgs,
+        /// Address to listen on (loopback: only this machine's Foxglove can connect).
+        #[arg(long, default_value = "127.0.0.1")]
+        host: String,
+        /// Port to listen on (0: any free port, logged).
+        #[arg(long, default_value_t = 8765)]
+        port: u16,
+        /// JPEG quality of the camera image.
+        #[arg(long, default_value_t = 80, value_parser = clap::value_parser!(i32).range(1..=100))]
+        jpeg_quality: i32,
+        /// At most this many camera images a second (0: every frame, 30 Hz in the sim).
+        #[arg(long, default_value_t = 15.0)]
+        max_image_hz: f64,
+        /// Stop after this many seconds.
+        #[arg(long)]
+        duration_s: Option<f64>,
+    },
+    /// Convert a recording (`skyhook record`) into an MCAP file Foxglove decodes: the live
+    /// view's channels, at the recorded times; or an experiment's flight record
+    /// (`flights/*.json`), one sample per control tick. The input is only read.
+    Export {
+        /// The recording (`.mcap`) or flight record (`.json`).
+        recording: PathBuf,
+        /// The MCAP file to write for Foxglove (overwritten).
+        #[arg(long)]
+        foxglove: PathBuf,
+        /// JPEG quality of the camera image.
+        #[arg(long, default_value_t = 80, value_parser = clap::value_parser!(i32).range(1..=100))]
+        jpeg_quality: i32,
     },
     /// Play an MCAP recording back onto the bus, so a flight can be re-run through any node.
     Replay {
@@ -248,6 +286,18 @@ enum BenchPart {
         /// CEM settings instead of the paper's (TOML, as `skyhook-planner --cem`).
         #[arg(long)]
         cem: Option<PathBuf>,
+    },
+    /// What a connected Foxglove viewer costs the flight: the default deployment with
+    /// `skyhook view` beside it, phases without a client and with one subscribed to every
+    /// channel; the planner's plan time and frame capture → command latency in each, and
+    /// their spread between rounds (the noise). Run from the repository's root.
+    View {
+        /// Length of each phase, s (at least 20: two of the planner's status windows).
+        #[arg(long, default_value_t = 40.0)]
+        phase_s: f64,
+        /// Rounds of (without, with).
+        #[arg(long, default_value_t = 2)]
+        rounds: usize,
     },
     /// Publish-to-receive latency between two processes on loopback.
     Bus {
@@ -395,6 +445,81 @@ async fn main() -> anyhow::Result<()> {
             let duration = duration_s.map(|s| seconds(s, "--duration-s")).transpose()?;
             flight_log::record(&bus, &out, duration).await
         }
+        Command::View {
+            bus,
+            host,
+            port,
+            jpeg_quality,
+            max_image_hz,
+            duration_s,
+        } => {
+            anyhow::ensure!(
+                max_image_hz.is_finite() && max_image_hz >= 0.0,
+                "--max-image-hz must be a number of images a second (0: every frame)"
+            );
+            let duration = duration_s.map(|s| seconds(s, "--duration-s")).transpose()?;
+            let session = Bus::open(&bus, "view", ClockRole::Follower)
+                .await
+                .context("joining the bus")?;
+            let options = skyhook_view::live::ViewOptions {
+                host,
+                port,
+                jpeg_quality,
+                max_image_hz,
+            };
+            let shutdown = async move {
+                match duration {
+                    Some(d) => {
+                        tokio::select! {
+                            _ = tokio::time::sleep(d) => {}
+                            _ = skyhook_bus::shutdown_signal() => {}
+                        }
+                    }
+                    None => skyhook_bus::shutdown_signal().await,
+                }
+            };
+            skyhook_view::live::serve(session, &options, shutdown)
+                .await
+                .context("serving the view")
+        }
+        Command::Export {
+            recording,
+            foxglove,
+            jpeg_quality,
+        } if recording.extension().is_some_and(|e| e == "json") => {
+            let n = experiment::flight_export::export(&recording, &foxglove, jpeg_quality)?;
+            println!(
+                "{}: {n} messages -> {}",
+                recording.display(),
+                foxglove.display()
+            );
+            Ok(())
+        }
+        Command::Export {
+            recording,
+            foxglove,
+            jpeg_quality,
+        } => {
+            let summary =
+                skyhook_view::export::export_recording(&recording, &foxglove, jpeg_quality)
+                    .with_context(|| format!("exporting {}", recording.display()))?;
+            println!(
+                "{}: {} messages of drone {} -> {} ({} rejected{})",
+                recording.display(),
+                summary.messages_read,
+                summary.drone,
+                foxglove.display(),
+                summary.rejected,
+                summary
+                    .first_rejection
+                    .map(|r| format!(", first: {r}"))
+                    .unwrap_or_default()
+            );
+            if let Some(t) = summary.truncated {
+                println!("the recording ends mid-record ({t}): everything before it was exported");
+            }
+            Ok(())
+        }
         Command::Replay {
             bus,
             file,
@@ -415,6 +540,7 @@ async fn main() -> anyhow::Result<()> {
         } => flight_log::dataset_build(&args),
         Command::Experiment { command } => experiment::run(command).await,
         Command::Bench { part } => match part {
+            BenchPart::View { phase_s, rounds } => viewer_load::run(phase_s, rounds).await,
             BenchPart::Bus {
                 state_count,
                 frame_count,

@@ -6,6 +6,8 @@
 //! the message is `[structs.<name>]`. Message payloads are the exact postcard bytes seen on
 //! the bus (message encoding `postcard`), so a replay is bit-identical. Log time is the
 //! recorder's receive time, publish time the sender's header stamp (wall clock).
+//! Foxglove shows such a file's channels but cannot decode postcard: `skyhook export --foxglove`
+//! (`skyhook-view`) writes a copy it draws.
 //!
 //! Crash safety: records are written unchunked and the file is flushed at least every
 //! [`Recorder::FLUSH_EVERY`], so a killed recorder leaves a file whose every complete record

@@ -9,6 +9,7 @@
 pub mod detection;
 pub mod figures;
 pub mod flight;
+pub mod flight_export;
 pub mod mission;
 pub mod report;
 pub mod training;

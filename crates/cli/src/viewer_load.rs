@@ -1,0 +1,269 @@
+//! `skyhook bench view`: what a connected Foxglove viewer costs the flight.
+//!
+//! Runs the default deployment (`deploy/sim.toml`, wall clock) with `skyhook view` beside it,
+//! and alternates phases without a client and with one subscribed to every channel (reading
+//! every message, images included), `rounds` times each. The figures are the planner's own
+//! (its status line: plan time and frame capture → command latency, p50 over its last 40
+//! ticks), taken only from lines whose whole window lies inside a phase, and the view
+//! process's CPU time per phase. The spread between rounds of the same condition is the
+//! run-to-run noise the difference is judged against.
+
+use std::collections::BTreeMap;
+use std::time::{Duration, Instant};
+
+use anyhow::Context;
+use tokio::io::{AsyncBufReadExt, BufReader};
+
+use crate::bench::figure;
+
+/// The planner's status window: 40 ticks at 4 Hz.
+const STATUS_WINDOW: Duration = Duration::from_secs(10);
+/// Time for the deployment to settle (model loading, the adapter's first posterior).
+const WARM_UP: Duration = Duration::from_secs(20);
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
+enum Condition {
+    Without,
+    With,
+}
+
+impl Condition {
+    fn name(self) -> &'static str {
+        match self {
+            Condition::Without => "without_viewer",
+            Condition::With => "with_viewer",
+        }
+    }
+}
+
+/// One status line's figures.
+#[derive(Debug, Clone, Copy)]
+struct Status {
+    at: Instant,
+    plan_p50_ms: f64,
+    capture_to_command_p50_ms: f64,
+}
+
+fn number_after(line: &str, marker: &str) -> Option<f64> {
+    let rest = &line[line.find(marker)? + marker.len()..];
+    rest.split_whitespace().next()?.parse().ok()
+}
+
+fn parse_status(line: &str, at: Instant) -> Option<Status> {
+    if !line.starts_with("[planner") || !line.contains("tick timing") {
+        return None;
+    }
+    Some(Status {
+        at,
+        plan_p50_ms: number_after(line, "plan p50 ")?,
+        capture_to_command_p50_ms: number_after(line, "command p50 ")?,
+    })
+}
+
+/// CPU time (user + system) of a process so far, in seconds.
+fn cpu_seconds(pid: u32) -> Option<f64> {
+    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).ok()?;
+    let after = &stat[stat.rfind(')')? + 2..];
+    let fields: Vec<&str> = after.split_whitespace().collect();
+    // Fields 14 and 15 of stat (utime, stime), counted from the state (field 3) here.
+    let ticks: f64 = fields.get(11)?.parse::<f64>().ok()? + fields.get(12)?.parse::<f64>().ok()?;
+    // In USER_HZ, which Linux fixes at 100 for /proc whatever the kernel's tick.
+    Some(ticks / 100.0)
+}
+
+/// Takes the launcher's lines so far: the planner's status lines, and the view's pid.
+fn take_lines(
+    lines: &mut tokio::sync::mpsc::UnboundedReceiver<(Instant, String)>,
+    statuses: &mut Vec<Status>,
+    view_pid: &mut Option<u32>,
+) {
+    while let Ok((at, line)) = lines.try_recv() {
+        if let Some(s) = parse_status(&line, at) {
+            statuses.push(s);
+        }
+        if let Some(rest) = line.split("started view (pid ").nth(1) {
+            *view_pid = rest.split(')').next().and_then(|p| p.parse().ok());
+        }
+        if line.contains("panicked") || line.contains("ERROR") {
+            eprintln!("{line}");
+        }
+    }
+}
+
+fn median(values: &mut [f64]) -> f64 {
+    values.sort_by(f64::total_cmp);
+    if values.is_empty() {
+        return f64::NAN;
+    }
+    values[values.len() / 2]
+}
+
+pub async fn run(phase_s: f64, rounds: usize) -> anyhow::Result<()> {
+    anyhow::ensure!(
+        phase_s >= 2.0 * STATUS_WINDOW.as_secs_f64(),
+        "--phase-s must be at least {} s (two of the planner's status windows)",
+        2.0 * STATUS_WINDOW.as_secs_f64()
+    );
+    anyhow::ensure!(rounds >= 1, "--rounds must be at least 1");
+    let root = std::env::current_dir()?;
+    let template = std::fs::read_to_string(root.join("deploy/sim.toml"))
+        .context("reading deploy/sim.toml (run from the repository's root)")?;
+    let hub_port = std::net::TcpListener::bind("127.0.0.1:0")?
+        .local_addr()?
+        .port();
+    let view_port = std::net::TcpListener::bind("127.0.0.1:0")?
+        .local_addr()?
+        .port();
+    let dir = std::env::temp_dir().join(format!("skyhook-bench-view-{}", std::process::id()));
+    std::fs::create_dir_all(&dir)?;
+    let deployment = dir.join("deployment.toml");
+    let text = template
+        .replace("drone = \"sim0\"", "drone = \"bench-view\"")
+        .replace(
+            "hub = \"tcp/127.0.0.1:7447\"",
+            &format!("hub = \"tcp/127.0.0.1:{hub_port}\""),
+        )
+        .replace("deploy/", &format!("{}/deploy/", root.display()))
+        + &format!(
+            "\n[[nodes]]\nname = \"view\"\nprogram = \"skyhook\"\nargs = [\"view\", \"--port\", \"{view_port}\"]\n"
+        );
+    std::fs::write(&deployment, text)?;
+
+    let mut launcher = tokio::process::Command::new(std::env::current_exe()?)
+        .arg("up")
+        .arg(&deployment)
+        .env("RUST_LOG", "info,zenoh=warn")
+        .stdout(std::process::Stdio::piped())
+        .stdin(std::process::Stdio::null())
+        .kill_on_drop(true)
+        .spawn()
+        .context("starting the deployment")?;
+    let (tx, mut lines) = tokio::sync::mpsc::unbounded_channel();
+    let mut reader = BufReader::new(launcher.stdout.take().expect("piped")).lines();
+    tokio::spawn(async move {
+        while let Ok(Some(line)) = reader.next_line().await {
+            if tx.send((Instant::now(), line)).is_err() {
+                break;
+            }
+        }
+    });
+
+    let mut statuses = Vec::new();
+    let mut view_pid = None;
+    eprintln!(
+        "bench view: deployment starting, {} s warm-up, then {rounds} × (without, with) phases of {phase_s} s",
+        WARM_UP.as_secs()
+    );
+    tokio::time::sleep(WARM_UP).await;
+    take_lines(&mut lines, &mut statuses, &mut view_pid);
+    let view_pid = view_pid.context("the view node did not start")?;
+
+    let url = format!("ws://127.0.0.1:{view_port}");
+    let phase = Duration::from_secs_f64(phase_s);
+    let mut phases: Vec<(Condition, Instant, Instant, f64, u64)> = Vec::new();
+    for round in 0..rounds {
+        for condition in [Condition::Without, Condition::With] {
+            let cpu_before = cpu_seconds(view_pid).unwrap_or(f64::NAN);
+            let from = Instant::now();
+            let mut received = 0u64;
+            match condition {
+                Condition::Without => tokio::time::sleep(phase).await,
+                Condition::With => {
+                    let mut client = skyhook_view::client::FoxgloveClient::connect(&url).await?;
+                    client
+                        .wait_for_channels(&skyhook_view::topics::ALL, Duration::from_secs(10))
+                        .await?;
+                    client.subscribe_all().await?;
+                    while from.elapsed() < phase {
+                        if client
+                            .next_message(phase.saturating_sub(from.elapsed()))
+                            .await?
+                            .is_some()
+                        {
+                            received += 1;
+                        }
+                    }
+                    client.close().await;
+                }
+            }
+            let to = Instant::now();
+            let cpu = cpu_seconds(view_pid).unwrap_or(f64::NAN) - cpu_before;
+            eprintln!(
+                "round {} {}: {:.0} s, view CPU {:.1} %, {received} messages to the client",
+                round + 1,
+                condition.name(),
+                (to - from).as_secs_f64(),
+                cpu / (to - from).as_secs_f64() * 100.0
+            );
+            phases.push((
+                condition,
+                from,
+                to,
+                cpu / (to - from).as_secs_f64(),
+                received,
+            ));
+        }
+    }
+    take_lines(&mut lines, &mut statuses, &mut None);
+    let _ = launcher.start_kill();
+    let _ = launcher.wait().await;
+    let _ = std::fs::remove_dir_all(&dir);
+
+    // Per phase: the median of the planner's status lines whose window lies inside it.
+    let mut per_condition: BTreeMap<Condition, Vec<(f64, f64, f64)>> = BTreeMap::new();
+    for (condition, from, to, cpu, _) in &phases {
+        let (mut plan, mut latency): (Vec<f64>, Vec<f64>) = statuses
+            .iter()
+            .filter(|s| s.at >= *from + STATUS_WINDOW && s.at <= *to)
+            .map(|s| (s.plan_p50_ms, s.capture_to_command_p50_ms))
+            .unzip();
+        anyhow::ensure!(
+            !plan.is_empty(),
+            "no planner status line inside a {} phase (is the planner planning?)",
+            condition.name()
+        );
+        per_condition.entry(*condition).or_default().push((
+            median(&mut plan),
+            median(&mut latency),
+            *cpu,
+        ));
+    }
+    figure("view.phase", phase_s, "s");
+    figure("view.rounds", rounds as f64, "");
+    for (condition, runs) in &per_condition {
+        let name = condition.name();
+        let (plan, latency): (Vec<f64>, Vec<f64>) = runs.iter().map(|r| (r.0, r.1)).unzip();
+        let spread = |v: &[f64]| {
+            v.iter().cloned().fold(f64::MIN, f64::max) - v.iter().cloned().fold(f64::MAX, f64::min)
+        };
+        figure(
+            &format!("view.{name}.plan_p50"),
+            median(&mut plan.clone()),
+            "ms",
+        );
+        figure(&format!("view.{name}.plan_p50_spread"), spread(&plan), "ms");
+        figure(
+            &format!("view.{name}.capture_to_command_p50"),
+            median(&mut latency.clone()),
+            "ms",
+        );
+        figure(
+            &format!("view.{name}.capture_to_command_p50_spread"),
+            spread(&latency),
+            "ms",
+        );
+        let mut cpu: Vec<f64> = runs.iter().map(|r| r.2 * 100.0).collect();
+        figure(
+            &format!("view.{name}.view_cpu"),
+            median(&mut cpu),
+            "% of a core",
+        );
+    }
+    let received: u64 = phases.iter().map(|p| p.4).sum();
+    figure(
+        "view.with_viewer.messages_to_client",
+        received as f64 / (rounds as f64 * phase_s),
+        "per s",
+    );
+    Ok(())
+}
