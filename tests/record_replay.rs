@@ -97,20 +97,16 @@ async fn a_recorded_flight_replays_and_builds_into_the_planners_transitions() {
 
     // The dataset built from it is what the planner published.
     let out = dir.join("dataset");
-    let status = Command::new(bin_path("skyhook"))
-        .args([
-            "dataset",
-            "build",
-            file.to_str().unwrap(),
-            "--cable",
-            "0.24",
-            "--out",
-            out.to_str().unwrap(),
-        ])
-        .status()
-        .await
-        .unwrap();
-    assert!(status.success());
+    skyhook(&[
+        "dataset",
+        "build",
+        file.to_str().unwrap(),
+        "--cable",
+        "0.24",
+        "--out",
+        out.to_str().unwrap(),
+    ])
+    .await;
     let dataset = Dataset::load_dir(&out).unwrap();
     let steps = &dataset.tasks[0].steps;
     assert_eq!(steps.len(), published.len());
@@ -124,17 +120,13 @@ async fn a_recorded_flight_replays_and_builds_into_the_planners_transitions() {
     // Exported for Foxglove: the view's channels, each decoding with the schema it carries,
     // read back with the `mcap` crate (not the writer's code).
     let exported = dir.join("flight.foxglove.mcap");
-    let status = Command::new(bin_path("skyhook"))
-        .args([
-            "export",
-            file.to_str().unwrap(),
-            "--foxglove",
-            exported.to_str().unwrap(),
-        ])
-        .status()
-        .await
-        .unwrap();
-    assert!(status.success());
+    skyhook(&[
+        "export",
+        file.to_str().unwrap(),
+        "--foxglove",
+        exported.to_str().unwrap(),
+    ])
+    .await;
     check_foxglove_export(&exported, &recording);
 
     // Replayed as fast as possible onto another drone's keys: every message, byte for byte.
@@ -194,6 +186,16 @@ async fn a_recorded_flight_replays_and_builds_into_the_planners_transitions() {
     hub.close().await;
     // The recording holds every camera frame (≈ 280 MB): never leave it behind.
     let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// Runs `skyhook ARGS` to completion; it must succeed.
+async fn skyhook(args: &[&str]) {
+    let status = Command::new(bin_path("skyhook"))
+        .args(args)
+        .status()
+        .await
+        .unwrap();
+    assert!(status.success(), "skyhook {args:?}: {status}");
 }
 
 /// The export opens as MCAP; its image, annotation, scene and event channels carry Foxglove's
