@@ -2,11 +2,11 @@
 //!
 //! Runs the default deployment (`deploy/sim.toml`, wall clock) with `skyhook view` beside it,
 //! and alternates phases without a client and with one subscribed to every channel (reading
-//! every message, images included), `rounds` times each. The figures are the planner's own
-//! (its status line: plan time and frame capture → command latency, p50 over its last 40
-//! ticks), taken only from lines whose whole window lies inside a phase, and the view
-//! process's CPU time per phase. The spread between rounds of the same condition is the
-//! run-to-run noise the difference is judged against.
+//! every message, images included), `rounds` times each, the order swapped every round. The
+//! figures are the planner's own (its status line: plan time and frame capture → command
+//! latency, p50 over its last 40 ticks), taken only from lines whose whole window lies inside
+//! a phase, and the view process's CPU time per phase. The spread between rounds of the same
+//! condition is the run-to-run noise the difference is judged against.
 
 use std::collections::BTreeMap;
 use std::time::{Duration, Instant};
@@ -117,6 +117,13 @@ pub async fn run(phase_s: f64, rounds: usize) -> anyhow::Result<()> {
     let dir = std::env::temp_dir().join(format!("skyhook-bench-view-{}", std::process::id()));
     std::fs::create_dir_all(&dir)?;
     let deployment = dir.join("deployment.toml");
+    // The bench's own drone and hub, never the default deployment's.
+    for expected in ["drone = \"sim0\"", "hub = \"tcp/127.0.0.1:7447\""] {
+        anyhow::ensure!(
+            template.contains(expected),
+            "deploy/sim.toml no longer says {expected}: the bench cannot move it off the default deployment"
+        );
+    }
     let text = template
         .replace("drone = \"sim0\"", "drone = \"bench-view\"")
         .replace(
@@ -162,7 +169,13 @@ pub async fn run(phase_s: f64, rounds: usize) -> anyhow::Result<()> {
     let phase = Duration::from_secs_f64(phase_s);
     let mut phases: Vec<(Condition, Instant, Instant, f64, u64)> = Vec::new();
     for round in 0..rounds {
-        for condition in [Condition::Without, Condition::With] {
+        // Alternating the order between rounds keeps a drift over the run out of the difference.
+        let order = if round % 2 == 0 {
+            [Condition::Without, Condition::With]
+        } else {
+            [Condition::With, Condition::Without]
+        };
+        for condition in order {
             let cpu_before = cpu_seconds(view_pid).unwrap_or(f64::NAN);
             let from = Instant::now();
             let mut received = 0u64;

@@ -4,7 +4,8 @@
 //! replay needs bit for bit, stay as they are.
 //!
 //! The file is written beside the target under a `.partial` name and renamed when complete:
-//! an export that fails or is killed leaves no file that looks finished.
+//! an export that fails or is killed leaves no file that looks finished (a failed one removes
+//! its `.partial`; the next export to the same target clears one a killed export left).
 
 use std::path::{Path, PathBuf};
 
@@ -59,17 +60,53 @@ pub fn export_recording(
         .iter()
         .find_map(|m| keys::parse_key(&m.key).map(|(d, _)| d.to_owned()))
         .ok_or_else(|| ExportError::Empty(recording.to_path_buf()))?;
+    let partial = fresh_partial(output).map_err(|source| ExportError::Rename {
+        path: output.to_path_buf(),
+        source,
+    })?;
+    let result = write_recording(&read, &drone, &partial, output, jpeg_quality);
+    if result.is_err() {
+        let _ = std::fs::remove_file(&partial);
+    }
+    let (rejected, first_rejection) = result?;
+    Ok(ExportSummary {
+        drone,
+        messages_read: read.messages.len(),
+        rejected,
+        first_rejection,
+        truncated: read.truncated,
+    })
+}
+
+/// Where an export to `output` is written until complete (`<output>.mcap.partial`), cleared of
+/// what a killed or failed export left there.
+pub fn fresh_partial(output: &Path) -> std::io::Result<PathBuf> {
     let partial = output.with_extension("mcap.partial");
+    match std::fs::remove_file(&partial) {
+        Err(e) if e.kind() != std::io::ErrorKind::NotFound => Err(e),
+        _ => Ok(partial),
+    }
+}
+
+/// Writes the view's channels of `read` to `partial`, then renames it to `output`; the
+/// rejected count and the first reason.
+fn write_recording(
+    read: &skyhook_record::Recording,
+    drone: &str,
+    partial: &Path,
+    output: &Path,
+    jpeg_quality: i32,
+) -> Result<(usize, Option<String>), ExportError> {
     let ctx = Context::new();
     let writer = ctx
         .mcap_writer()
-        .create_new_buffered_file(&partial)
+        .create_new_buffered_file(partial)
         .map_err(|source| ExportError::Write {
-            path: partial.clone(),
+            path: partial.to_path_buf(),
             source,
         })?;
     // Every frame: an export is for stepping through a flight frame by frame.
-    let mut republisher = Republisher::new(&ctx, &drone, jpeg_quality, 0.0);
+    let mut republisher = Republisher::new(&ctx, drone, jpeg_quality, 0.0);
     let (mut rejected, mut first_rejection) = (0, None);
     for m in &read.messages {
         match keys::parse_key(&m.key) {
@@ -85,18 +122,37 @@ pub fn export_recording(
     }
     drop(republisher);
     writer.close().map_err(|source| ExportError::Write {
-        path: partial.clone(),
+        path: partial.to_path_buf(),
         source,
     })?;
-    std::fs::rename(&partial, output).map_err(|source| ExportError::Rename {
+    std::fs::rename(partial, output).map_err(|source| ExportError::Rename {
         path: output.to_path_buf(),
         source,
     })?;
-    Ok(ExportSummary {
-        drone,
-        messages_read: read.messages.len(),
-        rejected,
-        first_rejection,
-        truncated: read.truncated,
-    })
+    Ok((rejected, first_rejection))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_partial_file_left_by_a_killed_export_is_cleared_and_a_missing_one_is_fine() {
+        let dir = std::env::temp_dir().join(format!("skyhook-partial-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let output = dir.join("flight.foxglove.mcap");
+        let partial = fresh_partial(&output).unwrap();
+        assert_eq!(partial, dir.join("flight.foxglove.mcap.partial"));
+        std::fs::write(&partial, b"half an export").unwrap();
+        assert_eq!(fresh_partial(&output).unwrap(), partial);
+        assert!(!partial.exists(), "the stale partial file is gone");
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    #[test]
+    fn a_recording_that_is_not_there_is_named_in_the_error() {
+        let missing = std::path::Path::new("/nonexistent/flight.mcap");
+        let e = export_recording(missing, Path::new("/tmp/never.mcap"), 80).unwrap_err();
+        assert!(e.to_string().contains("/nonexistent/flight.mcap"), "{e}");
+    }
 }

@@ -14,7 +14,7 @@
 //! | `/camera/latency` | [`views::LatencyView`] (JSON) | `camera/latency` |
 //! | `/truth` | [`views::TruthView`] (JSON) | `sim/truth` |
 //! | `/scene` | `foxglove.SceneUpdate` (protobuf) | `sim/truth` |
-//! | `/bus` | [`views::BusView`] (JSON, once a second) | liveliness and every key's rate |
+//! | `/bus` | [`views::BusView`] (JSON, once a second) | liveliness and each key's rate (live: the keys the view subscribes to; `camera/frame` only while the image is watched) |
 //! | `/events` | `foxglove.Log` (protobuf) | `phase`, `sim/phase`, `cmd/flight`, nodes coming and going |
 //!
 //! [`Republisher`] does the conversion, whatever carries the result: [`live::serve`] puts it

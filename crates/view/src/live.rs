@@ -3,10 +3,11 @@
 //!
 //! What it costs the flight: the view is one more subscriber. Camera frames (the only heavy
 //! key: 640 × 480 × 3 bytes at 30 Hz) are subscribed only while a client watches
-//! `/camera/image`, and JPEG-encoded on the view's own thread, at most two frames queued (older
-//! ones are dropped, never the flight's). Every other key is small. A client that sends
-//! garbage or goes away mid-message is the WebSocket server's business: it drops that client
-//! and serves the others.
+//! `/camera/image`, and JPEG-encoded on the view's own thread; while two frames wait for the
+//! encoder, newly arriving ones are dropped (the view's copies only, never the flight's), so a
+//! lagging view shows fewer images, not a growing backlog. Every other key is small. A client
+//! that sends garbage or goes away mid-message is the WebSocket server's business: it answers
+//! garbage with an error status, forgets a client that is gone, and serves the others.
 
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::mpsc::{Receiver, RecvTimeoutError, SyncSender, TrySendError};
@@ -27,8 +28,10 @@ pub struct ViewOptions {
     pub port: u16,
     /// JPEG quality of the camera image, 1–100.
     pub jpeg_quality: i32,
-    /// At most this many camera images a second (0: every frame). Encoding is the view's
-    /// main cost, and it shares the machine with the planner.
+    /// About this many camera images a second at most (0: every frame): a frame closer than
+    /// ¾ of the period to the last one shown is skipped, so a 30 Hz camera gives 15 at 15,
+    /// and a camera up to 4/3 of the cap is shown whole. Encoding is the view's main cost,
+    /// and it shares the machine with the planner.
     pub max_image_hz: f64,
 }
 
@@ -108,6 +111,22 @@ impl LiveView {
                 port: options.port,
                 source,
             })?;
+        match Self::join(ctx, server, bus, options).await {
+            Ok(view) => Ok(view),
+            Err((server, e)) => {
+                server.stop().wait().await;
+                Err(e)
+            }
+        }
+    }
+
+    /// Everything after the server is up; on failure the server is handed back to be stopped.
+    async fn join(
+        ctx: Arc<Context>,
+        server: foxglove::WebSocketServerHandle,
+        bus: Bus,
+        options: &ViewOptions,
+    ) -> Result<Self, (foxglove::WebSocketServerHandle, LiveError)> {
         let port = server.port();
         let republisher = Republisher::new(
             &ctx,
@@ -132,7 +151,10 @@ impl LiveView {
                 continue;
             }
             let key = format!("{}/{}", keys::ROOT, bus.drone().as_str()) + "/" + topic.suffix;
-            subscribers.push(subscribe(&bus, &key, sender.clone(), None).await?);
+            match subscribe(&bus, &key, sender.clone(), None).await {
+                Ok(s) => subscribers.push(s),
+                Err(e) => return Err((server, e)),
+            }
         }
         let alive_key = format!(
             "{}/{}/{}/*",
@@ -141,7 +163,7 @@ impl LiveView {
             keys::ALIVE_PLANE
         );
         let presence = sender.clone();
-        let liveliness = bus
+        let declared = bus
             .session()
             .liveliness()
             .declare_subscriber(alive_key.clone())
@@ -154,11 +176,17 @@ impl LiveView {
                     log_time_ns: unix_time_ns(),
                 });
             })
-            .await
-            .map_err(|e| LiveError::Subscribe {
-                key: alive_key,
-                message: e.to_string(),
-            })?;
+            .await;
+        let liveliness = match declared {
+            Ok(l) => l,
+            Err(e) => {
+                let e = LiveError::Subscribe {
+                    key: alive_key,
+                    message: e.to_string(),
+                };
+                return Err((server, e));
+            }
+        };
         tracing::info!(
             "serving Foxglove on ws://{}:{port} (open Foxglove, \"Open connection\", Foxglove WebSocket)",
             options.host
@@ -190,7 +218,13 @@ impl LiveView {
         loop {
             tokio::select! {
                 _ = &mut shutdown => break,
-                _ = poll.tick() => self.follow_image_interest().await,
+                _ = poll.tick() => {
+                    if self.worker.is_finished() {
+                        tracing::error!("the view's thread stopped: nothing more is shown; stopping");
+                        break;
+                    }
+                    self.follow_image_interest().await;
+                }
             }
         }
         self.stop().await;
@@ -259,15 +293,18 @@ async fn subscribe(
     bus.session()
         .declare_subscriber(key.to_owned())
         .callback(move |sample| {
-            if let Some(queued) = &frames {
-                if queued.load(Ordering::Relaxed) >= FRAMES_QUEUED {
-                    return;
-                }
-                queued.fetch_add(1, Ordering::Relaxed);
-            }
             let Some((_, suffix)) = keys::parse_key(sample.key_expr().as_str()) else {
                 return;
             };
+            // A place in the frame queue, reserved atomically (callbacks may run concurrently).
+            if let Some(queued) = &frames {
+                let reserved = queued.fetch_update(Ordering::AcqRel, Ordering::Acquire, |n| {
+                    (n < FRAMES_QUEUED).then_some(n + 1)
+                });
+                if reserved.is_err() {
+                    return;
+                }
+            }
             let input = Input::Sample {
                 suffix: suffix.to_owned(),
                 bytes: sample.payload().to_bytes().into_owned(),

@@ -72,8 +72,9 @@ pub struct Republisher {
 
 impl Republisher {
     /// Declares every channel of [`topics::ALL`] on `ctx` for `drone`'s traffic; camera frames
-    /// become JPEGs of `jpeg_quality` (1–100), at most `max_image_hz` of them a second by
-    /// their log time (0 or less: every frame).
+    /// become JPEGs of `jpeg_quality` (1–100), about `max_image_hz` of them a second at most by
+    /// their log time (a frame closer than ¾ of the period to the last one shown is skipped;
+    /// 0 or less: every frame).
     pub fn new(ctx: &Arc<Context>, drone: &str, jpeg_quality: i32, max_image_hz: f64) -> Self {
         Self {
             drone: drone.to_owned(),
@@ -149,7 +150,8 @@ impl Republisher {
                     self.image.log_with_time(&image, t);
                 }
             }
-            // Vision's debug overlay is counted on the bus summary, not republished.
+            // Vision's debug overlay is not republished (the live view does not subscribe to it;
+            // in an export it is counted on the bus summary).
             AnyMessage::CameraFrame(_) => {}
             AnyMessage::PayloadObservation(o) => {
                 self.payload.log_with_time(&PayloadView::of(o), t);

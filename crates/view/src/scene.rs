@@ -22,10 +22,9 @@ const PAYLOAD_DIAMETER_M: f64 = 0.05;
 
 /// A wall-clock stamp as Foxglove's timestamp.
 pub fn timestamp_of_ns(unix_ns: u64) -> Timestamp {
-    Timestamp::new(
-        (unix_ns / 1_000_000_000) as u32,
-        (unix_ns % 1_000_000_000) as u32,
-    )
+    // Foxglove's seconds are 32 bits: a stamp past 2106 is held at the last second.
+    let sec = u32::try_from(unix_ns / 1_000_000_000).unwrap_or(u32::MAX);
+    Timestamp::new(sec, (unix_ns % 1_000_000_000) as u32)
 }
 
 fn timestamp(stamp: &Stamp) -> Timestamp {

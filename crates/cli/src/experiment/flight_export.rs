@@ -6,9 +6,10 @@
 //! A record keeps one sample per control tick (4 Hz), so the file has one per tick, at
 //! `tick × 250 ms` from the UNIX epoch (simulation time). What a record does not keep is not
 //! made up: the posterior's transition and step counts and ELBO are absent from it and are 0
-//! here, velocities are 0, the cable is drawn taut when the payload hangs within 2 % of the
-//! cable's length from the drone, and the payload counts as attached between the simulator's
-//! own attach and detach events (always, in a flight without them).
+//! here, velocities are 0, the payload counts as attached between the simulator's own attach
+//! and detach events (always, in a flight without them), the cable is drawn taut when the
+//! payload is attached and hangs within 2 % of the cable's length from the drone, and phase
+//! events are placed at their tick (their own time is in the event's text).
 
 use std::path::Path;
 
@@ -131,7 +132,7 @@ pub fn messages_of(record: &FlightRecord) -> Vec<(u64, &'static str, AnyMessage)
                     payload_position_m: s.body_position_m,
                     payload_velocity_mps: [0.0; 3],
                     cable_length_m: record.cable_length_m,
-                    cable_taut: gap_m >= 0.98 * record.cable_length_m,
+                    cable_taut: attached_at(tick) && gap_m >= 0.98 * record.cable_length_m,
                     payload_attached: attached_at(tick),
                     projection: PayloadProjection {
                         in_view: s.in_view,
@@ -188,7 +189,8 @@ pub fn messages_of(record: &FlightRecord) -> Vec<(u64, &'static str, AnyMessage)
     ] {
         for (seq, m) in marks.iter().enumerate() {
             let Some(phase) = phase_of(m) else { continue };
-            let t = (m.sim_time_s.max(0.0) * 1e9) as u64;
+            // At its tick, as everything else here (its own time, `sim_time_s`, is in the text).
+            let t = m.tick * TICK_NS;
             out.push((
                 t,
                 suffix,
@@ -197,7 +199,7 @@ pub fn messages_of(record: &FlightRecord) -> Vec<(u64, &'static str, AnyMessage)
                     tick: m.tick,
                     phase,
                     confidence: m.confidence,
-                    evidence: m.evidence.clone(),
+                    evidence: format!("{} (at {:.3} s)", m.evidence, m.sim_time_s),
                 }),
             ));
         }
@@ -213,11 +215,26 @@ pub fn export(record_path: &Path, output: &Path, jpeg_quality: i32) -> anyhow::R
     let record: FlightRecord = serde_json::from_str(&text)
         .with_context(|| format!("{} is not a flight record", record_path.display()))?;
     let messages = messages_of(&record);
-    let partial = output.with_extension("mcap.partial");
+    let partial = skyhook_view::export::fresh_partial(output)
+        .with_context(|| format!("clearing {}.partial", output.display()))?;
+    let written = write(&record, &messages, &partial, output, jpeg_quality);
+    if written.is_err() {
+        let _ = std::fs::remove_file(&partial);
+    }
+    written.map(|()| messages.len())
+}
+
+fn write(
+    record: &FlightRecord,
+    messages: &[(u64, &'static str, AnyMessage)],
+    partial: &Path,
+    output: &Path,
+    jpeg_quality: i32,
+) -> anyhow::Result<()> {
     let ctx = foxglove::Context::new();
     let writer = ctx
         .mcap_writer()
-        .create_new_buffered_file(&partial)
+        .create_new_buffered_file(partial)
         .with_context(|| format!("creating {}", partial.display()))?;
     let drone = format!(
         "{}-{}-seed{}",
@@ -226,7 +243,7 @@ pub fn export(record_path: &Path, output: &Path, jpeg_quality: i32) -> anyhow::R
         record.seed
     );
     let mut republisher = skyhook_view::Republisher::new(&ctx, &drone, jpeg_quality, 0.0);
-    for (t, suffix, message) in &messages {
+    for (t, suffix, message) in messages {
         republisher
             .publish(suffix, message, *t)
             .with_context(|| format!("{suffix} at {:.2} s", *t as f64 * 1e-9))?;
@@ -235,9 +252,8 @@ pub fn export(record_path: &Path, output: &Path, jpeg_quality: i32) -> anyhow::R
     writer
         .close()
         .with_context(|| format!("writing {}", partial.display()))?;
-    std::fs::rename(&partial, output)
-        .with_context(|| format!("renaming {} to {}", partial.display(), output.display()))?;
-    Ok(messages.len())
+    std::fs::rename(partial, output)
+        .with_context(|| format!("renaming {} to {}", partial.display(), output.display()))
 }
 
 #[cfg(test)]
@@ -256,7 +272,7 @@ mod tests {
             },
             "truth": {
                 "0": {"drone_position_m": [0.0, 1.0, 1.0], "u_px": 320.0, "v_px": 240.0,
-                      "area_px2": 300.0, "in_view": true, "body_position_m": [0.0, 1.0, 0.9]},
+                      "area_px2": 300.0, "in_view": true, "body_position_m": [0.0, 1.0, 0.7]},
                 "1": {"drone_position_m": [0.0, 1.0, 1.3], "u_px": 160.0, "v_px": 360.0,
                       "area_px2": 300.0, "in_view": true, "body_position_m": [0.0, 1.0, 1.0]}
             },
@@ -284,8 +300,8 @@ mod tests {
                 _ => None,
             })
             .collect();
-        // Tick 0: 0.1 m below a 0.3 m cable (slack), before the attach event (detached);
-        // tick 1: 0.3 m below (taut), attached from the event on.
+        // Tick 0: a cable's length below the drone but before the attach event: detached,
+        // so not taut; tick 1: 0.3 m below, attached from the event on: taut.
         assert_eq!(
             truths
                 .iter()
