@@ -12,13 +12,15 @@ use std::path::{Path, PathBuf};
 use foxglove::Context;
 use skyhook_msgs::keys;
 
-use crate::republisher::Republisher;
+use crate::republisher::{Republisher, ViewError};
 
 /// Why an export failed.
 #[derive(Debug, thiserror::Error)]
 pub enum ExportError {
     #[error(transparent)]
     Read(#[from] skyhook_record::RecordError),
+    #[error(transparent)]
+    View(#[from] ViewError),
     #[error("{path}: {source}")]
     Write {
         path: PathBuf,
@@ -26,7 +28,7 @@ pub enum ExportError {
         source: foxglove::FoxgloveError,
     },
     #[error("{path}: {source}")]
-    Rename {
+    File {
         path: PathBuf,
         #[source]
         source: std::io::Error,
@@ -60,15 +62,22 @@ pub fn export_recording(
         .iter()
         .find_map(|m| keys::parse_key(&m.key).map(|(d, _)| d.to_owned()))
         .ok_or_else(|| ExportError::Empty(recording.to_path_buf()))?;
-    let partial = fresh_partial(output).map_err(|source| ExportError::Rename {
-        path: output.to_path_buf(),
-        source,
+    let (rejected, first_rejection) = write_view_mcap(output, &drone, jpeg_quality, |view| {
+        let (mut rejected, mut first_rejection) = (0, None);
+        for m in &read.messages {
+            match keys::parse_key(&m.key) {
+                Some((d, suffix)) if d == drone => {
+                    if let Err(e) = view.offer(suffix, &m.data, m.log_time_ns) {
+                        rejected += 1;
+                        first_rejection.get_or_insert_with(|| e.to_string());
+                    }
+                }
+                _ => {}
+            }
+            view.summarise_if_due(m.log_time_ns);
+        }
+        Ok((rejected, first_rejection))
     })?;
-    let result = write_recording(&read, &drone, &partial, output, jpeg_quality);
-    if result.is_err() {
-        let _ = std::fs::remove_file(&partial);
-    }
-    let (rejected, first_rejection) = result?;
     Ok(ExportSummary {
         drone,
         messages_read: read.messages.len(),
@@ -78,58 +87,56 @@ pub fn export_recording(
     })
 }
 
+/// Writes the view's channels for `drone` to `output` (overwritten), whatever `feed` offers
+/// them; every frame is kept (an export is for stepping through a flight frame by frame).
+/// The file is written as `<output>.mcap.partial` and renamed when complete; a failure
+/// (`feed`'s included) removes it, and one a killed export left is cleared first.
+pub fn write_view_mcap<T>(
+    output: &Path,
+    drone: &str,
+    jpeg_quality: i32,
+    feed: impl FnOnce(&mut Republisher) -> Result<T, ViewError>,
+) -> Result<T, ExportError> {
+    let partial = fresh_partial(output).map_err(|source| ExportError::File {
+        path: output.to_path_buf(),
+        source,
+    })?;
+    let written = (|| {
+        let ctx = Context::new();
+        let writer = ctx
+            .mcap_writer()
+            .create_new_buffered_file(&partial)
+            .map_err(|source| ExportError::Write {
+                path: partial.clone(),
+                source,
+            })?;
+        let mut republisher = Republisher::new(&ctx, drone, jpeg_quality, 0.0);
+        let fed = feed(&mut republisher)?;
+        drop(republisher);
+        writer.close().map_err(|source| ExportError::Write {
+            path: partial.clone(),
+            source,
+        })?;
+        std::fs::rename(&partial, output).map_err(|source| ExportError::File {
+            path: output.to_path_buf(),
+            source,
+        })?;
+        Ok(fed)
+    })();
+    if written.is_err() {
+        let _ = std::fs::remove_file(&partial);
+    }
+    written
+}
+
 /// Where an export to `output` is written until complete (`<output>.mcap.partial`), cleared of
 /// what a killed or failed export left there.
-pub fn fresh_partial(output: &Path) -> std::io::Result<PathBuf> {
+fn fresh_partial(output: &Path) -> std::io::Result<PathBuf> {
     let partial = output.with_extension("mcap.partial");
     match std::fs::remove_file(&partial) {
         Err(e) if e.kind() != std::io::ErrorKind::NotFound => Err(e),
         _ => Ok(partial),
     }
-}
-
-/// Writes the view's channels of `read` to `partial`, then renames it to `output`; the
-/// rejected count and the first reason.
-fn write_recording(
-    read: &skyhook_record::Recording,
-    drone: &str,
-    partial: &Path,
-    output: &Path,
-    jpeg_quality: i32,
-) -> Result<(usize, Option<String>), ExportError> {
-    let ctx = Context::new();
-    let writer = ctx
-        .mcap_writer()
-        .create_new_buffered_file(partial)
-        .map_err(|source| ExportError::Write {
-            path: partial.to_path_buf(),
-            source,
-        })?;
-    // Every frame: an export is for stepping through a flight frame by frame.
-    let mut republisher = Republisher::new(&ctx, drone, jpeg_quality, 0.0);
-    let (mut rejected, mut first_rejection) = (0, None);
-    for m in &read.messages {
-        match keys::parse_key(&m.key) {
-            Some((d, suffix)) if d == drone => {
-                if let Err(e) = republisher.offer(suffix, &m.data, m.log_time_ns) {
-                    rejected += 1;
-                    first_rejection.get_or_insert_with(|| e.to_string());
-                }
-            }
-            _ => {}
-        }
-        republisher.summarise_if_due(m.log_time_ns);
-    }
-    drop(republisher);
-    writer.close().map_err(|source| ExportError::Write {
-        path: partial.to_path_buf(),
-        source,
-    })?;
-    std::fs::rename(partial, output).map_err(|source| ExportError::Rename {
-        path: output.to_path_buf(),
-        source,
-    })?;
-    Ok((rejected, first_rejection))
 }
 
 #[cfg(test)]

@@ -215,45 +215,25 @@ pub fn export(record_path: &Path, output: &Path, jpeg_quality: i32) -> anyhow::R
     let record: FlightRecord = serde_json::from_str(&text)
         .with_context(|| format!("{} is not a flight record", record_path.display()))?;
     let messages = messages_of(&record);
-    let partial = skyhook_view::export::fresh_partial(output)
-        .with_context(|| format!("clearing {}.partial", output.display()))?;
-    let written = write(&record, &messages, &partial, output, jpeg_quality);
-    if written.is_err() {
-        let _ = std::fs::remove_file(&partial);
-    }
-    written.map(|()| messages.len())
-}
-
-fn write(
-    record: &FlightRecord,
-    messages: &[(u64, &'static str, AnyMessage)],
-    partial: &Path,
-    output: &Path,
-    jpeg_quality: i32,
-) -> anyhow::Result<()> {
-    let ctx = foxglove::Context::new();
-    let writer = ctx
-        .mcap_writer()
-        .create_new_buffered_file(partial)
-        .with_context(|| format!("creating {}", partial.display()))?;
     let drone = format!(
         "{}-{}-seed{}",
         record.method.name(),
         record.path,
         record.seed
     );
-    let mut republisher = skyhook_view::Republisher::new(&ctx, &drone, jpeg_quality, 0.0);
-    for (t, suffix, message) in messages {
-        republisher
-            .publish(suffix, message, *t)
-            .with_context(|| format!("{suffix} at {:.2} s", *t as f64 * 1e-9))?;
-    }
-    drop(republisher);
-    writer
-        .close()
-        .with_context(|| format!("writing {}", partial.display()))?;
-    std::fs::rename(partial, output)
-        .with_context(|| format!("renaming {} to {}", partial.display(), output.display()))
+    skyhook_view::export::write_view_mcap(output, &drone, jpeg_quality, |view| {
+        messages
+            .iter()
+            .try_for_each(|(t, suffix, message)| view.publish(suffix, message, *t))
+    })
+    .with_context(|| {
+        format!(
+            "exporting {} to {}",
+            record_path.display(),
+            output.display()
+        )
+    })?;
+    Ok(messages.len())
 }
 
 #[cfg(test)]
