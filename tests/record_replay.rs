@@ -317,7 +317,8 @@ fn check_foxglove_export(path: &std::path::Path, recording: &skyhook_record::Rec
     let scenes = &by_topic["/scene"];
     let scene = SceneUpdate::decode(scenes[scenes.len() / 2].as_slice()).unwrap();
     let ids: Vec<_> = scene.entities.iter().map(|e| e.id.as_str()).collect();
-    assert_eq!(ids, ["drone", "cable", "payload"]);
+    // The camera's frustum once `sim/camera` (published at the sim's first frame) was read.
+    assert_eq!(ids, ["drone", "cable", "payload", "camera"]);
     if let Some(events) = by_topic.get("/events") {
         for e in events {
             Log::decode(e.as_slice()).unwrap();

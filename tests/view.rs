@@ -7,15 +7,16 @@
 use std::collections::BTreeMap;
 use std::time::Duration;
 
-use foxglove::messages::{CompressedImage, ImageAnnotations};
+use foxglove::messages::{CompressedImage, ImageAnnotations, SceneUpdate};
 use opencv::core::MatTraitConst;
 use prost::Message as _;
 use skyhook_bus::{ClockMode, Delivery};
 use skyhook_integration_tests::*;
-use skyhook_msgs::keys::{POSTERIOR, STATE};
+use skyhook_msgs::keys::{PLAN, POSTERIOR, SIM_CAMERA, STATE};
+use skyhook_msgs::PlanPreview;
 use skyhook_view::client::FoxgloveClient;
 use skyhook_view::topics;
-use skyhook_view::views::PosteriorView;
+use skyhook_view::views::{PlanView, PosteriorView};
 use tokio::io::AsyncWriteExt;
 use tokio_tungstenite::tungstenite::Message;
 
@@ -63,6 +64,8 @@ async fn foxglove_sees_the_camera_the_detection_and_the_posterior_and_bad_client
     }
     let mut states = bus.subscriber(STATE, Delivery::FIFO).await.unwrap();
     let mut posteriors = bus.subscriber(POSTERIOR, Delivery::FIFO).await.unwrap();
+    let mut plans = bus.subscriber(PLAN, Delivery::FIFO).await.unwrap();
+    let mut cameras = bus.subscriber(SIM_CAMERA, Delivery::FIFO).await.unwrap();
 
     // The channels, each with its schema.
     let url = format!("ws://127.0.0.1:{port}");
@@ -83,6 +86,7 @@ async fn foxglove_sees_the_camera_the_detection_and_the_posterior_and_bad_client
     for (topic, schema) in [
         (topics::IMAGE, "foxglove.CompressedImage"),
         (topics::ANNOTATIONS, "foxglove.ImageAnnotations"),
+        (topics::PLAN_ANNOTATIONS, "foxglove.ImageAnnotations"),
         (topics::SCENE, "foxglove.SceneUpdate"),
         (topics::EVENTS, "foxglove.Log"),
     ] {
@@ -96,6 +100,7 @@ async fn foxglove_sees_the_camera_the_detection_and_the_posterior_and_bad_client
     }
     for topic in [
         topics::PAYLOAD,
+        topics::PLAN,
         topics::POSTERIOR,
         topics::COMMAND,
         topics::TELEMETRY,
@@ -174,6 +179,7 @@ async fn foxglove_sees_the_camera_the_detection_and_the_posterior_and_bad_client
     let mut images = Vec::new();
     let mut annotations = Vec::new();
     let mut served_posteriors = Vec::new();
+    let mut served = Served::default();
     let mut greedy_messages = 0usize;
     let mut bystander_messages = 0usize;
     let deadline = tokio::time::Instant::now() + Duration::from_secs(120);
@@ -198,7 +204,7 @@ async fn foxglove_sees_the_camera_the_detection_and_the_posterior_and_bad_client
                 }
                 t if t == topics::POSTERIOR => served_posteriors
                     .push(serde_json::from_slice::<PosteriorView>(&m.payload).unwrap()),
-                _ => {}
+                _ => served.take(&m.topic, &m.payload),
             }
         }
         while let Ok(Some(_)) = greedy.next_message(Duration::ZERO).await {
@@ -220,7 +226,7 @@ async fn foxglove_sees_the_camera_the_detection_and_the_posterior_and_bad_client
             t if t == topics::POSTERIOR => {
                 served_posteriors.push(serde_json::from_slice::<PosteriorView>(&m.payload).unwrap())
             }
-            _ => {}
+            _ => served.take(&m.topic, &m.payload),
         }
     }
 
@@ -284,6 +290,17 @@ async fn foxglove_sees_the_camera_the_detection_and_the_posterior_and_bad_client
     }
     assert!(equal > 0, "no served posterior matched one on the bus");
 
+    // The planner's horizon, drawn on the frame it planned from and measured in pixels.
+    let mut on_bus = Vec::new();
+    while let Some(r) = plans.try_recv() {
+        on_bus.push(r.message);
+    }
+    let camera = cameras
+        .try_recv()
+        .expect("the sim published its camera")
+        .message;
+    let plan_figures = check_plans(&served, &on_bus, &camera);
+
     // The others were served all along.
     assert!(
         greedy_messages > 100,
@@ -300,7 +317,7 @@ async fn foxglove_sees_the_camera_the_detection_and_the_posterior_and_bad_client
         .unwrap();
     println!(
         "view: {} images, {} annotations ({matched} matched), {} posteriors ({equal} matched), \
-         greedy {greedy_messages}, bystander {bystander_messages}",
+         {plan_figures}, greedy {greedy_messages}, bystander {bystander_messages}",
         images.len(),
         annotations.len(),
         served_posteriors.len()
@@ -315,4 +332,138 @@ async fn foxglove_sees_the_camera_the_detection_and_the_posterior_and_bad_client
     }
     bus.close().await;
     hub.close().await;
+}
+
+/// What the view served of the plan and the scene.
+#[derive(Default)]
+struct Served {
+    plan_annotations: Vec<ImageAnnotations>,
+    plans: Vec<PlanView>,
+    scenes: Vec<SceneUpdate>,
+}
+
+impl Served {
+    fn take(&mut self, topic: &str, payload: &[u8]) {
+        match topic {
+            t if t == topics::PLAN_ANNOTATIONS => self
+                .plan_annotations
+                .push(ImageAnnotations::decode(payload).unwrap()),
+            t if t == topics::PLAN => self.plans.push(serde_json::from_slice(payload).unwrap()),
+            // A few are enough; every one is the same shape.
+            t if t == topics::SCENE && self.scenes.len() < 20 => {
+                self.scenes.push(SceneUpdate::decode(payload).unwrap())
+            }
+            _ => {}
+        }
+    }
+}
+
+fn stamp_ns(t: &foxglove::messages::Timestamp) -> u64 {
+    u64::from(t.sec()) * 1_000_000_000 + u64::from(t.nsec())
+}
+
+/// The plans the view drew and measured against the plans on the bus, and the frustum
+/// against the sim's camera. Returns a summary for the log.
+fn check_plans(
+    served: &Served,
+    on_bus: &[PlanPreview],
+    camera: &skyhook_msgs::SimCamera,
+) -> String {
+    let size = (640.0, 480.0);
+    let px = |s: &skyhook_msgs::PayloadState| (s.u_frac * size.0, s.v_frac * size.1);
+    assert!(on_bus.len() >= 20, "{} plans on the bus", on_bus.len());
+    // The latent controller predicts its whole horizon.
+    for p in on_bus {
+        assert!(
+            p.goals.len() > 1,
+            "tick {}: {} goals",
+            p.tick,
+            p.goals.len()
+        );
+        assert_eq!(p.predicted.len(), p.goals.len(), "tick {}", p.tick);
+    }
+    // Drawn on the frame it started from: the predicted path (the thick magenta strip) from
+    // the observed payload through every predicted state, the goals as points.
+    let mut drawn = 0;
+    for a in &served.plan_annotations {
+        let at = stamp_ns(a.timestamp.as_ref().unwrap());
+        let Some(p) = on_bus.iter().find(|p| p.frame_stamp.wall_time_ns == at) else {
+            continue;
+        };
+        let path = a
+            .points
+            .iter()
+            .find(|q| q.thickness == 2.0)
+            .expect("a predicted path");
+        let want: Vec<(f64, f64)> = std::iter::once(&p.state)
+            .chain(&p.predicted)
+            .map(px)
+            .collect();
+        let got: Vec<(f64, f64)> = path.points.iter().map(|q| (q.x, q.y)).collect();
+        assert_eq!(got.len(), want.len());
+        for (g, w) in got.iter().zip(&want) {
+            assert!(
+                (g.0 - w.0).abs() < 1e-9 && (g.1 - w.1).abs() < 1e-9,
+                "tick {}: drawn {g:?}, planned {w:?}",
+                p.tick
+            );
+        }
+        let goal = a.circles[0].position.as_ref().unwrap();
+        assert_eq!((goal.x, goal.y), px(&p.goals[0]));
+        drawn += 1;
+    }
+    assert!(drawn >= 20, "{drawn} plans drawn on their frames");
+    // The tracking error as the experiments score it: this tick's payload against the goal
+    // the tick before aimed at.
+    let by_tick: BTreeMap<u64, &PlanPreview> = on_bus.iter().map(|p| (p.tick, p)).collect();
+    let mut measured = 0;
+    for v in &served.plans {
+        let (Some(p), Some(before)) = (by_tick.get(&v.tick), by_tick.get(&(v.tick - 1))) else {
+            continue;
+        };
+        let (a, b) = (px(&p.state), px(&before.goals[0]));
+        let want = (a.0 - b.0).hypot(a.1 - b.1);
+        let got = v.tracking_error_px.expect("the tick before planned");
+        assert!(
+            (got - want).abs() < 1e-9,
+            "tick {}: {got} vs {want}",
+            v.tick
+        );
+        measured += 1;
+    }
+    assert!(measured >= 20, "{measured} tracking errors checked");
+    // A prediction, not a copy: one step ahead it is nearer the payload the next tick
+    // planned from than the payload's last position is (the drone flies a circle).
+    let (mut predicted_px, mut held_px, mut n) = (0.0, 0.0, 0.0);
+    for p in on_bus {
+        if let Some(next) = by_tick.get(&(p.tick + 1)) {
+            let seen = px(&next.state);
+            let (a, b) = (px(&p.predicted[0]), px(&p.state));
+            predicted_px += (a.0 - seen.0).hypot(a.1 - seen.1);
+            held_px += (b.0 - seen.0).hypot(b.1 - seen.1);
+            n += 1.0;
+        }
+    }
+    assert!(n >= 20.0, "{n} one-step predictions checked");
+    let (predicted_px, held_px) = (predicted_px / n, held_px / n);
+    assert!(
+        predicted_px < held_px,
+        "one step ahead the prediction is {predicted_px:.2} px off, the last position {held_px:.2} px"
+    );
+    // The camera's frustum from the sim's own pose: rays from its optical centre.
+    let frustum = served
+        .scenes
+        .iter()
+        .flat_map(|s| &s.entities)
+        .find(|e| e.id == "camera")
+        .expect("a frustum in the scene");
+    let lines = &frustum.lines[0].points;
+    assert_eq!(lines.len(), 16);
+    let centre = &lines[0];
+    assert_eq!([centre.x, centre.y, centre.z], camera.position_m);
+    format!(
+        "{} plans ({drawn} drawn, {measured} tracking errors), one step ahead {predicted_px:.2} px off \
+         against {held_px:.2} px for the last position",
+        on_bus.len()
+    )
 }

@@ -113,6 +113,35 @@ pub fn summarise(message: &AnyMessage) -> String {
             c.header.stamp.sim_time_ns as f64 * 1e-9,
             c.tick
         ),
+        AnyMessage::PlanPreview(p) => {
+            let goal = p.goals[0];
+            let last = p
+                .predicted
+                .last()
+                .map(|s| {
+                    format!(
+                        ", predicted to ({:.3}, {:.3}) in {} steps",
+                        s.u_frac,
+                        s.v_frac,
+                        p.predicted.len()
+                    )
+                })
+                .unwrap_or_default();
+            format!(
+                "tick {} from ({:.3}, {:.3}) toward ({:.3}, {:.3}){last}",
+                p.tick, p.state.u_frac, p.state.v_frac, goal.u_frac, goal.v_frac
+            )
+        }
+        AnyMessage::SimCamera(c) => format!(
+            "{}x{} px, f ({:.0}, {:.0}) px, at ({:+.2}, {:.2}, {:.2}) m",
+            c.width_px,
+            c.height_px,
+            c.fx_px,
+            c.fy_px,
+            c.position_m[0],
+            c.position_m[1],
+            c.position_m[2]
+        ),
     }
 }
 

@@ -83,6 +83,8 @@ pub enum AnyMessage {
     Telemetry(Telemetry),
     SimGroundTruth(SimGroundTruth),
     Clock(Clock),
+    PlanPreview(PlanPreview),
+    SimCamera(SimCamera),
 }
 
 /// Decodes a payload received on `skyhook/<drone>/<suffix>` by the message its topic carries.
@@ -105,6 +107,8 @@ pub fn decode_any(suffix: &str, bytes: &[u8]) -> Result<AnyMessage, DecodeError>
         Telemetry::NAME => AnyMessage::Telemetry(decode(bytes)?),
         SimGroundTruth::NAME => AnyMessage::SimGroundTruth(decode(bytes)?),
         Clock::NAME => AnyMessage::Clock(decode(bytes)?),
+        PlanPreview::NAME => AnyMessage::PlanPreview(decode(bytes)?),
+        SimCamera::NAME => AnyMessage::SimCamera(decode(bytes)?),
         other => {
             return Err(DecodeError::UnknownTopic(format!(
                 "{suffix} (message {other})"

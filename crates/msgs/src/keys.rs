@@ -140,6 +140,10 @@ pub const SIM_PHASE: Topic<PhaseEvent> = Topic::new("sim/phase");
 pub const TELEMETRY: Topic<Telemetry> = Topic::new("telemetry");
 /// The simulator's exact state (simulated deployments only).
 pub const SIM_TRUTH: Topic<SimGroundTruth> = Topic::new("sim/truth");
+/// What the planner decided at each tick: its horizon's goals and predicted path (for viewers).
+pub const PLAN: Topic<PlanPreview> = Topic::new("plan");
+/// The simulated camera's pose and intrinsics (simulated deployments only, for viewers).
+pub const SIM_CAMERA: Topic<SimCamera> = Topic::new("sim/camera");
 /// Simulation time, once per control tick (simulation-time mode only).
 pub const CLOCK: Topic<Clock> = Topic::new("clock");
 
@@ -174,6 +178,8 @@ pub const ALL_TOPICS: &[TopicInfo] = &[
     info(SIM_TRUTH),
     info(SIM_PHASE),
     info(CLOCK),
+    info(PLAN),
+    info(SIM_CAMERA),
 ];
 
 /// Splits `skyhook/<drone>/<suffix>` into its drone and suffix.

@@ -614,6 +614,98 @@ impl Validate for Clock {
     }
 }
 
+/// Longest horizon a [`PlanPreview`] may carry, steps.
+pub const MAX_PLAN_HORIZON: usize = 256;
+
+/// What the planner decided at one tick, for people watching (the view draws it on the
+/// image): the goals of its horizon and where its controller expects the payload to go.
+/// Published after the tick's command, only at ticks planned from a fresh observation.
+#[derive(Serialize, Deserialize, Debug, Clone, PartialEq)]
+pub struct PlanPreview {
+    pub header: Header,
+    pub tick: u64,
+    /// `header.stamp` of the camera frame whose observation the plan starts from.
+    pub frame_stamp: Stamp,
+    /// The observed state the plan starts from.
+    pub state: PayloadState,
+    /// The reference points of the horizon: `goals[0]` is this tick's goal, which the next
+    /// state is scored against (as the experiments score tracking); `goals[k]` is the goal of
+    /// `predicted[k]`.
+    pub goals: Vec<PayloadState>,
+    /// The controller's expectation of the chosen action sequence: `predicted[k]` is the state
+    /// `k + 1` control steps ahead. For the learned models the ensemble's mean prediction with
+    /// the dynamics variable at the posterior mean; for the oracle the simulator's physics,
+    /// ending where the payload would leave the view. Empty for controllers that predict
+    /// nothing (PID, random).
+    pub predicted: Vec<PayloadState>,
+}
+
+impl Validate for PlanPreview {
+    fn validate(&self) -> Result<(), InvalidField> {
+        self.state.validate().map_err(|e| e.within("state"))?;
+        length_within("goals", self.goals.len(), 1, MAX_PLAN_HORIZON)?;
+        length_within("predicted", self.predicted.len(), 0, self.goals.len())?;
+        for (name, states) in [("goals", &self.goals), ("predicted", &self.predicted)] {
+            for (i, s) in states.iter().enumerate() {
+                s.validate()
+                    .map_err(|e| e.within(&format!("{name}[{i}]")))?;
+            }
+        }
+        Ok(())
+    }
+}
+
+/// The simulated camera (simulated deployments only), for viewers: where it is and what it
+/// sees. Published when the simulator starts and once a second of simulation time after.
+#[derive(Serialize, Deserialize, Debug, Clone, PartialEq)]
+pub struct SimCamera {
+    pub header: Header,
+    pub width_px: u32,
+    pub height_px: u32,
+    pub fx_px: f64,
+    pub fy_px: f64,
+    pub cx_px: f64,
+    pub cy_px: f64,
+    /// The optical centre in the world frame, metres.
+    pub position_m: [f64; 3],
+    /// The camera's orientation in the world frame, a unit quaternion `[x, y, z, w]` taking
+    /// camera-frame vectors to world-frame ones; the camera frame is OpenCV's (x right, y down,
+    /// z along the optical axis).
+    pub orientation_xyzw: [f64; 4],
+}
+
+impl Validate for SimCamera {
+    fn validate(&self) -> Result<(), InvalidField> {
+        if self.width_px == 0 || self.height_px == 0 {
+            return Err(InvalidField::new("width_px", "the image must not be empty"));
+        }
+        for (field, f) in [("fx_px", self.fx_px), ("fy_px", self.fy_px)] {
+            if !(f.is_finite() && f > 0.0) {
+                return Err(InvalidField::new(
+                    field,
+                    format!("must be positive, got {f}"),
+                ));
+            }
+        }
+        all_finite("principal point", &[self.cx_px, self.cy_px])?;
+        all_finite("position_m", &self.position_m)?;
+        all_finite("orientation_xyzw", &self.orientation_xyzw)?;
+        let norm = self
+            .orientation_xyzw
+            .iter()
+            .map(|q| q * q)
+            .sum::<f64>()
+            .sqrt();
+        if (norm - 1.0).abs() > 1e-6 {
+            return Err(InvalidField::new(
+                "orientation_xyzw",
+                format!("must be a unit quaternion, its norm is {norm}"),
+            ));
+        }
+        Ok(())
+    }
+}
+
 macro_rules! impl_message {
     ($($ty:ident),* $(,)?) => {
         $(
@@ -643,4 +735,6 @@ impl_message!(
     FrameLatency,
     SimGroundTruth,
     Clock,
+    PlanPreview,
+    SimCamera,
 );

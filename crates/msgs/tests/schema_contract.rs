@@ -129,6 +129,8 @@ fn traced_registry() -> serde_reflection::Registry {
     tracer.trace_type::<Telemetry>(&samples).unwrap();
     tracer.trace_type::<SimGroundTruth>(&samples).unwrap();
     tracer.trace_type::<Clock>(&samples).unwrap();
+    tracer.trace_type::<PlanPreview>(&samples).unwrap();
+    tracer.trace_type::<SimCamera>(&samples).unwrap();
     tracer.registry().unwrap()
 }
 
@@ -386,6 +388,31 @@ fn samples() -> Vec<(&'static str, AnyMessage)> {
                 control_period_ns: 250_000_000,
             }),
         ),
+        (
+            PlanPreview::NAME,
+            AnyMessage::PlanPreview(PlanPreview {
+                header: header(12),
+                tick: 10,
+                frame_stamp: header(3).stamp,
+                state: STATE_A,
+                goals: vec![STATE_B, STATE_A],
+                predicted: vec![STATE_A],
+            }),
+        ),
+        (
+            SimCamera::NAME,
+            AnyMessage::SimCamera(SimCamera {
+                header: header(13),
+                width_px: 640,
+                height_px: 480,
+                fx_px: 500.0,
+                fy_px: 500.0,
+                cx_px: 320.0,
+                cy_px: 240.0,
+                position_m: [0.0, -1.5, 1.0],
+                orientation_xyzw: [-0.5, 0.5, -0.5, 0.5],
+            }),
+        ),
     ]
 }
 
@@ -403,6 +430,8 @@ fn encode_any(message: &AnyMessage) -> Vec<u8> {
         AnyMessage::Telemetry(m) => encode(m),
         AnyMessage::SimGroundTruth(m) => encode(m),
         AnyMessage::Clock(m) => encode(m),
+        AnyMessage::PlanPreview(m) => encode(m),
+        AnyMessage::SimCamera(m) => encode(m),
     }
     .unwrap()
 }

@@ -193,6 +193,10 @@ pub struct Plan {
     pub predicted_cost: f64,
     /// The final mean, one `[x, y, z]` m/s per horizon step.
     pub sequence: Vec<[f64; 3]>,
+    /// Where the planner's model expects `sequence` to take the payload: `predicted[k]` is
+    /// the state `k + 1` steps ahead (for people watching, never acted on). Empty where the
+    /// planner gives none; see [`CemPlanner::plan`] and the oracle's `plan`.
+    pub predicted: Vec<PayloadState>,
 }
 
 /// CEM over one learned model, keeping the warm start between ticks.
@@ -202,6 +206,9 @@ pub struct CemPlanner {
     warm_start: Option<WarmStart>,
     /// Buffers kept from plan to plan.
     rollout: Rollout,
+    /// The mean prediction of the chosen sequence, one row per member (kept apart from
+    /// `rollout`, whose work split is sized for the candidates' rows).
+    preview: Rollout,
     particle_z: Vec<f32>,
     z: Vec<f32>,
     noise: Vec<f64>,
@@ -228,6 +235,7 @@ impl CemPlanner {
             config,
             warm_start: None,
             rollout: Rollout::new(),
+            preview: Rollout::new(),
             particle_z: Vec::new(),
             z: Vec::new(),
             noise: Vec::new(),
@@ -256,7 +264,10 @@ impl CemPlanner {
 
     /// Plans from `state` with earlier steps `history` (most recent first) toward `goals`
     /// (one per horizon step: the reference points the next states should reach), with z
-    /// drawn from `posterior` (ignored by models without a dynamics variable).
+    /// drawn from `posterior` (ignored by models without a dynamics variable). The plan's
+    /// `predicted` path is the ensemble's mean prediction of the chosen sequence: each member
+    /// follows its own mean with z at the posterior mean, averaged over members; it draws
+    /// nothing from `rng`, so it changes no plan.
     pub fn plan(
         &mut self,
         state: &PayloadState,
@@ -349,14 +360,7 @@ impl CemPlanner {
                             let delta = rollout.mean(m, r);
                             let var = rollout.variance(m, r);
                             let eps = &noise[((m * per_member + k) * h + t) * STATE..][..STATE];
-                            let mut next = [0.0; STATE];
-                            for d in 0..STATE {
-                                next[d] = now[d] + delta[d] + var[d].sqrt() * eps[d];
-                            }
-                            // In the image (the authors clip to the observation limits).
-                            next[0] = next[0].clamp(0.0, 1.0);
-                            next[1] = next[1].clamp(0.0, 1.0);
-                            next[2] = next[2].max(0.0);
+                            let next = next_state(now, delta, |d| var[d].sqrt() * eps[d]);
                             *cand_cost += c.cost.of(&PayloadState::from_array(next), goal)
                                 / c.particles as f64;
                             rollout.set_next_state(m, r, next);
@@ -367,8 +371,58 @@ impl CemPlanner {
             }
             Ok(())
         };
-        optimise(c, &mut self.warm_start, rng, score)
+        let mut plan = optimise(c, &mut self.warm_start, rng, score)?;
+        plan.predicted = self.mean_path(&plan.sequence, posterior)?;
+        Ok(plan)
     }
+
+    /// The ensemble's mean prediction of `sequence` from the start row of the last plan.
+    fn mean_path(
+        &mut self,
+        sequence: &[[f64; 3]],
+        posterior: &Posterior,
+    ) -> Result<Vec<PayloadState>, ModelError> {
+        let model = &*self.model;
+        let members = model.config.members;
+        let dz = model.dynamics_variable_dim();
+        let z: Vec<f32> = (0..members)
+            .flat_map(|_| posterior.mean.iter().take(dz).map(|&m| m as f32))
+            .collect();
+        let rollout = &mut self.preview;
+        rollout.begin(model, &self.start_row, 1, &z, sequence.len())?;
+        let mut path = Vec::with_capacity(sequence.len());
+        for action in sequence {
+            for m in 0..members {
+                rollout.set_action(m, 0, *action);
+            }
+            rollout.predict(model)?;
+            let mut sum = [0.0; STATE];
+            for m in 0..members {
+                let next = next_state(rollout.state(m, 0), rollout.mean(m, 0), |_| 0.0);
+                rollout.set_next_state(m, 0, next);
+                for d in 0..STATE {
+                    sum[d] += next[d];
+                }
+            }
+            rollout.end_step();
+            path.push(PayloadState::from_array(sum.map(|v| v / members as f64)));
+        }
+        Ok(path)
+    }
+}
+
+/// A predicted next state: `now` plus the predicted change `delta` plus `spread(d)` (a
+/// sampled deviation, or 0 for the mean), kept in the image as the authors clip their
+/// predictions to the observation limits.
+fn next_state(now: [f64; 3], delta: &[f64], spread: impl Fn(usize) -> f64) -> [f64; 3] {
+    let mut next = [0.0; STATE];
+    for d in 0..STATE {
+        next[d] = now[d] + delta[d] + spread(d);
+    }
+    next[0] = next[0].clamp(0.0, 1.0);
+    next[1] = next[1].clamp(0.0, 1.0);
+    next[2] = next[2].max(0.0);
+    next
 }
 
 /// What one tick's CEM leaves for the next: its solution and (with `keep_elites`) its last
@@ -494,5 +548,6 @@ pub fn optimise<E>(
         },
         predicted_cost: best_cost,
         sequence: solution,
+        predicted: Vec::new(),
     })
 }

@@ -24,7 +24,7 @@ use skyhook_bus::{
 };
 use skyhook_model::{DynamicsModel, Posterior};
 use skyhook_msgs::keys::{
-    CLOCK, CMD_FLIGHT, CMD_VEL, PHASE, POSTERIOR, REFERENCE, REFERENCE_SET, SIM_TRUTH, STATE,
+    CLOCK, CMD_FLIGHT, CMD_VEL, PHASE, PLAN, POSTERIOR, REFERENCE, REFERENCE_SET, SIM_TRUTH, STATE,
     TELEMETRY, TRANSITION,
 };
 use skyhook_msgs::*;
@@ -240,6 +240,21 @@ pub struct Decision {
     pub actions: Vec<FlightAction>,
     /// The reference changed (a mission's leg): publish it.
     pub reference_changed: bool,
+    /// What the controller planned over, at ticks planned from a fresh state (published on
+    /// `plan` for people watching).
+    pub horizon: Option<Horizon>,
+}
+
+/// The goals a tick aimed at and the path its controller expects, as [`PlanPreview`] carries
+/// them.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Horizon {
+    /// The state planned from.
+    pub state: PayloadState,
+    /// `goals[0]` is this tick's goal; the model and oracle controllers give their horizon's.
+    pub goals: Vec<PayloadState>,
+    /// `predicted[k]`: the state `k + 1` steps ahead; empty for PID and random.
+    pub predicted: Vec<PayloadState>,
 }
 
 pub struct Planner {
@@ -497,6 +512,7 @@ impl Planner {
                 transition: None,
                 actions: action.into_iter().collect(),
                 reference_changed: false,
+                horizon: None,
             };
         };
         self.last_seen_tick = Some(tick);
@@ -543,6 +559,11 @@ impl Planner {
             _ => 0,
         };
         let posterior = (dz > 0).then(|| self.current_posterior(dz));
+        let mut horizon = Horizon {
+            state,
+            goals: vec![goal],
+            predicted: Vec::new(),
+        };
         let action = match &mut self.pilot {
             Pilot::Pid(pid) => pid.command(&state, &goal, dt),
             Pilot::Random(pilot, rng) => pilot.command(&state, rng),
@@ -558,7 +579,10 @@ impl Planner {
                     posterior.as_ref().unwrap_or(&prior),
                     &mut rng,
                 ) {
-                    Ok(plan) => plan.action,
+                    Ok(plan) => {
+                        (horizon.goals, horizon.predicted) = (goals, plan.predicted);
+                        plan.action
+                    }
                     Err(e) => {
                         tracing::error!(tick, "planning failed, hovering: {e}");
                         cem.reset();
@@ -574,7 +598,10 @@ impl Planner {
                     None => Err("no simulator truth for this tick".to_owned()),
                 };
                 match plan {
-                    Ok(plan) => plan.action,
+                    Ok(plan) => {
+                        (horizon.goals, horizon.predicted) = (goals, plan.predicted);
+                        plan.action
+                    }
                     Err(e) => {
                         tracing::error!(tick, "oracle planning failed, hovering: {e}");
                         planner.reset();
@@ -624,6 +651,7 @@ impl Planner {
                 })
                 .collect(),
             reference_changed: leg.reference_changed,
+            horizon: Some(horizon),
         }
     }
 
@@ -732,19 +760,22 @@ struct Io {
     transitions: Publisher<Transition>,
     reference: Publisher<Reference>,
     flight: Publisher<FlightCommand>,
+    plan: Publisher<PlanPreview>,
     /// Who the commands say sent them (`Bus::sender`).
     sender: String,
 }
 
 impl Io {
     /// A tick's outputs: a mission's actions and new reference first, then the velocity, then
-    /// the transition; the drone thus acts on a release in the tick that asked for it.
+    /// the transition, then (for viewers) the plan made from the observation of the frame
+    /// stamped `frame_stamp`; the drone thus acts on a release in the tick that asked for it.
     async fn send_decision(
         &self,
         planner: &Planner,
         tick: u64,
         decision: Decision,
         stamp: Stamp,
+        frame_stamp: Option<Stamp>,
     ) -> anyhow::Result<()> {
         for action in &decision.actions {
             tracing::info!(
@@ -775,7 +806,19 @@ impl Io {
             stamp,
             planner.options.command_ttl_ms,
         )
-        .await
+        .await?;
+        if let (Some(h), Some(frame_stamp)) = (decision.horizon, frame_stamp) {
+            let preview = PlanPreview {
+                header: Header::default(),
+                tick,
+                frame_stamp,
+                state: h.state,
+                goals: h.goals,
+                predicted: h.predicted,
+            };
+            self.plan.publish_stamped(preview, stamp).await?;
+        }
+        Ok(())
     }
 
     async fn send(
@@ -1021,6 +1064,8 @@ pub async fn run(
         transitions: bus.publisher(TRANSITION).await?,
         reference: bus.publisher(REFERENCE).await?,
         flight: bus.publisher(CMD_FLIGHT).await?,
+        // For viewers: dropped rather than ever holding up a tick on a congested link.
+        plan: bus.lossy_publisher(PLAN).await?,
         sender: bus.sender(),
     };
     let planner = Planner::new(options)?;
@@ -1163,7 +1208,8 @@ async fn run_wall_clock(
         let decide_started = std::time::Instant::now();
         let decision = planner.decide(tick, fresh.as_ref().map(|o| o.state));
         let decide_ms = decide_started.elapsed().as_secs_f64() * 1e3;
-        io.send_decision(&planner, tick, decision, clock.stamp())
+        let frame_stamp = fresh.as_ref().map(|o| o.frame_stamp);
+        io.send_decision(&planner, tick, decision, clock.stamp(), frame_stamp)
             .await?;
         if let Some(o) = fresh {
             let age_ns = i128::from(unix_time_ns()) - i128::from(o.frame_stamp.wall_time_ns);
@@ -1246,12 +1292,14 @@ async fn run_lockstep(
             let truth = inputs.truth_at(t_k, deadline).await;
             planner.set_truth(truth);
         }
-        let fresh = observation.filter(|o| o.valid).map(|o| o.state);
+        let fresh = observation.filter(|o| o.valid);
         planner.set_telemetry_velocity(inputs.telemetry_velocity());
-        let decision = planner.decide(tick, fresh);
+        let decision = planner.decide(tick, fresh.as_ref().map(|o| o.state));
         let transition = decision.transition.clone();
         let velocity = decision.velocity;
-        io.send_decision(&planner, tick, decision, stamp).await?;
+        let frame_stamp = fresh.map(|o| o.frame_stamp);
+        io.send_decision(&planner, tick, decision, stamp, frame_stamp)
+            .await?;
         if let Some(message) = transition {
             inputs.pending = Some(PendingTransition {
                 message,

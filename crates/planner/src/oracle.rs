@@ -154,6 +154,14 @@ impl OraclePlanner {
             Ok::<(), String>(())
         })?;
         self.warm_start = warm_start;
+        let mut plan = plan;
+        // What the physics does with the chosen sequence, up to where the payload leaves the
+        // view (before this tick's command joins the delay line the rollout replays).
+        plan.predicted = self
+            .rollout(truth, &plan.sequence)
+            .into_iter()
+            .map_while(|s| s)
+            .collect();
         let a = plan.action;
         self.recent_commands_mps
             .push_back(Vec3::new(a.x_mps, a.y_mps, a.z_mps));

@@ -284,3 +284,46 @@ fn both_kernels_choose_the_same_plan() {
         );
     }
 }
+
+/// A plan's `predicted` path is the ensemble's mean prediction of its chosen sequence: each
+/// member follows its own mean from the start (kept in the image), averaged over members;
+/// recomputed here one step at a time with the model's plain `predict`.
+#[test]
+fn the_predicted_path_is_the_ensembles_mean_prediction_of_the_chosen_sequence() {
+    let model = integrator_model();
+    let start = state(0.45, 0.55, 0.0008);
+    let goals: Vec<PayloadState> = (1..=5)
+        .map(|k| state(0.45 + 0.04 * k as f64, 0.55, 0.0008))
+        .collect();
+    let plan = fresh_plan(&model, &start, &goals, 4);
+    assert_eq!(plan.predicted.len(), plan.sequence.len());
+    let members = model.config.members;
+    let mut per_member = vec![start.to_array(); members];
+    for (k, action) in plan.sequence.iter().enumerate() {
+        let mut mean = [0.0; 3];
+        for (m, s) in per_member.iter_mut().enumerate() {
+            let row = [s[0], s[1], s[2], action[0], action[1], action[2]];
+            let p = model.predict(&row, &[]).unwrap();
+            for (s, delta) in s.iter_mut().zip(p.mean(m, 0)) {
+                *s += delta;
+            }
+            s[0] = s[0].clamp(0.0, 1.0);
+            s[1] = s[1].clamp(0.0, 1.0);
+            s[2] = s[2].max(0.0);
+            for (mean, s) in mean.iter_mut().zip(s.iter()) {
+                *mean += s / members as f64;
+            }
+        }
+        let got = plan.predicted[k].to_array();
+        for d in 0..3 {
+            // The planner's rollout and `predict` run the same f32 network by different
+            // paths (a folded first layer): they agree to f32 rounding.
+            assert!(
+                (got[d] - mean[d]).abs() <= 1e-5 * (1.0 + mean[d].abs()),
+                "step {k} dim {d}: {} vs {}",
+                got[d],
+                mean[d]
+            );
+        }
+    }
+}

@@ -9,13 +9,13 @@
 //! A sphere is drawn as the projection of its silhouette (the circle where the tangent cone from
 //! the camera touches it), so its drawn area is the area ground truth reports.
 
-use nalgebra::Matrix3;
+use nalgebra::{Matrix3, Rotation3, UnitQuaternion};
 use opencv::core::{self, Mat, Point, Scalar, Vector, CV_8UC3};
 use opencv::prelude::*;
 use rand::Rng;
 use rand_distr::StandardNormal;
 
-use skyhook_msgs::{PayloadProjection, PayloadState};
+use skyhook_msgs::{Header, PayloadProjection, PayloadState, SimCamera};
 
 use crate::scenario::CameraConfig;
 use crate::Vec3;
@@ -97,6 +97,29 @@ impl PinholeCamera {
             r += 0.001;
         }
         f64::INFINITY
+    }
+
+    /// The camera's orientation as a unit quaternion `[x, y, z, w]` taking camera-frame
+    /// vectors (x right, y down, z forward) to the world frame.
+    pub fn orientation_xyzw(&self) -> [f64; 4] {
+        let world_from_camera = Rotation3::from_matrix_unchecked(self.rotation.transpose());
+        let q = UnitQuaternion::from_rotation_matrix(&world_from_camera);
+        [q.i, q.j, q.k, q.w]
+    }
+
+    /// Where the camera is and what it sees, as published on `sim/camera`.
+    pub fn message(&self) -> SimCamera {
+        SimCamera {
+            header: Header::default(),
+            width_px: self.width_px,
+            height_px: self.height_px,
+            fx_px: self.fx_px,
+            fy_px: self.fy_px,
+            cx_px: self.cx_px,
+            cy_px: self.cy_px,
+            position_m: self.position_m.into(),
+            orientation_xyzw: self.orientation_xyzw(),
+        }
     }
 
     pub fn to_camera_frame(&self, world_m: Vec3) -> Vec3 {

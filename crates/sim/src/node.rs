@@ -23,7 +23,7 @@ use skyhook_bus::{
     ResendTimer,
 };
 use skyhook_msgs::keys::{
-    CAMERA_FRAME, CLOCK, CMD_FLIGHT, CMD_VEL, SIM_PHASE, SIM_TRUTH, TELEMETRY,
+    CAMERA_FRAME, CLOCK, CMD_FLIGHT, CMD_VEL, SIM_CAMERA, SIM_PHASE, SIM_TRUTH, TELEMETRY,
 };
 use skyhook_msgs::*;
 
@@ -64,6 +64,8 @@ impl Default for SimNodeOptions {
 const FLIGHT_TIME_S: f64 = 13.0 * 60.0;
 /// Telemetry rate, like the Tello's state stream.
 const TELEMETRY_PERIOD_S: f64 = 0.1;
+/// How often the camera's pose is published for viewers that join late (`sim/camera`).
+const CAMERA_PERIOD_S: f64 = 1.0;
 /// Simulation time: a tick's frame and clock are published again when its command has not come
 /// within a few typical answer times ([`ResendTimer`]), never sooner than this...
 const RESEND_FLOOR: Duration = Duration::from_millis(100);
@@ -76,6 +78,7 @@ struct Outputs {
     telemetry: Publisher<Telemetry>,
     clock: Publisher<Clock>,
     phase: Publisher<PhaseEvent>,
+    camera: Publisher<SimCamera>,
 }
 
 pub struct SimNode {
@@ -100,6 +103,8 @@ pub struct SimNode {
     noise_seed: u64,
     frames_rendered: u64,
     next_telemetry_s: f64,
+    /// When `sim/camera` is next due, simulation time.
+    next_camera_s: f64,
     flight_time_s: f64,
     sdk: Option<SdkSide>,
 }
@@ -133,6 +138,7 @@ impl SimNode {
             telemetry: bus.lossy_publisher(TELEMETRY).await?,
             clock: bus.publisher(CLOCK).await?,
             phase: bus.publisher(SIM_PHASE).await?,
+            camera: bus.publisher(SIM_CAMERA).await?,
         };
         let commands = bus.subscriber(CMD_VEL, Delivery::FIFO).await?;
         let flight = bus.subscriber(CMD_FLIGHT, Delivery::FIFO).await?;
@@ -194,6 +200,7 @@ impl SimNode {
             noise_seed: scenario.seed,
             frames_rendered: 0,
             next_telemetry_s: 0.0,
+            next_camera_s: 0.0,
             flight_time_s: 0.0,
         })
     }
@@ -635,6 +642,12 @@ impl SimNode {
         truth.frame_seq = self.outputs.frame.next_seq();
         self.outputs.frame.publish_stamped(frame, stamp).await?;
         self.outputs.truth.publish_stamped(truth, stamp).await?;
+        let now = self.world.time_s();
+        if now + 1e-9 >= self.next_camera_s {
+            self.next_camera_s = now + CAMERA_PERIOD_S;
+            let camera = self.renderer.camera().message();
+            self.outputs.camera.publish_stamped(camera, stamp).await?;
+        }
         Ok(())
     }
 

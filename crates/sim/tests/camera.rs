@@ -244,3 +244,35 @@ fn compressing_around_the_payload_gives_the_pixels_of_a_compressed_frame() {
         "near the payload the crop differs from the whole frame by {worst}"
     );
 }
+
+/// `sim/camera`'s quaternion is the camera's own rotation: it takes the optical axis to the
+/// direction the camera looks at, and every camera-frame point to where the camera model
+/// says it is (a viewer draws the frustum from it).
+#[test]
+fn the_published_orientation_is_the_cameras_rotation() {
+    let config = CameraConfig {
+        position_m: fixed3([0.3, -0.2, 1.2]),
+        look_at_m: fixed3([0.0, 1.0, 1.0]),
+        ..CameraConfig::default()
+    };
+    let camera = PinholeCamera::from_config(&config);
+    let message = camera.message();
+    let [x, y, z, w] = message.orientation_xyzw;
+    let q = nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(w, x, y, z));
+    let forward = q * Vec3::new(0.0, 0.0, 1.0);
+    let expected = (Vec3::new(0.0, 1.0, 1.0) - Vec3::new(0.3, -0.2, 1.2)).normalize();
+    assert!(
+        (forward - expected).norm() < 1e-12,
+        "{forward:?} vs {expected:?}"
+    );
+    for p_c in [Vec3::new(0.1, -0.2, 1.5), Vec3::new(-0.4, 0.3, 0.7)] {
+        let by_matrix = camera.rotation.transpose() * p_c;
+        assert!((q * p_c - by_matrix).norm() < 1e-12);
+    }
+    assert_eq!(message.position_m, [0.3, -0.2, 1.2]);
+    assert_eq!(
+        (message.width_px, message.fx_px),
+        (camera.width_px, camera.fx_px)
+    );
+    skyhook_msgs::Validate::validate(&message).unwrap();
+}

@@ -7,13 +7,15 @@
 //! |---|---|---|
 //! | `/camera/image` | `foxglove.CompressedImage` (protobuf, JPEG) | `camera/frame` |
 //! | `/camera/annotations` | `foxglove.ImageAnnotations` (protobuf) | `state` + `reference` |
+//! | `/camera/plan` | `foxglove.ImageAnnotations` (protobuf) | `plan`: the horizon's goals and the predicted payload path |
+//! | `/plan` | [`views::PlanView`] (JSON) | `plan`: goal, tracking error in pixels |
 //! | `/payload` | [`views::PayloadView`] (JSON) | `state` |
 //! | `/posterior` | [`views::PosteriorView`] (JSON) | `posterior` |
 //! | `/cmd/vel` | [`views::CommandView`] (JSON) | `cmd/vel` |
 //! | `/telemetry` | [`views::TelemetryView`] (JSON) | `telemetry` |
 //! | `/camera/latency` | [`views::LatencyView`] (JSON) | `camera/latency` |
 //! | `/truth` | [`views::TruthView`] (JSON) | `sim/truth` |
-//! | `/scene` | `foxglove.SceneUpdate` (protobuf) | `sim/truth` |
+//! | `/scene` | `foxglove.SceneUpdate` (protobuf) | `sim/truth` + `sim/camera` (the frustum) |
 //! | `/bus` | [`views::BusView`] (JSON, once a second) | liveliness and each key's rate (live: the keys the view subscribes to; `camera/frame` only while the image is watched) |
 //! | `/events` | `foxglove.Log` (protobuf) | `phase`, `sim/phase`, `cmd/flight`, nodes coming and going |
 //!
@@ -36,6 +38,8 @@ pub use republisher::{Republisher, ViewError};
 pub mod topics {
     pub const IMAGE: &str = "/camera/image";
     pub const ANNOTATIONS: &str = "/camera/annotations";
+    pub const PLAN_ANNOTATIONS: &str = "/camera/plan";
+    pub const PLAN: &str = "/plan";
     pub const PAYLOAD: &str = "/payload";
     pub const POSTERIOR: &str = "/posterior";
     pub const COMMAND: &str = "/cmd/vel";
@@ -46,9 +50,11 @@ pub mod topics {
     pub const BUS: &str = "/bus";
     pub const EVENTS: &str = "/events";
     /// Every topic, in the order above.
-    pub const ALL: [&str; 11] = [
+    pub const ALL: [&str; 13] = [
         IMAGE,
         ANNOTATIONS,
+        PLAN_ANNOTATIONS,
+        PLAN,
         PAYLOAD,
         POSTERIOR,
         COMMAND,

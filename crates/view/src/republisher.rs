@@ -5,13 +5,15 @@ use std::sync::Arc;
 
 use foxglove::messages::{CompressedImage, ImageAnnotations, Log, SceneUpdate};
 use foxglove::{Channel, Context};
-use skyhook_msgs::{decode_any, keys, AnyMessage, DecodeError, Phase, Reference};
+use skyhook_msgs::{
+    decode_any, keys, AnyMessage, DecodeError, Phase, PlanPreview, Reference, SimCamera,
+};
 
 use crate::scene::{self, ImageError, Severity};
 use crate::topics;
 use crate::views::{
-    BusView, CommandView, KeyRate, LatencyView, PayloadView, PosteriorView, TelemetryView,
-    TruthView,
+    BusView, CommandView, KeyRate, LatencyView, PayloadView, PlanView, PosteriorView,
+    TelemetryView, TruthView,
 };
 
 /// Window over which key rates are measured (as `skyhook monitor` does).
@@ -55,6 +57,8 @@ pub struct Republisher {
     last_image_ns: Option<u64>,
     image: Channel<CompressedImage>,
     annotations: Channel<ImageAnnotations>,
+    plan_annotations: Channel<ImageAnnotations>,
+    plan: Channel<PlanView>,
     payload: Channel<PayloadView>,
     posterior: Channel<PosteriorView>,
     command: Channel<CommandView>,
@@ -65,6 +69,12 @@ pub struct Republisher {
     bus: Channel<BusView>,
     events: Channel<Log>,
     reference: Option<Reference>,
+    /// The image's size by the newest observation (plans are drawn and measured in it).
+    image_size_px: Option<(u32, u32)>,
+    /// The newest plan, for the next one's tracking error.
+    last_plan: Option<PlanPreview>,
+    /// The simulated camera, for the frustum.
+    camera: Option<SimCamera>,
     keys: BTreeMap<String, KeyStats>,
     alive: BTreeSet<String>,
     next_summary_ns: u64,
@@ -89,6 +99,8 @@ impl Republisher {
             last_image_ns: None,
             image: ctx.channel_builder(topics::IMAGE).build(),
             annotations: ctx.channel_builder(topics::ANNOTATIONS).build(),
+            plan_annotations: ctx.channel_builder(topics::PLAN_ANNOTATIONS).build(),
+            plan: ctx.channel_builder(topics::PLAN).build(),
             payload: ctx.channel_builder(topics::PAYLOAD).build(),
             posterior: ctx.channel_builder(topics::POSTERIOR).build(),
             command: ctx.channel_builder(topics::COMMAND).build(),
@@ -99,6 +111,9 @@ impl Republisher {
             bus: ctx.channel_builder(topics::BUS).build(),
             events: ctx.channel_builder(topics::EVENTS).build(),
             reference: None,
+            image_size_px: None,
+            last_plan: None,
+            camera: None,
             keys: BTreeMap::new(),
             alive: BTreeSet::new(),
             next_summary_ns: 0,
@@ -154,6 +169,7 @@ impl Republisher {
             // in an export it is counted on the bus summary).
             AnyMessage::CameraFrame(_) => {}
             AnyMessage::PayloadObservation(o) => {
+                self.image_size_px = Some((o.image_width, o.image_height));
                 self.payload.log_with_time(&PayloadView::of(o), t);
                 self.annotations
                     .log_with_time(&scene::annotations(o, self.reference.as_ref()), t);
@@ -166,7 +182,19 @@ impl Republisher {
             AnyMessage::FrameLatency(l) => self.latency.log_with_time(&LatencyView::of(l), t),
             AnyMessage::SimGroundTruth(g) => {
                 self.truth.log_with_time(&TruthView::of(g), t);
-                self.scene.log_with_time(&scene::scene(g), t);
+                self.scene
+                    .log_with_time(&scene::scene(g, self.camera.as_ref()), t);
+            }
+            AnyMessage::SimCamera(c) => self.camera = Some(c.clone()),
+            AnyMessage::PlanPreview(p) => {
+                // Drawn in the image vision measured; a plan always follows an observation.
+                if let Some(size) = self.image_size_px {
+                    self.plan
+                        .log_with_time(&PlanView::of(p, self.last_plan.as_ref(), size), t);
+                    self.plan_annotations
+                        .log_with_time(&scene::plan_annotations(p, size), t);
+                }
+                self.last_plan = Some(p.clone());
             }
             AnyMessage::Reference(r) if suffix == keys::REFERENCE.suffix => {
                 self.event(

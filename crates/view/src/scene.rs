@@ -7,7 +7,12 @@ use foxglove::messages::{
     Quaternion, SceneEntity, SceneUpdate, SpherePrimitive, TextAnnotation, Timestamp, Vector3,
 };
 use opencv::core::{Vector, VectorToVec};
-use skyhook_msgs::{CameraFrame, PayloadObservation, Reference, SimGroundTruth, Stamp};
+use skyhook_msgs::{
+    CameraFrame, PayloadObservation, PayloadState, PlanPreview, Reference, SimCamera,
+    SimGroundTruth, Stamp,
+};
+
+use crate::views::pixels;
 
 /// The frame the 3-D scene is drawn in: the simulator's world (x right as the camera sees
 /// it, y away from the camera, z up), metres.
@@ -100,26 +105,20 @@ pub fn annotations(
                 y: p.v_frac * h,
             })
             .collect();
-        points.push(PointsAnnotation {
-            timestamp: at,
-            r#type: points_annotation::Type::LineStrip as i32,
-            points: path.clone(),
-            outline_color: color(0.2, 0.5, 1.0, 0.8),
-            outline_colors: Vec::new(),
-            fill_color: None,
-            thickness: 1.5,
-            metadata: Vec::new(),
-        });
-        points.push(PointsAnnotation {
-            timestamp: at,
-            r#type: points_annotation::Type::Points as i32,
-            points: path,
-            outline_color: color(0.2, 0.5, 1.0, 1.0),
-            outline_colors: Vec::new(),
-            fill_color: None,
-            thickness: 4.0,
-            metadata: Vec::new(),
-        });
+        points.push(points_annotation(
+            at,
+            points_annotation::Type::LineStrip,
+            path.clone(),
+            color(0.2, 0.5, 1.0, 0.8),
+            1.5,
+        ));
+        points.push(points_annotation(
+            at,
+            points_annotation::Type::Points,
+            path,
+            color(0.2, 0.5, 1.0, 1.0),
+            4.0,
+        ));
     }
     let label = if observation.valid {
         format!(
@@ -143,6 +142,86 @@ pub fn annotations(
         circles,
         points,
         texts,
+        metadata: Vec::new(),
+    }
+}
+
+fn points_annotation(
+    at: Option<Timestamp>,
+    kind: points_annotation::Type,
+    points: Vec<Point2>,
+    outline: Option<Color>,
+    thickness: f64,
+) -> PointsAnnotation {
+    PointsAnnotation {
+        timestamp: at,
+        r#type: kind as i32,
+        points,
+        outline_color: outline,
+        outline_colors: Vec::new(),
+        fill_color: None,
+        thickness,
+        metadata: Vec::new(),
+    }
+}
+
+/// What the planner decided at a tick, drawn over the frame it planned from (`size` is the
+/// image's, px): the goals of its horizon in orange (this tick's goal ringed), and the
+/// payload path its controller predicts in magenta, from the observed payload on. Stamped
+/// with that frame's stamp, so it lands on it.
+pub fn plan_annotations(plan: &PlanPreview, size: (u32, u32)) -> ImageAnnotations {
+    let at = Some(timestamp(&plan.frame_stamp));
+    let to_px = |s: &PayloadState| {
+        let (x, y) = pixels(s, size);
+        Point2 { x, y }
+    };
+    let goals: Vec<Point2> = plan.goals.iter().map(to_px).collect();
+    let orange = color(1.0, 0.6, 0.0, 1.0);
+    let mut points = vec![
+        points_annotation(
+            at,
+            points_annotation::Type::LineStrip,
+            goals.clone(),
+            color(1.0, 0.6, 0.0, 0.6),
+            1.0,
+        ),
+        points_annotation(at, points_annotation::Type::Points, goals, orange, 5.0),
+    ];
+    if !plan.predicted.is_empty() {
+        let path: Vec<Point2> = std::iter::once(&plan.state)
+            .chain(&plan.predicted)
+            .map(to_px)
+            .collect();
+        let magenta = color(1.0, 0.2, 0.9, 1.0);
+        points.push(points_annotation(
+            at,
+            points_annotation::Type::LineStrip,
+            path.clone(),
+            magenta,
+            2.0,
+        ));
+        points.push(points_annotation(
+            at,
+            points_annotation::Type::Points,
+            path,
+            magenta,
+            4.0,
+        ));
+    }
+    let circles = vec![CircleAnnotation {
+        timestamp: at,
+        position: Some(to_px(&plan.goals[0])),
+        diameter: 14.0,
+        thickness: 2.0,
+        fill_color: None,
+        outline_color: orange,
+        metadata: Vec::new(),
+    }];
+    ImageAnnotations {
+        timestamp: at,
+        circles,
+        points,
+        texts: Vec::new(),
         metadata: Vec::new(),
     }
 }
@@ -175,9 +254,70 @@ fn point(p: [f64; 3]) -> Point3 {
     }
 }
 
-/// The simulated drone, its cable and its payload in the world frame. The cable is drawn
-/// white when taut, grey when slack; the payload orange while attached, grey once released.
-pub fn scene(truth: &SimGroundTruth) -> SceneUpdate {
+/// Rotates `v` by the unit quaternion `[x, y, z, w]`.
+fn rotate(q: [f64; 4], v: [f64; 3]) -> [f64; 3] {
+    let [x, y, z, w] = q;
+    // v + 2 r × (r × v + w v), r = (x, y, z).
+    let cross = |a: [f64; 3], b: [f64; 3]| {
+        [
+            a[1] * b[2] - a[2] * b[1],
+            a[2] * b[0] - a[0] * b[2],
+            a[0] * b[1] - a[1] * b[0],
+        ]
+    };
+    let r = [x, y, z];
+    let c = cross(r, v);
+    let t = cross(r, [c[0] + w * v[0], c[1] + w * v[1], c[2] + w * v[2]]);
+    [v[0] + 2.0 * t[0], v[1] + 2.0 * t[1], v[2] + 2.0 * t[2]]
+}
+
+/// Where the frustum's far rectangle is drawn when no payload gives a depth, metres.
+const FRUSTUM_DEPTH_M: f64 = 1.0;
+
+/// The camera's frustum as world-frame line segments: the four rays from the optical centre
+/// to the image's corners at `depth_m` along the optical axis, and the rectangle there (the
+/// pinhole model, the lens's distortion left out).
+pub fn frustum_segments(camera: &SimCamera, depth_m: f64) -> Vec<[f64; 3]> {
+    let (w, h) = (f64::from(camera.width_px), f64::from(camera.height_px));
+    let corner = |u: f64, v: f64| {
+        let ray = [
+            (u - camera.cx_px) / camera.fx_px * depth_m,
+            (v - camera.cy_px) / camera.fy_px * depth_m,
+            depth_m,
+        ];
+        let r = rotate(camera.orientation_xyzw, ray);
+        [
+            camera.position_m[0] + r[0],
+            camera.position_m[1] + r[1],
+            camera.position_m[2] + r[2],
+        ]
+    };
+    let corners = [
+        corner(0.0, 0.0),
+        corner(w, 0.0),
+        corner(w, h),
+        corner(0.0, h),
+    ];
+    let mut segments = Vec::with_capacity(16);
+    for (i, c) in corners.iter().enumerate() {
+        segments.extend([camera.position_m, *c, *c, corners[(i + 1) % 4]]);
+    }
+    segments
+}
+
+/// Distance of `p` in front of the camera along its optical axis, metres.
+fn depth_along_axis(camera: &SimCamera, p: [f64; 3]) -> f64 {
+    let axis = rotate(camera.orientation_xyzw, [0.0, 0.0, 1.0]);
+    (0..3)
+        .map(|i| (p[i] - camera.position_m[i]) * axis[i])
+        .sum()
+}
+
+/// The simulated drone, its cable and its payload in the world frame, and the camera's
+/// frustum where the camera is known (its far rectangle at the payload's depth). The cable is
+/// drawn white when taut, grey when slack; the payload orange while attached, grey once
+/// released.
+pub fn scene(truth: &SimGroundTruth, camera: Option<&SimCamera>) -> SceneUpdate {
     let at = Some(timestamp(&truth.header.stamp));
     let entity = |id: &str| SceneEntity {
         timestamp: at,
@@ -226,9 +366,33 @@ pub fn scene(truth: &SimGroundTruth) -> SceneUpdate {
             color(0.5, 0.5, 0.5, 1.0)
         },
     });
+    let mut entities = vec![drone, cable, payload];
+    if let Some(camera) = camera {
+        let depth = depth_along_axis(camera, truth.payload_position_m);
+        let depth = if depth.is_finite() && depth > 0.05 {
+            depth
+        } else {
+            FRUSTUM_DEPTH_M
+        };
+        let mut frustum = entity("camera");
+        frustum.lines.push(LinePrimitive {
+            r#type: line_primitive::Type::LineList as i32,
+            pose: pose_at([0.0; 3]),
+            thickness: 1.0,
+            scale_invariant: true,
+            points: frustum_segments(camera, depth)
+                .into_iter()
+                .map(point)
+                .collect(),
+            color: color(0.3, 0.8, 1.0, 0.8),
+            colors: Vec::new(),
+            indices: Vec::new(),
+        });
+        entities.push(frustum);
+    }
     SceneUpdate {
         deletions: Vec::new(),
-        entities: vec![drone, cable, payload],
+        entities,
     }
 }
 
@@ -348,5 +512,119 @@ mod tests {
             ..observation
         };
         assert!(annotations(&invalid, None).circles.is_empty());
+    }
+
+    /// The frustum's far corners, taken back into the camera by the inverse rotation and
+    /// projected with the intrinsics, land on the image's corners at the depth asked for.
+    #[test]
+    fn the_frustum_reaches_the_images_corners() {
+        // Looking along world +y from 1.5 m behind the origin (camera x = world x, camera
+        // y = world −z, camera z = world y), then turned 0.3 rad about world x.
+        let tilt = 0.3_f64;
+        let base = [-0.5_f64.sqrt(), 0.0, 0.0, 0.5_f64.sqrt()];
+        let extra = [(tilt / 2.0).sin(), 0.0, 0.0, (tilt / 2.0).cos()];
+        let q = {
+            let ([ax, ay, az, aw], [bx, by, bz, bw]) = (extra, base);
+            [
+                aw * bx + ax * bw + ay * bz - az * by,
+                aw * by - ax * bz + ay * bw + az * bx,
+                aw * bz + ax * by - ay * bx + az * bw,
+                aw * bw - ax * bx - ay * by - az * bz,
+            ]
+        };
+        let camera = SimCamera {
+            header: skyhook_msgs::Header::default(),
+            width_px: 640,
+            height_px: 480,
+            fx_px: 500.0,
+            fy_px: 510.0,
+            cx_px: 322.0,
+            cy_px: 236.0,
+            position_m: [0.2, -1.5, 1.0],
+            orientation_xyzw: q,
+        };
+        let inverse = [-q[0], -q[1], -q[2], q[3]];
+        let segments = frustum_segments(&camera, 2.0);
+        assert_eq!(segments.len(), 16);
+        let corners = [(0.0, 0.0), (640.0, 0.0), (640.0, 480.0), (0.0, 480.0)];
+        for (k, (u, v)) in corners.into_iter().enumerate() {
+            assert_eq!(
+                segments[4 * k],
+                camera.position_m,
+                "each ray starts at the centre"
+            );
+            let far = segments[4 * k + 1];
+            let rel = [0, 1, 2].map(|i| far[i] - camera.position_m[i]);
+            let p = rotate(inverse, rel);
+            assert!((p[2] - 2.0).abs() < 1e-9, "depth {}", p[2]);
+            let (pu, pv) = (
+                camera.fx_px * p[0] / p[2] + camera.cx_px,
+                camera.fy_px * p[1] / p[2] + camera.cy_px,
+            );
+            assert!(
+                (pu - u).abs() < 1e-6 && (pv - v).abs() < 1e-6,
+                "({pu}, {pv}) vs ({u}, {v})"
+            );
+            assert_eq!(
+                segments[4 * k + 3],
+                segments[(4 * k + 5) % 16],
+                "the rectangle closes"
+            );
+        }
+        // The optical axis is world +y turned 0.3 rad about world x (toward +z), and the
+        // image's down is the world's down turned with it.
+        let axis = rotate(q, [0.0, 0.0, 1.0]);
+        assert!((axis[1] - tilt.cos()).abs() < 1e-12 && (axis[2] - tilt.sin()).abs() < 1e-12);
+        let down = rotate(q, [0.0, 1.0, 0.0]);
+        assert!((down[1] - tilt.sin()).abs() < 1e-12 && (down[2] + tilt.cos()).abs() < 1e-12);
+    }
+
+    #[test]
+    fn a_plan_is_drawn_in_pixels_and_its_tracking_error_is_against_the_previous_goal() {
+        let s = |u, v| PayloadState {
+            u_frac: u,
+            v_frac: v,
+            area_frac: 0.001,
+        };
+        let plan = |tick, state, goal| PlanPreview {
+            header: skyhook_msgs::Header::default(),
+            tick,
+            frame_stamp: Stamp {
+                wall_time_ns: 2_000_000_007,
+                sim_time_ns: 0,
+            },
+            state,
+            goals: vec![goal, s(0.6, 0.5)],
+            predicted: vec![s(0.55, 0.5), s(0.6, 0.45)],
+        };
+        let first = plan(4, s(0.5, 0.5), s(0.5, 0.25));
+        let a = plan_annotations(&first, (640, 480));
+        assert_eq!(a.timestamp.unwrap(), Timestamp::new(2, 7));
+        let path = &a.points[2].points;
+        let drawn: Vec<(f64, f64)> = path.iter().map(|p| (p.x, p.y)).collect();
+        assert_eq!(drawn, [(320.0, 240.0), (352.0, 240.0), (384.0, 216.0)]);
+        let goal = a.circles[0].position.as_ref().unwrap();
+        assert_eq!((goal.x, goal.y), (320.0, 120.0));
+        // The next tick's payload, 3 px right and 4 px below the goal aimed at: 5 px off.
+        let second = plan(
+            5,
+            s((320.0 + 3.0) / 640.0, (120.0 + 4.0) / 480.0),
+            s(0.7, 0.5),
+        );
+        let view = crate::views::PlanView::of(&second, Some(&first), (640, 480));
+        assert!((view.tracking_error_px.unwrap() - 5.0).abs() < 1e-9);
+        let after_a_gap = plan(7, s(0.5, 0.5), s(0.5, 0.5));
+        let view = crate::views::PlanView::of(&after_a_gap, Some(&second), (640, 480));
+        assert_eq!(view.tracking_error_px, None, "tick 6 did not plan");
+        // Without a prediction, no path and no predicted error.
+        let pid = PlanPreview {
+            predicted: Vec::new(),
+            ..first
+        };
+        assert_eq!(plan_annotations(&pid, (640, 480)).points.len(), 2);
+        assert_eq!(
+            crate::views::PlanView::of(&pid, None, (640, 480)).predicted_error_px,
+            None
+        );
     }
 }

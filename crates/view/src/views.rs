@@ -7,8 +7,8 @@
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 use skyhook_msgs::{
-    FrameLatency, LatentPosterior, PayloadObservation, SimGroundTruth, Stamp, Telemetry,
-    VelocityCommand,
+    FrameLatency, LatentPosterior, PayloadObservation, PayloadState, PlanPreview, SimGroundTruth,
+    Stamp, Telemetry, VelocityCommand,
 };
 
 fn sim_time_s(stamp: &Stamp) -> f64 {
@@ -52,6 +52,72 @@ impl PayloadView {
             area_px2: o.area_px2,
             frame_age_ms: (o.header.stamp.wall_time_ns as f64 - o.frame_stamp.wall_time_ns as f64)
                 * 1e-6,
+        }
+    }
+}
+
+/// A point of the image in pixels, from normalised coordinates.
+pub fn pixels(s: &PayloadState, (width, height): (u32, u32)) -> (f64, f64) {
+    (s.u_frac * f64::from(width), s.v_frac * f64::from(height))
+}
+
+/// The distance between two states in the image, pixels (area ignored).
+pub fn distance_px(a: &PayloadState, b: &PayloadState, size: (u32, u32)) -> f64 {
+    let ((au, av), (bu, bv)) = (pixels(a, size), pixels(b, size));
+    (au - bu).hypot(av - bv)
+}
+
+/// The planner's tick (`plan`): where the payload is, where it should be, and how far off.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+pub struct PlanView {
+    pub seq: u64,
+    pub tick: u64,
+    pub stamp_ns: u64,
+    pub sim_time_s: f64,
+    /// The observed payload the tick planned from, pixels.
+    pub payload_u_px: f64,
+    pub payload_v_px: f64,
+    /// This tick's goal (the next state is scored against it), pixels.
+    pub goal_u_px: f64,
+    pub goal_v_px: f64,
+    /// The tracking error as the experiments score it: this tick's payload against the goal
+    /// the previous tick aimed at, pixels; absent when the previous tick did not plan (no
+    /// fresh observation) or was not seen.
+    pub tracking_error_px: Option<f64>,
+    /// How far the payload is from this tick's goal, pixels.
+    pub to_goal_px: f64,
+    /// Steps the controller predicted (0 for PID and random) and the horizon's length.
+    pub predicted_steps: u32,
+    pub horizon_steps: u32,
+    /// The predicted state one step ahead against this tick's goal, pixels (absent without a
+    /// prediction): what the controller expects the next tracking error to be.
+    pub predicted_error_px: Option<f64>,
+}
+
+impl PlanView {
+    /// The view of `plan` in an image of `size` (width, height) px; `previous` is the last
+    /// plan seen before it.
+    pub fn of(plan: &PlanPreview, previous: Option<&PlanPreview>, size: (u32, u32)) -> Self {
+        let (payload_u_px, payload_v_px) = pixels(&plan.state, size);
+        let goal = &plan.goals[0];
+        let (goal_u_px, goal_v_px) = pixels(goal, size);
+        let tracking_error_px = previous
+            .filter(|p| p.tick + 1 == plan.tick)
+            .map(|p| distance_px(&plan.state, &p.goals[0], size));
+        Self {
+            seq: plan.header.seq,
+            tick: plan.tick,
+            stamp_ns: plan.header.stamp.wall_time_ns,
+            sim_time_s: sim_time_s(&plan.header.stamp),
+            payload_u_px,
+            payload_v_px,
+            goal_u_px,
+            goal_v_px,
+            tracking_error_px,
+            to_goal_px: distance_px(&plan.state, goal, size),
+            predicted_steps: plan.predicted.len() as u32,
+            horizon_steps: plan.goals.len() as u32,
+            predicted_error_px: plan.predicted.first().map(|p| distance_px(p, goal, size)),
         }
     }
 }

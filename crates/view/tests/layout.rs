@@ -16,6 +16,7 @@ fn layout() -> Value {
 fn schema_of(topic: &str) -> Option<Value> {
     let schema = match topic {
         topics::PAYLOAD => PayloadView::get_schema(),
+        topics::PLAN => PlanView::get_schema(),
         topics::POSTERIOR => PosteriorView::get_schema(),
         topics::COMMAND => CommandView::get_schema(),
         topics::TELEMETRY => TelemetryView::get_schema(),
