@@ -181,8 +181,9 @@ pub struct PayloadObservation {
 impl Validate for PayloadObservation {
     fn validate(&self) -> Result<(), InvalidField> {
         self.state.validate().map_err(|e| e.within("state"))?;
-        all_finite("pixels", &[self.u_px, self.v_px, self.area_px2])?;
-        Ok(())
+        finite("u_px", self.u_px)?;
+        finite("v_px", self.v_px)?;
+        finite("area_px2", self.area_px2)
     }
 }
 
@@ -521,17 +522,14 @@ pub struct Telemetry {
 
 impl Validate for Telemetry {
     fn validate(&self) -> Result<(), InvalidField> {
-        all_finite("attitude", &[self.pitch_deg, self.roll_deg, self.yaw_deg])?;
+        finite("pitch_deg", self.pitch_deg)?;
+        finite("roll_deg", self.roll_deg)?;
+        finite("yaw_deg", self.yaw_deg)?;
         self.velocity.validate().map_err(|e| e.within("velocity"))?;
-        all_finite(
-            "heights",
-            &[
-                self.height_m,
-                self.tof_m,
-                self.flight_time_s,
-                self.temperature_c,
-            ],
-        )?;
+        finite("height_m", self.height_m)?;
+        finite("tof_m", self.tof_m)?;
+        finite("flight_time_s", self.flight_time_s)?;
+        finite("temperature_c", self.temperature_c)?;
         if self.battery_pct > 100 {
             return Err(InvalidField::new(
                 "battery_pct",
@@ -581,14 +579,9 @@ impl Validate for SimGroundTruth {
         all_finite("payload_position_m", &self.payload_position_m)?;
         all_finite("payload_velocity_mps", &self.payload_velocity_mps)?;
         finite("cable_length_m", self.cable_length_m)?;
-        all_finite(
-            "projection",
-            &[
-                self.projection.u_px,
-                self.projection.v_px,
-                self.projection.area_px2,
-            ],
-        )?;
+        finite("projection.u_px", self.projection.u_px)?;
+        finite("projection.v_px", self.projection.v_px)?;
+        finite("projection.area_px2", self.projection.area_px2)?;
         self.projection
             .state
             .validate()
@@ -676,8 +669,10 @@ pub struct SimCamera {
 
 impl Validate for SimCamera {
     fn validate(&self) -> Result<(), InvalidField> {
-        if self.width_px == 0 || self.height_px == 0 {
-            return Err(InvalidField::new("width_px", "the image must not be empty"));
+        for (field, side) in [("width_px", self.width_px), ("height_px", self.height_px)] {
+            if side == 0 {
+                return Err(InvalidField::new(field, "the image must not be empty"));
+            }
         }
         for (field, f) in [("fx_px", self.fx_px), ("fy_px", self.fy_px)] {
             if !(f.is_finite() && f > 0.0) {
@@ -687,7 +682,8 @@ impl Validate for SimCamera {
                 ));
             }
         }
-        all_finite("principal point", &[self.cx_px, self.cy_px])?;
+        finite("cx_px", self.cx_px)?;
+        finite("cy_px", self.cy_px)?;
         all_finite("position_m", &self.position_m)?;
         all_finite("orientation_xyzw", &self.orientation_xyzw)?;
         let norm = self
