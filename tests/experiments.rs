@@ -16,7 +16,7 @@
 //! for the reason the break causes, when the latent controller ignores its posterior and when
 //! no adapter runs (one trial per cell is enough: broken that way latent flies exactly as
 //! latent-prior does). That training is a pure function of its data and seed is
-//! `crates/model/tests/reproducible.rs`.
+//! `tests/model_reproducible.rs`.
 
 use std::path::Path;
 use std::process::Stdio;

@@ -580,8 +580,8 @@ fn calibrate(image: Option<PathBuf>, device: Option<i32>, region: &str) -> anyho
             mat
         }
         (None, Some(index)) => {
-            let mut source = skyhook_vision::source::CaptureSource::new(
-                skyhook_vision::source::SourceSpec::Device(index),
+            let mut source = skyhook_frames::capture::CaptureSource::new(
+                skyhook_frames::capture::SourceSpec::Device(index),
             );
             source.next_frame(&|| false)?.try_clone()?
         }

@@ -1,5 +1,8 @@
 //! Camera frames between the bus and OpenCV. The one place that knows how a
-//! [`CameraFrame`]'s bytes map onto a `Mat`.
+//! [`CameraFrame`]'s bytes map onto a `Mat`, and where frames are captured from
+//! ([`capture`]: a webcam, a file, a stream; shared by vision and the Tello bridge).
+
+pub mod capture;
 
 use opencv::core::{Mat, Range, CV_8UC3};
 use opencv::prelude::*;

@@ -361,8 +361,8 @@ fn spawn_video(
     latencies: skyhook_bus::Publisher<skyhook_msgs::FrameLatency>,
     stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
 ) -> anyhow::Result<(tokio::task::JoinHandle<()>, std::thread::JoinHandle<()>)> {
+    use skyhook_frames::capture::{CaptureSource, SourceSpec};
     use skyhook_frames::mat_to_frame;
-    use skyhook_vision::source::{CaptureSource, SourceSpec};
     use std::sync::{Arc, Mutex};
 
     let decoder_port = video::free_loopback_port().context("finding a port for the decoder")?;

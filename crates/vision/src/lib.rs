@@ -13,5 +13,4 @@ pub mod calibrate;
 pub mod gating;
 pub mod node;
 pub mod phase;
-pub mod source;
 pub mod tracker;

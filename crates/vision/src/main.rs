@@ -3,9 +3,9 @@
 use anyhow::Context;
 use clap::Parser;
 use skyhook_bus::{init_tracing, shutdown_signal, Bus, BusArgs, ClockRole};
+use skyhook_frames::capture::SourceSpec;
 use skyhook_vision::gating::GatingConfig;
 use skyhook_vision::node::{CargoConfig, CargoWatch, VisionOptions};
-use skyhook_vision::source::SourceSpec;
 use skyhook_vision::tracker::{Tracker, TrackerConfig};
 
 /// Tracks the payload in every frame on skyhook/<drone>/camera/frame and publishes its

@@ -9,8 +9,8 @@ use skyhook_msgs::{CameraFrame, Header, PayloadObservation, PayloadState, PhaseE
 use crate::annotate::annotate;
 use crate::gating::{Gated, GatingConfig, StableTrack};
 use crate::phase::{FrameBlobs, PhaseDetector, PhaseDetectorConfig};
-use crate::source::{CaptureSource, SourceError, SourceSpec};
 use crate::tracker::{Blob, TrackError, Tracker, TrackerConfig};
+use skyhook_frames::capture::{CaptureSource, SourceError, SourceSpec};
 use skyhook_frames::mat_to_frame;
 
 /// An OpenCV copy of a bus frame, as the tracker takes it.

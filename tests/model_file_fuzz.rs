@@ -3,7 +3,7 @@
 //! oversized networks). Every one is refused with an error naming the file; none panics or
 //! allocates without bound. Bounded: proptest's default 256 cases per property.
 
-mod support;
+mod model_flights;
 
 use std::path::PathBuf;
 use std::sync::OnceLock;
@@ -23,7 +23,9 @@ fn recording_bytes() -> &'static [u8] {
     static BYTES: OnceLock<Vec<u8>> = OnceLock::new();
     BYTES.get_or_init(|| {
         let path = scratch("flight.npz");
-        support::sim_recording(0.24, 0.2, 1).save(&path).unwrap();
+        model_flights::sim_recording(0.24, 0.2, 1)
+            .save(&path)
+            .unwrap();
         std::fs::read(&path).unwrap()
     })
 }
@@ -32,7 +34,7 @@ fn recording_bytes() -> &'static [u8] {
 fn checkpoint_bytes() -> &'static [u8] {
     static BYTES: OnceLock<Vec<u8>> = OnceLock::new();
     BYTES.get_or_init(|| {
-        let data = support::dataset(vec![support::sim_recording(0.24, 0.2, 1)]);
+        let data = model_flights::dataset(vec![model_flights::sim_recording(0.24, 0.2, 1)]);
         let config = ModelConfig {
             members: 1,
             hidden_width: 8,

@@ -5,12 +5,12 @@ use opencv::prelude::*;
 use opencv::videoio;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
+use skyhook_frames::capture::{CaptureSource, SourceSpec};
 use skyhook_sim::scenario::Scenario;
 use skyhook_sim::world::World;
 use skyhook_sim::Vec3;
 use skyhook_vision::calibrate::calibrate;
 use skyhook_vision::gating::{Gated, GatingConfig, StableTrack};
-use skyhook_vision::source::{CaptureSource, SourceSpec};
 use skyhook_vision::tracker::{TrackError, Tracker, TrackerConfig};
 
 /// The first frame of a scenario's episode, with its ground truth.
@@ -355,7 +355,7 @@ fn realistic_lab_frames_are_tracked_and_the_tracker_noise_is_measured() {
 
 #[test]
 fn the_pickup_cargo_is_tracked_beside_the_magnet_sharing_its_colour_conversion() {
-    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../..");
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
     let scenario =
         Scenario::for_episode(Some(&root.join("deploy/scenarios/pickup.toml")), None, None)
             .unwrap();

@@ -4,7 +4,7 @@
 //! (Checkpoint bytes differ between identical trainings: burn gives every parameter a random
 //! id. What the model computes is compared instead.)
 
-mod support;
+mod model_flights;
 
 use skyhook_model::eval::LatentChoice;
 use skyhook_model::{train, Dataset, ModelConfig, TrainConfig, Variant};
@@ -50,9 +50,9 @@ fn train_on_one_thread(data: &Dataset, seed: u64) -> (Vec<f64>, Vec<f64>, Vec<f6
 
 #[test]
 fn one_thread_training_is_reproducible_and_the_seed_matters() {
-    let data = support::dataset(vec![
-        support::sim_recording(0.18, 0.5, 1),
-        support::sim_recording(0.30, 0.5, 2),
+    let data = model_flights::dataset(vec![
+        model_flights::sim_recording(0.18, 0.5, 1),
+        model_flights::sim_recording(0.30, 0.5, 2),
     ]);
     // Two trainings at once, as the experiments run them.
     let (a, b) = std::thread::scope(|s| {

@@ -3,7 +3,7 @@
 //! variable predicts better than plain MBRL, test-time inference on a new flight lands near
 //! the right task, and θ is untouched by it.
 
-mod support;
+mod model_flights;
 
 use std::sync::OnceLock;
 
@@ -44,9 +44,9 @@ fn options() -> TrainConfig {
 fn data() -> &'static Dataset {
     static DATA: OnceLock<Dataset> = OnceLock::new();
     DATA.get_or_init(|| {
-        support::dataset(vec![
-            support::sim_recording(0.18, 3.0, 1),
-            support::sim_recording(0.30, 3.0, 2),
+        model_flights::dataset(vec![
+            model_flights::sim_recording(0.18, 3.0, 1),
+            model_flights::sim_recording(0.30, 3.0, 2),
         ])
     })
 }
@@ -66,7 +66,7 @@ fn five_step_errors(model: &DynamicsModel) -> Vec<f64> {
 
 /// Twenty transitions of a new 30 cm flight (another seed, so another drift and noise).
 fn new_30cm_flight(model: &DynamicsModel) -> Vec<TestTransition> {
-    let flight = support::sim_recording(0.30, 0.5, 7);
+    let flight = model_flights::sim_recording(0.30, 0.5, 7);
     let history = model.config.history_steps;
     (10..30)
         .map(|i| TestTransition::from_steps(&flight.steps, i, history))
@@ -221,11 +221,11 @@ fn a_checkpoint_round_trips_and_refuses_the_wrong_variant_or_version() {
 
 #[test]
 fn a_known_model_refuses_tasks_without_a_cable_length() {
-    let mut recording = support::sim_recording(0.18, 0.2, 3);
+    let mut recording = model_flights::sim_recording(0.18, 0.2, 3);
     recording.task.cable_length_m = None;
     recording.task.name = "unlabelled".into();
     let err = train(
-        &support::dataset(vec![recording]),
+        &model_flights::dataset(vec![recording]),
         &small(Variant::Known),
         &options(),
         |_| {},
