@@ -8,8 +8,8 @@ use skyhook_adapter::{Adapter, AdapterOptions, AfterFlush, Round};
 use skyhook_model::inference::Budget;
 use skyhook_model::{train, Dataset, DynamicsModel, ModelConfig, TrainConfig, Variant};
 use skyhook_msgs::{Header, HistoryStep, Phase, PhaseEvent, Transition, Velocity3};
+use skyhook_physics::scenario::Scenario;
 use skyhook_planner::random_pilot::PilotBounds;
-use skyhook_sim::scenario::Scenario;
 
 fn model() -> Arc<DynamicsModel> {
     static MODEL: OnceLock<Arc<DynamicsModel>> = OnceLock::new();

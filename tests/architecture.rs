@@ -11,9 +11,10 @@ const FLOORS: &[(&str, u8)] = &[
     ("skyhook-msgs", 0),
     ("skyhook-feature-unification", 0),
     ("skyhook-dense", 0),
-    // The bus, and camera frames with their capture sources.
+    // The bus, camera frames with their capture sources, the simulated lab's physics.
     ("skyhook-bus", 1),
     ("skyhook-frames", 1),
+    ("skyhook-physics", 1),
     // The learned dynamics model.
     ("skyhook-model", 2),
     // The nodes.
@@ -34,12 +35,7 @@ const TOOLS: u8 = 4;
 
 /// Edges that break the layering today, each with what removing it takes. The test fails
 /// when one of them is gone (take it off this list) as much as when a new one appears.
-const KNOWN_VIOLATIONS: &[(&str, &str, &str)] = &[(
-    "skyhook-planner",
-    "skyhook-sim",
-    "the oracle controller, PID tuning and the simulated training flights use the sim's \
-     physics, camera and world; they move to a physics crate below the nodes (issue 24)",
-)];
+const KNOWN_VIOLATIONS: &[(&str, &str, &str)] = &[];
 
 /// (from, to) for every dependency between workspace crates, of any kind.
 fn workspace_edges() -> (BTreeSet<String>, BTreeSet<(String, String)>) {

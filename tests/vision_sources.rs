@@ -8,8 +8,8 @@ use rand::SeedableRng;
 use skyhook_bus::{ClockMode, Delivery};
 use skyhook_integration_tests::*;
 use skyhook_msgs::keys::{CAMERA_DEBUG, STATE};
-use skyhook_sim::scenario::Scenario;
-use skyhook_sim::world::World;
+use skyhook_physics::scenario::Scenario;
+use skyhook_physics::world::World;
 
 const FRAMES: usize = 45;
 

@@ -2,8 +2,8 @@
 
 use criterion::{criterion_group, criterion_main, Criterion};
 use rand::SeedableRng;
-use skyhook_sim::scenario::Scenario;
-use skyhook_sim::world::World;
+use skyhook_physics::scenario::Scenario;
+use skyhook_physics::world::World;
 use skyhook_vision::tracker::{Tracker, TrackerConfig};
 
 fn tracker(c: &mut Criterion) {

@@ -1,7 +1,7 @@
 //! Sim flights for the model's tests.
 
 use skyhook_model::{Dataset, Recording};
-use skyhook_sim::scenario::Scenario;
+use skyhook_physics::scenario::Scenario;
 
 /// `minutes` of random-pilot flight with a `cable_length_m` cable in the simple lab.
 pub fn sim_recording(cable_length_m: f64, minutes: f64, seed: u64) -> Recording {

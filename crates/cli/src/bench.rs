@@ -178,10 +178,10 @@ pub async fn bus_publisher(state_count: usize, frame_count: usize) -> anyhow::Re
 
 /// Physics steps per second, real-time factor and frames rendered per second.
 pub fn sim(seconds: f64, frames: usize) -> anyhow::Result<()> {
-    use skyhook_sim::camera::Renderer;
-    use skyhook_sim::scenario::Scenario;
-    use skyhook_sim::world::World;
-    use skyhook_sim::Vec3;
+    use skyhook_physics::camera::Renderer;
+    use skyhook_physics::scenario::Scenario;
+    use skyhook_physics::world::World;
+    use skyhook_physics::Vec3;
 
     let scenario = Scenario::default_scenario();
     let mut world = World::new(&scenario);
@@ -241,8 +241,8 @@ pub fn sim(seconds: f64, frames: usize) -> anyhow::Result<()> {
 
 /// Time to track the payload in one 640x480 frame, on one thread and on all.
 pub fn vision(frames: usize) -> anyhow::Result<()> {
-    use skyhook_sim::scenario::Scenario;
-    use skyhook_sim::world::World;
+    use skyhook_physics::scenario::Scenario;
+    use skyhook_physics::world::World;
     use skyhook_vision::tracker::{Tracker, TrackerConfig};
 
     let scenario = Scenario::default_scenario();
@@ -291,7 +291,7 @@ pub fn model(transitions: usize, max_epochs: usize, seed: u64) -> anyhow::Result
     use skyhook_model::{ModelConfig, Posterior, TrainConfig, Variant};
 
     anyhow::ensure!(transitions >= 2000, "--transitions must be at least 2000");
-    let scenario = skyhook_sim::scenario::Scenario::default_scenario();
+    let scenario = skyhook_physics::scenario::Scenario::default_scenario();
     // Fly half again as long as needed (out-of-view ticks give no transition), then trim.
     let per_task = transitions / 2;
     let per_task_minutes = 1.5 * per_task as f64 / scenario.physics.control_rate_hz / 60.0;
@@ -505,7 +505,7 @@ pub fn planner(plans: usize, cem_file: Option<&std::path::Path>) -> anyhow::Resu
     use skyhook_planner::mpc::CemConfig;
 
     anyhow::ensure!(plans >= 1, "--plans must be at least 1");
-    let scenario = skyhook_sim::scenario::Scenario::default_scenario();
+    let scenario = skyhook_physics::scenario::Scenario::default_scenario();
     let recording = skyhook_planner::simulated::random_pilot_recording(
         &scenario,
         0.30,
@@ -685,7 +685,7 @@ pub fn planner(plans: usize, cem_file: Option<&std::path::Path>) -> anyhow::Resu
     let mut rng = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(0);
     let mut oracle = skyhook_planner::oracle::OraclePlanner::new(&scenario, config)
         .map_err(anyhow::Error::msg)?;
-    let mut world = skyhook_sim::world::World::new(&scenario);
+    let mut world = skyhook_physics::world::World::new(&scenario);
     world.advance_to(2.0);
     let truth = world.ground_truth(0);
     let mut times = Vec::with_capacity(plans);

@@ -77,11 +77,11 @@ pub struct CollectFlight {
 impl CollectFlight {
     /// The control period of the flight's scenario; refuses a bad scenario file before any
     /// node starts.
-    fn scenario(&self) -> anyhow::Result<skyhook_sim::scenario::Scenario> {
+    fn scenario(&self) -> anyhow::Result<skyhook_physics::scenario::Scenario> {
         match &self.scenario {
-            Some(p) => skyhook_sim::scenario::Scenario::load(p)
+            Some(p) => skyhook_physics::scenario::Scenario::load(p)
                 .with_context(|| format!("--scenario {}", p.display())),
-            None => Ok(skyhook_sim::scenario::Scenario::default_scenario()),
+            None => Ok(skyhook_physics::scenario::Scenario::default_scenario()),
         }
     }
 

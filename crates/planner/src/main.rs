@@ -8,6 +8,7 @@ use anyhow::Context;
 use clap::Parser;
 use skyhook_bus::{init_tracing, shutdown_signal, Bus, BusArgs, ClockRole};
 use skyhook_model::{DynamicsModel, Posterior, Variant};
+use skyhook_physics::scenario::Scenario;
 use skyhook_planner::mission::Mission;
 use skyhook_planner::mpc::CemConfig;
 use skyhook_planner::node::{
@@ -16,7 +17,6 @@ use skyhook_planner::node::{
 use skyhook_planner::pid::PidConfig;
 use skyhook_planner::random_pilot::PilotBounds;
 use skyhook_planner::reference::{PathShape, WaypointFile};
-use skyhook_sim::scenario::Scenario;
 
 /// Flies the payload along a reference path: reads skyhook/<drone>/state, publishes velocity
 /// commands on skyhook/<drone>/cmd/vel at the control rate (hovering whenever the state is

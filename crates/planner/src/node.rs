@@ -54,7 +54,7 @@ pub enum Controller {
     /// CEM over the simulator's own physics, from its exact state (`sim/truth`), with the
     /// episode the scenario draws: experiments only.
     Oracle {
-        scenario: Box<skyhook_sim::scenario::Scenario>,
+        scenario: Box<skyhook_physics::scenario::Scenario>,
         cem: CemConfig,
         seed: u64,
     },
@@ -552,6 +552,42 @@ impl Planner {
         if leg.reference_changed {
             self.reset_warm_start();
         }
+        let (action, horizon, posterior) = self.control(tick, state, dt);
+        if tick.is_multiple_of(STATUS_EVERY_TICKS) {
+            self.log_status(tick, &state, &action, posterior.as_ref());
+        }
+        match &mut self.guide {
+            Guide::Reference { follower, .. } => follower.step(&state),
+            Guide::Mission(m) => m.end_tick(&state),
+        }
+        self.previous = Some(Step {
+            tick,
+            state,
+            action,
+        });
+        Decision {
+            velocity: action,
+            transition,
+            actions: leg
+                .actions
+                .iter()
+                .map(|a| match a {
+                    LegAction::Release => FlightAction::ReleasePayload,
+                })
+                .collect(),
+            reference_changed: leg.reference_changed,
+            horizon: Some(horizon),
+        }
+    }
+
+    /// The controller's command for `state` at `tick`, the horizon it planned over, and the
+    /// posterior it planned with (models with a dynamics variable).
+    fn control(
+        &mut self,
+        tick: u64,
+        state: PayloadState,
+        dt: f64,
+    ) -> (Velocity3, Horizon, Option<Posterior>) {
         let follower = self.guide.follower();
         let goal = follower.goal(0);
         let dz = match &self.pilot {
@@ -610,49 +646,37 @@ impl Planner {
                 }
             }
         };
-        if tick.is_multiple_of(STATUS_EVERY_TICKS) {
-            let z = posterior
-                .as_ref()
-                .map(|p| format!(", z ~ N({:.2?}, σ {:.2?})", p.mean, p.std))
-                .unwrap_or_default();
-            tracing::info!(
-                tick,
-                "payload ({:.3}, {:.3}, {:.2e}), goal ({:.3}, {:.3}, {:.2e}), cost {:.2}, {}, command ({:+.2}, {:+.2}, {:+.2}) m/s{z}",
-                state.u_frac,
-                state.v_frac,
-                state.area_frac,
-                goal.u_frac,
-                goal.v_frac,
-                goal.area_frac,
-                crate::reference::weighted_l1(&state, &goal),
-                if follower.started() { "on the path" } else { "going to the first waypoint" },
-                action.x_mps,
-                action.y_mps,
-                action.z_mps
-            );
-        }
-        match &mut self.guide {
-            Guide::Reference { follower, .. } => follower.step(&state),
-            Guide::Mission(m) => m.end_tick(&state),
-        }
-        self.previous = Some(Step {
+        (action, horizon, posterior)
+    }
+
+    /// The planner's line every [`STATUS_EVERY_TICKS`] ticks: payload, goal, cost, command.
+    fn log_status(
+        &self,
+        tick: u64,
+        state: &PayloadState,
+        action: &Velocity3,
+        posterior: Option<&Posterior>,
+    ) {
+        let follower = self.guide.follower();
+        let goal = follower.goal(0);
+        let z = posterior
+            .map(|p| format!(", z ~ N({:.2?}, σ {:.2?})", p.mean, p.std))
+            .unwrap_or_default();
+        tracing::info!(
             tick,
-            state,
-            action,
-        });
-        Decision {
-            velocity: action,
-            transition,
-            actions: leg
-                .actions
-                .iter()
-                .map(|a| match a {
-                    LegAction::Release => FlightAction::ReleasePayload,
-                })
-                .collect(),
-            reference_changed: leg.reference_changed,
-            horizon: Some(horizon),
-        }
+            "payload ({:.3}, {:.3}, {:.2e}), goal ({:.3}, {:.3}, {:.2e}), cost {:.2}, {}, command ({:+.2}, {:+.2}, {:+.2}) m/s{z}",
+            state.u_frac,
+            state.v_frac,
+            state.area_frac,
+            goal.u_frac,
+            goal.v_frac,
+            goal.area_frac,
+            crate::reference::weighted_l1(state, &goal),
+            if follower.started() { "on the path" } else { "going to the first waypoint" },
+            action.x_mps,
+            action.y_mps,
+            action.z_mps
+        );
     }
 
     /// The drone's displacement since the payload was last well inside the image (a margin of

@@ -11,11 +11,11 @@
 
 use rand::{Rng, SeedableRng};
 use skyhook_msgs::{PayloadState, SimGroundTruth};
-use skyhook_sim::camera::PinholeCamera;
-use skyhook_sim::dynamics::{CableSystem, Wind};
-use skyhook_sim::scenario::Scenario;
-use skyhook_sim::world::World;
-use skyhook_sim::Vec3;
+use skyhook_physics::camera::PinholeCamera;
+use skyhook_physics::dynamics::{CableSystem, Wind};
+use skyhook_physics::scenario::Scenario;
+use skyhook_physics::world::World;
+use skyhook_physics::Vec3;
 
 use crate::mpc::{optimise, CemConfig, Plan, WarmStart};
 

@@ -2,11 +2,11 @@
 //! path not used in our experiments for a single payload". Here the tuning is a coordinate
 //! search over each axis' (kp, kd) on a held-out path (a Lissajous curve, not the circle, square
 //! or figure-8) with one payload (a 24 cm cable, not a Table I length), scored by the authors'
-//! weighted-L1 cost over in-process simulated flights ([`skyhook_sim::offline::fly`]: the same
+//! weighted-L1 cost over in-process simulated flights ([`skyhook_physics::offline::fly`]: the same
 //! physics as the sim node, the camera's exact projection standing in for vision).
 
 use skyhook_msgs::PayloadState;
-use skyhook_sim::scenario::{Param, Scenario};
+use skyhook_physics::scenario::{Param, Scenario};
 
 use crate::pid::{PidConfig, PidController, PidGains};
 use crate::reference::{tracking_errors, weighted_l1, ReferenceFollower, MEAN_AREA_FRAC};
@@ -46,7 +46,7 @@ pub fn flight_cost(
     let mut follower = ReferenceFollower::new(path.to_vec(), false);
     let ticks = LEAD_IN_TICKS + path.len() as u64 + 2;
     let mut lost = false;
-    let flight = skyhook_sim::offline::fly(&scenario, ticks, |_, state| match state {
+    let flight = skyhook_physics::offline::fly(&scenario, ticks, |_, state| match state {
         Some(s) => {
             follower.step(s);
             pid.command(s, &follower.goal(0), period_s)

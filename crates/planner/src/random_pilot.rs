@@ -274,7 +274,7 @@ mod tests {
 
     #[test]
     fn the_pilot_keeps_the_payload_in_view_in_its_lab() {
-        use skyhook_sim::scenario::{Param, Scenario};
+        use skyhook_physics::scenario::{Param, Scenario};
         // Ten minutes on each of eight seeds, both cables: at least 99 % in view (the bounds'
         // comment has the measurements).
         for (lab, name, bounds) in [
@@ -288,7 +288,7 @@ mod tests {
                 let mut pilot = RandomPilot::new(bounds);
                 let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
                 let ticks = 2400;
-                let flight = skyhook_sim::offline::fly(&scenario, ticks, |_, s| match s {
+                let flight = skyhook_physics::offline::fly(&scenario, ticks, |_, s| match s {
                     Some(s) => pilot.command(s, &mut rng),
                     None => pilot.search(),
                 });

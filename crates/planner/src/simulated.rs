@@ -1,11 +1,11 @@
 //! Training data from the simulator in process: the
-//! data-collection pilot flying [`skyhook_sim::offline::fly`], the camera's exact projection
+//! data-collection pilot flying [`skyhook_physics::offline::fly`], the camera's exact projection
 //! standing in for vision. Quick data for tests and benchmarks; `skyhook collect` flies the
 //! same pilot through the real processes.
 
 use rand::SeedableRng;
 use skyhook_model::{Recording, TaskLabel};
-use skyhook_sim::scenario::{Param, Scenario};
+use skyhook_physics::scenario::{Param, Scenario};
 
 use crate::random_pilot::{PilotBounds, RandomPilot};
 
@@ -25,7 +25,7 @@ pub fn random_pilot_recording(
     let ticks = (minutes * 60.0 / period_s).round() as u64;
     let mut pilot = RandomPilot::new(bounds);
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0x5eed);
-    let flight = skyhook_sim::offline::fly(&scenario, ticks, |_, state| match state {
+    let flight = skyhook_physics::offline::fly(&scenario, ticks, |_, state| match state {
         Some(s) => pilot.command(s, &mut rng),
         None => pilot.search(),
     });
@@ -34,7 +34,7 @@ pub fn random_pilot_recording(
         period_s,
         format!("offline sim flight, seed {seed}"),
     );
-    for (tick, s, a, next) in skyhook_sim::offline::transitions(&flight) {
+    for (tick, s, a, next) in skyhook_physics::offline::transitions(&flight) {
         recording.push_transition(tick, s.to_array(), a.to_array(), next.to_array());
     }
     recording

@@ -4,11 +4,11 @@
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use skyhook_msgs::{PayloadState, SimGroundTruth};
+use skyhook_physics::scenario::{Param, Scenario};
+use skyhook_physics::world::World;
+use skyhook_physics::Vec3;
 use skyhook_planner::mpc::CemConfig;
 use skyhook_planner::oracle::OraclePlanner;
-use skyhook_sim::scenario::{Param, Scenario};
-use skyhook_sim::world::World;
-use skyhook_sim::Vec3;
 
 /// The default episode with the inner loop's drift and noise off, which the oracle leaves out.
 fn quiet_scenario() -> Scenario {

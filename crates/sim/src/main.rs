@@ -6,8 +6,8 @@ use std::time::Duration;
 use anyhow::Context;
 use clap::Parser;
 use skyhook_bus::{init_tracing, shutdown_signal, Bus, BusArgs, ClockRole, EnvelopeArgs};
+use skyhook_physics::scenario::Scenario;
 use skyhook_sim::node::{SimNode, SimNodeOptions};
-use skyhook_sim::scenario::Scenario;
 use skyhook_sim::tello_peer::TelloPeerConfig;
 
 /// Simulated Tello with a payload on a string, seen by a fixed camera. Publishes camera

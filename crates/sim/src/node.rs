@@ -27,12 +27,12 @@ use skyhook_msgs::keys::{
 };
 use skyhook_msgs::*;
 
-use crate::camera::Renderer;
-use crate::scenario::Scenario;
 use crate::tello_peer::{SdkCommand, TelloPeer, TelloPeerConfig, TelloState};
-use crate::world::FlightState;
-use crate::world::{World, WorldEvent};
-use crate::Vec3;
+use skyhook_physics::camera::Renderer;
+use skyhook_physics::scenario::Scenario;
+use skyhook_physics::world::FlightState;
+use skyhook_physics::world::{World, WorldEvent};
+use skyhook_physics::Vec3;
 
 /// Options of the sim node beyond the scenario.
 #[derive(Debug, Clone)]

@@ -15,9 +15,9 @@ use serde::Serialize;
 use skyhook_bus::Delivery;
 use skyhook_msgs::keys::{POSTERIOR, REFERENCE, SIM_TRUTH, TRANSITION};
 use skyhook_msgs::PayloadState;
+use skyhook_physics::scenario::Scenario;
+use skyhook_physics::Vec3;
 use skyhook_planner::reference::ReferenceFollower;
-use skyhook_sim::scenario::Scenario;
-use skyhook_sim::Vec3;
 
 use super::detection::DetectionScore;
 use super::flight::{phase_subscribers, FlightRecord, FlightSession, FlightSpec, SILENCE_LIMIT};
@@ -169,7 +169,7 @@ pub fn pickup_task(scenario: &Scenario, cable_length_m: f64) -> anyhow::Result<P
     let mut back = hold(release, seconds(2.0));
     back.extend(segment(release, magnet_start, seconds(8.0)));
 
-    let camera = skyhook_sim::world::World::new(scenario).camera;
+    let camera = skyhook_physics::world::World::new(scenario).camera;
     let image = |points: &[Vec3]| -> anyhow::Result<Vec<PayloadState>> {
         points
             .iter()

@@ -430,9 +430,9 @@ fn machine() -> String {
 }
 
 fn tune_pid(seeds: u64, rounds: usize, out: Option<&Path>, lab: &str) -> anyhow::Result<()> {
+    use skyhook_physics::scenario::Scenario;
     use skyhook_planner::pid::PidConfig;
     use skyhook_planner::pid_tuning;
-    use skyhook_sim::scenario::Scenario;
     anyhow::ensure!(seeds >= 1, "--seeds must be at least 1");
     let seeds: Vec<u64> = (1..=seeds).collect();
     let started = Instant::now();
@@ -445,7 +445,7 @@ fn tune_pid(seeds: u64, rounds: usize, out: Option<&Path>, lab: &str) -> anyhow:
         ),
     };
     let mut scenario = lab_scenario.clone();
-    scenario.cable.length_m = skyhook_sim::scenario::Param::Fixed(pid_tuning::TUNING_CABLE_M);
+    scenario.cable.length_m = skyhook_physics::scenario::Param::Fixed(pid_tuning::TUNING_CABLE_M);
     println!(
         "current gains: weighted L1 {:.3} on the tuning path ({lab} lab)",
         pid_tuning::cost(&scenario, &current, &seeds)
@@ -579,7 +579,7 @@ async fn run_magnetic(args: &RunArgs) -> anyhow::Result<()> {
     // The task flies in the lab, with the task's cable, magnet and payloads laid over it.
     let scenario_file = out.join("pickup.toml");
     let lab_text = std::fs::read_to_string(&lab.file)?;
-    let layered = skyhook_sim::scenario::Scenario::layered_toml(&lab_text, scenario_text)
+    let layered = skyhook_physics::scenario::Scenario::layered_toml(&lab_text, scenario_text)
         .context("laying the pick-up task over the lab")?;
     std::fs::write(&scenario_file, layered)
         .with_context(|| format!("writing {}", scenario_file.display()))?;

@@ -13,7 +13,7 @@ use std::path::{Path, PathBuf};
 use anyhow::Context;
 use indicatif::{MultiProgress, ProgressBar, ProgressStyle};
 use skyhook_model::{Dataset, DynamicsModel, ModelConfig, Recording, TrainConfig, Variant};
-use skyhook_sim::scenario::Scenario;
+use skyhook_physics::scenario::Scenario;
 
 use crate::collect::CollectFlight;
 use crate::launcher::LogSink;
@@ -87,8 +87,8 @@ impl Lab {
     /// Writes `name_or_path`'s scenario (a built-in name or a file) into `dir`.
     pub fn write(name_or_path: &str, dir: &Path) -> anyhow::Result<Self> {
         let text = match name_or_path {
-            "realistic" => skyhook_sim::scenario::REALISTIC_TOML.to_owned(),
-            "simple" => skyhook_sim::scenario::SIMPLE_TOML.to_owned(),
+            "realistic" => skyhook_physics::scenario::REALISTIC_TOML.to_owned(),
+            "simple" => skyhook_physics::scenario::SIMPLE_TOML.to_owned(),
             path => std::fs::read_to_string(path)
                 .with_context(|| format!("reading the scenario {path}"))?,
         };

@@ -6,11 +6,11 @@ use std::f64::consts::PI;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use skyhook_msgs::FlightAction;
-use skyhook_sim::dynamics::{BodyParams, CableSystem, DroneDrive};
-use skyhook_sim::inner_loop::{AxisResponse, InnerLoop, InnerLoopParams};
-use skyhook_sim::scenario::Scenario;
-use skyhook_sim::world::{World, WorldEvent};
-use skyhook_sim::Vec3;
+use skyhook_physics::dynamics::{BodyParams, CableSystem, DroneDrive};
+use skyhook_physics::inner_loop::{AxisResponse, InnerLoop, InnerLoopParams};
+use skyhook_physics::scenario::Scenario;
+use skyhook_physics::world::{World, WorldEvent};
+use skyhook_physics::Vec3;
 
 const G: f64 = 9.81;
 const DT: f64 = 1e-3;
@@ -448,7 +448,7 @@ fn steady_wind_tilts_the_payload_to_the_drag_over_weight_angle() {
         Vec3::new(0.0, 1.0, 1.5),
     );
     let wind_mps = 2.0;
-    sys.wind = skyhook_sim::dynamics::Wind::new(Vec3::new(wind_mps, 0.0, 0.0), 0.0, 1.0);
+    sys.wind = skyhook_physics::dynamics::Wind::new(Vec3::new(wind_mps, 0.0, 0.0), 0.0, 1.0);
     let mut rng = ChaCha8Rng::seed_from_u64(0);
     for i in 1..=30_000 {
         sys.step(i as f64 * DT, DT, &mut rng);

@@ -5,10 +5,10 @@ use opencv::core::{self, Mat, Point3d, Vector, CV_64F};
 use opencv::prelude::*;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use skyhook_sim::camera::{PinholeCamera, Renderer};
-use skyhook_sim::scenario::{fixed3, CameraConfig, Param, Scenario};
-use skyhook_sim::world::World;
-use skyhook_sim::Vec3;
+use skyhook_physics::camera::{PinholeCamera, Renderer};
+use skyhook_physics::scenario::{fixed3, CameraConfig, Param, Scenario};
+use skyhook_physics::world::World;
+use skyhook_physics::Vec3;
 
 fn opencv_projection(camera: &PinholeCamera, points: &[Vec3]) -> Vec<(f64, f64)> {
     // OpenCV's extrinsics: p_c = R p + t with t = −R C.
