@@ -12,32 +12,11 @@ use std::time::Duration;
 
 use skyhook_bus::ClockMode;
 use skyhook_integration_tests::*;
-use skyhook_msgs::{decode_any, keys, AnyMessage};
+use skyhook_msgs::{decode_any, keys};
 
-const MODEL: &str = "deploy/models/latent.skm";
 const TICKS: u64 = 24;
 /// Camera frames are 900 kB each; a few are enough to show they decode.
 const FRAMES_CHECKED: usize = 3;
-
-fn json_of(message: &AnyMessage) -> serde_json::Value {
-    match message {
-        AnyMessage::CameraFrame(m) => serde_json::to_value(m.as_ref()),
-        AnyMessage::PayloadObservation(m) => serde_json::to_value(m),
-        AnyMessage::Transition(m) => serde_json::to_value(m),
-        AnyMessage::LatentPosterior(m) => serde_json::to_value(m),
-        AnyMessage::VelocityCommand(m) => serde_json::to_value(m),
-        AnyMessage::FlightCommand(m) => serde_json::to_value(m),
-        AnyMessage::Reference(m) => serde_json::to_value(m),
-        AnyMessage::PhaseEvent(m) => serde_json::to_value(m),
-        AnyMessage::FrameLatency(m) => serde_json::to_value(m),
-        AnyMessage::Telemetry(m) => serde_json::to_value(m),
-        AnyMessage::SimGroundTruth(m) => serde_json::to_value(m),
-        AnyMessage::Clock(m) => serde_json::to_value(m),
-        AnyMessage::PlanPreview(m) => serde_json::to_value(m),
-        AnyMessage::SimCamera(m) => serde_json::to_value(m),
-    }
-    .unwrap()
-}
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_python_client_reads_a_live_deployment_as_the_rust_decoder_does() {
@@ -56,28 +35,7 @@ async fn the_python_client_reads_a_live_deployment_as_the_rust_decoder_does() {
         })
         .await
         .unwrap();
-    let vision = NodeProcess::start("skyhook-vision", &[], &hub, &drone, ClockMode::Sim);
-    let adapter = NodeProcess::start(
-        "skyhook-adapter",
-        &["--model", MODEL, "--seed", "3"],
-        &hub,
-        &drone,
-        ClockMode::Sim,
-    );
-    let planner = NodeProcess::start(
-        "skyhook-planner",
-        &[
-            "--controller",
-            "latent",
-            "--model",
-            MODEL,
-            "--path",
-            "circle",
-        ],
-        &hub,
-        &drone,
-        ClockMode::Sim,
-    );
+    let [vision, adapter, planner] = start_latent_deployment(&hub, &drone);
     // The client listening by itself, on every key of the flight but the camera's frames
     // (900 kB each, as JSON lists of bytes).
     let listened = [
@@ -230,7 +188,11 @@ async fn the_python_client_reads_a_live_deployment_as_the_rust_decoder_does() {
         .map(|(k, b)| {
             let (_, suffix) = keys::parse_key(k).unwrap();
             let rust = decode_any(suffix, b).unwrap_or_else(|e| panic!("{k}: {e}"));
-            format!("{k} {} {}\n", hex::encode(b), json_of(&rust))
+            format!(
+                "{k} {} {}\n",
+                hex::encode(b),
+                serde_json::to_value(&rust).unwrap()
+            )
         })
         .collect();
     let writer = std::thread::spawn(move || {
@@ -264,19 +226,7 @@ async fn the_python_client_reads_a_live_deployment_as_the_rust_decoder_does() {
         "the client heard {} messages by itself; decoded alike: {per_key:?}",
         heard.len()
     );
-    for suffix in [
-        "camera/frame",
-        "state",
-        "transition",
-        "posterior",
-        "cmd/vel",
-        "reference",
-        "telemetry",
-        "plan",
-        "clock",
-        "sim/truth",
-        "sim/camera",
-    ] {
+    for suffix in listened.into_iter().chain(["camera/frame"]) {
         assert!(
             per_key.contains_key(suffix),
             "nothing on {suffix}: {per_key:?}"

@@ -20,7 +20,6 @@ use skyhook_view::views::{PlanView, PosteriorView};
 use tokio::io::AsyncWriteExt;
 use tokio_tungstenite::tungstenite::Message;
 
-const MODEL: &str = "deploy/models/latent.skm";
 const TICKS: u64 = 60;
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -37,28 +36,7 @@ async fn foxglove_sees_the_camera_the_detection_and_the_posterior_and_bad_client
         &drone,
         ClockMode::Sim,
     );
-    let vision = NodeProcess::start("skyhook-vision", &[], &hub, &drone, ClockMode::Sim);
-    let adapter = NodeProcess::start(
-        "skyhook-adapter",
-        &["--model", MODEL, "--seed", "3"],
-        &hub,
-        &drone,
-        ClockMode::Sim,
-    );
-    let planner = NodeProcess::start(
-        "skyhook-planner",
-        &[
-            "--controller",
-            "latent",
-            "--model",
-            MODEL,
-            "--path",
-            "circle",
-        ],
-        &hub,
-        &drone,
-        ClockMode::Sim,
-    );
+    let [vision, adapter, planner] = start_latent_deployment(&hub, &drone);
     for node in ["view", "vision", "adapter", "planner"] {
         wait_alive(&bus, &drone, node, Duration::from_secs(30)).await;
     }

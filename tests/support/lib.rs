@@ -363,6 +363,39 @@ impl SimulatedTello {
     }
 }
 
+/// The model the deployments ship, relative to the repository's root.
+pub const SHIPPED_LATENT_MODEL: &str = "deploy/models/latent.skm";
+
+/// Vision, the adapter (seed 3) and the latent planner flying the circle, on the shipped
+/// model, in simulation time: a deployment without its drone (start the sim for an episode).
+pub fn start_latent_deployment(hub: &Hub, drone: &DroneId) -> [NodeProcess; 3] {
+    let model = SHIPPED_LATENT_MODEL;
+    [
+        NodeProcess::start("skyhook-vision", &[], hub, drone, ClockMode::Sim),
+        NodeProcess::start(
+            "skyhook-adapter",
+            &["--model", model, "--seed", "3"],
+            hub,
+            drone,
+            ClockMode::Sim,
+        ),
+        NodeProcess::start(
+            "skyhook-planner",
+            &[
+                "--controller",
+                "latent",
+                "--model",
+                model,
+                "--path",
+                "circle",
+            ],
+            hub,
+            drone,
+            ClockMode::Sim,
+        ),
+    ]
+}
+
 /// A simulation-time episode of `ticks` control ticks from `seed`, with `extra` sim options,
 /// failing if a command is missing for `command_timeout_s`.
 pub fn start_sim_episode(

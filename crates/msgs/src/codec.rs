@@ -87,6 +87,29 @@ pub enum AnyMessage {
     SimCamera(SimCamera),
 }
 
+/// Serialises as the message it holds: postcard gives that message's wire bytes, JSON its
+/// fields (what the golden `.json` files and the Python client's output are).
+impl serde::Serialize for AnyMessage {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        match self {
+            AnyMessage::CameraFrame(m) => m.serialize(s),
+            AnyMessage::PayloadObservation(m) => m.serialize(s),
+            AnyMessage::Transition(m) => m.serialize(s),
+            AnyMessage::LatentPosterior(m) => m.serialize(s),
+            AnyMessage::VelocityCommand(m) => m.serialize(s),
+            AnyMessage::FlightCommand(m) => m.serialize(s),
+            AnyMessage::Reference(m) => m.serialize(s),
+            AnyMessage::PhaseEvent(m) => m.serialize(s),
+            AnyMessage::FrameLatency(m) => m.serialize(s),
+            AnyMessage::Telemetry(m) => m.serialize(s),
+            AnyMessage::SimGroundTruth(m) => m.serialize(s),
+            AnyMessage::Clock(m) => m.serialize(s),
+            AnyMessage::PlanPreview(m) => m.serialize(s),
+            AnyMessage::SimCamera(m) => m.serialize(s),
+        }
+    }
+}
+
 /// Decodes a payload received on `skyhook/<drone>/<suffix>` by the message its topic carries.
 pub fn decode_any(suffix: &str, bytes: &[u8]) -> Result<AnyMessage, DecodeError> {
     use keys::*;

@@ -755,23 +755,7 @@ fn edge_samples() -> Vec<(&'static str, AnyMessage)> {
 }
 
 fn encode_any(message: &AnyMessage) -> Vec<u8> {
-    match message {
-        AnyMessage::CameraFrame(m) => encode(m.as_ref()),
-        AnyMessage::PayloadObservation(m) => encode(m),
-        AnyMessage::Transition(m) => encode(m),
-        AnyMessage::LatentPosterior(m) => encode(m),
-        AnyMessage::VelocityCommand(m) => encode(m),
-        AnyMessage::FlightCommand(m) => encode(m),
-        AnyMessage::Reference(m) => encode(m),
-        AnyMessage::PhaseEvent(m) => encode(m),
-        AnyMessage::FrameLatency(m) => encode(m),
-        AnyMessage::Telemetry(m) => encode(m),
-        AnyMessage::SimGroundTruth(m) => encode(m),
-        AnyMessage::Clock(m) => encode(m),
-        AnyMessage::PlanPreview(m) => encode(m),
-        AnyMessage::SimCamera(m) => encode(m),
-    }
-    .unwrap()
+    postcard::to_allocvec(message).unwrap()
 }
 
 fn suffix_of(message_name: &str) -> &'static str {
@@ -811,7 +795,7 @@ fn golden_bytes_and_values_match_both_ways() {
         for (name, message) in samples {
             let path = golden_path(name, variant);
             let bytes = encode_any(&message);
-            let value = any_to_json(&message);
+            let value = serde_json::to_value(&message).unwrap();
             expected_values
                 .entry(name)
                 .or_default()
@@ -854,26 +838,6 @@ fn golden_bytes_and_values_match_both_ways() {
             "golden/{name}.json is not the samples' values (bless with SKYHOOK_BLESS=1)"
         );
     }
-}
-
-fn any_to_json(message: &AnyMessage) -> serde_json::Value {
-    match message {
-        AnyMessage::CameraFrame(m) => serde_json::to_value(m.as_ref()),
-        AnyMessage::PayloadObservation(m) => serde_json::to_value(m),
-        AnyMessage::Transition(m) => serde_json::to_value(m),
-        AnyMessage::LatentPosterior(m) => serde_json::to_value(m),
-        AnyMessage::VelocityCommand(m) => serde_json::to_value(m),
-        AnyMessage::FlightCommand(m) => serde_json::to_value(m),
-        AnyMessage::Reference(m) => serde_json::to_value(m),
-        AnyMessage::PhaseEvent(m) => serde_json::to_value(m),
-        AnyMessage::FrameLatency(m) => serde_json::to_value(m),
-        AnyMessage::Telemetry(m) => serde_json::to_value(m),
-        AnyMessage::SimGroundTruth(m) => serde_json::to_value(m),
-        AnyMessage::Clock(m) => serde_json::to_value(m),
-        AnyMessage::PlanPreview(m) => serde_json::to_value(m),
-        AnyMessage::SimCamera(m) => serde_json::to_value(m),
-    }
-    .unwrap()
 }
 
 fn python_client(args: &[&str]) -> std::process::Output {

@@ -80,9 +80,10 @@ pub struct PlanView {
     /// This tick's goal (the next state is scored against it), pixels.
     pub goal_u_px: f64,
     pub goal_v_px: f64,
-    /// The tracking error as the experiments score it: this tick's payload against the goal
-    /// the previous tick aimed at, pixels; absent when the previous tick did not plan (no
-    /// fresh observation) or was not seen.
+    /// The tracking error as the experiments score it: this tick's observed payload against
+    /// the goal the previous tick aimed at, pixels; absent when the previous tick did not plan
+    /// (no fresh observation) or its plan was not seen (the experiments score such a tick at
+    /// the last position seen).
     pub tracking_error_px: Option<f64>,
     /// How far the payload is from this tick's goal, pixels.
     pub to_goal_px: f64,
