@@ -2,8 +2,16 @@
 //! floors, and an edge (a normal, dev or build dependency alike) may only go down a floor;
 //! the node crates, side by side on one floor, never import one another — they meet on keys.
 //! Read from `cargo metadata`, so a `Cargo.toml` that adds an edge fails here, naming it.
+//! Inside a crate the modules import one way too: no circle of modules naming one another
+//! (`modules.rs` says how the source is read).
 
 use std::collections::{BTreeMap, BTreeSet};
+use std::path::PathBuf;
+
+#[path = "architecture/modules.rs"]
+mod modules;
+
+use modules::ModuleGraph;
 
 /// Every workspace crate and its floor. A crate not named here fails the test: place it.
 const FLOORS: &[(&str, u8)] = &[
@@ -23,22 +31,27 @@ const FLOORS: &[(&str, u8)] = &[
     ("skyhook-adapter", NODES),
     ("skyhook-planner", NODES),
     ("skyhook-tello-bridge", NODES),
-    // Tools on top, which may use one another: recording, the viewer, the command line.
-    ("skyhook-record", TOOLS),
-    ("skyhook-view", TOOLS),
-    ("skyhook-cli", TOOLS),
+    // What the tools are built from: flight recordings; starting a deployment's processes.
+    ("skyhook-record", NODES + 1),
+    ("skyhook-launch", NODES + 1),
+    // The live view and its exports (it reads recordings).
+    ("skyhook-view", NODES + 2),
+    // The paper's experiments: training flights, trials through the launched processes,
+    // scoring, figures (flight records export to the view's MCAP).
+    ("skyhook-experiments", NODES + 3),
+    // The command line over all of it.
+    ("skyhook-cli", NODES + 4),
     // The integration tests, which start everything.
-    ("skyhook-integration-tests", TOOLS + 1),
+    ("skyhook-integration-tests", NODES + 5),
 ];
 const NODES: u8 = 3;
-const TOOLS: u8 = 4;
 
 /// Edges that break the layering today, each with what removing it takes. The test fails
 /// when one of them is gone (take it off this list) as much as when a new one appears.
 const KNOWN_VIOLATIONS: &[(&str, &str, &str)] = &[];
 
-/// (from, to) for every dependency between workspace crates, of any kind.
-fn workspace_edges() -> (BTreeSet<String>, BTreeSet<(String, String)>) {
+/// The workspace's packages, as `cargo metadata` describes them.
+fn workspace_packages() -> Vec<serde_json::Value> {
     let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
     let output = std::process::Command::new(cargo)
         .args([
@@ -57,13 +70,18 @@ fn workspace_edges() -> (BTreeSet<String>, BTreeSet<(String, String)>) {
         String::from_utf8_lossy(&output.stderr)
     );
     let metadata: serde_json::Value = serde_json::from_slice(&output.stdout).unwrap();
-    let packages = metadata["packages"].as_array().unwrap();
+    metadata["packages"].as_array().unwrap().clone()
+}
+
+/// (from, to) for every dependency between workspace crates, of any kind.
+fn workspace_edges() -> (BTreeSet<String>, BTreeSet<(String, String)>) {
+    let packages = workspace_packages();
     let names: BTreeSet<String> = packages
         .iter()
         .map(|p| p["name"].as_str().unwrap().to_owned())
         .collect();
     let mut edges = BTreeSet::new();
-    for p in packages {
+    for p in &packages {
         let from = p["name"].as_str().unwrap();
         for d in p["dependencies"].as_array().unwrap() {
             let to = d["name"].as_str().unwrap();
@@ -82,7 +100,7 @@ fn violation(floors: &BTreeMap<&str, u8>, from: &str, to: &str) -> Option<String
         Some(format!(
             "{from} → {to}: node crates never import one another"
         ))
-    } else if b > a || (b == a && a < TOOLS) {
+    } else if b >= a {
         Some(format!(
             "{from} (floor {a}) → {to} (floor {b}): an edge must go down a floor"
         ))
@@ -141,6 +159,120 @@ fn the_rule_names_an_edge_between_nodes_and_one_going_up() {
         .unwrap()
         .contains("go down a floor"));
     assert!(violation(&floors, "skyhook-bus", "skyhook-frames").is_some());
+    assert!(violation(&floors, "skyhook-record", "skyhook-view").is_some());
+    assert!(violation(&floors, "skyhook-experiments", "skyhook-cli").is_some());
+    assert!(violation(&floors, "skyhook-launch", "skyhook-record").is_some());
     assert_eq!(violation(&floors, "skyhook-view", "skyhook-record"), None);
+    assert_eq!(
+        violation(&floors, "skyhook-experiments", "skyhook-launch"),
+        None
+    );
     assert_eq!(violation(&floors, "skyhook-planner", "skyhook-model"), None);
+}
+
+/// Every library and binary target of the workspace: (crate, target kind, root file).
+fn workspace_targets() -> Vec<(String, String, PathBuf)> {
+    let mut targets = Vec::new();
+    for p in workspace_packages() {
+        for t in p["targets"].as_array().unwrap() {
+            let kind = t["kind"][0].as_str().unwrap();
+            if matches!(kind, "lib" | "bin") {
+                targets.push((
+                    p["name"].as_str().unwrap().to_owned(),
+                    format!("{kind} {}", t["name"].as_str().unwrap()),
+                    PathBuf::from(t["src_path"].as_str().unwrap()),
+                ));
+            }
+        }
+    }
+    targets
+}
+
+#[test]
+fn no_crate_has_modules_that_import_one_another_in_a_circle() {
+    let mut circles = Vec::new();
+    let mut modules = 0;
+    for (krate, target, root) in workspace_targets() {
+        let graph = ModuleGraph::read(&root);
+        modules += graph.files.len();
+        for circle in graph.circles() {
+            let names: Vec<String> = circle.iter().map(modules::display).collect();
+            circles.push(format!("{krate} ({target}): {}", names.join(" → ")));
+        }
+    }
+    assert!(
+        circles.is_empty(),
+        "modules importing one another in a circle (move what both need to a module both \
+         import):\n{}",
+        circles.join("\n")
+    );
+    assert!(
+        modules > 100,
+        "only {modules} modules read: the reading is broken"
+    );
+    println!("{modules} modules, no circle");
+}
+
+#[test]
+fn a_circle_is_found_and_named() {
+    let dir = std::env::temp_dir().join(format!("skyhook-circle-{}", std::process::id()));
+    std::fs::create_dir_all(dir.join("experiment")).unwrap();
+    let write = |file: &str, text: &str| std::fs::write(dir.join(file), text).unwrap();
+    // The experiments' circle as it stood: flight ↔ mission, and mission → report → flight.
+    write(
+        "lib.rs",
+        "pub mod experiment;\npub use experiment::flight::Record;\n",
+    );
+    write(
+        "experiment/mod.rs",
+        "pub mod flight;\npub mod mission;\npub mod report;\nfn run() { flight::fly(); }\n",
+    );
+    write(
+        "experiment/flight.rs",
+        "use super::mission::Task; // crate::experiment::report in a comment\n\
+         pub fn fly() { let _ = \"crate::experiment::report\"; }\n",
+    );
+    write(
+        "experiment/mission.rs",
+        "use crate::{Record, experiment::{report::score as s}};\n",
+    );
+    write(
+        "experiment/report.rs",
+        "pub fn score() {}\n#[cfg(test)]\nuse super::flight::fly;\n",
+    );
+    let graph = ModuleGraph::read(&dir.join("lib.rs"));
+    let e = |a: &str, b: &str| -> (Vec<String>, Vec<String>) {
+        let p = |s: &str| {
+            s.split("::")
+                .filter(|x| !x.is_empty())
+                .map(String::from)
+                .collect()
+        };
+        (p(a), p(b))
+    };
+    assert_eq!(
+        graph.edges,
+        [
+            e("experiment", "experiment::flight"),
+            e("experiment::flight", "experiment::mission"),
+            // `crate::Record` is the root's re-export of flight's Record.
+            e("experiment::mission", "experiment::flight"),
+            e("experiment::mission", "experiment::report"),
+        ]
+        .into_iter()
+        .collect(),
+        "the root's own `pub use`, comments, strings and tests are not edges"
+    );
+    let circles = graph.circles();
+    assert_eq!(circles.len(), 1, "{circles:?}");
+    let names: Vec<String> = circles[0].iter().map(modules::display).collect();
+    assert_eq!(
+        names,
+        [
+            "experiment::flight",
+            "experiment::mission",
+            "experiment::flight"
+        ]
+    );
+    std::fs::remove_dir_all(&dir).unwrap();
 }

@@ -302,7 +302,7 @@ async fn every_node_killed_mid_flight_is_restarted_and_the_drone_hovers_until_it
     );
 
     // Each node dies once, so the launcher waits its first back-off (250 ms,
-    // `crates/cli/src/launcher.rs`) before it starts the node again.
+    // `crates/launch/src/lib.rs`) before it starts the node again.
     let first_backoff = Duration::from_millis(250);
     for f in &figures {
         assert!(

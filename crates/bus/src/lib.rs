@@ -8,6 +8,7 @@
 
 pub mod clock;
 pub mod envelope;
+pub mod error;
 pub mod fault;
 pub mod lockstep;
 pub mod node;
@@ -17,10 +18,9 @@ pub mod warning;
 
 pub use clock::{unix_time_ns, Clock, ClockMode};
 pub use envelope::{DroneFix, Envelope, EnvelopeArgs, EnvelopeGuard, Geofence, Limit};
+pub use error::BusError;
 pub use lockstep::ResendTimer;
-pub use node::{
-    init_tracing, read_zenoh_config, shutdown_signal, Bus, BusArgs, BusError, ClockRole,
-};
+pub use node::{init_tracing, read_zenoh_config, shutdown_signal, Bus, BusArgs, ClockRole};
 pub use staleness::{CommandGate, Rejected};
 pub use typed::{Delivery, Publisher, Received, SubscriberStats, TypedSubscriber};
 pub use warning::RateLimited;

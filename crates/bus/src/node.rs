@@ -6,6 +6,7 @@ use skyhook_msgs::keys::CLOCK;
 use skyhook_msgs::{DroneId, Message, Topic};
 
 use crate::clock::{Clock, ClockMode};
+use crate::error::BusError;
 use crate::typed::{Delivery, Publisher, TypedSubscriber};
 
 /// How long [`Bus::close`] waits for Zenoh's goodbye before it leaves without it. On loopback a
@@ -19,50 +20,6 @@ pub const ORPHAN_EXIT_DEADLINE: std::time::Duration = std::time::Duration::from_
 /// The session config every node uses unless told otherwise: `deploy/zenoh/peer.json5`,
 /// built into the binary so a node runs from any directory.
 pub const DEFAULT_PEER_CONFIG: &str = include_str!("../../../deploy/zenoh/peer.json5");
-
-#[derive(Debug, thiserror::Error)]
-pub enum BusError {
-    #[error("cannot read Zenoh config {path}: {source}")]
-    ReadConfig {
-        path: PathBuf,
-        #[source]
-        source: std::io::Error,
-    },
-    #[error("invalid Zenoh config {origin}: {source}")]
-    Config {
-        origin: String,
-        #[source]
-        source: zenoh::Error,
-    },
-    #[error("Zenoh config {origin}: {key} names {path}, which cannot be read: {source}")]
-    ConfigFile {
-        origin: String,
-        key: String,
-        path: PathBuf,
-        #[source]
-        source: std::io::Error,
-    },
-    #[error("cannot open the Zenoh session: {0}")]
-    Open(#[source] zenoh::Error),
-    #[error("cannot declare on `{key}`: {source}")]
-    Declare {
-        key: String,
-        #[source]
-        source: zenoh::Error,
-    },
-    #[error("cannot publish on `{key}`: {source}")]
-    Put {
-        key: String,
-        #[source]
-        source: zenoh::Error,
-    },
-    #[error("cannot encode {message}: {source}")]
-    Encode {
-        message: &'static str,
-        #[source]
-        source: postcard::Error,
-    },
-}
 
 /// Command-line options every node shares (each also readable from the environment, which is
 /// how the launcher and the tests configure the nodes they start).

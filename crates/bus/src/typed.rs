@@ -9,8 +9,8 @@ use tokio::sync::{mpsc, watch};
 use zenoh::qos::{CongestionControl, Priority};
 
 use crate::clock::Clock;
+use crate::error::BusError;
 use crate::fault::{FaultInjection, Injector};
-use crate::node::BusError;
 
 /// How a subscriber queues what arrives.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

@@ -12,14 +12,7 @@ pub fn figure(name: &str, value: f64, unit: &str) {
     println!("{name}: {value:.3} {unit}");
 }
 
-/// The nearest-rank `p`-th percentile of sorted samples; `None` when there are none.
-pub fn nearest_rank_percentile<T: Copy + PartialOrd>(sorted: &[T], p: f64) -> Option<T> {
-    if sorted.is_empty() {
-        return None;
-    }
-    let rank = (p / 100.0 * (sorted.len() - 1) as f64).round() as usize;
-    Some(sorted[rank.min(sorted.len() - 1)])
-}
+use skyhook_experiments::report::nearest_rank_percentile;
 
 fn percentile(sorted: &[f64], p: f64) -> f64 {
     nearest_rank_percentile(sorted, p).unwrap_or(f64::NAN)
@@ -27,18 +20,12 @@ fn percentile(sorted: &[f64], p: f64) -> f64 {
 
 const BENCH_DRONE: &str = "bench";
 
-fn free_port() -> anyhow::Result<u16> {
-    Ok(std::net::TcpListener::bind("127.0.0.1:0")?
-        .local_addr()?
-        .port())
-}
-
 /// Publishes `count` state-sized and frame-sized messages from a child process to this one,
 /// and reports the publish-to-receive latency (both processes read the same system clock).
 /// The topology is a deployment's: a hub, and two peer nodes joined through it.
 pub async fn bus(state_count: usize, frame_count: usize) -> anyhow::Result<()> {
-    let endpoint = format!("tcp/127.0.0.1:{}", free_port()?);
-    let hub = crate::launcher::open_hub(&endpoint, std::path::Path::new("")).await?;
+    let endpoint = skyhook_launch::free_loopback_endpoint()?;
+    let hub = skyhook_launch::open_hub(&endpoint, std::path::Path::new("")).await?;
     let drone = DroneId::new(BENCH_DRONE)?;
     let args = BusArgs::connecting_to(drone.clone(), &endpoint, ClockMode::Wall);
     let bus = Bus::open(&args, "bench-receiver", ClockRole::Owner).await?;

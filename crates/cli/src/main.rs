@@ -6,13 +6,12 @@ use std::time::Duration;
 use anyhow::Context;
 use clap::{Parser, Subcommand};
 use skyhook_bus::{init_tracing, Bus, BusArgs, ClockRole};
+use skyhook_experiments::{self as experiment, collect};
+use skyhook_launch as launcher;
 
 mod bench;
-mod collect;
-mod experiment;
 mod flight_log;
 mod gamepad;
-mod launcher;
 mod learning;
 mod monitor;
 mod teleop;

@@ -4,14 +4,14 @@
 //! Written atomically (temporary file, fsync, rename).
 
 use std::io::Write;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
+pub use crate::error::CheckpointError;
 use burn::module::Module;
 use burn::prelude::*;
 use burn::store::ModuleRecord;
 use burn::tensor::Bytes;
 use serde::{Deserialize, Serialize};
-use thiserror::Error;
 
 use crate::dataset::STATE_DIM;
 use crate::model::{DynamicsModel, TaskSummary, TrainingSummary};
@@ -22,33 +22,6 @@ use crate::spec::{ModelConfig, Variant};
 pub const MAGIC: &[u8] = b"SKYHOOK-DYNAMICS-MODEL\n";
 /// Version of the manifest and of the weights' layout.
 pub const CHECKPOINT_SCHEMA_VERSION: u32 = 1;
-
-#[derive(Debug, Error)]
-pub enum CheckpointError {
-    #[error("{path}: {source}")]
-    Io {
-        path: PathBuf,
-        source: std::io::Error,
-    },
-    #[error("{path}: not a Skyhook model checkpoint")]
-    NotACheckpoint { path: PathBuf },
-    #[error("{path}: checkpoint schema version {found}, this build reads version {expected}; retrain or convert it")]
-    Version {
-        path: PathBuf,
-        found: u32,
-        expected: u32,
-    },
-    #[error("{path}: this is a `{found}` model, but a `{expected}` model is needed here")]
-    WrongVariant {
-        path: PathBuf,
-        found: Variant,
-        expected: Variant,
-    },
-    #[error("{path}: bad manifest: {reason}")]
-    Manifest { path: PathBuf, reason: String },
-    #[error("{path}: weights: {reason}")]
-    Weights { path: PathBuf, reason: String },
-}
 
 #[derive(Serialize, Deserialize, Debug, Clone)]
 struct Manifest {

@@ -15,6 +15,7 @@
 
 pub mod checkpoint;
 pub mod dataset;
+pub mod error;
 pub mod eval;
 pub mod features;
 pub mod frozen;
@@ -28,26 +29,9 @@ pub mod spec;
 pub mod train;
 
 pub use dataset::{Dataset, Recording, RecordingWriter, Step, TaskLabel};
+pub use error::ModelError;
 pub use model::{DynamicsModel, Posterior, Prediction};
 pub use rollout::Rollout;
 pub use skyhook_dense::Kernel;
 pub use spec::{ModelConfig, Variant};
 pub use train::{train, EpochReport, TrainConfig, TrainDevice};
-
-#[derive(Debug, thiserror::Error)]
-pub enum ModelError {
-    #[error("bad model configuration: {0}")]
-    Config(String),
-    #[error("bad training data: {0}")]
-    Data(String),
-    #[error(transparent)]
-    Dataset(#[from] dataset::DatasetError),
-    #[error("shape mismatch: {0}")]
-    Shape(String),
-    #[error("training diverged: {0}")]
-    Diverged(String),
-    #[error("tensor backend: {0}")]
-    Backend(String),
-    #[error(transparent)]
-    Checkpoint(#[from] checkpoint::CheckpointError),
-}

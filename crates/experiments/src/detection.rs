@@ -8,7 +8,7 @@
 
 use serde::Serialize;
 
-use super::flight::{FlightRecord, PhaseMark};
+use crate::flight_record::{FlightRecord, PhaseMark};
 
 /// One flight's detections, scored.
 #[derive(Debug, Clone, Default, PartialEq, Serialize)]

@@ -7,9 +7,10 @@ use anyhow::{anyhow, Context};
 use plotters::prelude::*;
 use skyhook_msgs::PayloadState;
 
-use super::flight::{Course, FlightRecord, Method};
-use super::mission::PickupTask;
-use super::report::{errors_over_time, IMAGE_HEIGHT_PX, IMAGE_WIDTH_PX};
+use crate::flight_record::FlightRecord;
+use crate::report::{errors_over_time, IMAGE_HEIGHT_PX, IMAGE_WIDTH_PX};
+use crate::task::PickupTask;
+use crate::trial::{Course, Method};
 
 const FONT: &str = "sans-serif";
 /// Where the label font is looked for (Debian/Ubuntu `fonts-dejavu-core`, Fedora, Arch).

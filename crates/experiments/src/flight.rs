@@ -3,205 +3,20 @@
 //! dynamics variable, the `adapter`. This process joins the bus, keeps what the nodes publish
 //! and stops the flight once the path is flown or the payload leaves the camera's view.
 
-use std::collections::BTreeMap;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::time::{Duration, Instant};
 
 use anyhow::Context;
-use serde::{Deserialize, Serialize};
 use skyhook_bus::{Bus, BusArgs, ClockMode, ClockRole, Delivery, TypedSubscriber};
+use skyhook_launch::{self as launcher, Deployment, LogSink, NodeSpec, Restart};
 use skyhook_msgs::keys::{
     CLOCK, PHASE, POSTERIOR, REFERENCE_SET, SIM_PHASE, SIM_TRUTH, TRANSITION,
 };
-use skyhook_msgs::{DroneId, PayloadState, PhaseEvent, Reference};
-use skyhook_planner::reference::{PathShape, ReferenceFollower};
+use skyhook_msgs::{DroneId, PhaseEvent, Reference};
+use skyhook_planner::reference::ReferenceFollower;
 
-use super::mission::{LegFlown, PickupTask};
-use crate::launcher::{self, Deployment, LogSink, NodeSpec, Restart};
-
-/// The methods of the paper's Table I, and the oracle as the limit.
-#[derive(
-    Debug,
-    Clone,
-    Copy,
-    PartialEq,
-    Eq,
-    Hash,
-    PartialOrd,
-    Ord,
-    Serialize,
-    Deserialize,
-    clap::ValueEnum,
-)]
-#[serde(rename_all = "kebab-case")]
-pub enum Method {
-    Latent,
-    /// The latent model with z held at the prior N(0, I): the same controller without
-    /// adaptation, which the quick check requires latent to beat.
-    LatentPrior,
-    Known,
-    Mbrl,
-    History,
-    Pid,
-    Oracle,
-}
-
-impl Method {
-    pub fn name(self) -> &'static str {
-        match self {
-            Method::Latent => "latent",
-            Method::LatentPrior => "latent-prior",
-            Method::Known => "known",
-            Method::Mbrl => "mbrl",
-            Method::History => "history",
-            Method::Pid => "pid",
-            Method::Oracle => "oracle",
-        }
-    }
-
-    /// The row label the paper uses.
-    pub fn label(self) -> &'static str {
-        match self {
-            Method::Latent => "Ours (unknown variable)",
-            Method::LatentPrior => "Ours, z held at the prior (no adaptation)",
-            Method::Known => "Ours (known variable)",
-            Method::Mbrl => "MBRL",
-            Method::History => "MBRL with history",
-            Method::Pid => "PID controller",
-            Method::Oracle => "Oracle (CEM on the simulator)",
-        }
-    }
-
-    /// The model variant it plans with, if it learns one.
-    pub fn variant(self) -> Option<skyhook_model::Variant> {
-        use skyhook_model::Variant;
-        match self {
-            Method::Latent | Method::LatentPrior => Some(Variant::Latent),
-            Method::Known => Some(Variant::Known),
-            Method::Mbrl => Some(Variant::Mbrl),
-            Method::History => Some(Variant::History),
-            Method::Pid | Method::Oracle => None,
-        }
-    }
-
-    /// Whether the adapter infers its dynamics variable during the flight.
-    pub fn adapts(self) -> bool {
-        matches!(self, Method::Latent | Method::Known)
-    }
-
-    /// The method whose checkpoint this one flies (itself, or latent for latent-prior).
-    pub fn model_owner(self) -> Method {
-        match self {
-            Method::LatentPrior => Method::Latent,
-            m => m,
-        }
-    }
-
-    /// The planner's `--controller` for this method.
-    pub fn controller(self) -> &'static str {
-        self.model_owner().name()
-    }
-}
-
-/// A deliberate break of the adapting methods, to show that a check notices when adaptation
-/// does not work (the quick check's negative controls).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, clap::ValueEnum)]
-#[serde(rename_all = "kebab-case")]
-pub enum Sabotage {
-    /// The adapter infers the posterior as usual, but the planner plans with z held at the
-    /// prior (`skyhook-planner --posterior prior`): inference works, control ignores it.
-    PosteriorAtPrior,
-    /// No adapter at all: the planner waits for a posterior that never comes, then flies on
-    /// the prior, as after an adapter crash at the start.
-    AdapterDead,
-}
-
-/// What the payload is asked to follow.
-#[derive(Debug, Clone)]
-pub enum Course {
-    /// One of the paper's paths, flown once from the moment its first waypoint is reached.
-    Path(PathShape),
-    /// Waypoints one per control step, given to the planner as a waypoint file.
-    Waypoints {
-        name: String,
-        waypoints: Vec<PayloadState>,
-    },
-    /// A target that moves whatever the payload does: `positions[k]` at tick `k`, the last held
-    /// after. This process publishes where it is on `reference/set` every tick, so the planner
-    /// knows only where it is now, not where it will go.
-    MovingTarget {
-        name: String,
-        positions: Vec<PayloadState>,
-    },
-    /// The pick-up task, flown by the planner as a mission ([`super::mission`]).
-    Mission(Box<PickupTask>),
-}
-
-impl Course {
-    pub fn name(&self) -> &str {
-        match self {
-            Course::Path(p) => p.name(),
-            Course::Waypoints { name, .. } | Course::MovingTarget { name, .. } => name,
-            Course::Mission(_) => "pickup",
-        }
-    }
-
-    pub fn waypoints(&self) -> Vec<PayloadState> {
-        match self {
-            Course::Path(p) => p.waypoints(),
-            Course::Waypoints { waypoints, .. } => waypoints.clone(),
-            Course::MovingTarget { positions, .. } => positions.clone(),
-            Course::Mission(task) => task.waypoints(),
-        }
-    }
-
-    /// The paper's path this is, if it is one.
-    pub fn shape(&self) -> Option<PathShape> {
-        match self {
-            Course::Path(p) => Some(*p),
-            _ => None,
-        }
-    }
-}
-
-/// What to fly.
-#[derive(Debug, Clone)]
-pub struct FlightSpec {
-    pub method: Method,
-    pub course: Course,
-    pub cable_length_m: f64,
-    /// Seed of the episode (initial state, drift, noise) and of the nodes' sampling.
-    pub seed: u64,
-    /// Checkpoint, for the learned methods.
-    pub model: Option<PathBuf>,
-    /// CEM settings file for the planners that plan (the paper's when `None`).
-    pub cem: Option<PathBuf>,
-    /// Control ticks allowed for reaching the path's first waypoint.
-    pub lead_in_ticks: u64,
-    /// Scenario file for the sim (the built-in default when `None`).
-    pub scenario: Option<PathBuf>,
-    /// PID gains file for the PID baseline (its built-in gains when `None`).
-    pub pid: Option<PathBuf>,
-    /// Break the adapting methods on purpose (`None`: fly as shipped).
-    pub sabotage: Option<Sabotage>,
-    /// Appended to the adapter's command line (an ablation; empty: as shipped).
-    pub adapter_args: Vec<String>,
-    /// Node logs go here.
-    pub log: PathBuf,
-}
-
-/// The sim's exact view of one control tick (its first frame).
-#[derive(Debug, Clone, Copy, Serialize, Deserialize)]
-pub struct TruthSample {
-    pub drone_position_m: [f64; 3],
-    pub u_px: f64,
-    pub v_px: f64,
-    pub area_px2: f64,
-    pub in_view: bool,
-    /// The tracked body's centre, metres (world frame).
-    #[serde(default)]
-    pub body_position_m: [f64; 3],
-}
+use crate::flight_record::FlightRecord;
+use crate::trial::{Course, FlightSpec, Method, Sabotage};
 
 /// Subscribes to the phase events a flight's record keeps: the deployment's (`phase`) and the
 /// simulator's truth (`sim/phase`).
@@ -217,158 +32,8 @@ pub async fn phase_subscribers(
     Ok((detected, truth))
 }
 
-/// One phase event as a flight record keeps it.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct PhaseMark {
-    pub tick: u64,
-    /// `attached`, `detached` or `flush`.
-    pub phase: String,
-    /// When: the frame it was decided on (a detection), the physics step (the truth).
-    pub sim_time_s: f64,
-    pub confidence: f64,
-    pub evidence: String,
-}
-
-impl PhaseMark {
-    pub fn of(p: &skyhook_msgs::PhaseEvent) -> Self {
-        use skyhook_msgs::Phase;
-        Self {
-            tick: p.tick,
-            phase: match p.phase {
-                Phase::PayloadAttached => "attached",
-                Phase::PayloadDetached => "detached",
-                Phase::Flush => "flush",
-            }
-            .into(),
-            sim_time_s: p.header.stamp.sim_time_ns as f64 * 1e-9,
-            confidence: p.confidence,
-            evidence: p.evidence.clone(),
-        }
-    }
-}
-
-/// Everything kept from a flight.
-#[derive(Debug, Clone, Serialize, Deserialize)]
-pub struct FlightRecord {
-    pub method: Method,
-    pub path: String,
-    pub cable_length_m: f64,
-    pub seed: u64,
-    /// The payload state the planner saw at each tick.
-    pub states: BTreeMap<u64, PayloadState>,
-    pub truth: BTreeMap<u64, TruthSample>,
-    /// (tick of the newest transition behind it, mean, variance) of each posterior published.
-    pub posteriors: Vec<(u64, Vec<f64>, Vec<f64>)>,
-    /// Tick at which the path's first waypoint was reached.
-    pub started_at: Option<u64>,
-    /// First tick with the payload's centre outside the image.
-    pub left_view_at: Option<u64>,
-    /// Whether the whole path was flown.
-    pub finished: bool,
-    pub wall_s: f64,
-    /// The waypoints followed (a path's, or the moving target's positions by tick).
-    pub waypoints: Vec<PayloadState>,
-    /// True for a moving target: waypoint k applies at tick k, whatever the payload does.
-    pub time_indexed_from_zero: bool,
-    /// The goal aimed at each tick, for a course whose reference changes during the flight (a
-    /// mission); empty otherwise, the goals then follow from `waypoints`.
-    #[serde(default)]
-    pub goals: BTreeMap<u64, PayloadState>,
-    /// The phase events the deployment acted on (`phase`: vision's phase detector).
-    #[serde(default)]
-    pub detected_phases: Vec<PhaseMark>,
-    /// What the simulator's physics did (`sim/phase`): the truth the detections are scored
-    /// against.
-    #[serde(default)]
-    pub true_phases: Vec<PhaseMark>,
-    /// A mission's legs as the planner announced them.
-    #[serde(default)]
-    pub legs: Vec<LegFlown>,
-}
-
-impl FlightRecord {
-    /// An empty record of `spec`'s flight.
-    pub fn new(spec: &FlightSpec) -> Self {
-        Self {
-            method: spec.method,
-            path: spec.course.name().into(),
-            cable_length_m: spec.cable_length_m,
-            seed: spec.seed,
-            states: BTreeMap::new(),
-            truth: BTreeMap::new(),
-            posteriors: Vec::new(),
-            started_at: None,
-            left_view_at: None,
-            finished: false,
-            wall_s: 0.0,
-            waypoints: spec.course.waypoints(),
-            time_indexed_from_zero: matches!(spec.course, Course::MovingTarget { .. }),
-            goals: BTreeMap::new(),
-            detected_phases: Vec::new(),
-            true_phases: Vec::new(),
-            legs: Vec::new(),
-        }
-    }
-
-    /// Keeps a phase event: one the deployment detected (`phase`), or the simulator's truth
-    /// (`sim/phase`).
-    pub fn take_phase(&mut self, p: &skyhook_msgs::PhaseEvent, detected: bool) {
-        let mark = PhaseMark::of(p);
-        if detected {
-            self.detected_phases.push(mark);
-        } else {
-            self.true_phases.push(mark);
-        }
-    }
-
-    /// Keeps a transition's two states.
-    /// Whether `t` was taken already: the planner sends a transition again while the adapter's
-    /// answer is late (simulation time), and a flight must not count it twice (transitions
-    /// come in tick order, so only a repeat finds its next state recorded).
-    pub fn is_repeat(&self, t: &skyhook_msgs::Transition) -> bool {
-        self.states.contains_key(&(t.tick + 1))
-    }
-
-    pub fn take_transition(&mut self, t: &skyhook_msgs::Transition) {
-        self.states.insert(t.tick, t.state);
-        self.states.insert(t.tick + 1, t.next_state);
-    }
-
-    /// Keeps the sim's view of a tick (its first frame). Returns false when the flight is
-    /// over by the sim's account: the tracked body has left the image, or the sim has flown
-    /// past `last_tick`, the last tick scored (even if no transition closed it: the planner
-    /// hovers without transitions while vision sees nothing).
-    pub fn take_truth(&mut self, g: &skyhook_msgs::SimGroundTruth, last_tick: u64) -> bool {
-        let projection = g.projection;
-        self.truth.entry(g.tick).or_insert(TruthSample {
-            drone_position_m: g.drone_position_m,
-            u_px: projection.u_px,
-            v_px: projection.v_px,
-            area_px2: projection.area_px2,
-            in_view: projection.in_view,
-            body_position_m: g.payload_position_m,
-        });
-        if !projection.in_view && self.left_view_at.is_none() {
-            self.left_view_at = Some(g.tick);
-        }
-        projection.in_view && g.tick <= last_tick
-    }
-
-    pub fn take_posterior(&mut self, p: &skyhook_msgs::LatentPosterior) {
-        self.posteriors
-            .push((p.tick, p.mean.clone(), p.variance.clone()));
-    }
-}
-
 /// No transition for this long (wall clock) means a node is stuck: the flight is abandoned.
 pub const SILENCE_LIMIT: Duration = Duration::from_secs(60);
-
-fn free_hub_endpoint() -> anyhow::Result<String> {
-    let port = std::net::TcpListener::bind("127.0.0.1:0")?
-        .local_addr()?
-        .port();
-    Ok(format!("tcp/127.0.0.1:{port}"))
-}
 
 fn node(name: &str, program: &str, args: Vec<String>) -> NodeSpec {
     NodeSpec {
@@ -384,7 +49,7 @@ fn node(name: &str, program: &str, args: Vec<String>) -> NodeSpec {
 
 /// The nodes of `spec`'s flight; the sim stops after `ticks` control ticks.
 /// The cargo tracker and phase detector every flight's vision runs, as this binary was built.
-pub const CARGO_CONFIG_TEXT: &str = include_str!("../../../../deploy/vision/cargo-green.toml");
+pub const CARGO_CONFIG_TEXT: &str = include_str!("../../../deploy/vision/cargo-green.toml");
 
 fn deployment(
     spec: &FlightSpec,
@@ -537,7 +202,7 @@ pub struct FlightSession {
 impl FlightSession {
     /// Opens a hub on a free loopback port and joins it as drone `drone`.
     pub async fn join(drone: &str) -> anyhow::Result<Self> {
-        let hub = free_hub_endpoint()?;
+        let hub = launcher::free_loopback_endpoint()?;
         let drone_id = DroneId::new(drone).context("drone id")?;
         let hub_session = launcher::open_hub(&hub, Path::new("")).await?;
         let bus = Bus::open(
@@ -592,11 +257,14 @@ impl FlightSession {
     }
 }
 
-/// Flies `spec` on drone id `drone` (unique among flights running at once).
+/// Flies `spec`'s path, waypoints or moving target on drone id `drone` (unique among flights
+/// running at once). A mission is [`crate::mission::fly`]'s; [`crate::fly_trial`] picks.
 pub async fn fly(spec: &FlightSpec, drone: &str) -> anyhow::Result<FlightRecord> {
-    if let Course::Mission(task) = &spec.course {
-        return super::mission::fly(spec, task, drone).await;
-    }
+    anyhow::ensure!(
+        !matches!(spec.course, Course::Mission(_)),
+        "{} is a mission: it is flown by mission::fly",
+        spec.course.name()
+    );
     let started = Instant::now();
     let waypoint_file = spec.log.with_extension("waypoints.toml");
     let mut session = FlightSession::join(drone).await?;

@@ -19,8 +19,8 @@ use skyhook_msgs::{
     PayloadState, Phase, PhaseEvent, PixelEncoding, Reference, SimGroundTruth, Stamp,
 };
 
-use super::flight::{FlightRecord, PhaseMark};
-use super::report::{IMAGE_HEIGHT_PX, IMAGE_WIDTH_PX};
+use crate::flight_record::{FlightRecord, PhaseMark};
+use crate::report::{IMAGE_HEIGHT_PX, IMAGE_WIDTH_PX};
 
 const TICK_NS: u64 = 250_000_000;
 

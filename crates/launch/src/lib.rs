@@ -312,6 +312,16 @@ fn signal(pid: u32, sig: nix::sys::signal::Signal, name: &str) {
     }
 }
 
+/// A hub endpoint on a loopback TCP port free at the time of asking, for a deployment of its
+/// own (an experiment's flight, a benchmark) beside any other on this machine.
+pub fn free_loopback_endpoint() -> anyhow::Result<String> {
+    let port = std::net::TcpListener::bind("127.0.0.1:0")
+        .and_then(|listener| listener.local_addr())
+        .context("no free loopback port for a hub")?
+        .port();
+    Ok(format!("tcp/127.0.0.1:{port}"))
+}
+
 /// Opens a deployment's hub: a Zenoh router listening on `endpoint`.
 pub async fn open_hub(endpoint: &str, config_path: &Path) -> anyhow::Result<zenoh::Session> {
     let mut config = if config_path.as_os_str().is_empty() {

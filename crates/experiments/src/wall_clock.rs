@@ -17,8 +17,8 @@ use skyhook_msgs::keys::{CMD_VEL, POSTERIOR, SIM_TRUTH, TRANSITION};
 use skyhook_msgs::{DroneId, PayloadState};
 use skyhook_planner::reference::{tracking_errors, PathShape};
 
-use crate::bench::nearest_rank_percentile as percentile;
-use crate::launcher::{self, Deployment, LogSink, Restart};
+use crate::report::nearest_rank_percentile as percentile;
+use skyhook_launch::{self as launcher, Deployment, LogSink, Restart};
 
 #[derive(clap::Args, Debug, Clone)]
 pub struct WallClockArgs {
@@ -181,11 +181,11 @@ async fn fly(args: &WallClockArgs, clock: ClockMode, log: &Path) -> anyhow::Resu
     bus.close().await;
 
     let errors = tracking_errors(PathShape::Circle.waypoints(), true, &states, |a, b| {
-        super::report::pixel_distance(a, b)
+        crate::report::pixel_distance(a, b)
     });
     let left_prior_after_s = posterior
         .iter()
-        .find(|(_, m, s, _)| *s < super::report::MAX_ADAPTED_POSTERIOR_STD && m.abs() > 2.0 * s)
+        .find(|(_, m, s, _)| *s < crate::report::MAX_ADAPTED_POSTERIOR_STD && m.abs() > 2.0 * s)
         .map(|(tick, ..)| *tick as f64 * period_s);
     let mut every_30_s = Vec::new();
     let mut next_s = 30.0;

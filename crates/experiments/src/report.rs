@@ -19,7 +19,8 @@ use serde::Serialize;
 use skyhook_planner::mpc::TrackingCost;
 use skyhook_planner::reference::{weighted_l1, PathShape, ReferenceFollower};
 
-use super::flight::{FlightRecord, Method};
+use crate::flight_record::FlightRecord;
+use crate::trial::Method;
 
 pub const IMAGE_WIDTH_PX: f64 = 640.0;
 pub const IMAGE_HEIGHT_PX: f64 = 480.0;
@@ -82,6 +83,15 @@ impl Outcome {
     pub fn succeeded(&self) -> bool {
         self.ending == Ending::Flown
     }
+}
+
+/// The nearest-rank `p`-th percentile of sorted samples; `None` when there are none.
+pub fn nearest_rank_percentile<T: Copy + PartialOrd>(sorted: &[T], p: f64) -> Option<T> {
+    if sorted.is_empty() {
+        return None;
+    }
+    let rank = (p / 100.0 * (sorted.len() - 1) as f64).round() as usize;
+    Some(sorted[rank.min(sorted.len() - 1)])
 }
 
 pub fn pixel_distance(a: &skyhook_msgs::PayloadState, b: &skyhook_msgs::PayloadState) -> f64 {

@@ -12,7 +12,7 @@ use skyhook_model::{Recording, RecordingWriter, TaskLabel};
 use skyhook_msgs::keys::{CLOCK, TRANSITION};
 use skyhook_msgs::DroneId;
 
-use crate::launcher::{self, Deployment, LogSink, NodeSpec, Restart};
+use skyhook_launch::{self as launcher, Deployment, LogSink, NodeSpec, Restart};
 
 #[derive(clap::Args, Debug)]
 pub struct CollectArgs {

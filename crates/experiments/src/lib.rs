@@ -6,13 +6,20 @@
 //! drawn ([`figures`]). Everything lands in the output directory: the data, the checkpoints,
 //! each flight's record (JSON) and node logs, `table.md`, `table.json` and the PNGs.
 
+// Layered one way, each module importing only those listed before it: the task and the trial
+// are data, a flight's record holds what was flown, scoring and detection read records, flight
+// and mission fly trials, and this module runs the tables.
+pub mod collect;
 pub mod detection;
 pub mod figures;
 pub mod flight;
 pub mod flight_export;
+pub mod flight_record;
 pub mod mission;
 pub mod report;
+pub mod task;
 pub mod training;
+pub mod trial;
 pub mod wall_clock;
 
 use std::collections::BTreeMap;
@@ -23,9 +30,19 @@ use anyhow::Context;
 use indicatif::{ProgressBar, ProgressStyle};
 use skyhook_planner::reference::PathShape;
 
-use flight::{Course, FlightRecord, FlightSpec, Method, Sabotage};
+use flight_record::FlightRecord;
 use report::{Cell, Column, PaperCell, Table};
 use training::{DataPlan, Lab, ModelJob, TrainingData};
+use trial::{Course, FlightSpec, Method, Sabotage};
+
+/// Flies one trial on drone id `drone` (unique among flights running at once): a mission
+/// through [`mission::fly`], any other course through [`flight::fly`].
+pub async fn fly_trial(spec: &FlightSpec, drone: &str) -> anyhow::Result<FlightRecord> {
+    match &spec.course {
+        Course::Mission(task) => mission::fly(spec, task, drone).await,
+        _ => flight::fly(spec, drone).await,
+    }
+}
 
 #[derive(clap::Subcommand, Debug)]
 pub enum ExperimentCommand {
@@ -471,7 +488,7 @@ pub async fn run(command: ExperimentCommand) -> anyhow::Result<()> {
         ExperimentCommand::Magnetic(args) => run_magnetic(&args).await,
         ExperimentCommand::WallClock(args) => wall_clock::run(args).await,
         ExperimentCommand::PickupMission { out } => {
-            let text = mission::committed_task()?.mission_toml();
+            let text = task::committed_task()?.mission_toml();
             std::fs::write(&out, text).with_context(|| format!("writing {}", out.display()))?;
             println!("wrote {}", out.display());
             Ok(())
@@ -485,7 +502,7 @@ pub async fn run(command: ExperimentCommand) -> anyhow::Result<()> {
     }
 }
 
-use mission::PICKUP_CABLE_M;
+use task::PICKUP_CABLE_M;
 
 /// The detection table of a pick-up run: per method, each phase's events, latency p50 and
 /// p95, misses, and the false detections.
@@ -546,11 +563,12 @@ fn detection_markdown(methods: &[(Method, &[mission::TaskScore])]) -> String {
 }
 
 async fn run_magnetic(args: &RunArgs) -> anyhow::Result<()> {
-    use mission::{PickupTask, TaskOutcome, TaskScore};
+    use mission::{TaskOutcome, TaskScore};
+    use task::PickupTask;
     let started = Instant::now();
     let quick = args.quick;
-    let scenario_text = mission::PICKUP_SCENARIO_TEXT;
-    let task = mission::committed_task()?;
+    let scenario_text = task::PICKUP_SCENARIO_TEXT;
+    let task = task::committed_task()?;
     let mut plan = Plan {
         name: args.run_name("magnetic"),
         title: "The pick-up task (simulation)".into(),
@@ -1167,7 +1185,7 @@ async fn fly_all(specs: &[FlightSpec], jobs: usize) -> anyhow::Result<Vec<Flight
         tasks.spawn(async move {
             let _permit = semaphore.acquire_owned().await.expect("never closed");
             let drone = format!("exp-{}-{i}", std::process::id());
-            (i, flight::fly(&spec, &drone).await)
+            (i, fly_trial(&spec, &drone).await)
         });
     }
     let mut records: Vec<Option<FlightRecord>> = vec![None; specs.len()];

@@ -16,7 +16,7 @@ use skyhook_model::{Dataset, DynamicsModel, ModelConfig, Recording, TrainConfig,
 use skyhook_physics::scenario::Scenario;
 
 use crate::collect::CollectFlight;
-use crate::launcher::LogSink;
+use skyhook_launch::LogSink;
 
 /// What the models learn from.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, clap::ValueEnum)]
