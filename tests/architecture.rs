@@ -276,3 +276,71 @@ fn a_circle_is_found_and_named() {
     );
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+/// The longest a function in a node crate may be: a node's loop reads as its steps, each a
+/// function of its own (issue 24). Lines from `fn` to the closing brace, tests left out.
+const NODE_FUNCTION_MAX_LINES: usize = 80;
+
+fn rust_files(dir: &std::path::Path, out: &mut Vec<PathBuf>) {
+    for entry in std::fs::read_dir(dir).unwrap() {
+        let path = entry.unwrap().path();
+        if path.is_dir() {
+            rust_files(&path, out);
+        } else if path.extension().is_some_and(|e| e == "rs") {
+            out.push(path);
+        }
+    }
+}
+
+#[test]
+fn no_function_in_a_node_crate_is_longer_than_the_limit() {
+    let floors: BTreeMap<&str, u8> = FLOORS.iter().copied().collect();
+    let mut files = Vec::new();
+    for (krate, _, root) in workspace_targets() {
+        if floors.get(krate.as_str()) == Some(&NODES) {
+            rust_files(root.parent().unwrap(), &mut files);
+        }
+    }
+    files.sort();
+    files.dedup();
+    let long: Vec<String> = files
+        .iter()
+        .flat_map(|f| {
+            modules::functions_longer_than(f, NODE_FUNCTION_MAX_LINES)
+                .into_iter()
+                .map(move |(name, line, n)| format!("{}:{line} {name}: {n} lines", f.display()))
+        })
+        .collect();
+    assert!(
+        long.is_empty(),
+        "functions over {NODE_FUNCTION_MAX_LINES} lines in the node crates (split them into \
+         the steps they take):\n{}",
+        long.join("\n")
+    );
+    assert!(files.len() > 30, "only {} files read", files.len());
+}
+
+#[test]
+fn a_long_function_is_measured_from_fn_to_its_closing_brace() {
+    let dir = std::env::temp_dir().join(format!("skyhook-long-fn-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let file = dir.join("node.rs");
+    let body: String = (0..79)
+        .map(|i| format!("    let _x{i} = \"{{\";\n"))
+        .collect();
+    std::fs::write(
+        &file,
+        format!(
+            "fn short() {{}}\ntrait T {{ fn declared(&self); }}\n\
+             fn long() {{\n{body}}}\n#[cfg(test)]\nfn in_tests() {{\n{body}{body}}}\n"
+        ),
+    )
+    .unwrap();
+    // 79 lines of body and the two of `fn` and `}`: 81 lines, braces in strings ignored.
+    assert_eq!(
+        modules::functions_longer_than(&file, 80),
+        vec![("long".to_string(), 3, 81)]
+    );
+    assert!(modules::functions_longer_than(&file, 81).is_empty());
+    std::fs::remove_dir_all(&dir).unwrap();
+}

@@ -35,8 +35,9 @@ enum Token {
     Other,
 }
 
-/// The file's code: cut at its tests, without comments, string or character literals.
-fn code_of(text: &str) -> String {
+/// The file's code: cut at its tests, without comments, string or character literals (their
+/// line breaks kept, so lines are where they were).
+pub fn code_of(text: &str) -> String {
     let mut kept = String::new();
     for line in text.lines() {
         if line.starts_with("#[cfg(test)]") {
@@ -58,6 +59,9 @@ fn code_of(text: &str) -> String {
             '/' if chars.get(i + 1) == Some(&'*') => {
                 i += 2;
                 while i + 1 < chars.len() && !(chars[i] == '*' && chars[i + 1] == '/') {
+                    if chars[i] == '\n' {
+                        out.push('\n');
+                    }
                     i += 1;
                 }
                 i += 2;
@@ -75,6 +79,9 @@ fn code_of(text: &str) -> String {
                     while i < chars.len()
                         && !chars[i..].starts_with(&end.chars().collect::<Vec<_>>())
                     {
+                        if chars[i] == '\n' {
+                            out.push('\n');
+                        }
                         i += 1;
                     }
                     i += end.len();
@@ -87,6 +94,10 @@ fn code_of(text: &str) -> String {
             '"' => {
                 i += 1;
                 while i < chars.len() && chars[i] != '"' {
+                    // A line break, or an escaped one (a string continued on the next line).
+                    if chars[i] == '\n' || (chars[i] == '\\' && chars.get(i + 1) == Some(&'\n')) {
+                        out.push('\n');
+                    }
                     i += if chars[i] == '\\' { 2 } else { 1 };
                 }
                 i += 1;
@@ -425,6 +436,54 @@ impl ModuleGraph {
         }
         circles
     }
+}
+
+/// The functions of `file` (outside its tests) longer than `limit` lines, from the line of
+/// `fn` to the closing brace: (name, first line, lines).
+pub fn functions_longer_than(file: &Path, limit: usize) -> Vec<(String, usize, usize)> {
+    let text = std::fs::read_to_string(file).unwrap_or_else(|e| panic!("{}: {e}", file.display()));
+    let code = code_of(&text);
+    let lines: Vec<&str> = code.lines().collect();
+    let mut long = Vec::new();
+    for (i, line) in lines.iter().enumerate() {
+        let words: Vec<&str> = line
+            .split(|c: char| !(c.is_alphanumeric() || c == '_'))
+            .filter(|w| !w.is_empty())
+            .collect();
+        let Some(name) = words
+            .iter()
+            .position(|w| *w == "fn")
+            .and_then(|at| words.get(at + 1))
+        else {
+            continue;
+        };
+        let (mut depth, mut opened, mut end) = (0i32, false, None);
+        'body: for (j, l) in lines[i..].iter().enumerate() {
+            for c in l.chars() {
+                match c {
+                    '{' => {
+                        depth += 1;
+                        opened = true;
+                    }
+                    '}' => {
+                        depth -= 1;
+                        if opened && depth == 0 {
+                            end = Some(i + j);
+                            break 'body;
+                        }
+                    }
+                    ';' if !opened => break 'body, // a declaration without a body
+                    _ => {}
+                }
+            }
+        }
+        if let Some(end) = end {
+            if end - i + 1 > limit {
+                long.push((name.to_string(), i + 1, end - i + 1));
+            }
+        }
+    }
+    long
 }
 
 /// A module's name as a person writes it (`crate` for the root).

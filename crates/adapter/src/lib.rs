@@ -22,7 +22,7 @@ use std::collections::VecDeque;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use skyhook_bus::{Bus, ClockMode, Delivery, Publisher};
+use skyhook_bus::{Bus, ClockMode, Delivery, Publisher, TypedSubscriber};
 use skyhook_model::inference::{Budget, InferenceOptions, TestTransition};
 use skyhook_model::{DynamicsModel, Posterior};
 use skyhook_msgs::keys::{PHASE, POSTERIOR, TRANSITION};
@@ -335,99 +335,128 @@ pub async fn run(
     options: AdapterOptions,
     shutdown: impl std::future::Future<Output = ()>,
 ) -> anyhow::Result<()> {
-    let mut transitions = bus
-        .subscriber(TRANSITION, Delivery::Fifo { capacity: 4096 })
-        .await?;
-    let mut phases = bus.subscriber(PHASE, Delivery::FIFO).await?;
-    let publisher = bus.publisher(POSTERIOR).await?;
+    let mut inputs = Inputs {
+        transitions: bus
+            .subscriber(TRANSITION, Delivery::Fifo { capacity: 4096 })
+            .await?,
+        phases: bus.subscriber(PHASE, Delivery::FIFO).await?,
+        publisher: bus.publisher(POSTERIOR).await?,
+    };
     let mode = bus.clock().mode();
-    let mut adapter = Adapter::new(model, options.clone())?;
+    let adapter = Adapter::new(model, options.clone())?;
     if adapter.model.is_none() {
         tracing::warn!("no model given (--model): publishing the prior N(0, I)");
     }
-    publisher.publish(adapter.message()).await?;
+    inputs.publisher.publish(adapter.message()).await?;
     tokio::pin!(shutdown);
     let result = match mode {
-        ClockMode::Sim => {
-            // Phase events are applied in tick order with the transitions, whichever arrives
-            // first: one that happened during tick t's physics flushes after transition t-1
-            // and before transition t. A flush publishes nothing here: the planner waits for
-            // the posterior of each transition, and an extra one would race it.
-            let mut pending: std::collections::VecDeque<PhaseEvent> = Default::default();
-            // The last transition again is the planner asking (its posterior was lost, or the
-            // transition seemed to be): answer with the posterior as it stands, without
-            // another round or a second copy of the data.
-            let mut last_taken: Option<u64> = None;
-            loop {
-                tokio::select! {
-                    biased;
-                    _ = &mut shutdown => break Ok(()),
-                    p = phases.recv() => {
-                        let Some(p) = p else { break Ok(()) };
-                        pending.push_back(p.message);
-                        let through = adapter.newest_tick.saturating_add(1);
-                        flush_due(&mut adapter, &mut pending, through);
-                    }
-                    t = transitions.recv() => {
-                        let Some(t) = t else { break Ok(()) };
-                        let tick = t.message.tick;
-                        if last_taken == Some(tick) {
-                            tracing::debug!(tick, "a transition seen before: publishing the posterior again");
-                            publish(&publisher, &adapter).await?;
-                            continue;
-                        }
-                        last_taken = Some(tick);
-                        flush_due(&mut adapter, &mut pending, tick);
-                        adapter.push(t.message);
-                        let seed = options.inference.seed ^ tick.wrapping_mul(0x9e37_79b9_7f4a_7c15);
-                        // Inference is CPU-bound: off the async threads.
-                        let steps = options.steps_per_transition;
-                        let (a, round) = tokio::task::spawn_blocking(move || {
-                            let round = adapter.round(Budget::Steps(steps), seed);
-                            (adapter, round)
-                        })
-                        .await?;
-                        adapter = a;
-                        report(&adapter, &round?);
-                        publish(&publisher, &adapter).await?;
-                        flush_due(&mut adapter, &mut pending, tick.saturating_add(1));
-                    }
-                }
-            }
-        }
-        ClockMode::Wall => loop {
-            let round_started = Instant::now();
-            while let Some(p) = phases.try_recv() {
-                adapter.flush(&p.message);
-            }
-            while let Some(t) = transitions.try_recv() {
-                adapter.push(t.message);
-            }
-            let deadline = round_started + options.publish_period;
-            let seed = options.inference.seed ^ adapter.steps_since_reset;
-            let work = tokio::task::spawn_blocking(move || {
-                let round = adapter.round(Budget::Until(deadline), seed);
-                (adapter, round)
-            });
-            let (a, round) = tokio::select! {
-                r = work => r?,
-                _ = &mut shutdown => break Ok(()),
-            };
-            adapter = a;
-            let round = round?;
-            report(&adapter, &round);
-            if round == Round::Idle {
-                // Nothing to infer: wait out the period, or for data.
-                tokio::select! {
-                    _ = tokio::time::sleep_until(deadline.into()) => {}
-                    _ = &mut shutdown => break Ok(()),
-                }
-            }
-            publish(&publisher, &adapter).await?;
-        },
+        ClockMode::Sim => run_lockstep(adapter, &mut inputs, &options, shutdown).await,
+        ClockMode::Wall => run_wall_clock(adapter, &mut inputs, &options, shutdown).await,
     };
     bus.close().await;
     result
+}
+
+/// What the adapter hears and says.
+struct Inputs {
+    transitions: TypedSubscriber<Transition>,
+    phases: TypedSubscriber<PhaseEvent>,
+    publisher: Publisher<LatentPosterior>,
+}
+
+/// Simulation time: a round of `steps_per_transition` gradient steps per transition, and its
+/// posterior published before the next transition is taken.
+async fn run_lockstep(
+    mut adapter: Adapter,
+    inputs: &mut Inputs,
+    options: &AdapterOptions,
+    mut shutdown: std::pin::Pin<&mut impl std::future::Future<Output = ()>>,
+) -> anyhow::Result<()> {
+    // Phase events are applied in tick order with the transitions, whichever arrives first:
+    // one that happened during tick t's physics flushes after transition t-1 and before
+    // transition t. A flush publishes nothing here: the planner waits for the posterior of
+    // each transition, and an extra one would race it.
+    let mut pending: std::collections::VecDeque<PhaseEvent> = Default::default();
+    // The last transition again is the planner asking (its posterior was lost, or the
+    // transition seemed to be): answer with the posterior as it stands, without another round
+    // or a second copy of the data.
+    let mut last_taken: Option<u64> = None;
+    loop {
+        tokio::select! {
+            biased;
+            _ = &mut shutdown => return Ok(()),
+            p = inputs.phases.recv() => {
+                let Some(p) = p else { return Ok(()) };
+                pending.push_back(p.message);
+                let through = adapter.newest_tick.saturating_add(1);
+                flush_due(&mut adapter, &mut pending, through);
+            }
+            t = inputs.transitions.recv() => {
+                let Some(t) = t else { return Ok(()) };
+                let tick = t.message.tick;
+                if last_taken == Some(tick) {
+                    tracing::debug!(tick, "a transition seen before: publishing the posterior again");
+                    publish(&inputs.publisher, &adapter).await?;
+                    continue;
+                }
+                last_taken = Some(tick);
+                flush_due(&mut adapter, &mut pending, tick);
+                adapter.push(t.message);
+                let seed = options.inference.seed ^ tick.wrapping_mul(0x9e37_79b9_7f4a_7c15);
+                // Inference is CPU-bound: off the async threads.
+                let steps = options.steps_per_transition;
+                let (a, round) = tokio::task::spawn_blocking(move || {
+                    let round = adapter.round(Budget::Steps(steps), seed);
+                    (adapter, round)
+                })
+                .await?;
+                adapter = a;
+                report(&adapter, &round?);
+                publish(&inputs.publisher, &adapter).await?;
+                flush_due(&mut adapter, &mut pending, tick.saturating_add(1));
+            }
+        }
+    }
+}
+
+/// Wall clock: as many gradient steps as fit in each publish period, on the data that came
+/// meanwhile, and a posterior published after each round.
+async fn run_wall_clock(
+    mut adapter: Adapter,
+    inputs: &mut Inputs,
+    options: &AdapterOptions,
+    mut shutdown: std::pin::Pin<&mut impl std::future::Future<Output = ()>>,
+) -> anyhow::Result<()> {
+    loop {
+        let round_started = Instant::now();
+        while let Some(p) = inputs.phases.try_recv() {
+            adapter.flush(&p.message);
+        }
+        while let Some(t) = inputs.transitions.try_recv() {
+            adapter.push(t.message);
+        }
+        let deadline = round_started + options.publish_period;
+        let seed = options.inference.seed ^ adapter.steps_since_reset;
+        let work = tokio::task::spawn_blocking(move || {
+            let round = adapter.round(Budget::Until(deadline), seed);
+            (adapter, round)
+        });
+        let (a, round) = tokio::select! {
+            r = work => r?,
+            _ = &mut shutdown => return Ok(()),
+        };
+        adapter = a;
+        let round = round?;
+        report(&adapter, &round);
+        if round == Round::Idle {
+            // Nothing to infer: wait out the period, or for data.
+            tokio::select! {
+                _ = tokio::time::sleep_until(deadline.into()) => {}
+                _ = &mut shutdown => return Ok(()),
+            }
+        }
+        publish(&inputs.publisher, &adapter).await?;
+    }
 }
 
 async fn publish(publisher: &Publisher<LatentPosterior>, adapter: &Adapter) -> anyhow::Result<()> {

@@ -10,12 +10,15 @@
 //! - [`pid`]: the PID baseline controller; [`pid_tuning`]: its gains, tuned on a held-out path.
 //! - [`mission`]: tasks in legs (fly to the payload until attached, carry it to the goal and
 //!   release it, fly back), flown by the planner on its control ticks.
+//! - [`controller`]: the controllers a tick runs, behind one trait (model CEM, oracle, PID,
+//!   the data-collection pilot), one file each.
 //! - [`node`]: the bus loop in wall-clock and simulation time, with the hover safety rules.
 //! - [`tick_timing`]: a wall-clock tick's plan time and frame-to-command latency, logged.
 //! - [`step_noise`]: the authors' step noise on idle axes, for collecting training data.
 //! - [`random_pilot`]: step noise on every axis, kept in view: the data-collection pilot.
 //! - [`simulated`]: that pilot flying the simulator in process, for quick training data.
 
+pub mod controller;
 pub mod mission;
 pub mod mpc;
 pub mod node;

@@ -9,11 +9,10 @@ use clap::Parser;
 use skyhook_bus::{init_tracing, shutdown_signal, Bus, BusArgs, ClockRole};
 use skyhook_model::{DynamicsModel, Posterior, Variant};
 use skyhook_physics::scenario::Scenario;
+use skyhook_planner::controller::{Controller, LatentSource, ModelControl};
 use skyhook_planner::mission::Mission;
 use skyhook_planner::mpc::CemConfig;
-use skyhook_planner::node::{
-    Controller, Failsafe, FailsafeAction, LatentSource, ModelControl, PlannerOptions, ReferenceSpec,
-};
+use skyhook_planner::node::{Failsafe, FailsafeAction, PlannerOptions, ReferenceSpec};
 use skyhook_planner::pid::PidConfig;
 use skyhook_planner::random_pilot::PilotBounds;
 use skyhook_planner::reference::{PathShape, WaypointFile};
@@ -173,20 +172,9 @@ fn model_controller(args: &Args, variant: Variant) -> anyhow::Result<Controller>
     }))
 }
 
-#[tokio::main]
-async fn main() -> anyhow::Result<()> {
-    init_tracing();
-    let args = Args::parse();
-    anyhow::ensure!(
-        args.rate_hz.is_finite() && (0.5..=100.0).contains(&args.rate_hz),
-        "--rate-hz must be within 0.5..=100"
-    );
-    anyhow::ensure!(
-        (1..=skyhook_msgs::MAX_COMMAND_TTL_MS).contains(&args.ttl_ms),
-        "--ttl-ms must be within 1..={}",
-        skyhook_msgs::MAX_COMMAND_TTL_MS
-    );
-    let controller = match args.controller {
+/// The controller `--controller` names, with its files read and checked.
+fn controller(args: &Args) -> anyhow::Result<Controller> {
+    Ok(match args.controller {
         ControllerKind::Pid => Controller::Pid(match &args.pid {
             Some(path) => {
                 let gains: PidConfig = read_toml(path, "PID gains")?;
@@ -218,14 +206,45 @@ async fn main() -> anyhow::Result<()> {
                 args.oracle_seed,
                 args.oracle_cable_length_m,
             )?),
-            cem: read_cem(&args)?,
+            cem: read_cem(args)?,
             seed: args.seed,
         },
-        ControllerKind::Latent => model_controller(&args, Variant::Latent)?,
-        ControllerKind::Known => model_controller(&args, Variant::Known)?,
-        ControllerKind::Mbrl => model_controller(&args, Variant::Mbrl)?,
-        ControllerKind::History => model_controller(&args, Variant::History)?,
-    };
+        ControllerKind::Latent => model_controller(args, Variant::Latent)?,
+        ControllerKind::Known => model_controller(args, Variant::Known)?,
+        ControllerKind::Mbrl => model_controller(args, Variant::Mbrl)?,
+        ControllerKind::History => model_controller(args, Variant::History)?,
+    })
+}
+
+/// The failsafe `--failsafe` and `--failsafe-after-s` ask for (none for 0 s).
+fn failsafe(args: &Args) -> anyhow::Result<Option<Failsafe>> {
+    if args.failsafe_after_s == 0.0 {
+        return Ok(None);
+    }
+    anyhow::ensure!(
+        args.failsafe_after_s.is_finite() && args.failsafe_after_s > 0.0,
+        "--failsafe-after-s must be a positive number of seconds, or 0 for none"
+    );
+    Ok(Some(Failsafe {
+        after: Duration::from_secs_f64(args.failsafe_after_s),
+        action: args.failsafe,
+    }))
+}
+
+#[tokio::main]
+async fn main() -> anyhow::Result<()> {
+    init_tracing();
+    let args = Args::parse();
+    anyhow::ensure!(
+        args.rate_hz.is_finite() && (0.5..=100.0).contains(&args.rate_hz),
+        "--rate-hz must be within 0.5..=100"
+    );
+    anyhow::ensure!(
+        (1..=skyhook_msgs::MAX_COMMAND_TTL_MS).contains(&args.ttl_ms),
+        "--ttl-ms must be within 1..={}",
+        skyhook_msgs::MAX_COMMAND_TTL_MS
+    );
+    let controller = controller(&args)?;
     let reference = match &args.waypoints {
         Some(path) => {
             let file = WaypointFile::load(path)?;
@@ -250,18 +269,7 @@ async fn main() -> anyhow::Result<()> {
         command_ttl_ms: args.ttl_ms,
         stale_after: Duration::from_millis(args.stale_after_ms),
         silence_after: Duration::from_millis(args.silence_after_ms),
-        failsafe: if args.failsafe_after_s == 0.0 {
-            None
-        } else {
-            anyhow::ensure!(
-                args.failsafe_after_s.is_finite() && args.failsafe_after_s > 0.0,
-                "--failsafe-after-s must be a positive number of seconds, or 0 for none"
-            );
-            Some(Failsafe {
-                after: Duration::from_secs_f64(args.failsafe_after_s),
-                action: args.failsafe,
-            })
-        },
+        failsafe: failsafe(&args)?,
         ..PlannerOptions::default()
     };
     let bus = Bus::open(&args.bus, "planner", ClockRole::Follower)

@@ -276,69 +276,18 @@ impl CemPlanner {
         posterior: &Posterior,
         rng: &mut impl Rng,
     ) -> Result<Plan, ModelError> {
+        self.check_inputs(goals, posterior)?;
+        self.draw_particles(posterior, rng);
+        self.fill_start_row(state, history);
         let c = &self.config;
         let (h, n) = (c.horizon, c.samples);
-        if goals.len() != h {
-            return Err(ModelError::Shape(format!(
-                "{} goals for a horizon of {h}",
-                goals.len()
-            )));
-        }
         let model = &*self.model;
         let members = model.config.members;
         let per_member = c.particles / members;
         let rows = n * per_member;
-        let dz = model.dynamics_variable_dim();
-        if dz > 0 && posterior.dim() != dz {
-            return Err(ModelError::Shape(format!(
-                "a posterior of dimension {} for a model whose z has {dz}",
-                posterior.dim()
-            )));
-        }
-        let cd = model.conditioning_dim();
 
-        // Draws shared by every candidate: z per particle, state noise per particle and step.
-        let particle_z = &mut self.particle_z;
-        particle_z.clear();
-        particle_z.extend((0..members * per_member * dz).map(|i| {
-            let j = i % dz;
-            let e: f64 = rng.sample(StandardNormal);
-            (posterior.mean[j] + posterior.std[j] * e) as f32
-        }));
-        let z = &mut self.z;
-        z.clear();
-        for m in 0..members {
-            for _ in 0..n {
-                let at = m * per_member * dz;
-                z.extend_from_slice(&particle_z[at..at + per_member * dz]);
-            }
-        }
-        let noise = &mut self.noise;
-        noise.clear();
-        noise.extend((0..members * per_member * h * STATE).map(|_| {
-            if c.sample_next_state {
-                rng.sample(StandardNormal)
-            } else {
-                0.0
-            }
-        }));
-
-        // The starting history, padded as in training (oldest state, zero action).
-        let start_row = &mut self.start_row;
-        start_row.clear();
-        model.layout().observed_row(
-            state.to_array(),
-            [0.0; ACTION],
-            &history
-                .iter()
-                .map(|s| (s.state.to_array(), s.action.to_array()))
-                .collect::<Vec<_>>(),
-            None,
-            start_row,
-        );
-        start_row.truncate(cd);
-
-        let (rollout, z, noise, start_row) = (&mut self.rollout, &*z, &*noise, &*start_row);
+        let (rollout, z, noise, start_row) =
+            (&mut self.rollout, &*self.z, &*self.noise, &*self.start_row);
         let score = |candidates: &[[f64; 3]], cost: &mut [f64]| -> Result<(), ModelError> {
             // Every (member, candidate, particle) row starts at the current state.
             rollout.begin(model, start_row, rows, z, h)?;
@@ -374,6 +323,81 @@ impl CemPlanner {
         let mut plan = optimise(c, &mut self.warm_start, rng, score)?;
         plan.predicted = self.mean_path(&plan.sequence, posterior)?;
         Ok(plan)
+    }
+
+    /// A horizon's worth of goals, and a posterior of the model's z dimension.
+    fn check_inputs(
+        &self,
+        goals: &[PayloadState],
+        posterior: &Posterior,
+    ) -> Result<(), ModelError> {
+        let h = self.config.horizon;
+        if goals.len() != h {
+            return Err(ModelError::Shape(format!(
+                "{} goals for a horizon of {h}",
+                goals.len()
+            )));
+        }
+        let dz = self.model.dynamics_variable_dim();
+        if dz > 0 && posterior.dim() != dz {
+            return Err(ModelError::Shape(format!(
+                "a posterior of dimension {} for a model whose z has {dz}",
+                posterior.dim()
+            )));
+        }
+        Ok(())
+    }
+
+    /// The draws shared by every candidate: z per particle (repeated for each candidate), then
+    /// state noise per particle and step, in that order from `rng`.
+    fn draw_particles(&mut self, posterior: &Posterior, rng: &mut impl Rng) {
+        let c = &self.config;
+        let (h, n) = (c.horizon, c.samples);
+        let members = self.model.config.members;
+        let per_member = c.particles / members;
+        let dz = self.model.dynamics_variable_dim();
+        let particle_z = &mut self.particle_z;
+        particle_z.clear();
+        particle_z.extend((0..members * per_member * dz).map(|i| {
+            let j = i % dz;
+            let e: f64 = rng.sample(StandardNormal);
+            (posterior.mean[j] + posterior.std[j] * e) as f32
+        }));
+        let z = &mut self.z;
+        z.clear();
+        for m in 0..members {
+            for _ in 0..n {
+                let at = m * per_member * dz;
+                z.extend_from_slice(&particle_z[at..at + per_member * dz]);
+            }
+        }
+        let noise = &mut self.noise;
+        noise.clear();
+        noise.extend((0..members * per_member * h * STATE).map(|_| {
+            if c.sample_next_state {
+                rng.sample(StandardNormal)
+            } else {
+                0.0
+            }
+        }));
+    }
+
+    /// The starting history, padded as in training (oldest state, zero action).
+    fn fill_start_row(&mut self, state: &PayloadState, history: &[HistoryStep]) {
+        let model = &*self.model;
+        let start_row = &mut self.start_row;
+        start_row.clear();
+        model.layout().observed_row(
+            state.to_array(),
+            [0.0; ACTION],
+            &history
+                .iter()
+                .map(|s| (s.state.to_array(), s.action.to_array()))
+                .collect::<Vec<_>>(),
+            None,
+            start_row,
+        );
+        start_row.truncate(model.conditioning_dim());
     }
 
     /// The ensemble's mean prediction of `sequence` from the start row of the last plan.

@@ -15,79 +15,24 @@
 //! hears the phase events, and sends a leg's action (a release) before the tick's velocity.
 
 use std::collections::VecDeque;
-use std::sync::Arc;
 use std::time::Duration;
 
 use anyhow::Context;
 use skyhook_bus::{
     unix_time_ns, Bus, ClockMode, Delivery, Publisher, ResendTimer, TypedSubscriber,
 };
-use skyhook_model::{DynamicsModel, Posterior};
+use skyhook_model::Posterior;
 use skyhook_msgs::keys::{
     CLOCK, CMD_FLIGHT, CMD_VEL, PHASE, PLAN, POSTERIOR, REFERENCE, REFERENCE_SET, SIM_TRUTH, STATE,
     TELEMETRY, TRANSITION,
 };
 use skyhook_msgs::*;
 
-use rand::SeedableRng;
-use rand_chacha::ChaCha8Rng;
-
+use crate::controller::{Control, Controller, Horizon, TickInput};
 use crate::mission::{LegAction, Mission, MissionProgress, MissionStatus, MissionStep};
-use crate::mpc::{CemConfig, CemPlanner};
-use crate::oracle::OraclePlanner;
-use crate::pid::{PidConfig, PidController};
-use crate::random_pilot::{PilotBounds, RandomPilot};
+use crate::pid::PidConfig;
 use crate::reference::{PathShape, ReferenceFollower};
 use crate::tick_timing::{TickTiming, TickTimings};
-
-/// What decides the velocity from the state.
-#[derive(Debug, Clone)]
-pub enum Controller {
-    /// PID toward the reference path.
-    Pid(PidConfig),
-    /// The data-collection pilot: step noise kept in view (the reference is ignored). The
-    /// seed and the node name seed its noise.
-    Random { bounds: PilotBounds, seed: u64 },
-    /// CEM model-predictive control over a learned model (the `latent`, `known`, `mbrl` and
-    /// `history` controllers: which one is the model's variant).
-    Model(ModelControl),
-    /// CEM over the simulator's own physics, from its exact state (`sim/truth`), with the
-    /// episode the scenario draws: experiments only.
-    Oracle {
-        scenario: Box<skyhook_physics::scenario::Scenario>,
-        cem: CemConfig,
-        seed: u64,
-    },
-}
-
-/// Where a model controller's z comes from.
-#[derive(Debug, Clone, PartialEq)]
-pub enum LatentSource {
-    /// The adapter's posterior on the bus (the prior until one arrives).
-    Adapter,
-    /// A fixed distribution: the prior held for comparison, or a known cable length.
-    Fixed(Posterior),
-}
-
-#[derive(Clone)]
-pub struct ModelControl {
-    pub model: Arc<DynamicsModel>,
-    pub cem: CemConfig,
-    pub latent: LatentSource,
-    /// Seeds CEM's sampling (with the tick), so a simulation-time episode is reproducible.
-    pub seed: u64,
-}
-
-impl std::fmt::Debug for ModelControl {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("ModelControl")
-            .field("variant", &self.model.variant())
-            .field("cem", &self.cem)
-            .field("latent", &self.latent)
-            .field("seed", &self.seed)
-            .finish()
-    }
-}
 
 /// The path to follow at start-up (a message on `reference/set` replaces it).
 #[derive(Debug, Clone, PartialEq)]
@@ -198,20 +143,6 @@ struct Step {
     action: Velocity3,
 }
 
-enum Pilot {
-    Pid(PidController),
-    Random(Box<RandomPilot>, ChaCha8Rng),
-    Model {
-        cem: Box<CemPlanner>,
-        latent: LatentSource,
-        seed: u64,
-    },
-    Oracle {
-        planner: Box<OraclePlanner>,
-        seed: u64,
-    },
-}
-
 /// What the planner follows: a reference, or a mission's current leg.
 enum Guide {
     Reference {
@@ -245,21 +176,9 @@ pub struct Decision {
     pub horizon: Option<Horizon>,
 }
 
-/// The goals a tick aimed at and the path its controller expects, as [`PlanPreview`] carries
-/// them.
-#[derive(Debug, Clone, PartialEq)]
-pub struct Horizon {
-    /// The state planned from.
-    pub state: PayloadState,
-    /// `goals[0]` is this tick's goal; the model and oracle controllers give their horizon's.
-    pub goals: Vec<PayloadState>,
-    /// `predicted[k]`: the state `k + 1` steps ahead; empty for PID and random.
-    pub predicted: Vec<PayloadState>,
-}
-
 pub struct Planner {
     options: PlannerOptions,
-    pilot: Pilot,
+    controller: Box<dyn Control>,
     guide: Guide,
     previous: Option<Step>,
     history: VecDeque<HistoryStep>,
@@ -284,52 +203,9 @@ pub struct Planner {
 
 impl Planner {
     pub fn new(mut options: PlannerOptions) -> anyhow::Result<Self> {
-        let pilot = match &options.controller {
-            Controller::Pid(gains) => Pilot::Pid(PidController::new(gains.clone())),
-            Controller::Random { bounds, seed } => {
-                // Seeded from the episode seed and the node's name, so the noise does not
-                // depend on which process started first.
-                let stream = seed ^ u64::from_le_bytes(*b"planner\0");
-                Pilot::Random(
-                    Box::new(RandomPilot::new(*bounds)),
-                    ChaCha8Rng::seed_from_u64(stream),
-                )
-            }
-            Controller::Model(control) => {
-                let dz = control.model.dynamics_variable_dim();
-                if let LatentSource::Fixed(p) = &control.latent {
-                    anyhow::ensure!(
-                        dz == 0 || p.dim() == dz,
-                        "a fixed posterior of dimension {} for a model whose z has {dz}",
-                        p.dim()
-                    );
-                }
-                // Transitions carry at least the history the model conditions on.
-                options.history_steps = options
-                    .history_steps
-                    .max(control.model.config.history_steps);
-                Pilot::Model {
-                    cem: Box::new(
-                        CemPlanner::new(control.model.clone(), control.cem.clone())
-                            .context("setting up the CEM planner")?,
-                    ),
-                    latent: control.latent.clone(),
-                    seed: control.seed,
-                }
-            }
-            Controller::Oracle {
-                scenario,
-                cem,
-                seed,
-            } => Pilot::Oracle {
-                planner: Box::new(
-                    OraclePlanner::new(scenario, cem.clone())
-                        .map_err(anyhow::Error::msg)
-                        .context("setting up the oracle")?,
-                ),
-                seed: *seed,
-            },
-        };
+        let controller = options.controller.build()?;
+        // Transitions carry at least the history the controller conditions on.
+        options.history_steps = options.history_steps.max(controller.history_steps());
         anyhow::ensure!(
             !options.reference.waypoints.is_empty(),
             "the reference {:?} has no waypoints",
@@ -346,7 +222,7 @@ impl Planner {
             },
         };
         Ok(Self {
-            pilot,
+            controller,
             guide,
             options,
             previous: None,
@@ -364,7 +240,7 @@ impl Planner {
 
     /// Whether ticks need the simulator's exact state.
     pub fn needs_truth(&self) -> bool {
-        matches!(self.pilot, Pilot::Oracle { .. })
+        self.controller.needs_truth()
     }
 
     /// The simulator's exact state for the coming tick (the oracle plans from it).
@@ -374,17 +250,12 @@ impl Planner {
 
     /// Whether ticks should wait for the adapter's posterior (simulation time).
     pub fn follows_adapter(&self) -> bool {
-        matches!(
-            &self.pilot,
-            Pilot::Model { cem, latent: LatentSource::Adapter, .. }
-                if cem.model().dynamics_variable_dim() > 0
-        )
+        self.controller.follows_adapter()
     }
 
     /// Takes in the adapter's posterior; one of the wrong dimension is ignored with a warning.
     pub fn set_posterior(&mut self, message: &LatentPosterior) {
-        if let Pilot::Model { cem, .. } = &self.pilot {
-            let dz = cem.model().dynamics_variable_dim();
+        if let Some(dz) = self.controller.dynamics_variable_dim() {
             if message.mean.len() != dz {
                 tracing::warn!(
                     got = message.mean.len(),
@@ -443,11 +314,7 @@ impl Planner {
 
     /// The plan carried over from the last tick aimed at the old reference: forget it.
     fn reset_warm_start(&mut self) {
-        match &mut self.pilot {
-            Pilot::Model { cem, .. } => cem.reset(),
-            Pilot::Oracle { planner, .. } => planner.reset(),
-            _ => {}
-        }
+        self.controller.forget_plan();
     }
 
     /// Whether a mission is flown (it needs the phase events).
@@ -470,59 +337,97 @@ impl Planner {
         }
     }
 
-    /// The posterior the model controller plans with now.
-    fn current_posterior(&self, dz: usize) -> Posterior {
-        match &self.pilot {
-            Pilot::Model {
-                latent: LatentSource::Fixed(p),
-                ..
-            } => p.clone(),
-            _ => self
-                .posterior
-                .as_ref()
-                .map(|p| p.0.clone())
-                .unwrap_or_else(|| Posterior::prior(dz)),
+    /// Decides tick `tick`'s velocity from a fresh valid state, or hovers on `None`: the
+    /// safety checks (no fresh observation: hover, or the failsafe), the transition this
+    /// observation completes, the mission's leg, the controller's command, and the step the
+    /// next transition starts from.
+    pub fn decide(&mut self, tick: u64, fresh_state: Option<PayloadState>) -> Decision {
+        let dt_s = self.options.control_period.as_secs_f64();
+        self.track_displacement(fresh_state.as_ref(), dt_s);
+        let Some(state) = fresh_state else {
+            return self.hover(tick);
+        };
+        self.seen(tick);
+        let transition = self.complete_transition(tick, state);
+        let leg = match &mut self.guide {
+            Guide::Mission(m) => m.begin_tick(tick, &state),
+            Guide::Reference { .. } => MissionStep::default(),
+        };
+        if leg.reference_changed {
+            self.reset_warm_start();
+        }
+        let history: Vec<HistoryStep> = self.history.iter().copied().collect();
+        let output = self.controller.command(&TickInput {
+            tick,
+            state,
+            dt_s,
+            follower: self.guide.follower(),
+            history: &history,
+            posterior: self.posterior.as_ref().map(|(p, _)| p),
+            truth: self.truth.as_ref(),
+        });
+        if tick.is_multiple_of(STATUS_EVERY_TICKS) {
+            self.log_status(tick, &state, &output.velocity, output.posterior.as_ref());
+        }
+        match &mut self.guide {
+            Guide::Reference { follower, .. } => follower.step(&state),
+            Guide::Mission(m) => m.end_tick(&state),
+        }
+        self.previous = Some(Step {
+            tick,
+            state,
+            action: output.velocity,
+        });
+        Decision {
+            velocity: output.velocity,
+            transition,
+            actions: leg
+                .actions
+                .iter()
+                .map(|a| match a {
+                    LegAction::Release => FlightAction::ReleasePayload,
+                })
+                .collect(),
+            reference_changed: leg.reference_changed,
+            horizon: Some(output.horizon),
         }
     }
 
-    /// Decides tick `tick`'s velocity from a fresh valid state, or hovers on `None`.
-    /// Returns the velocity and the transition that this observation completes.
-    pub fn decide(&mut self, tick: u64, fresh_state: Option<PayloadState>) -> Decision {
-        let dt = self.options.control_period.as_secs_f64();
-        self.track_displacement(fresh_state.as_ref(), dt);
-        let Some(state) = fresh_state else {
-            if !self.hovering {
-                tracing::warn!(tick, "no fresh valid observation: hovering");
-            }
-            self.hovering = true;
-            // Every controller hovers, but the data-collection pilot, which stands in for a
-            // person who sees the drone and brings the payload back into view.
-            let mut velocity = Velocity3::ZERO;
-            match &mut self.pilot {
-                Pilot::Pid(pid) => pid.reset(),
-                Pilot::Model { cem, .. } => cem.reset(),
-                Pilot::Oracle { planner, .. } => planner.reset(),
-                Pilot::Random(pilot, _) => velocity = pilot.search(),
-            }
-            self.previous = None;
-            self.history.clear();
-            let (back, action) = self.failsafe(tick);
-            return Decision {
-                velocity: back.unwrap_or(velocity),
-                transition: None,
-                actions: action.into_iter().collect(),
-                reference_changed: false,
-                horizon: None,
-            };
-        };
+    /// A tick without a fresh valid observation: every controller hovers but the
+    /// data-collection pilot, which stands in for a person who sees the drone and brings the
+    /// payload back into view; the transitions' chain breaks; the failsafe may act.
+    fn hover(&mut self, tick: u64) -> Decision {
+        if !self.hovering {
+            tracing::warn!(tick, "no fresh valid observation: hovering");
+        }
+        self.hovering = true;
+        let velocity = self.controller.lost_sight();
+        self.previous = None;
+        self.history.clear();
+        let (back, action) = self.failsafe(tick);
+        Decision {
+            velocity: back.unwrap_or(velocity),
+            transition: None,
+            actions: action.into_iter().collect(),
+            reference_changed: false,
+            horizon: None,
+        }
+    }
+
+    /// A fresh valid observation at `tick`: the failsafe is armed again.
+    fn seen(&mut self, tick: u64) {
         self.last_seen_tick = Some(tick);
         self.failed_safe = false;
         if self.hovering {
             tracing::info!(tick, "observations are back: resuming");
             self.hovering = false;
         }
-        // The transition this observation completes, and the history for this step.
-        let transition = match self.previous.take() {
+    }
+
+    /// The transition the observation `state` at `tick` completes (none unless the last tick
+    /// had one too), and the history moved on by the step it closes.
+    fn complete_transition(&mut self, tick: u64, state: PayloadState) -> Option<Transition> {
+        match self.previous.take() {
             Some(prev) if prev.tick + 1 == tick => {
                 let t = Transition {
                     header: Header::default(),
@@ -543,110 +448,7 @@ impl Planner {
                 self.history.clear();
                 None
             }
-        };
-
-        let mut leg = MissionStep::default();
-        if let Guide::Mission(m) = &mut self.guide {
-            leg = m.begin_tick(tick, &state);
         }
-        if leg.reference_changed {
-            self.reset_warm_start();
-        }
-        let (action, horizon, posterior) = self.control(tick, state, dt);
-        if tick.is_multiple_of(STATUS_EVERY_TICKS) {
-            self.log_status(tick, &state, &action, posterior.as_ref());
-        }
-        match &mut self.guide {
-            Guide::Reference { follower, .. } => follower.step(&state),
-            Guide::Mission(m) => m.end_tick(&state),
-        }
-        self.previous = Some(Step {
-            tick,
-            state,
-            action,
-        });
-        Decision {
-            velocity: action,
-            transition,
-            actions: leg
-                .actions
-                .iter()
-                .map(|a| match a {
-                    LegAction::Release => FlightAction::ReleasePayload,
-                })
-                .collect(),
-            reference_changed: leg.reference_changed,
-            horizon: Some(horizon),
-        }
-    }
-
-    /// The controller's command for `state` at `tick`, the horizon it planned over, and the
-    /// posterior it planned with (models with a dynamics variable).
-    fn control(
-        &mut self,
-        tick: u64,
-        state: PayloadState,
-        dt: f64,
-    ) -> (Velocity3, Horizon, Option<Posterior>) {
-        let follower = self.guide.follower();
-        let goal = follower.goal(0);
-        let dz = match &self.pilot {
-            Pilot::Model { cem, .. } => cem.model().dynamics_variable_dim(),
-            _ => 0,
-        };
-        let posterior = (dz > 0).then(|| self.current_posterior(dz));
-        let mut horizon = Horizon {
-            state,
-            goals: vec![goal],
-            predicted: Vec::new(),
-        };
-        let action = match &mut self.pilot {
-            Pilot::Pid(pid) => pid.command(&state, &goal, dt),
-            Pilot::Random(pilot, rng) => pilot.command(&state, rng),
-            Pilot::Model { cem, seed, .. } => {
-                let goals = goals_ahead(follower, cem.config().horizon);
-                let history: Vec<HistoryStep> = self.history.iter().copied().collect();
-                let mut rng = tick_rng(*seed, tick);
-                let prior = Posterior::prior(0);
-                match cem.plan(
-                    &state,
-                    &history,
-                    &goals,
-                    posterior.as_ref().unwrap_or(&prior),
-                    &mut rng,
-                ) {
-                    Ok(plan) => {
-                        (horizon.goals, horizon.predicted) = (goals, plan.predicted);
-                        plan.action
-                    }
-                    Err(e) => {
-                        tracing::error!(tick, "planning failed, hovering: {e}");
-                        cem.reset();
-                        Velocity3::ZERO
-                    }
-                }
-            }
-            Pilot::Oracle { planner, seed } => {
-                let goals = goals_ahead(follower, planner.config().horizon);
-                let mut rng = tick_rng(*seed, tick);
-                let plan = match &self.truth {
-                    Some(truth) => planner.plan(truth, &goals, &mut rng),
-                    None => Err("no simulator truth for this tick".to_owned()),
-                };
-                match plan {
-                    Ok(plan) => {
-                        (horizon.goals, horizon.predicted) = (goals, plan.predicted);
-                        plan.action
-                    }
-                    Err(e) => {
-                        tracing::error!(tick, "oracle planning failed, hovering: {e}");
-                        planner.reset();
-                        Velocity3::ZERO
-                    }
-                }
-            }
-        };
-        (action, horizon, posterior)
     }
 
     /// The planner's line every [`STATUS_EVERY_TICKS`] ticks: payload, goal, cost, command.
@@ -706,7 +508,7 @@ impl Planner {
         let (Some(failsafe), Some(seen)) = (self.options.failsafe, self.last_seen_tick) else {
             return (None, None);
         };
-        if self.failed_safe || matches!(self.pilot, Pilot::Random(..)) {
+        if self.failed_safe || self.controller.searches() {
             return (None, None);
         }
         let unseen = self
@@ -767,16 +569,6 @@ impl Planner {
             Guide::Mission(m) => m.reference_message(),
         }
     }
-}
-
-/// The next `horizon` goals of the reference.
-fn goals_ahead(follower: &ReferenceFollower, horizon: usize) -> Vec<PayloadState> {
-    (0..horizon).map(|k| follower.goal(k)).collect()
-}
-
-/// One random stream per tick: the same episode plans the same way.
-fn tick_rng(seed: u64, tick: u64) -> ChaCha8Rng {
-    ChaCha8Rng::seed_from_u64(seed ^ tick.wrapping_mul(0x9e37_79b9_7f4a_7c15))
 }
 
 struct Io {
@@ -1070,6 +862,72 @@ fn take_posterior(
     }
 }
 
+impl Io {
+    /// The planner's publishers.
+    async fn declare(bus: &Bus) -> anyhow::Result<Self> {
+        Ok(Self {
+            commands: bus.publisher(CMD_VEL).await?,
+            transitions: bus.publisher(TRANSITION).await?,
+            reference: bus.publisher(REFERENCE).await?,
+            flight: bus.publisher(CMD_FLIGHT).await?,
+            // For viewers: dropped rather than ever holding up a tick on a congested link.
+            plan: bus.lossy_publisher(PLAN).await?,
+            sender: bus.sender(),
+        })
+    }
+}
+
+impl Inputs {
+    /// Subscribes to what `planner` listens to besides the state and the clock: the posterior
+    /// (a model following the adapter), the simulator's truth (the oracle), references, phase
+    /// events (a mission) and the telemetry.
+    async fn subscribe(bus: &Bus, planner: &Planner) -> anyhow::Result<Self> {
+        let wall = bus.clock().mode() == ClockMode::Wall;
+        let mut posteriors = None;
+        if planner.follows_adapter() {
+            let delivery = if wall {
+                Delivery::Latest
+            } else {
+                Delivery::FIFO
+            };
+            let subscriber = bus.subscriber(POSTERIOR, delivery).await;
+            posteriors = Some(subscriber.context("subscribing to the posterior")?);
+        }
+        let mut truths = None;
+        if planner.needs_truth() {
+            let delivery = if wall {
+                Delivery::Latest
+            } else {
+                Delivery::Fifo { capacity: 4096 }
+            };
+            let subscriber = bus.subscriber(SIM_TRUTH, delivery).await;
+            truths = Some(subscriber.context("subscribing to sim/truth")?);
+        }
+        let mut phases = None;
+        if planner.flies_mission() {
+            let subscriber = bus.subscriber(PHASE, Delivery::FIFO).await;
+            phases = Some(subscriber.context("subscribing to the phase events")?);
+        }
+        Ok(Self {
+            posteriors,
+            truths,
+            references: bus
+                .subscriber(REFERENCE_SET, Delivery::FIFO)
+                .await
+                .context("subscribing to reference/set")?,
+            phases,
+            telemetry: bus
+                .subscriber(TELEMETRY, Delivery::Latest)
+                .await
+                .context("subscribing to the telemetry")?,
+            adapter_answering: true,
+            live_reference_answering: true,
+            pending: None,
+            posterior_resend: ResendTimer::new(POSTERIOR_RESEND_FLOOR, POSTERIOR_RESEND_CEILING),
+        })
+    }
+}
+
 /// How long, in wall time, a simulation-time tick waits for the adapter's posterior.
 const POSTERIOR_WAIT: Duration = Duration::from_millis(1000);
 /// How long, in wall time, a simulation-time tick waits for a live target's position.
@@ -1083,68 +941,10 @@ pub async fn run(
     options: PlannerOptions,
     shutdown: impl std::future::Future<Output = ()>,
 ) -> anyhow::Result<()> {
-    let io = Io {
-        commands: bus.publisher(CMD_VEL).await?,
-        transitions: bus.publisher(TRANSITION).await?,
-        reference: bus.publisher(REFERENCE).await?,
-        flight: bus.publisher(CMD_FLIGHT).await?,
-        // For viewers: dropped rather than ever holding up a tick on a congested link.
-        plan: bus.lossy_publisher(PLAN).await?,
-        sender: bus.sender(),
-    };
+    let io = Io::declare(&bus).await?;
     let planner = Planner::new(options)?;
     let mode = bus.clock().mode();
-    let posteriors = if planner.follows_adapter() {
-        let delivery = match mode {
-            ClockMode::Wall => Delivery::Latest,
-            ClockMode::Sim => Delivery::FIFO,
-        };
-        Some(
-            bus.subscriber(POSTERIOR, delivery)
-                .await
-                .context("subscribing to the posterior")?,
-        )
-    } else {
-        None
-    };
-    let truths = if planner.needs_truth() {
-        let delivery = match mode {
-            ClockMode::Wall => Delivery::Latest,
-            ClockMode::Sim => Delivery::Fifo { capacity: 4096 },
-        };
-        Some(
-            bus.subscriber(SIM_TRUTH, delivery)
-                .await
-                .context("subscribing to sim/truth")?,
-        )
-    } else {
-        None
-    };
-    let inputs = Inputs {
-        posteriors,
-        truths,
-        references: bus
-            .subscriber(REFERENCE_SET, Delivery::FIFO)
-            .await
-            .context("subscribing to reference/set")?,
-        phases: if planner.flies_mission() {
-            Some(
-                bus.subscriber(PHASE, Delivery::FIFO)
-                    .await
-                    .context("subscribing to the phase events")?,
-            )
-        } else {
-            None
-        },
-        telemetry: bus
-            .subscriber(TELEMETRY, Delivery::Latest)
-            .await
-            .context("subscribing to the telemetry")?,
-        adapter_answering: true,
-        live_reference_answering: true,
-        pending: None,
-        posterior_resend: ResendTimer::new(POSTERIOR_RESEND_FLOOR, POSTERIOR_RESEND_CEILING),
-    };
+    let inputs = Inputs::subscribe(&bus, &planner).await?;
     let result = match mode {
         ClockMode::Wall => {
             let states = bus
@@ -1193,38 +993,22 @@ async fn run_wall_clock(
     let mut timings = TickTimings::default();
     let mut tick = 0u64;
     loop {
-        // Until the tick, watching for vision to go silent: then hover at once rather than
-        // at the next tick (up to a period later).
-        let tick_due = clock.sleep_until_ns(tick * period_ns);
-        tokio::pin!(tick_due);
-        loop {
-            let last_arrival = states.latest().map(|r| r.received_at);
-            let silence = last_arrival
-                .filter(|at| silent_since != Some(*at))
-                .map(|at| at + silence_after);
-            tokio::select! {
-                _ = &mut tick_due => break,
-                _ = tokio::time::sleep_until(silence.unwrap_or_else(std::time::Instant::now).into()), if silence.is_some() => {
-                    if states.latest().map(|r| r.received_at) == last_arrival {
-                        tracing::warn!(tick, "no fresh valid observation: hovering (none arrived for {silence_after:?})");
-                        io.send(tick, Velocity3::ZERO, None, clock.stamp(), ttl_ms).await?;
-                        silent_since = last_arrival;
-                    }
-                }
-            }
-        }
+        let hover = || io.send(tick, Velocity3::ZERO, None, clock.stamp(), ttl_ms);
+        await_tick(
+            tick,
+            &clock,
+            period_ns,
+            &states,
+            &mut silent_since,
+            silence_after,
+            hover,
+        )
+        .await?;
         let changed = inputs.drain(&mut planner, tick);
         if changed || tick.is_multiple_of(reference_every) {
             io.reference.publish(planner.reference_message()).await?;
         }
-        let fresh = states
-            .latest()
-            .filter(|r| r.received_at.elapsed() < silence_after)
-            .map(|r| r.message)
-            .filter(|o| {
-                let age_ns = i128::from(unix_time_ns()) - i128::from(o.frame_stamp.wall_time_ns);
-                o.valid && age_ns <= stale_ns
-            });
+        let fresh = fresh_observation(&states, silence_after, stale_ns);
         if let Some(truths) = &inputs.truths {
             planner.set_truth(truths.latest().map(|r| r.message));
         }
@@ -1243,17 +1027,7 @@ async fn run_wall_clock(
             });
         }
         if tick.is_multiple_of(STATUS_EVERY_TICKS) {
-            if let (Some(d), Some(f)) = (timings.decide(), timings.frame_to_command()) {
-                tracing::info!(
-                    tick,
-                    "tick timing over the last {} ticks with an observation: plan p50 {:.1} ms, max {:.1} ms; frame capture → command p50 {:.1} ms, max {:.1} ms",
-                    timings.len(),
-                    d.p50_ms,
-                    d.max_ms,
-                    f.p50_ms,
-                    f.max_ms
-                );
-            }
+            timings.log(tick);
         }
         tick += 1;
         // After a stall (suspend, debugger), skip the missed ticks instead of bursting.
@@ -1262,6 +1036,59 @@ async fn run_wall_clock(
             tick = now_tick;
         }
     }
+}
+
+/// Sleeps until tick `tick` on `clock`, watching for vision to go silent meanwhile: once no
+/// observation has arrived for `silence_after`, `hover` is sent at once rather than at the
+/// next tick (up to a period later), once per silence (`silent_since` holds the arrival it was
+/// declared for).
+async fn await_tick<F>(
+    tick: u64,
+    clock: &skyhook_bus::Clock,
+    period_ns: u64,
+    states: &TypedSubscriber<PayloadObservation>,
+    silent_since: &mut Option<std::time::Instant>,
+    silence_after: Duration,
+    hover: impl Fn() -> F,
+) -> anyhow::Result<()>
+where
+    F: std::future::Future<Output = anyhow::Result<()>>,
+{
+    let tick_due = clock.sleep_until_ns(tick * period_ns);
+    tokio::pin!(tick_due);
+    loop {
+        let last_arrival = states.latest().map(|r| r.received_at);
+        let silence = last_arrival
+            .filter(|at| *silent_since != Some(*at))
+            .map(|at| at + silence_after);
+        tokio::select! {
+            _ = &mut tick_due => return Ok(()),
+            _ = tokio::time::sleep_until(silence.unwrap_or_else(std::time::Instant::now).into()), if silence.is_some() => {
+                if states.latest().map(|r| r.received_at) == last_arrival {
+                    tracing::warn!(tick, "no fresh valid observation: hovering (none arrived for {silence_after:?})");
+                    hover().await?;
+                    *silent_since = last_arrival;
+                }
+            }
+        }
+    }
+}
+
+/// The newest observation, if it arrived within `silence_after`, is valid and its frame is no
+/// older than `stale_ns`.
+fn fresh_observation(
+    states: &TypedSubscriber<PayloadObservation>,
+    silence_after: Duration,
+    stale_ns: i128,
+) -> Option<PayloadObservation> {
+    states
+        .latest()
+        .filter(|r| r.received_at.elapsed() < silence_after)
+        .map(|r| r.message)
+        .filter(|o| {
+            let age_ns = i128::from(unix_time_ns()) - i128::from(o.frame_stamp.wall_time_ns);
+            o.valid && age_ns <= stale_ns
+        })
 }
 
 async fn run_lockstep(

@@ -44,6 +44,21 @@ impl TickTimings {
         self.recent.len()
     }
 
+    /// The status line of the window's plan times and frame-to-command latencies.
+    pub fn log(&self, tick: u64) {
+        if let (Some(d), Some(f)) = (self.decide(), self.frame_to_command()) {
+            tracing::info!(
+                tick,
+                "tick timing over the last {} ticks with an observation: plan p50 {:.1} ms, max {:.1} ms; frame capture → command p50 {:.1} ms, max {:.1} ms",
+                self.len(),
+                d.p50_ms,
+                d.max_ms,
+                f.p50_ms,
+                f.max_ms
+            );
+        }
+    }
+
     pub fn is_empty(&self) -> bool {
         self.recent.is_empty()
     }

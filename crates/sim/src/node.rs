@@ -118,6 +118,41 @@ struct SdkSide {
     pending: Option<(FlightState, std::net::SocketAddr)>,
 }
 
+/// The episode's drawn parameters, in the log.
+fn log_episode(world: &World, scenario: &Scenario) {
+    let p = &world.params;
+    tracing::info!(
+        cable_length_m = p.bodies.cable_length_m,
+        drone_mass_kg = p.bodies.drone_mass_kg,
+        payload_masses_kg = ?p.payload_masses_kg,
+        horizontal_time_constant_s = p.inner_loop.horizontal.time_constant_s,
+        horizontal_delay_s = p.inner_loop.horizontal.transport_delay_s,
+        horizontal_speed_per_rc_unit_mps = p.inner_loop.horizontal.speed_per_rc_unit_mps,
+        vertical_time_constant_s = p.inner_loop.vertical.time_constant_s,
+        vertical_delay_s = p.inner_loop.vertical.transport_delay_s,
+        camera_latency_s = p.camera.latency_s.value(),
+        seed = scenario.seed,
+        "episode parameters"
+    );
+}
+
+impl SdkSide {
+    /// The Tello SDK peer bound where `config` says, taking the drone's commands instead of
+    /// the bus's velocity commands.
+    async fn bind(config: &TelloPeerConfig) -> anyhow::Result<Self> {
+        let peer = TelloPeer::bind(config.clone())
+            .await
+            .with_context(|| format!("binding the Tello SDK peer on {}", config.command_addr))?;
+        tracing::info!(addr = %peer.local_addr()?, "Tello SDK peer listening; bus velocity commands are ignored");
+        Ok(Self {
+            peer,
+            last_command_s: 0.0,
+            next_state_s: 0.0,
+            pending: None,
+        })
+    }
+}
+
 impl SimNode {
     pub async fn new(
         bus: Bus,
@@ -151,33 +186,11 @@ impl SimNode {
         } else {
             1.0 / scenario.camera.frame_rate_hz
         };
-        let p = &world.params;
-        tracing::info!(
-            cable_length_m = p.bodies.cable_length_m,
-            drone_mass_kg = p.bodies.drone_mass_kg,
-            payload_masses_kg = ?p.payload_masses_kg,
-            horizontal_time_constant_s = p.inner_loop.horizontal.time_constant_s,
-            horizontal_delay_s = p.inner_loop.horizontal.transport_delay_s,
-            horizontal_speed_per_rc_unit_mps = p.inner_loop.horizontal.speed_per_rc_unit_mps,
-            vertical_time_constant_s = p.inner_loop.vertical.time_constant_s,
-            vertical_delay_s = p.inner_loop.vertical.transport_delay_s,
-            camera_latency_s = p.camera.latency_s.value(),
-            seed = scenario.seed,
-            "episode parameters"
-        );
+        log_episode(&world, scenario);
         let sdk = match &options.tello_peer {
             Some(config) => {
                 anyhow::ensure!(!lockstep, "the Tello SDK peer runs on the wall clock only");
-                let peer = TelloPeer::bind(config.clone()).await.with_context(|| {
-                    format!("binding the Tello SDK peer on {}", config.command_addr)
-                })?;
-                tracing::info!(addr = %peer.local_addr()?, "Tello SDK peer listening; bus velocity commands are ignored");
-                Some(SdkSide {
-                    peer,
-                    last_command_s: 0.0,
-                    next_state_s: 0.0,
-                    pending: None,
-                })
+                Some(SdkSide::bind(config).await?)
             }
             None => None,
         };

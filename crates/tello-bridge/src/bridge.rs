@@ -17,12 +17,16 @@
 //! - On shutdown, a flying drone is landed before the bridge exits.
 
 use std::net::SocketAddr;
+use std::sync::atomic::AtomicBool;
+use std::sync::Arc;
 use std::time::Duration;
 
 use anyhow::Context;
-use skyhook_bus::{Bus, CommandGate, Delivery, DroneFix, Envelope, EnvelopeGuard};
+use skyhook_bus::{
+    Bus, Clock, CommandGate, Delivery, DroneFix, Envelope, EnvelopeGuard, Publisher,
+};
 use skyhook_msgs::keys::{CAMERA_FRAME, CAMERA_LATENCY, CMD_FLIGHT, CMD_VEL, TELEMETRY};
-use skyhook_msgs::{FlightAction, LinkState};
+use skyhook_msgs::{FlightAction, LinkState, Telemetry, Velocity3, VelocityCommand};
 use tokio::net::UdpSocket;
 use tokio::time::Instant;
 
@@ -88,20 +92,6 @@ impl Default for BridgeOptions {
     }
 }
 
-/// Notes a failed send (no route to the drone, Wi-Fi gone) without stopping the bridge: the
-/// link monitor reports the loss and reconnects, and the drone lands by itself if it stays gone.
-fn sent(result: Result<(), LinkError>, failures: &mut u64) {
-    if let Err(e) = result {
-        *failures += 1;
-        if *failures % 100 == 1 {
-            tracing::warn!(
-                send_failures = *failures,
-                "sending to the Tello failed: {e}"
-            );
-        }
-    }
-}
-
 /// A manoeuvre sent and not yet answered.
 struct Pending {
     action: FlightAction,
@@ -124,26 +114,10 @@ pub async fn run(
     tracing::info!(tello = %options.tello, "entering SDK mode");
     client.control("command", options.handshake).await?;
     tracing::info!(tello = %options.tello, "connected");
-    let video_stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let video_stop = Arc::new(AtomicBool::new(false));
     let video = match options.video {
         Some(bind) => {
-            // Bound before `streamon` so that the first key frame is not missed.
-            let socket = UdpSocket::bind(bind)
-                .await
-                .with_context(|| format!("binding the video port {bind}"))?;
-            client
-                .control("streamon", options.handshake)
-                .await
-                .context("turning the video stream on")?;
-            Some(
-                spawn_video(
-                    socket,
-                    bus.lossy_publisher(CAMERA_FRAME).await?,
-                    bus.lossy_publisher(CAMERA_LATENCY).await?,
-                    video_stop.clone(),
-                )
-                .context("starting the video relay")?,
-            )
+            Some(start_video(&bus, &mut client, bind, &options, video_stop.clone()).await?)
         }
         None => None,
     };
@@ -151,20 +125,8 @@ pub async fn run(
     let telemetry = bus.lossy_publisher(TELEMETRY).await?;
     let mut velocities = bus.subscriber(CMD_VEL, Delivery::FIFO).await?;
     let mut flights = bus.subscriber(CMD_FLIGHT, Delivery::FIFO).await?;
-    let clock = bus.clock().clone();
-    let mut gate = CommandGate::new();
-    let mut envelope = EnvelopeGuard::new(options.envelope);
-    let mut odometry = Odometry::new(options.takeoff_position_m);
-    let mut last_command_at = Instant::now();
-    let mut last_state_at = Instant::now();
-    let mut link = LinkState::Connected;
-    let mut latest_state: Option<TelloState> = None;
-    let mut flying = false;
-    let mut pending: Option<Pending> = None;
-    let mut malformed_states = 0u64;
-    let mut send_failures = 0u64;
-    let mut next_reconnect = Instant::now();
-    let mut rc_ticker = tokio::time::interval(options.rc_period);
+    let mut bridge = Bridge::new(options, client, telemetry, bus.clock().clone());
+    let mut rc_ticker = tokio::time::interval(bridge.options.rc_period);
     rc_ticker.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
     let mut state_buf = [0u8; 2048];
     tokio::pin!(shutdown);
@@ -174,167 +136,25 @@ pub async fn run(
             _ = &mut shutdown => break,
             v = velocities.recv() => {
                 let Some(v) = v else { break };
-                last_command_at = Instant::now();
-                gate.offer_or_warn(v.message, &clock);
+                bridge.on_velocity(v.message);
             }
             f = flights.recv() => {
                 let Some(f) = f else { break };
-                let action = f.message.action;
-                let sender = f.message.sender;
-                match action {
-                    FlightAction::TakeControl => gate.take_control(&sender, &clock),
-                    FlightAction::ReleaseControl => {
-                        gate.release_control(&sender);
-                    }
-                    FlightAction::Emergency => {
-                        tracing::warn!("emergency stop");
-                        for _ in 0..3 {
-                            sent(client.send("emergency").await, &mut send_failures);
-                        }
-                        pending = None;
-                        flying = false;
-                        odometry.landed();
-                        gate.clear();
-                    }
-                    FlightAction::Takeoff | FlightAction::Land => {
-                        let command = if action == FlightAction::Takeoff { "takeoff" } else { "land" };
-                        tracing::info!("sending {command}");
-                        gate.clear();
-                        client.drain();
-                        sent(client.send(command).await, &mut send_failures);
-                        pending = Some(Pending { action, deadline: Instant::now() + options.manoeuvre_timeout });
-                    }
-                    FlightAction::ReleasePayload => {
-                        tracing::warn!("a Tello has no payload release: ignored (the paper's detacher is external)");
-                    }
-                }
+                bridge.on_flight(f.message.action, &f.message.sender).await;
             }
-            reply = client.next_reply() => {
+            reply = bridge.client.next_reply() => {
                 let Some(reply) = reply else { break };
-                match pending.take() {
-                    Some(p) if reply.eq_ignore_ascii_case("ok") => {
-                        flying = p.action == FlightAction::Takeoff;
-                        if flying {
-                            odometry.took_off(Instant::now().into_std());
-                        } else {
-                            odometry.landed();
-                        }
-                        tracing::info!(action = ?p.action, "done");
-                    }
-                    Some(p) => tracing::error!(action = ?p.action, "the Tello answered `{reply}`"),
-                    None if link == LinkState::Lost && reply.eq_ignore_ascii_case("ok") => {
-                        // The answer to a reconnection `command`: hover before anything else.
-                        tracing::info!("link restored; hovering");
-                        link = LinkState::Connected;
-                        last_state_at = Instant::now();
-                        gate.clear();
-                        sent(client.rc(HOVER).await, &mut send_failures);
-                    }
-                    None => tracing::debug!("unexpected reply `{reply}`"),
-                }
+                bridge.on_reply(&reply).await;
             }
             received = state_socket.recv_from(&mut state_buf) => {
                 let (n, _) = received.context("reading the state port")?;
-                match parse_state(&state_buf[..n]) {
-                    Ok(state) => {
-                        last_state_at = Instant::now();
-                        if link == LinkState::Lost {
-                            tracing::info!("state strings are back; hovering");
-                            link = LinkState::Connected;
-                            gate.clear();
-                            sent(client.rc(HOVER).await, &mut send_failures);
-                        }
-                        latest_state = Some(state);
-                        odometry.report(state.velocity(), Instant::now().into_std());
-                        if let Err(e) = telemetry.publish(state.telemetry(link, flying)).await {
-                            tracing::warn!("publishing telemetry: {e}");
-                        }
-                        if flying && pending.is_none() && state.battery_pct < f64::from(options.low_battery_pct) {
-                            tracing::warn!(battery_pct = state.battery_pct, "battery low: landing");
-                            sent(client.send("land").await, &mut send_failures);
-                            pending = Some(Pending { action: FlightAction::Land, deadline: Instant::now() + options.manoeuvre_timeout });
-                        }
-                    }
-                    Err(e) => {
-                        malformed_states += 1;
-                        if malformed_states % 100 == 1 {
-                            tracing::warn!(malformed_states, "skipped a malformed state string: {e}");
-                        }
-                    }
-                }
+                bridge.on_state(&state_buf[..n]).await;
             }
-            _ = rc_ticker.tick() => {
-                let now = Instant::now();
-                if let Some(p) = &pending {
-                    if now > p.deadline {
-                        tracing::error!(action = ?p.action, "no answer within {:?}", options.manoeuvre_timeout);
-                        pending = None;
-                    }
-                }
-                if link == LinkState::Connected && now.duration_since(last_state_at) > options.link_timeout {
-                    tracing::warn!("no state string for {:?}: link lost", options.link_timeout);
-                    link = LinkState::Lost;
-                    let last = latest_state.unwrap_or_default();
-                    if let Err(e) = telemetry.publish(last.telemetry(LinkState::Lost, flying)).await {
-                            tracing::warn!("publishing telemetry: {e}");
-                        }
-                }
-                if link == LinkState::Lost {
-                    // A Tello flies its last rc until a new one arrives: hover at the rc rate,
-                    // so the first datagram that gets through stops it.
-                    sent(client.rc(HOVER).await, &mut send_failures);
-                    if now >= next_reconnect {
-                        next_reconnect = now + Duration::from_secs(1);
-                        sent(client.send("command").await, &mut send_failures);
-                        if let Err(e) = telemetry.publish(latest_state.unwrap_or_default().telemetry(LinkState::Lost, flying)).await {
-                            tracing::warn!("publishing telemetry: {e}");
-                        }
-                    }
-                    continue;
-                }
-                let velocity = if now.duration_since(last_command_at) > options.silence_hover_after {
-                    gate.clear();
-                    skyhook_msgs::Velocity3::ZERO
-                } else {
-                    gate.velocity(&clock)
-                };
-                let fix = DroneFix {
-                    height_m: latest_state.map(|s| s.tof_cm / 100.0),
-                    horizontal_m: odometry.position_m(),
-                    velocity_mps: latest_state
-                        .map(|s| s.velocity())
-                        .unwrap_or(skyhook_msgs::Velocity3::ZERO),
-                };
-                let sticks = if pending.is_some() {
-                    HOVER
-                } else {
-                    let flown = envelope.apply(velocity, &fix, gate.commander(&clock));
-                    rc(flown, options.rc_per_mps)
-                };
-                sent(client.rc(sticks).await, &mut send_failures);
-            }
+            _ = rc_ticker.tick() => bridge.on_rc_tick().await,
         }
     }
 
-    if flying && options.land_on_exit {
-        tracing::info!("shutting down: landing first");
-        match client
-            .control(
-                "land",
-                Retry {
-                    timeout: options.manoeuvre_timeout,
-                    attempts: 1,
-                },
-            )
-            .await
-        {
-            Ok(()) => tracing::info!("landed"),
-            Err(LinkError::Refused { reply, .. }) => {
-                tracing::error!("the Tello refused to land: `{reply}`")
-            }
-            Err(e) => tracing::error!("landing on exit: {e}"),
-        }
-    }
+    bridge.land_on_exit().await;
     // The video thread may be blocked inside FFmpeg waiting for a stream that stopped; it is
     // told to stop and left to end with the process rather than waited for.
     video_stop.store(true, std::sync::atomic::Ordering::SeqCst);
@@ -342,13 +162,305 @@ pub async fn run(
         relay.abort();
     }
     tracing::info!(
-        commands_sent = client.sent,
-        send_failures,
-        malformed_states,
+        commands_sent = bridge.client.sent,
+        send_failures = bridge.send_failures,
+        malformed_states = bridge.malformed_states,
         "bridge stopped"
     );
     bus.close().await;
     Ok(())
+}
+
+/// Turns the drone's camera on and starts relaying its frames onto the bus.
+async fn start_video(
+    bus: &Bus,
+    client: &mut SdkClient,
+    bind: SocketAddr,
+    options: &BridgeOptions,
+    stop: Arc<AtomicBool>,
+) -> anyhow::Result<(tokio::task::JoinHandle<()>, std::thread::JoinHandle<()>)> {
+    // Bound before `streamon` so that the first key frame is not missed.
+    let socket = UdpSocket::bind(bind)
+        .await
+        .with_context(|| format!("binding the video port {bind}"))?;
+    client
+        .control("streamon", options.handshake)
+        .await
+        .context("turning the video stream on")?;
+    spawn_video(
+        socket,
+        bus.lossy_publisher(CAMERA_FRAME).await?,
+        bus.lossy_publisher(CAMERA_LATENCY).await?,
+        stop,
+    )
+    .context("starting the video relay")
+}
+
+/// What the bridge knows between events: the link, the drone's last state, what it was told
+/// and what it has sent. Each event of the loop is one method.
+struct Bridge {
+    options: BridgeOptions,
+    client: SdkClient,
+    telemetry: Publisher<Telemetry>,
+    clock: Clock,
+    gate: CommandGate,
+    envelope: EnvelopeGuard,
+    odometry: Odometry,
+    last_command_at: Instant,
+    last_state_at: Instant,
+    link: LinkState,
+    latest_state: Option<TelloState>,
+    flying: bool,
+    pending: Option<Pending>,
+    malformed_states: u64,
+    send_failures: u64,
+    next_reconnect: Instant,
+}
+
+impl Bridge {
+    fn new(
+        options: BridgeOptions,
+        client: SdkClient,
+        telemetry: Publisher<Telemetry>,
+        clock: Clock,
+    ) -> Self {
+        Self {
+            gate: CommandGate::new(),
+            envelope: EnvelopeGuard::new(options.envelope),
+            odometry: Odometry::new(options.takeoff_position_m),
+            options,
+            client,
+            telemetry,
+            clock,
+            last_command_at: Instant::now(),
+            last_state_at: Instant::now(),
+            link: LinkState::Connected,
+            latest_state: None,
+            flying: false,
+            pending: None,
+            malformed_states: 0,
+            send_failures: 0,
+            next_reconnect: Instant::now(),
+        }
+    }
+
+    /// Notes a failed send (no route to the drone, Wi-Fi gone) without stopping the bridge:
+    /// the link monitor reports the loss and reconnects, and the drone lands by itself if it
+    /// stays gone.
+    fn sent(&mut self, result: Result<(), LinkError>) {
+        if let Err(e) = result {
+            self.send_failures += 1;
+            if self.send_failures % 100 == 1 {
+                tracing::warn!(
+                    send_failures = self.send_failures,
+                    "sending to the Tello failed: {e}"
+                );
+            }
+        }
+    }
+
+    async fn send(&mut self, command: &str) {
+        let result = self.client.send(command).await;
+        self.sent(result);
+    }
+
+    async fn send_rc(&mut self, sticks: [i32; 4]) {
+        let result = self.client.rc(sticks).await;
+        self.sent(result);
+    }
+
+    async fn publish_telemetry(&mut self, link: LinkState) {
+        let state = self.latest_state.unwrap_or_default();
+        if let Err(e) = self
+            .telemetry
+            .publish(state.telemetry(link, self.flying))
+            .await
+        {
+            tracing::warn!("publishing telemetry: {e}");
+        }
+    }
+
+    fn on_velocity(&mut self, command: VelocityCommand) {
+        self.last_command_at = Instant::now();
+        self.gate.offer_or_warn(command, &self.clock);
+    }
+
+    async fn on_flight(&mut self, action: FlightAction, sender: &str) {
+        match action {
+            FlightAction::TakeControl => self.gate.take_control(sender, &self.clock),
+            FlightAction::ReleaseControl => {
+                self.gate.release_control(sender);
+            }
+            FlightAction::Emergency => {
+                tracing::warn!("emergency stop");
+                for _ in 0..3 {
+                    self.send("emergency").await;
+                }
+                self.pending = None;
+                self.flying = false;
+                self.odometry.landed();
+                self.gate.clear();
+            }
+            FlightAction::Takeoff | FlightAction::Land => {
+                let command = if action == FlightAction::Takeoff {
+                    "takeoff"
+                } else {
+                    "land"
+                };
+                tracing::info!("sending {command}");
+                self.gate.clear();
+                self.client.drain();
+                self.send(command).await;
+                self.pending = Some(Pending {
+                    action,
+                    deadline: Instant::now() + self.options.manoeuvre_timeout,
+                });
+            }
+            FlightAction::ReleasePayload => {
+                tracing::warn!(
+                    "a Tello has no payload release: ignored (the paper's detacher is external)"
+                );
+            }
+        }
+    }
+
+    async fn on_reply(&mut self, reply: &str) {
+        match self.pending.take() {
+            Some(p) if reply.eq_ignore_ascii_case("ok") => {
+                self.flying = p.action == FlightAction::Takeoff;
+                if self.flying {
+                    self.odometry.took_off(Instant::now().into_std());
+                } else {
+                    self.odometry.landed();
+                }
+                tracing::info!(action = ?p.action, "done");
+            }
+            Some(p) => tracing::error!(action = ?p.action, "the Tello answered `{reply}`"),
+            None if self.link == LinkState::Lost && reply.eq_ignore_ascii_case("ok") => {
+                // The answer to a reconnection `command`: hover before anything else.
+                tracing::info!("link restored; hovering");
+                self.link = LinkState::Connected;
+                self.last_state_at = Instant::now();
+                self.gate.clear();
+                self.send_rc(HOVER).await;
+            }
+            None => tracing::debug!("unexpected reply `{reply}`"),
+        }
+    }
+
+    async fn on_state(&mut self, datagram: &[u8]) {
+        let state = match parse_state(datagram) {
+            Ok(state) => state,
+            Err(e) => {
+                self.malformed_states += 1;
+                if self.malformed_states % 100 == 1 {
+                    tracing::warn!(
+                        malformed_states = self.malformed_states,
+                        "skipped a malformed state string: {e}"
+                    );
+                }
+                return;
+            }
+        };
+        self.last_state_at = Instant::now();
+        if self.link == LinkState::Lost {
+            tracing::info!("state strings are back; hovering");
+            self.link = LinkState::Connected;
+            self.gate.clear();
+            self.send_rc(HOVER).await;
+        }
+        self.latest_state = Some(state);
+        self.odometry
+            .report(state.velocity(), Instant::now().into_std());
+        self.publish_telemetry(self.link).await;
+        if self.flying
+            && self.pending.is_none()
+            && state.battery_pct < f64::from(self.options.low_battery_pct)
+        {
+            tracing::warn!(battery_pct = state.battery_pct, "battery low: landing");
+            self.send("land").await;
+            self.pending = Some(Pending {
+                action: FlightAction::Land,
+                deadline: Instant::now() + self.options.manoeuvre_timeout,
+            });
+        }
+    }
+
+    /// Every rc period: an unanswered manoeuvre expires, a silent link is declared lost (then
+    /// hover and reconnect), and otherwise the gate's velocity goes out through the envelope.
+    async fn on_rc_tick(&mut self) {
+        let now = Instant::now();
+        if let Some(p) = &self.pending {
+            if now > p.deadline {
+                tracing::error!(action = ?p.action, "no answer within {:?}", self.options.manoeuvre_timeout);
+                self.pending = None;
+            }
+        }
+        if self.link == LinkState::Connected
+            && now.duration_since(self.last_state_at) > self.options.link_timeout
+        {
+            tracing::warn!(
+                "no state string for {:?}: link lost",
+                self.options.link_timeout
+            );
+            self.link = LinkState::Lost;
+            self.publish_telemetry(LinkState::Lost).await;
+        }
+        if self.link == LinkState::Lost {
+            // A Tello flies its last rc until a new one arrives: hover at the rc rate, so the
+            // first datagram that gets through stops it.
+            self.send_rc(HOVER).await;
+            if now >= self.next_reconnect {
+                self.next_reconnect = now + Duration::from_secs(1);
+                self.send("command").await;
+                self.publish_telemetry(LinkState::Lost).await;
+            }
+            return;
+        }
+        let velocity =
+            if now.duration_since(self.last_command_at) > self.options.silence_hover_after {
+                self.gate.clear();
+                Velocity3::ZERO
+            } else {
+                self.gate.velocity(&self.clock)
+            };
+        let fix = DroneFix {
+            height_m: self.latest_state.map(|s| s.tof_cm / 100.0),
+            horizontal_m: self.odometry.position_m(),
+            velocity_mps: self
+                .latest_state
+                .map(|s| s.velocity())
+                .unwrap_or(Velocity3::ZERO),
+        };
+        let sticks = if self.pending.is_some() {
+            HOVER
+        } else {
+            let flown = self
+                .envelope
+                .apply(velocity, &fix, self.gate.commander(&self.clock));
+            rc(flown, self.options.rc_per_mps)
+        };
+        self.send_rc(sticks).await;
+    }
+
+    /// On shutdown, a flying drone lands first (if `land_on_exit`).
+    async fn land_on_exit(&mut self) {
+        if !(self.flying && self.options.land_on_exit) {
+            return;
+        }
+        tracing::info!("shutting down: landing first");
+        let retry = Retry {
+            timeout: self.options.manoeuvre_timeout,
+            attempts: 1,
+        };
+        match self.client.control("land", retry).await {
+            Ok(()) => tracing::info!("landed"),
+            Err(LinkError::Refused { reply, .. }) => {
+                tracing::error!("the Tello refused to land: `{reply}`")
+            }
+            Err(e) => tracing::error!("landing on exit: {e}"),
+        }
+    }
 }
 
 /// Relays the drone's H.264 stream from `socket` to OpenCV's FFmpeg decoder on a loopback

@@ -49,6 +49,22 @@ pub fn calibrate(bgr: &Mat, region: Rect) -> Result<Calibration, CalibrationErro
     }
     let mut hsv = Mat::default();
     imgproc::cvt_color_def(bgr, &mut hsv, imgproc::COLOR_BGR2HSV)?;
+    let ranges = ranges_of(&hsv, region)?;
+    let selected = selected_by(&hsv, &ranges)?;
+    let total = f64::from(core::count_non_zero(&selected)?);
+    let inside = Mat::roi(&selected, region)?;
+    let region_count = f64::from(core::count_non_zero(&inside)?);
+    Ok(Calibration {
+        ranges,
+        region_selected_frac: region_count / f64::from(region.width * region.height),
+        image_selected_frac: total / f64::from(w * h),
+    })
+}
+
+/// The HSV ranges around `region`'s pixels of `hsv`: its 2nd–98th percentiles of hue (two
+/// ranges where a red region straddles hue 0) and its 2nd percentiles of saturation and value,
+/// each with a margin.
+fn ranges_of(hsv: &Mat, region: Rect) -> Result<Vec<HsvRange>, CalibrationError> {
     let (mut hue, mut sat, mut val) = (Vec::new(), Vec::new(), Vec::new());
     for y in region.y..region.y + region.height {
         for x in region.x..region.x + region.width {
@@ -87,18 +103,20 @@ pub fn calibrate(bgr: &Mat, region: Rect) -> Result<Calibration, CalibrationErro
         low: [l as u8, s_lo as u8, v_lo as u8],
         high: [h as u8, 255, 255],
     };
-    let ranges = if lo <= hi {
+    Ok(if lo <= hi {
         vec![band(lo, hi)]
     } else {
         vec![band(lo, 179), band(0, hi)]
-    };
+    })
+}
 
+/// The pixels of `hsv` inside any of `ranges`.
+fn selected_by(hsv: &Mat, ranges: &[HsvRange]) -> Result<Mat, CalibrationError> {
     let mut selected = Mat::default();
-    let mut total = 0.0;
-    for r in &ranges {
+    for r in ranges {
         let mut mask = Mat::default();
         core::in_range(
-            &hsv,
+            hsv,
             &Scalar::new(r.low[0].into(), r.low[1].into(), r.low[2].into(), 0.0),
             &Scalar::new(r.high[0].into(), r.high[1].into(), r.high[2].into(), 0.0),
             &mut mask,
@@ -111,12 +129,5 @@ pub fn calibrate(bgr: &Mat, region: Rect) -> Result<Calibration, CalibrationErro
             selected = union;
         }
     }
-    total += f64::from(core::count_non_zero(&selected)?);
-    let inside = Mat::roi(&selected, region)?;
-    let region_count = f64::from(core::count_non_zero(&inside)?);
-    Ok(Calibration {
-        ranges,
-        region_selected_frac: region_count / f64::from(region.width * region.height),
-        image_selected_frac: total / f64::from(w * h),
-    })
+    Ok(selected)
 }

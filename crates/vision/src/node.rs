@@ -2,7 +2,7 @@
 
 use anyhow::Context;
 use opencv::core::Mat;
-use skyhook_bus::{Bus, Delivery};
+use skyhook_bus::{Bus, Delivery, Publisher, TypedSubscriber};
 use skyhook_msgs::keys::{CAMERA_DEBUG, CAMERA_FRAME, PHASE, STATE};
 use skyhook_msgs::{CameraFrame, Header, PayloadObservation, PayloadState, PhaseEvent};
 
@@ -185,79 +185,157 @@ impl CargoWatch {
 pub async fn run(
     bus: Bus,
     tracker: Tracker,
-    mut cargo: Option<CargoWatch>,
+    cargo: Option<CargoWatch>,
     options: VisionOptions,
     shutdown: impl std::future::Future<Output = ()>,
 ) -> anyhow::Result<()> {
-    let state = bus.publisher(STATE).await?;
-    let phase = match cargo {
-        Some(_) => Some(bus.publisher(PHASE).await?),
-        None => None,
-    };
-    let debug = if options.debug_frames {
-        Some(bus.lossy_publisher(CAMERA_DEBUG).await?)
-    } else {
-        None
-    };
-    let mut pipeline = Pipeline::new(tracker, options.gating);
-    let clock = bus.clock().clone();
-    let (frames_tx, mut frames_rx) = tokio::sync::mpsc::channel::<CameraFrame>(4);
-    let mut bus_frames = None;
+    let mut tracking = Tracking::declare(&bus, tracker, cargo, &options).await?;
     let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
-    let capture = match &options.source {
-        SourceSpec::Bus => {
-            bus_frames = Some(
-                bus.subscriber(CAMERA_FRAME, Delivery::Fifo { capacity: 64 })
-                    .await
-                    .context("subscribing to camera frames")?,
-            );
-            None
-        }
-        SourceSpec::BusOf(camera) => {
-            bus_frames = Some(
-                bus.subscriber_of(camera, CAMERA_FRAME, Delivery::Fifo { capacity: 64 })
-                    .await
-                    .with_context(|| format!("subscribing to {camera}'s camera frames"))?,
-            );
-            None
-        }
-        spec => {
-            let republish = if options.publish_frames {
-                Some(bus.lossy_publisher(CAMERA_FRAME).await?)
-            } else {
-                None
-            };
-            Some(spawn_capture(
-                spec.clone(),
-                frames_tx,
-                clock.clone(),
-                republish,
-                stop.clone(),
-            ))
-        }
-    };
+    let mut frames = Frames::open(&bus, &options, stop.clone()).await?;
     tokio::pin!(shutdown);
-    let mut tracked = 0u64;
-    let mut untrackable = 0u64;
-    // The stamp of the last frame tracked and what was published for it: in simulation time
-    // the sim publishes a tick's frame again when its command is late (a message may have been
-    // lost), and the repeat is answered with the same observation, not tracked a second time
-    // (the track's consistency count would then depend on how often frames were resent).
-    let mut last: Option<(skyhook_msgs::Stamp, PayloadObservation)> = None;
     loop {
         let frame = tokio::select! {
-            f = async { bus_frames.as_mut().expect("bus source").recv().await }, if bus_frames.is_some() => match f {
-                Some(f) => f.message,
-                None => break,
-            },
-            f = frames_rx.recv(), if capture.is_some() => match f {
+            f = frames.next() => match f {
                 Some(f) => f,
                 None => break,
             },
             _ = &mut shutdown => break,
         };
+        if tracking.on_frame(frame).await? && tracking.tracked.is_multiple_of(300) {
+            let (tracked, rejected) = (tracking.tracked, frames.rejected());
+            tracing::info!(tracked, rejected, "frames tracked");
+        }
+    }
+    stop.store(true, std::sync::atomic::Ordering::SeqCst);
+    if let Some(handle) = frames.capture {
+        let _ = handle.await;
+    }
+    bus.close().await;
+    Ok(())
+}
+
+/// Where the frames come from: the bus, or a capture thread (a webcam, a file, a stream)
+/// feeding a channel.
+struct Frames {
+    bus: Option<TypedSubscriber<CameraFrame>>,
+    captured: tokio::sync::mpsc::Receiver<CameraFrame>,
+    capture: Option<tokio::task::JoinHandle<()>>,
+}
+
+impl Frames {
+    async fn open(
+        bus: &Bus,
+        options: &VisionOptions,
+        stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
+    ) -> anyhow::Result<Self> {
+        let (frames_tx, captured) = tokio::sync::mpsc::channel::<CameraFrame>(4);
+        let mut frames = Self {
+            bus: None,
+            captured,
+            capture: None,
+        };
+        match &options.source {
+            SourceSpec::Bus => {
+                let subscriber = bus
+                    .subscriber(CAMERA_FRAME, Delivery::Fifo { capacity: 64 })
+                    .await;
+                frames.bus = Some(subscriber.context("subscribing to camera frames")?);
+            }
+            SourceSpec::BusOf(camera) => {
+                let subscriber = bus
+                    .subscriber_of(camera, CAMERA_FRAME, Delivery::Fifo { capacity: 64 })
+                    .await;
+                frames.bus = Some(
+                    subscriber
+                        .with_context(|| format!("subscribing to {camera}'s camera frames"))?,
+                );
+            }
+            spec => {
+                let republish = if options.publish_frames {
+                    Some(bus.lossy_publisher(CAMERA_FRAME).await?)
+                } else {
+                    None
+                };
+                let clock = bus.clock().clone();
+                frames.capture = Some(spawn_capture(
+                    spec.clone(),
+                    frames_tx,
+                    clock,
+                    republish,
+                    stop,
+                ));
+            }
+        }
+        Ok(frames)
+    }
+
+    /// The next frame; `None` once the source has ended.
+    async fn next(&mut self) -> Option<CameraFrame> {
+        match &mut self.bus {
+            Some(subscriber) => subscriber.recv().await.map(|f| f.message),
+            None => self.captured.recv().await,
+        }
+    }
+
+    /// Frames from the bus refused by the decoder so far.
+    fn rejected(&self) -> u64 {
+        self.bus.as_ref().map(|f| f.stats().rejected()).unwrap_or(0)
+    }
+}
+
+/// The per-frame work and what it publishes: the observation, the phase events (with a
+/// cargo to watch), the annotated debug frame (`--debug-frames`).
+struct Tracking {
+    state: Publisher<PayloadObservation>,
+    phase: Option<Publisher<PhaseEvent>>,
+    debug: Option<Publisher<CameraFrame>>,
+    pipeline: Pipeline,
+    cargo: Option<CargoWatch>,
+    clock: skyhook_bus::Clock,
+    tracked: u64,
+    untrackable: u64,
+    /// The stamp of the last frame tracked and what was published for it: in simulation time
+    /// the sim publishes a tick's frame again when its command is late (a message may have
+    /// been lost), and the repeat is answered with the same observation, not tracked a second
+    /// time (the track's consistency count would then depend on how often frames were resent).
+    last: Option<(skyhook_msgs::Stamp, PayloadObservation)>,
+}
+
+impl Tracking {
+    async fn declare(
+        bus: &Bus,
+        tracker: Tracker,
+        cargo: Option<CargoWatch>,
+        options: &VisionOptions,
+    ) -> anyhow::Result<Self> {
+        let state = bus.publisher(STATE).await?;
+        let phase = match cargo {
+            Some(_) => Some(bus.publisher(PHASE).await?),
+            None => None,
+        };
+        let debug = if options.debug_frames {
+            Some(bus.lossy_publisher(CAMERA_DEBUG).await?)
+        } else {
+            None
+        };
+        Ok(Self {
+            state,
+            phase,
+            debug,
+            pipeline: Pipeline::new(tracker, options.gating),
+            cargo,
+            clock: bus.clock().clone(),
+            tracked: 0,
+            untrackable: 0,
+            last: None,
+        })
+    }
+
+    /// Tracks `frame` and publishes what it saw; true if the frame was new (not a repeat).
+    async fn on_frame(&mut self, frame: CameraFrame) -> anyhow::Result<bool> {
         // In simulation time the observation belongs to the frame's instant; in wall-clock
         // mode it is stamped when it was made (its age is frame_stamp's).
+        let clock = &self.clock;
         let made_now = || match clock.mode() {
             skyhook_bus::ClockMode::Sim => skyhook_msgs::Stamp {
                 wall_time_ns: skyhook_bus::unix_time_ns(),
@@ -265,7 +343,8 @@ pub async fn run(
             },
             skyhook_bus::ClockMode::Wall => clock.stamp(),
         };
-        if let Some((_, observation)) = last
+        if let Some((_, observation)) = self
+            .last
             .as_ref()
             .filter(|(seen, _)| *seen == frame.header.stamp)
         {
@@ -273,52 +352,40 @@ pub async fn run(
                 tick = frame.tick,
                 "a repeated frame: publishing its observation again"
             );
-            state
+            self.state
                 .publish_stamped(observation.clone(), made_now())
                 .await?;
-            continue;
+            return Ok(false);
         }
         let mat = frame_as_mat(&frame);
-        let (observation, gated, error) = pipeline.process(&frame, mat.as_ref());
+        let (observation, gated, error) = self.pipeline.process(&frame, mat.as_ref());
         if let Some(e) = error {
-            untrackable += 1;
+            self.untrackable += 1;
             // The first, then every 100th: a broken source must not flood the log.
-            if untrackable % 100 == 1 {
+            if self.untrackable % 100 == 1 {
                 tracing::warn!(
                     frame = frame.header.seq,
-                    untrackable,
+                    untrackable = self.untrackable,
                     "cannot track this frame: {e}"
                 );
             }
         }
-        if let (Some(watch), Some(phase)) = (cargo.as_mut(), phase.as_ref()) {
-            if let Some(event) = watch.watch(&frame, mat.as_ref(), &pipeline.tracker, &gated) {
+        if let (Some(watch), Some(phase)) = (self.cargo.as_mut(), self.phase.as_ref()) {
+            if let Some(event) = watch.watch(&frame, mat.as_ref(), &self.pipeline.tracker, &gated) {
                 phase.publish_stamped(event, made_now()).await?;
             }
         }
-        last = Some((frame.header.stamp, observation.clone()));
-        state.publish_stamped(observation, made_now()).await?;
-        if let (Some(debug), Ok(mat)) = (&debug, &mat) {
+        self.last = Some((frame.header.stamp, observation.clone()));
+        self.state.publish_stamped(observation, made_now()).await?;
+        if let (Some(debug), Ok(mat)) = (&self.debug, &mat) {
             let annotated = annotate(mat, &gated)?;
             debug
                 .publish_stamped(mat_to_frame(&annotated, frame.tick)?, frame.header.stamp)
                 .await?;
         }
-        tracked += 1;
-        if tracked.is_multiple_of(300) {
-            let rejected = bus_frames
-                .as_ref()
-                .map(|f| f.stats().rejected())
-                .unwrap_or(0);
-            tracing::info!(tracked, rejected, "frames tracked");
-        }
+        self.tracked += 1;
+        Ok(true)
     }
-    stop.store(true, std::sync::atomic::Ordering::SeqCst);
-    if let Some(handle) = capture {
-        let _ = handle.await;
-    }
-    bus.close().await;
-    Ok(())
 }
 
 /// Reads a `VideoCapture` source on a blocking thread, stamping each frame when captured.
