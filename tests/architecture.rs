@@ -344,3 +344,61 @@ fn a_long_function_is_measured_from_fn_to_its_closing_brace() {
     assert!(modules::functions_longer_than(&file, 81).is_empty());
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+/// The workspace crate a name in docs/ARCHITECTURE.md stands for.
+fn package_of(short: &str) -> String {
+    match short {
+        "tests" => "skyhook-integration-tests".into(),
+        other => format!("skyhook-{other}"),
+    }
+}
+
+#[test]
+fn the_architecture_doc_draws_the_floors_and_imports_there_are() {
+    let doc = std::fs::read_to_string(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../docs/ARCHITECTURE.md"
+    ))
+    .unwrap();
+    // The picture: " floor N   a   b ── what they are".
+    let mut drawn: BTreeMap<String, u8> = BTreeMap::new();
+    for line in doc.lines() {
+        let Some(rest) = line.strip_prefix(" floor ") else {
+            continue;
+        };
+        let (floor, names) = rest.split_once(' ').unwrap();
+        let names = names.split(['─', '(']).next().unwrap();
+        for name in names.split_whitespace() {
+            drawn.insert(package_of(name), floor.parse().unwrap());
+        }
+    }
+    let floors: BTreeMap<String, u8> = FLOORS.iter().map(|(n, f)| (n.to_string(), *f)).collect();
+    assert_eq!(drawn, floors, "the picture's floors are not the test's");
+    // The table: "| `crate` | owns | imports |".
+    let (_, edges) = workspace_edges();
+    let mut rows = 0;
+    for line in doc.lines().filter(|l| l.starts_with("| `")) {
+        let cells: Vec<&str> = line.trim_matches('|').split(" | ").collect();
+        let krate = package_of(cells[0].trim().trim_matches('`'));
+        let listed: BTreeSet<String> = cells
+            .last()
+            .unwrap()
+            .trim()
+            .split(", ")
+            .filter(|n| *n != "—")
+            .map(package_of)
+            .collect();
+        let actual: BTreeSet<String> = edges
+            .iter()
+            .filter(|(from, _)| *from == krate)
+            .map(|(_, to)| to.clone())
+            .collect();
+        assert_eq!(listed, actual, "docs/ARCHITECTURE.md: what {krate} imports");
+        rows += 1;
+    }
+    assert_eq!(
+        rows,
+        FLOORS.len(),
+        "one row per crate in docs/ARCHITECTURE.md's table"
+    );
+}
