@@ -12,24 +12,43 @@ use skyhook_launch::{self as launcher, Deployment, LogSink, NodeSpec, Restart};
 use skyhook_msgs::keys::{
     CLOCK, PHASE, POSTERIOR, REFERENCE_SET, SIM_PHASE, SIM_TRUTH, TRANSITION,
 };
-use skyhook_msgs::{DroneId, PhaseEvent, Reference};
+use skyhook_msgs::{DroneId, LatentPosterior, PhaseEvent, Reference, SimGroundTruth, Transition};
 use skyhook_planner::reference::ReferenceFollower;
 
 use crate::flight_record::FlightRecord;
 use crate::trial::{Course, FlightSpec, Method, Sabotage};
 
-/// Subscribes to the phase events a flight's record keeps: the deployment's (`phase`) and the
-/// simulator's truth (`sim/phase`).
-pub async fn phase_subscribers(
-    bus: &Bus,
-) -> anyhow::Result<(TypedSubscriber<PhaseEvent>, TypedSubscriber<PhaseEvent>)> {
-    let detected = bus
-        .subscriber(PHASE, Delivery::Fifo { capacity: 64 })
-        .await?;
-    let truth = bus
-        .subscriber(SIM_PHASE, Delivery::Fifo { capacity: 64 })
-        .await?;
-    Ok((detected, truth))
+/// What a trial's record is kept from, subscribed on the flight's bus before its nodes start:
+/// the planner's transitions, the adapter's posteriors, the simulator's truth, and the phase
+/// events, the deployment's (`phase`) and the simulator's (`sim/phase`).
+pub struct Feeds {
+    pub transitions: TypedSubscriber<Transition>,
+    pub posteriors: TypedSubscriber<LatentPosterior>,
+    pub truths: TypedSubscriber<SimGroundTruth>,
+    pub phases: TypedSubscriber<PhaseEvent>,
+    pub true_phases: TypedSubscriber<PhaseEvent>,
+}
+
+impl Feeds {
+    pub async fn subscribe(bus: &Bus) -> anyhow::Result<Self> {
+        Ok(Self {
+            transitions: bus
+                .subscriber(TRANSITION, Delivery::Fifo { capacity: 4096 })
+                .await?,
+            posteriors: bus
+                .subscriber(POSTERIOR, Delivery::Fifo { capacity: 4096 })
+                .await?,
+            truths: bus
+                .subscriber(SIM_TRUTH, Delivery::Fifo { capacity: 16384 })
+                .await?,
+            phases: bus
+                .subscriber(PHASE, Delivery::Fifo { capacity: 64 })
+                .await?,
+            true_phases: bus
+                .subscriber(SIM_PHASE, Delivery::Fifo { capacity: 64 })
+                .await?,
+        })
+    }
 }
 
 /// No transition for this long (wall clock) means a node is stuck: the flight is abandoned.
@@ -269,15 +288,7 @@ pub async fn fly(spec: &FlightSpec, drone: &str) -> anyhow::Result<FlightRecord>
     let waypoint_file = spec.log.with_extension("waypoints.toml");
     let mut session = FlightSession::join(drone).await?;
     let bus = &session.bus;
-    let mut transitions = bus
-        .subscriber(TRANSITION, Delivery::Fifo { capacity: 4096 })
-        .await?;
-    let mut posteriors = bus
-        .subscriber(POSTERIOR, Delivery::Fifo { capacity: 4096 })
-        .await?;
-    let mut truths = bus
-        .subscriber(SIM_TRUTH, Delivery::Fifo { capacity: 16384 })
-        .await?;
+    let mut feeds = Feeds::subscribe(bus).await?;
     let moving = match &spec.course {
         Course::MovingTarget { positions, .. } => Some(positions.clone()),
         _ => None,
@@ -285,7 +296,6 @@ pub async fn fly(spec: &FlightSpec, drone: &str) -> anyhow::Result<FlightRecord>
     let mut clock = bus
         .subscriber(CLOCK, Delivery::Fifo { capacity: 4096 })
         .await?;
-    let (mut phases, mut true_phases) = phase_subscribers(bus).await?;
     let target = bus.publisher(REFERENCE_SET).await?;
     let path_len = spec.course.waypoints().len() as u64;
     // Lead-in, one lap, and the tick that closes the last transition.
@@ -303,7 +313,7 @@ pub async fn fly(spec: &FlightSpec, drone: &str) -> anyhow::Result<FlightRecord>
     let outcome: anyhow::Result<()> = async {
         loop {
             tokio::select! {
-                t = transitions.recv_timeout(Duration::from_millis(500)) => match t {
+                t = feeds.transitions.recv_timeout(Duration::from_millis(500)) => match t {
                     Some(t) if record.is_repeat(&t.message) => last_transition = Instant::now(),
                     Some(t) => {
                         let t = t.message;
@@ -351,10 +361,10 @@ pub async fn fly(spec: &FlightSpec, drone: &str) -> anyhow::Result<FlightRecord>
                         })
                         .await?;
                 }
-                Some(p) = posteriors.recv() => record.take_posterior(&p.message),
-                Some(p) = phases.recv() => record.take_phase(&p.message, true),
-                Some(p) = true_phases.recv() => record.take_phase(&p.message, false),
-                Some(g) = truths.recv() => {
+                Some(p) = feeds.posteriors.recv() => record.take_posterior(&p.message),
+                Some(p) = feeds.phases.recv() => record.take_phase(&p.message, true),
+                Some(p) = feeds.true_phases.recv() => record.take_phase(&p.message, false),
+                Some(g) = feeds.truths.recv() => {
                     if !record.take_truth(&g.message, last_tick) {
                         return Ok(());
                     }

@@ -11,12 +11,12 @@ use std::time::{Duration, Instant};
 use anyhow::Context;
 use serde::Serialize;
 use skyhook_bus::Delivery;
-use skyhook_msgs::keys::{POSTERIOR, REFERENCE, SIM_TRUTH, TRANSITION};
+use skyhook_msgs::keys::REFERENCE;
 use skyhook_msgs::PayloadState;
 use skyhook_planner::reference::ReferenceFollower;
 
 use crate::detection::DetectionScore;
-use crate::flight::{phase_subscribers, FlightSession, SILENCE_LIMIT};
+use crate::flight::{Feeds, FlightSession, SILENCE_LIMIT};
 use crate::flight_record::{FlightRecord, LegFlown};
 use crate::report::{pixel_distance, IMAGE_HEIGHT_PX, IMAGE_WIDTH_PX};
 use crate::task::{PickupTask, RATE_HZ};
@@ -133,16 +133,7 @@ pub async fn fly(
         .with_context(|| format!("writing {}", mission_file.display()))?;
     let mut session = FlightSession::join(drone).await?;
     let bus = &session.bus;
-    let mut transitions = bus
-        .subscriber(TRANSITION, Delivery::Fifo { capacity: 4096 })
-        .await?;
-    let mut posteriors = bus
-        .subscriber(POSTERIOR, Delivery::Fifo { capacity: 4096 })
-        .await?;
-    let mut truths = bus
-        .subscriber(SIM_TRUTH, Delivery::Fifo { capacity: 16384 })
-        .await?;
-    let (mut phases, mut true_phases) = phase_subscribers(bus).await?;
+    let mut feeds = Feeds::subscribe(bus).await?;
     let mut references = bus
         .subscriber(REFERENCE, Delivery::Fifo { capacity: 64 })
         .await?;
@@ -156,7 +147,7 @@ pub async fn fly(
     let outcome: anyhow::Result<()> = async {
         loop {
             tokio::select! {
-                t = transitions.recv_timeout(Duration::from_millis(500)) => match t {
+                t = feeds.transitions.recv_timeout(Duration::from_millis(500)) => match t {
                     Some(t) if record.is_repeat(&t.message) => last_transition = Instant::now(),
                     Some(t) => {
                         let t = t.message;
@@ -194,10 +185,10 @@ pub async fn fly(
                         return Ok(());
                     }
                 }
-                Some(p) = phases.recv() => record.take_phase(&p.message, true),
-                Some(p) = true_phases.recv() => record.take_phase(&p.message, false),
-                Some(p) = posteriors.recv() => record.take_posterior(&p.message),
-                Some(g) = truths.recv() => {
+                Some(p) = feeds.phases.recv() => record.take_phase(&p.message, true),
+                Some(p) = feeds.true_phases.recv() => record.take_phase(&p.message, false),
+                Some(p) = feeds.posteriors.recv() => record.take_posterior(&p.message),
+                Some(g) = feeds.truths.recv() => {
                     if !record.take_truth(&g.message, budget) {
                         return Ok(());
                     }

@@ -57,6 +57,13 @@ impl ControlOutput {
             posterior: None,
         }
     }
+
+    /// A plan's first action, aimed at `goals`, with the path the plan expects.
+    pub fn planned(input: &TickInput, goals: Vec<PayloadState>, plan: crate::mpc::Plan) -> Self {
+        let mut output = Self::toward_goal(input, plan.action);
+        (output.horizon.goals, output.horizon.predicted) = (goals, plan.predicted);
+        output
+    }
 }
 
 /// One way of turning a tick's state into a velocity.

@@ -63,11 +63,7 @@ impl Control for ModelPredictive {
             &mut rng,
         );
         let mut output = match plan {
-            Ok(plan) => {
-                let mut output = ControlOutput::toward_goal(input, plan.action);
-                (output.horizon.goals, output.horizon.predicted) = (goals, plan.predicted);
-                output
-            }
+            Ok(plan) => ControlOutput::planned(input, goals, plan),
             Err(e) => {
                 tracing::error!(tick = input.tick, "planning failed, hovering: {e}");
                 self.cem.reset();

@@ -37,11 +37,7 @@ impl Control for Oracle {
             None => Err("no simulator truth for this tick".to_owned()),
         };
         match plan {
-            Ok(plan) => {
-                let mut output = ControlOutput::toward_goal(input, plan.action);
-                (output.horizon.goals, output.horizon.predicted) = (goals, plan.predicted);
-                output
-            }
+            Ok(plan) => ControlOutput::planned(input, goals, plan),
             Err(e) => {
                 tracing::error!(tick = input.tick, "oracle planning failed, hovering: {e}");
                 self.planner.reset();

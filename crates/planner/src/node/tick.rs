@@ -247,13 +247,12 @@ impl Planner {
         if leg.reference_changed {
             self.reset_warm_start();
         }
-        let history: Vec<HistoryStep> = self.history.iter().copied().collect();
         let output = self.controller.command(&TickInput {
             tick,
             state,
             dt_s,
             follower: self.guide.follower(),
-            history: &history,
+            history: self.history.make_contiguous(),
             posterior: self.posterior.as_ref().map(|(p, _)| p),
             truth: self.truth.as_ref(),
         });
