@@ -130,6 +130,11 @@ impl DenseLayer {
         &self.weight[m * self.d_in * self.d_out..(m + 1) * self.d_in * self.d_out]
     }
 
+    /// Members of the ensemble the layer holds.
+    pub fn members(&self) -> usize {
+        self.bias.len() / self.d_out.max(1)
+    }
+
     /// Member `m`'s bias, zero-padded to [`Self::padded_width`].
     pub fn member_padded_bias(&self, m: usize) -> &[f32] {
         let w = self.padded_width();
@@ -152,6 +157,13 @@ impl DenseLayer {
 
     /// `out[r][..padded_width] = act(Σ_{k ∈ columns} x[r·x_stride + k] · W[k][..] + bias)` for
     /// member `m` and each of `rows` rows; `bias` is padded (by default the layer's own).
+    ///
+    /// # Panics
+    ///
+    /// When a buffer is too short for what it is asked to hold, a column range is outside the
+    /// layer's inputs, `m` is not a member, or a stride is so large that the end of the rows
+    /// cannot be represented: every offset the kernels form is checked here, so none reads or
+    /// writes outside the slices.
     #[allow(clippy::too_many_arguments)]
     pub fn apply(
         &self,
@@ -167,6 +179,7 @@ impl DenseLayer {
         out_stride: usize,
     ) {
         let width = self.padded_width();
+        assert!(m < self.members(), "member {m} of {}", self.members());
         let bias = bias.unwrap_or_else(|| self.member_padded_bias(m));
         assert!(
             bias.len() >= width,
@@ -180,26 +193,40 @@ impl DenseLayer {
         assert!(columns
             .iter()
             .all(|c| c.start <= c.end && c.end <= self.d_in));
+        // The portable kernel hands the strides to `gemm` as `isize`.
+        assert!(
+            isize::try_from(x_stride).is_ok() && isize::try_from(out_stride).is_ok(),
+            "strides {x_stride} and {out_stride} do not fit an isize"
+        );
         if rows == 0 {
             return;
         }
         let last_column = columns.iter().map(|c| c.end).max().unwrap_or(0);
         assert!(
-            x.len() >= (rows - 1) * x_stride + last_column,
-            "an input of {} values for {rows} rows of stride {x_stride}",
+            block_end(rows, x_stride, last_column).is_some_and(|end| end <= x.len()),
+            "an input of {} values for {rows} rows of stride {x_stride} and {last_column} columns",
             x.len()
         );
-        assert!(out.len() >= (rows - 1) * out_stride + width);
+        assert!(
+            block_end(rows, out_stride, width).is_some_and(|end| end <= out.len()),
+            "an output of {} values for {rows} rows of stride {out_stride} and {width} columns",
+            out.len()
+        );
         match kernel {
             #[cfg(target_arch = "x86_64")]
             Kernel::Avx2Fma if Kernel::Avx2Fma.available() => {
                 let panels = self.panels();
-                let packed =
-                    &self.packed[m * panels * self.d_in * PANEL..][..panels * self.d_in * PANEL];
-                // SAFETY: AVX2 and FMA are present (checked above); every pointer offset the
-                // kernel forms is inside the slices, by the assertions above: input rows
-                // `r < rows` at columns `< last_column`, output rows at columns `< width`,
-                // panels of `d_in × PANEL`.
+                // `m < members` (asserted), so this is inside `packed`: members × panels ×
+                // d_in × PANEL floats were allocated for it.
+                let panel_floats = panels * self.d_in * PANEL;
+                let packed = &self.packed[m * panel_floats..][..panel_floats];
+                // SAFETY: AVX2 and FMA are present (`available` checked above). The pointers
+                // meet `avx2::dense`'s contract by the assertions above: `x` holds rows
+                // `r < rows` of stride `x_stride` up to column `last_column`, the largest end
+                // of `columns`, each `≤ d_in`; `out` holds `rows` rows of stride `out_stride ≥
+                // width = panels · PANEL`; `bias` holds `width` floats; `packed` holds
+                // `panels · d_in · PANEL`; the output does not alias the inputs (a `&mut`
+                // beside shared slices).
                 unsafe {
                     avx2::dense(
                         x.as_ptr(),
@@ -238,9 +265,11 @@ impl DenseLayer {
         let (d_out, w) = (self.d_out, self.member_weight(m));
         let mut first = true;
         for c in columns.iter().filter(|c| !c.is_empty()) {
-            // SAFETY: lhs covers rows × c.len() at row stride x_stride from column c.start,
-            // rhs the rows c of W (d_out each), dst rows × d_out at stride out_stride (all
-            // checked by `apply`); dst does not alias them.
+            // SAFETY: `apply` checked that lhs covers `rows` rows at stride `x_stride` from
+            // column `c.start` to `c.end ≤ d_in`, that dst covers `rows` rows of `d_out ≤
+            // out_stride` floats at stride `out_stride`, and that both strides fit an isize;
+            // rhs is rows `c` of member `m`'s `d_in × d_out` weights; dst is a `&mut` and does
+            // not alias them.
             unsafe {
                 gemm(
                     rows,
@@ -283,6 +312,15 @@ impl DenseLayer {
     }
 }
 
+/// Where `rows` rows of `stride` floats end when each row uses its first `width`:
+/// `(rows − 1) · stride + width`, or `None` when that does not fit a `usize` (a stride a
+/// plain product would wrap, passing a length check it should fail). `rows ≥ 1`.
+fn block_end(rows: usize, stride: usize, width: usize) -> Option<usize> {
+    rows.checked_sub(1)?
+        .checked_mul(stride)?
+        .checked_add(width)
+}
+
 /// The f32 multiply-add rate one core of this CPU reaches with the widest vectors the chosen
 /// kernel uses and no memory traffic (12 independent chains, as the register tile has),
 /// GFLOP/s over about `millis` ms: the ceiling a kernel's throughput is measured against.
@@ -295,7 +333,8 @@ pub fn fma_peak_gflops(kernel: Kernel, millis: u64) -> Option<f64> {
             let mut flops = 0.0;
             let mut sink = 0.0;
             while started.elapsed().as_millis() < u128::from(millis) {
-                // SAFETY: AVX2 and FMA are present (checked above).
+                // SAFETY: AVX2 and FMA are present (`available` checked above); the function
+                // touches no memory but its own locals.
                 sink += unsafe { avx2::fma_chains(1 << 20) };
                 // 12 chains × 8 lanes × 2 flops per iteration.
                 flops += (1u64 << 20) as f64 * 12.0 * 8.0 * 2.0;
@@ -348,8 +387,16 @@ mod avx2 {
     /// Rows per register tile.
     const TILE_ROWS: usize = 5;
 
-    /// See [`super::DenseLayer::apply`]; the caller guarantees the CPU features and that
-    /// every offset formed is inside its buffers.
+    /// [`super::DenseLayer::apply`] on raw pointers: for each panel `p < panels` and row
+    /// `r < rows`, `out[r·out_stride + p·PANEL ..][..PANEL] = act(Σ_{k ∈ columns}
+    /// x[r·x_stride + k] · packed[(p·d_in + k)·PANEL ..][..PANEL] + bias[p·PANEL ..][..PANEL])`.
+    ///
+    /// # Safety
+    ///
+    /// The CPU has AVX2 and FMA. `x` is valid for reads of `(rows − 1)·x_stride + e` floats,
+    /// `e` the largest end of `columns`, and every range of `columns` is within `0..d_in`;
+    /// `packed` for `panels · d_in · PANEL` floats; `bias` for `panels · PANEL`; `out` for
+    /// writes of `(rows − 1)·out_stride + panels · PANEL` floats, not overlapping the others.
     #[target_feature(enable = "avx2,fma")]
     #[allow(clippy::too_many_arguments)]
     pub(super) unsafe fn dense(
@@ -366,25 +413,40 @@ mod avx2 {
         out_stride: usize,
     ) {
         // Panel by panel, rows inside: a panel (d_in × 16 floats, 13 KB at 200 inputs) stays in
-        // L1 while the rows' inputs stream past it.
+        // L1 while the rows' inputs stream past it. The products below cannot wrap: each is
+        // an offset inside a buffer the caller vouches for, and a buffer's length fits a usize.
         for p in 0..panels {
-            let (w, b) = (
-                packed.add(p.wrapping_mul(d_in).wrapping_mul(PANEL)),
-                bias.add(p.wrapping_mul(PANEL)),
-            );
+            // SAFETY: `p < panels`, so `p·d_in·PANEL` and `p·PANEL` are inside `packed` and
+            // `bias` (the contract).
+            let (w, b) = unsafe {
+                (
+                    packed.add(p.wrapping_mul(d_in).wrapping_mul(PANEL)),
+                    bias.add(p.wrapping_mul(PANEL)),
+                )
+            };
             let mut r = 0;
             while r < rows {
                 let n = (rows - r).min(TILE_ROWS);
-                let x = x.add(r.wrapping_mul(x_stride));
-                let o = out
-                    .add(r.wrapping_mul(out_stride))
-                    .add(p.wrapping_mul(PANEL));
-                match n {
-                    5 => tile::<5>(x, x_stride, w, columns, b, silu, o, out_stride),
-                    4 => tile::<4>(x, x_stride, w, columns, b, silu, o, out_stride),
-                    3 => tile::<3>(x, x_stride, w, columns, b, silu, o, out_stride),
-                    2 => tile::<2>(x, x_stride, w, columns, b, silu, o, out_stride),
-                    _ => tile::<1>(x, x_stride, w, columns, b, silu, o, out_stride),
+                // SAFETY: `r < rows`: row `r` starts inside `x` and `out`, column `p·PANEL`
+                // of it inside `out` (the contract).
+                let (x, o) = unsafe {
+                    (
+                        x.add(r.wrapping_mul(x_stride)),
+                        out.add(r.wrapping_mul(out_stride))
+                            .add(p.wrapping_mul(PANEL)),
+                    )
+                };
+                // SAFETY: the CPU features are the caller's; rows `r .. r + n ≤ rows` from
+                // `x` and `o`, panel `p` of `packed` and its `PANEL` bias floats are inside
+                // the buffers, which is `tile`'s contract for `n` rows.
+                unsafe {
+                    match n {
+                        5 => tile::<5>(x, x_stride, w, columns, b, silu, o, out_stride),
+                        4 => tile::<4>(x, x_stride, w, columns, b, silu, o, out_stride),
+                        3 => tile::<3>(x, x_stride, w, columns, b, silu, o, out_stride),
+                        2 => tile::<2>(x, x_stride, w, columns, b, silu, o, out_stride),
+                        _ => tile::<1>(x, x_stride, w, columns, b, silu, o, out_stride),
+                    }
                 }
                 r = r.wrapping_add(n);
             }
@@ -392,6 +454,10 @@ mod avx2 {
     }
 
     /// `iterations` rounds of 12 independent 8-lane FMAs; returns a sum so none is dropped.
+    ///
+    /// # Safety
+    ///
+    /// The CPU has AVX2 and FMA.
     #[target_feature(enable = "avx2,fma")]
     pub(super) unsafe fn fma_chains(iterations: u64) -> f32 {
         let (a, b) = (_mm256_set1_ps(0.999_999), _mm256_set1_ps(1e-7));
@@ -406,11 +472,18 @@ mod avx2 {
             total = _mm256_add_ps(total, v);
         }
         let mut lanes = [0.0f32; 8];
-        _mm256_storeu_ps(lanes.as_mut_ptr(), total);
+        // SAFETY: `lanes` holds the 8 floats stored.
+        unsafe { _mm256_storeu_ps(lanes.as_mut_ptr(), total) };
         lanes.iter().sum()
     }
 
     /// `R` rows × one panel: the accumulators live in registers for the whole inner loop.
+    ///
+    /// # Safety
+    ///
+    /// The CPU has AVX2 and FMA. `x` is valid for reads of `(R − 1)·x_stride + e` floats, `e`
+    /// the largest end of `columns`; `panel` for `e · PANEL` floats; `bias` for `PANEL`; `out`
+    /// for writes of `(R − 1)·out_stride + PANEL` floats, not overlapping the others.
     #[target_feature(enable = "avx2,fma")]
     #[inline]
     #[allow(clippy::too_many_arguments)]
@@ -431,37 +504,46 @@ mod avx2 {
         // accumulators spilled to the stack) and half the speed.
         let offsets: [usize; R] = std::array::from_fn(|i| i.wrapping_mul(x_stride));
         for c in columns {
-            let mut w = panel.add(c.start.wrapping_mul(PANEL));
-            let mut xk = x.add(c.start);
+            // SAFETY: column `c.start < e` starts inside `x` and inside `panel` (the contract).
+            let (mut w, mut xk) = unsafe { (panel.add(c.start.wrapping_mul(PANEL)), x.add(c.start)) };
             for _ in 0..c.end.wrapping_sub(c.start) {
-                let w_lo = _mm256_loadu_ps(w);
-                let w_hi = _mm256_loadu_ps(w.add(8));
-                for i in 0..R {
-                    let a = _mm256_broadcast_ss(&*xk.add(offsets[i]));
-                    lo[i] = _mm256_fmadd_ps(a, w_lo, lo[i]);
-                    hi[i] = _mm256_fmadd_ps(a, w_hi, hi[i]);
+                // SAFETY: `w` is column `k < e` of the panel, `PANEL` = 16 floats; `xk` is
+                // column `k` of row 0, and `offsets[i] = i·x_stride`, `i < R`, keeps row `i`'s
+                // column `k` inside `x`; stepping by a column stays inside until `k = e`.
+                unsafe {
+                    let w_lo = _mm256_loadu_ps(w);
+                    let w_hi = _mm256_loadu_ps(w.add(8));
+                    for i in 0..R {
+                        let a = _mm256_broadcast_ss(&*xk.add(offsets[i]));
+                        lo[i] = _mm256_fmadd_ps(a, w_lo, lo[i]);
+                        hi[i] = _mm256_fmadd_ps(a, w_hi, hi[i]);
+                    }
+                    w = w.add(PANEL);
+                    xk = xk.add(1);
                 }
-                w = w.add(PANEL);
-                xk = xk.add(1);
             }
         }
-        let (b_lo, b_hi) = (_mm256_loadu_ps(bias), _mm256_loadu_ps(bias.add(8)));
+        // SAFETY: `bias` holds `PANEL` = 16 floats (the contract).
+        let (b_lo, b_hi) = unsafe { (_mm256_loadu_ps(bias), _mm256_loadu_ps(bias.add(8))) };
         for i in 0..R {
             let (mut v_lo, mut v_hi) = (_mm256_add_ps(lo[i], b_lo), _mm256_add_ps(hi[i], b_hi));
             if silu {
                 v_lo = swish(v_lo);
                 v_hi = swish(v_hi);
             }
-            let o = out.add(i.wrapping_mul(out_stride));
-            _mm256_storeu_ps(o, v_lo);
-            _mm256_storeu_ps(o.add(8), v_hi);
+            // SAFETY: row `i < R` of `out` holds `PANEL` = 16 floats from `i·out_stride`.
+            unsafe {
+                let o = out.add(i.wrapping_mul(out_stride));
+                _mm256_storeu_ps(o, v_lo);
+                _mm256_storeu_ps(o.add(8), v_hi);
+            }
         }
     }
 
     /// x · σ(x) = x / (1 + e^{−x}).
     #[target_feature(enable = "avx2,fma")]
     #[inline]
-    unsafe fn swish(x: __m256) -> __m256 {
+    fn swish(x: __m256) -> __m256 {
         let one = _mm256_set1_ps(1.0);
         _mm256_div_ps(
             x,
@@ -472,7 +554,7 @@ mod avx2 {
     /// [`super::exp_approx`], eight lanes.
     #[target_feature(enable = "avx2,fma")]
     #[inline]
-    unsafe fn exp(x: __m256) -> __m256 {
+    fn exp(x: __m256) -> __m256 {
         let x = _mm256_min_ps(
             _mm256_max_ps(x, _mm256_set1_ps(-87.0)),
             _mm256_set1_ps(87.0),
@@ -590,6 +672,61 @@ mod tests {
                 }
             }
         }
+    }
+
+    /// A stride whose product with the rows wraps a `usize` would pass a plain length check
+    /// (`(rows − 1) · stride + columns` wraps to a small number) and send the kernel far
+    /// outside the input: it is refused before any kernel runs, on every kernel.
+    #[test]
+    fn a_stride_that_wraps_is_refused_not_read() {
+        let layer = DenseLayer::new(4, 16, random(4 * 16, 8), random(16, 9));
+        // Fits an isize (as the portable kernel needs), yet (3 − 1) · (2^63 − 1) + 4 wraps to
+        // 2: a plain product would pass the length check with 4 floats of input.
+        let wrapping = isize::MAX as usize;
+        assert_eq!(2usize.wrapping_mul(wrapping).wrapping_add(4), 2);
+        for kernel in [Kernel::Avx2Fma, Kernel::Portable] {
+            if !kernel.available() {
+                continue;
+            }
+            let refused = std::panic::catch_unwind(|| {
+                let mut out = vec![0.0; 3 * 16];
+                layer.apply(
+                    kernel,
+                    0,
+                    &[0.0; 4],
+                    wrapping,
+                    3,
+                    &[0..4],
+                    None,
+                    Activation::Identity,
+                    &mut out,
+                    16,
+                );
+            })
+            .expect_err("a wrapping stride must be refused");
+            let message = refused
+                .downcast_ref::<String>()
+                .map(String::as_str)
+                .unwrap_or_default();
+            assert!(message.contains("of stride"), "{kernel:?}: {message}");
+        }
+        // A member past the ensemble is refused the same way.
+        let past = std::panic::catch_unwind(|| {
+            let mut out = vec![0.0; 16];
+            layer.apply(
+                Kernel::detect(),
+                1,
+                &[0.0; 4],
+                4,
+                1,
+                &[0..4],
+                None,
+                Activation::Identity,
+                &mut out,
+                16,
+            );
+        });
+        assert!(past.is_err(), "member 1 of 1 must be refused");
     }
 
     #[test]

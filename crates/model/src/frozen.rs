@@ -61,7 +61,20 @@ pub struct ForwardScratch {
 /// `dst[m×n] = lhs[m×k] · rhs[k×n]` (row-major), or with `rhs` transposed when `rhs_t`
 /// (then `rhs` is stored `[n][k]`).
 fn matmul(dst: &mut [f32], lhs: &[f32], rhs: &[f32], m: usize, k: usize, n: usize, rhs_t: bool) {
-    debug_assert!(dst.len() >= m * n && lhs.len() >= m * k && rhs.len() >= k * n);
+    // Checked in release builds too: the SAFETY argument below rests on it, and with checked
+    // products so that a size that wraps cannot pass.
+    let fits = |len: usize, a: usize, b: usize| a.checked_mul(b).is_some_and(|need| need <= len);
+    assert!(
+        fits(dst.len(), m, n) && fits(lhs.len(), m, k) && fits(rhs.len(), k, n),
+        "matmul of {m}×{k} by {k}×{n} into buffers of {}, {} and {}",
+        lhs.len(),
+        rhs.len(),
+        dst.len()
+    );
+    assert!(
+        isize::try_from(k.max(n)).is_ok(),
+        "strides {k} and {n} do not fit an isize"
+    );
     if m == 0 || n == 0 {
         return;
     }
@@ -70,8 +83,9 @@ fn matmul(dst: &mut [f32], lhs: &[f32], rhs: &[f32], m: usize, k: usize, n: usiz
     } else {
         (1, n as isize)
     };
-    // SAFETY: the pointers cover m×n, m×k and k×n elements with the strides given (checked
-    // above), and dst does not alias the inputs (distinct slices).
+    // SAFETY: the pointers cover m×n, m×k and k×n elements with the strides given (asserted
+    // above, the strides fitting an isize), and dst does not alias the inputs (a `&mut`
+    // beside shared slices).
     unsafe {
         gemm(
             m,

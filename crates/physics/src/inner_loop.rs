@@ -202,18 +202,18 @@ impl InnerLoop {
     /// under way (the hover trim is kept). What the drone does when its motors start, and what
     /// a copy of the loop starts from when all it knows is the drone's state (the oracle).
     pub fn engage_height_hold(&mut self, z_m: f64, climb_mps: f64) {
-        if let VerticalHold::Height(gains) = self.params.vertical_hold {
-            // One entry per physics step of the reaction delay, at most a second's worth.
+        if self.holds_height() {
             self.height = HeightHoldState {
                 model_velocity_mps: climb_mps,
                 setpoint_m: z_m,
-                integral_mps2: 0.0,
-                errors: VecDeque::with_capacity(
-                    (gains.reaction_delay_s.clamp(0.0, 1.0) * 1000.0) as usize + 2,
-                ),
-                command_mps2: 0.0,
+                ..HeightHoldState::default()
             };
         }
+    }
+
+    /// Whether the vertical axis is a height hold ([`VerticalHold::Height`]).
+    pub fn holds_height(&self) -> bool {
+        matches!(self.params.vertical_hold, VerticalHold::Height(_))
     }
 
     pub fn setpoint_mps(&self) -> Vec3 {
@@ -222,8 +222,7 @@ impl InnerLoop {
 
     /// The height set-point of the height hold, metres (`None` with the first wave's loop).
     pub fn height_setpoint_m(&self) -> Option<f64> {
-        matches!(self.params.vertical_hold, VerticalHold::Height(_))
-            .then_some(self.height.setpoint_m)
+        self.holds_height().then_some(self.height.setpoint_m)
     }
 
     /// Makes every queued set-point due by `now_s` the current one.

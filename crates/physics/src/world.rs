@@ -495,7 +495,7 @@ impl World {
                 self.system.drone_position_m().z,
                 self.system.drone_velocity_mps().z,
             );
-            if self.system.inner_loop.height_setpoint_m().is_some() {
+            if self.system.inner_loop.holds_height() {
                 let (drone_kg, g) = (
                     self.params.bodies.drone_mass_kg,
                     self.params.bodies.gravity_mps2,

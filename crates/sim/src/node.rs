@@ -6,7 +6,9 @@
 //!
 //! Simulation-time mode (lockstep): the sim owns time. At control tick k it renders the frame
 //! of instant t_k, publishes it and the clock, and waits for the velocity command stamped k;
-//! then it flies [t_k, t_k+1) with that command, publishing the frames in between. The camera is
+//! then it flies [t_k, t_k+1), the previous command until the episode's command latency has
+//! passed (the deployment's compute and bus, which lockstep would otherwise give for free) and
+//! that command after, publishing the frames in between. The camera is
 //! triggered on a grid aligned with the ticks, `round(rate × period)` frames per tick (8 at
 //! 30 Hz and 4 Hz, so 32 frames/s of simulated time), so the frame at t_k exists exactly. If no
 //! command comes within a few typical answer times (0.1–1 s of wall time,
