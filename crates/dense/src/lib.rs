@@ -18,6 +18,10 @@
 //! row) passes it in the bias instead. The frozen ensemble's tests check both kernels against
 //! burn's forward pass.
 
+// The kernels are `std::arch` intrinsics and `gemm` on raw pointers: unsafe by nature, each
+// block with the argument that makes it sound (the workspace denies unsafe code elsewhere).
+#![allow(unsafe_code)]
+
 use std::ops::Range;
 
 use gemm::{gemm, Parallelism};

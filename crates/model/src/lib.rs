@@ -18,6 +18,9 @@ pub mod dataset;
 pub mod error;
 pub mod eval;
 pub mod features;
+// `frozen` calls `gemm` on raw pointers, each call with its SAFETY argument (the workspace
+// denies unsafe code elsewhere).
+#[allow(unsafe_code)]
 pub mod frozen;
 pub mod inference;
 pub mod model;
