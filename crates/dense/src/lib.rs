@@ -320,9 +320,7 @@ impl DenseLayer {
 /// `(rows − 1) · stride + width`, or `None` when that does not fit a `usize` (a stride a
 /// plain product would wrap, passing a length check it should fail). `rows ≥ 1`.
 fn block_end(rows: usize, stride: usize, width: usize) -> Option<usize> {
-    rows.checked_sub(1)?
-        .checked_mul(stride)?
-        .checked_add(width)
+    rows.checked_sub(1)?.checked_mul(stride)?.checked_add(width)
 }
 
 /// The f32 multiply-add rate one core of this CPU reaches with the widest vectors the chosen
@@ -509,7 +507,8 @@ mod avx2 {
         let offsets: [usize; R] = std::array::from_fn(|i| i.wrapping_mul(x_stride));
         for c in columns {
             // SAFETY: column `c.start < e` starts inside `x` and inside `panel` (the contract).
-            let (mut w, mut xk) = unsafe { (panel.add(c.start.wrapping_mul(PANEL)), x.add(c.start)) };
+            let (mut w, mut xk) =
+                unsafe { (panel.add(c.start.wrapping_mul(PANEL)), x.add(c.start)) };
             for _ in 0..c.end.wrapping_sub(c.start) {
                 // SAFETY: `w` is column `k < e` of the panel, `PANEL` = 16 floats; `xk` is
                 // column `k` of row 0, and `offsets[i] = i·x_stride`, `i < R`, keeps row `i`'s
