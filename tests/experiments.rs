@@ -9,9 +9,9 @@
 //! at their penalty) latent beats itself at the prior (adaptation pays), latent and history
 //! beat the PID; the latent posteriors of the two cables end separated and narrowed from the
 //! prior; at most one failed latent trial per cell; no missing cell. Latent against history is
-//! shown, not asserted: in the realistic lab the two are within the trials' spread (the data
-//! seeds in docs/RESULTS.md, the quick CI check; the full Table I has latent ahead on 5 of 6
-//! columns by 0.2-3.4 px). The test asserts that the verdict is the table's and that it
+//! shown, not asserted: in the realistic lab which is ahead depends on the cable and the draw
+//! of training flights (docs/RESULTS.md: the full Table I has latent ahead on the three 30 cm
+//! columns and behind on the three 18 cm ones). The test asserts that the verdict is the table's and that it
 //! passes; then that the same seeds give the same flights; then that the verdict is *fail*,
 //! for the reason the break causes, when the latent controller ignores its posterior and when
 //! no adapter runs (one trial per cell is enough: broken that way latent flies exactly as

@@ -62,10 +62,10 @@ pub fn train(
     for task in &model.tasks {
         if let Some(q) = &task.posterior {
             println!(
-                "  q({}) = N({}, {})",
+                "  q({}) = N({}, σ {})",
                 task.name,
                 fmt_vec(&q.mean),
-                fmt_vec(&q.variance())
+                fmt_vec(&q.std)
             );
         }
     }
@@ -124,9 +124,9 @@ pub fn eval(
             (_, Some(q)) => (
                 LatentChoice::TaskPosterior,
                 format!(
-                    "  training posterior N({}, {})",
+                    "  training posterior N({}, σ {})",
                     fmt_vec(&q.mean),
-                    fmt_vec(&q.variance())
+                    fmt_vec(&q.std)
                 ),
             ),
             (dz, None) => {
@@ -142,9 +142,9 @@ pub fn eval(
                 )?;
                 let q = outcome.posterior;
                 let note = format!(
-                    "  test-time posterior from its first {n} transitions N({}, {})",
+                    "  test-time posterior from its first {n} transitions N({}, σ {})",
                     fmt_vec(&q.mean),
-                    fmt_vec(&q.variance())
+                    fmt_vec(&q.std)
                 );
                 (LatentChoice::Fixed(q), note)
             }
