@@ -381,10 +381,16 @@ async fn the_planner_flies_on_when_the_adapter_dies_and_a_new_one_re_adapts() {
     let after = &flight.posteriors[restart..];
     let killed = before.last().unwrap();
     let (mu, sigma) = (killed.mean[0], killed.variance[0].sqrt());
+    // Adapted: its posterior carries information the prior does not. KL(q ‖ N(0, 1)) rather
+    // than "μ outside 2σ": the 30 cm task's training posterior sits near the prior's mean
+    // (μ30 in `model()`), so a well-adapted posterior there may still cover 0. A posterior
+    // within 0.1 nats of the prior is one the restart's prior could not be told apart from.
+    let kl_nats = 0.5 * (sigma * sigma + mu * mu - 1.0) - sigma.ln();
     assert!(
-        mu.abs() > 2.0 * sigma,
+        killed.steps > 0 && kl_nats > 0.1,
         "the first adapter had adapted before it was killed: its last posterior \
-         N({mu:.2}, {sigma:.2}²) still covers the prior's mean"
+         N({mu:.2}, {sigma:.2}²) is {kl_nats:.3} nats from the prior after {} steps",
+        killed.steps
     );
     assert_eq!(after[0].mean, vec![0.0]);
     assert_eq!(after[0].variance, vec![1.0]);
