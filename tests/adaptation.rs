@@ -385,7 +385,11 @@ async fn the_planner_flies_on_when_the_adapter_dies_and_a_new_one_re_adapts() {
     // than "μ outside 2σ": the 30 cm task's training posterior sits near the prior's mean
     // (μ30 in `model()`), so a well-adapted posterior there may still cover 0. A posterior
     // within 0.1 nats of the prior is one the restart's prior could not be told apart from.
-    let kl_nats = 0.5 * (sigma * sigma + mu * mu - 1.0) - sigma.ln();
+    let kl_nats = skyhook_model::Posterior {
+        mean: killed.mean.clone(),
+        std: killed.variance.iter().map(|v| v.sqrt()).collect(),
+    }
+    .kl_to_prior();
     assert!(
         killed.steps > 0 && kl_nats > 0.1,
         "the first adapter had adapted before it was killed: its last posterior \

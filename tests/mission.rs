@@ -186,10 +186,10 @@ async fn the_pid_planner_picks_up_carries_and_releases_on_the_phases_vision_dete
 /// with the deployment's cargo detector; the PID planner flies the mission through the
 /// bridge. The first two legs: down to the payload until vision sees it picked up, then
 /// carried toward the goal until it is reached (the planner then sends the release, which a
-/// Tello ignores: the paper's detacher is external) or the leg times out. Through the bridge
-/// on the wall clock the PID planner does not reach the goal in the carry leg's 10 s (seed
-/// 100, two runs: 34–45 px right of it and 43–46 px low, the load's sag not worked off), so
-/// the test holds the legs' order and the detection, and accepts either end of the carry leg.
+/// Tello ignores: the paper's detacher is external) or the leg times out. Whether the PID
+/// planner reaches the goal within the carry leg's 10 s through the bridge on the wall clock
+/// varies from run to run (seed 100 reached it and released in the run measured last), so the
+/// test holds the legs' order and the detection, and accepts either end of the carry leg.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_bridge_deployment_flies_the_first_two_legs_on_the_phases_vision_detects() {
     let _serial = SERIAL.lock().await;

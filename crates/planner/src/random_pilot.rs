@@ -38,18 +38,15 @@ pub struct PilotBounds {
 }
 
 /// The pilot for the realistic lab (`deploy/scenarios/realistic.toml`), whose drone answers a
-/// command about 1 s later (dead time plus τ) than the simple lab's 0.3 s. Flown with the
-/// authors' full noise and pull it lost the payload within seconds there (23-104 of 2,400
-/// ticks in view, four seeds, in the lab's first version): a pilot of that drone flies more
-/// gently, and over the lab's whole range of drones (a slow, strong one is the hardest: then
-/// τ 0.86 s, 0.39 s dead time, 0.0174 m/s per unit made a pull of 0.5 oscillate until the
-/// payload was lost). Measured offline then on 24 seeds of 11 minutes (both cables), with the
-/// pilot looking for a lost payload ([`RandomPilot::search`]): a pull of 0.3 and recovery at
-/// 0.2 m/s keep the payload in view at least 99 % of every flight with 0.4 of the authors'
-/// noise (worst 99.4 %); 0.5 lost it (36 % in view on one of four seeds).
-/// `the_pilot_keeps_the_payload_in_view_in_its_lab` keeps that true in today's lab, and
-/// `skyhook experiment collection` measures what `skyhook collect` brings back through the
-/// processes (docs/RESULTS.md).
+/// command about 1 s later (dead time plus τ) than the simple lab's 0.3 s. It flies more gently
+/// than the authors' pilot: with their full noise and pull a drone this slow loses the payload
+/// within seconds, and the slow, strong drones of the lab's range are the hardest (a pull of
+/// 0.5 makes them oscillate until the payload is lost). A pull of 0.3, recovery at 0.2 m/s and
+/// 0.4 of the authors' noise, with the pilot looking for a lost payload
+/// ([`RandomPilot::search`]), keep the payload in view at least 99 % of the time:
+/// `the_pilot_keeps_the_payload_in_view_in_its_lab` checks it offline, and `skyhook experiment
+/// collection` measures what `skyhook collect` brings back through the processes
+/// (docs/RESULTS.md).
 impl Default for PilotBounds {
     fn default() -> Self {
         Self {
