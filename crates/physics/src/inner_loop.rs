@@ -81,13 +81,10 @@ pub struct InnerLoopParams {
     pub drift_std_mps: f64,
     pub drift_correlation_s: f64,
     pub velocity_noise_std_mps: f64,
+    /// Largest correction for weight, as a fraction of g: the thrust beyond hover that the
+    /// hover trim, the integrators and the height hold's feedback share.
+    pub thrust_margin_fraction_of_g: f64,
 }
-
-/// Largest correction for weight, as a fraction of g (the first wave's integrator, the height
-/// hold's corrections): enough to carry a payload as heavy as half the drone, within the
-/// Tello's thrust beyond hover (a user reports it flying with under 60 g added to its 80 g,
-/// thrust-to-weight about 1.7), not so much that a wound-up integrator can fling it.
-const MAX_INTEGRAL_FRACTION_OF_G: f64 = 0.5;
 
 /// Correlation time of the velocity noise.
 const VELOCITY_NOISE_CORRELATION_S: f64 = 0.05;
@@ -193,7 +190,7 @@ impl InnerLoop {
     /// Sets the hover trim as if the drone had been hovering with `carried_kg` hanging from
     /// a drone of `drone_kg`: a trimmed start instead of a sag.
     pub fn trim_for_load(&mut self, drone_kg: f64, carried_kg: f64, gravity_mps2: f64) {
-        let limit = MAX_INTEGRAL_FRACTION_OF_G * gravity_mps2;
+        let limit = self.params.thrust_margin_fraction_of_g * gravity_mps2;
         self.integral_z_mps2 = (carried_kg / drone_kg * gravity_mps2).clamp(-limit, limit);
     }
 
@@ -277,7 +274,7 @@ impl InnerLoop {
     /// thrust the motors have beyond hover.
     fn hold_height(&mut self, gains: HeightHoldGains, dt_s: f64, drone: DroneVertical) {
         let limit = self.params.max_vertical_accel_mps2;
-        let thrust_margin = MAX_INTEGRAL_FRACTION_OF_G * drone.gravity_mps2;
+        let thrust_margin = self.params.thrust_margin_fraction_of_g * drone.gravity_mps2;
         let tau = self.params.vertical.time_constant_s;
         let h = &mut self.height;
         h.errors.push_back((
@@ -337,7 +334,7 @@ impl InnerLoop {
             return;
         };
         let target_z = self.setpoint_mps.z + self.drift_mps.z + self.noise_mps.z;
-        let limit = MAX_INTEGRAL_FRACTION_OF_G * gravity_mps2;
+        let limit = self.params.thrust_margin_fraction_of_g * gravity_mps2;
         self.integral_z_mps2 = (self.integral_z_mps2
             + integral_gain_per_s2 * (target_z - velocity_mps.z) * dt_s)
             .clamp(-limit, limit);

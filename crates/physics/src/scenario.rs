@@ -212,6 +212,11 @@ pub struct DroneConfig {
     /// Integral gain of the first wave's vertical loop (climb-rate P plus an integrator on the
     /// climb-rate error), used when `height_hold` is not given.
     pub vertical_integral_gain_per_s2: Param,
+    /// The thrust the motors have beyond hover for the vertical loop's corrections (the hold's
+    /// integrator and its feedback, the first wave's integrator and the hover trim), as a
+    /// fraction of g: it bounds how heavy a load the drone can carry and how hard it climbs
+    /// back after one attaches.
+    pub thrust_beyond_hover_fraction_of_g: Param,
     /// A flight controller's height hold (`[drone.height_hold]`): the vertical axis holds
     /// its height set-point, and a load that attaches makes the drone dip and come back.
     pub height_hold: Option<HeightHoldConfig>,
@@ -244,6 +249,7 @@ impl Default for DroneConfig {
             max_horizontal_accel_mps2: 3.5.into(),
             max_vertical_accel_mps2: 2.5.into(),
             vertical_integral_gain_per_s2: 6.0.into(),
+            thrust_beyond_hover_fraction_of_g: 0.5.into(),
             height_hold: None,
             speed_per_rc_unit_mps: 0.01.into(),
             drift_std_mps: 0.02.into(),
@@ -702,6 +708,12 @@ impl Scenario {
             &d.vertical_integral_gain_per_s2,
             0.0,
             1000.0,
+        )?;
+        check(
+            "drone.thrust_beyond_hover_fraction_of_g",
+            &d.thrust_beyond_hover_fraction_of_g,
+            0.05,
+            3.0,
         )?;
         if let Some(hold) = &d.height_hold {
             check(

@@ -181,6 +181,8 @@ impl World {
             drift_std_mps: d.drift_std_mps.draw(&mut draws),
             drift_correlation_s: d.drift_correlation_s.draw(&mut draws),
             velocity_noise_std_mps: d.velocity_noise_std_mps.draw(&mut newest_draws),
+            // Drawn last of all (below): a placeholder until then.
+            thrust_margin_fraction_of_g: 0.0,
         };
         let command_latency_s = scenario.physics.command_latency_s.draw(&mut newest_draws);
         let mut later =
@@ -221,6 +223,9 @@ impl World {
             .camera
             .jpeg_quality
             .map(|q| Param::Fixed(q.draw(&mut newest_draws).round()));
+        // The last draw of the fourth stream, so that the draws before it keep their values.
+        inner_loop.thrust_margin_fraction_of_g =
+            d.thrust_beyond_hover_fraction_of_g.draw(&mut newest_draws);
         let capture_radius_m = scenario.cable.capture_radius_m.draw(&mut draws);
         let exposure_gain_range = match scenario.camera.exposure_gain {
             Param::Fixed(g) => (g, g),

@@ -34,7 +34,12 @@ fn bounds(p: &Param) -> (f64, f64) {
 
 /// The realistic lab, drift and noise off, a 15 g payload resting where the magnet hangs:
 /// it attaches on the first step, at hover.
-fn attach_at_hover(mut scenario: Scenario) -> Response {
+fn attach_at_hover(scenario: Scenario) -> Response {
+    attach_load_at_hover(scenario, PAYLOAD_KG)
+}
+
+/// [`attach_at_hover`] with a payload of `payload_kg`.
+fn attach_load_at_hover(mut scenario: Scenario, payload_kg: f64) -> Response {
     scenario.drone.drift_std_mps = Param::Fixed(0.0);
     scenario.drone.velocity_noise_std_mps = Param::Fixed(0.0);
     let start = scenario.drone.start_position_m.map(|p| p.value());
@@ -42,7 +47,7 @@ fn attach_at_hover(mut scenario: Scenario) -> Response {
     let (magnet_r, payload_r) = (scenario.cable.magnet_radius_m, 0.0125);
     scenario.cable.length_m = Param::Fixed(length_m);
     scenario.payloads = vec![PayloadConfig {
-        mass_kg: Param::Fixed(PAYLOAD_KG),
+        mass_kg: Param::Fixed(payload_kg),
         radius_m: Param::Fixed(payload_r),
         attached: false,
         position_m: [
@@ -118,37 +123,71 @@ fn a_load_attached_at_hover_dips_and_recovers_at_every_corner_of_the_lab() {
     let accel = bounds(&lab.drone.max_vertical_accel_mps2);
     let scale = bounds(&hold.velocity_gains_scale);
     let delay = bounds(&hold.reaction_delay_s);
-    let mut failures = Vec::new();
+    let thrust = bounds(&lab.drone.thrust_beyond_hover_fraction_of_g);
+    let mut corners = Vec::new();
     for tau_s in [tau.0, tau.1] {
         for accel_mps2 in [accel.0, accel.1] {
             for scale in [scale.0, scale.1] {
                 for delay_s in [delay.0, delay.1] {
-                    let mut s = lab.clone();
-                    s.drone.vertical_time_constant_s = Some(Param::Fixed(tau_s));
-                    s.drone.max_vertical_accel_mps2 = Param::Fixed(accel_mps2);
-                    s.drone.height_hold = Some(HeightHoldConfig {
-                        velocity_gains_scale: Param::Fixed(scale),
-                        reaction_delay_s: Param::Fixed(delay_s),
-                        ..hold.clone()
-                    });
-                    let r = attach_at_hover(s);
-                    println!(
-                        "τ {tau_s} s, limit {accel_mps2} m/s², scale {scale}, delay {delay_s} s: \
-                         dip {:.1} cm, back within 2 cm after {:.2} s, offset {:.2} cm",
-                        r.dip_m * 100.0,
-                        r.back_after_s,
-                        r.offset_m * 100.0
-                    );
-                    if let Err(why) = judge(&r) {
-                        failures.push(format!(
-                            "τ {tau_s}, limit {accel_mps2}, scale {scale}, delay {delay_s}: {why}"
-                        ));
+                    for thrust_g in [thrust.0, thrust.1] {
+                        corners.push((tau_s, accel_mps2, scale, delay_s, thrust_g));
                     }
                 }
             }
         }
     }
+    let mut failures = Vec::new();
+    for (tau_s, accel_mps2, scale, delay_s, thrust_g) in corners {
+        let mut s = lab.clone();
+        s.drone.vertical_time_constant_s = Some(Param::Fixed(tau_s));
+        s.drone.max_vertical_accel_mps2 = Param::Fixed(accel_mps2);
+        s.drone.thrust_beyond_hover_fraction_of_g = Param::Fixed(thrust_g);
+        s.drone.height_hold = Some(HeightHoldConfig {
+            velocity_gains_scale: Param::Fixed(scale),
+            reaction_delay_s: Param::Fixed(delay_s),
+            ..hold.clone()
+        });
+        let r = attach_at_hover(s);
+        println!(
+            "τ {tau_s} s, limit {accel_mps2} m/s², scale {scale}, delay {delay_s} s, \
+                         thrust {thrust_g} g: dip {:.1} cm, back within 2 cm after {:.2} s, \
+                         offset {:.2} cm",
+            r.dip_m * 100.0,
+            r.back_after_s,
+            r.offset_m * 100.0
+        );
+        if let Err(why) = judge(&r) {
+            failures.push(format!(
+                "τ {tau_s}, limit {accel_mps2}, scale {scale}, delay {delay_s}, \
+                             thrust {thrust_g}: {why}"
+            ));
+        }
+    }
     assert!(failures.is_empty(), "{failures:#?}");
+}
+
+/// The thrust beyond hover bounds the load the hold can carry: 50 g on the 80 g drone needs
+/// 0.625 g of it, so at the range's low end (0.5 g) the drone sinks and keeps sinking, at its
+/// high end (0.75 g) it dips and comes back.
+#[test]
+fn a_load_heavier_than_the_thrust_beyond_hover_brings_the_drone_down() {
+    let lab = Scenario::realistic();
+    let (low_g, high_g) = bounds(&lab.drone.thrust_beyond_hover_fraction_of_g);
+    let heavy_kg = 0.050;
+    let needed_g = heavy_kg / lab.drone.mass_kg.value();
+    assert!(low_g < needed_g && needed_g < high_g, "{low_g} {needed_g} {high_g}");
+    let with = |thrust_g: f64| {
+        let mut s = lab.clone();
+        s.drone.thrust_beyond_hover_fraction_of_g = Param::Fixed(thrust_g);
+        attach_load_at_hover(s, heavy_kg)
+    };
+    let weak = with(low_g);
+    let strong = with(high_g);
+    println!("thrust {low_g} g: {weak:?}; thrust {high_g} g: {strong:?}");
+    // Short of thrust, the drone accelerates down at (needed - low) g of the total weight for
+    // the rest of the flight: far more than the hold's whole dip range, and still there.
+    assert!(weak.offset_m > 0.5, "{weak:?}");
+    assert!(strong.offset_m.abs() < LASTING_OFFSET_M, "{strong:?}");
 }
 
 #[test]

@@ -49,6 +49,7 @@ fn quiet_loop() -> InnerLoop {
         drift_std_mps: 0.0,
         drift_correlation_s: 1.0,
         velocity_noise_std_mps: 0.0,
+        thrust_margin_fraction_of_g: 0.5,
     })
 }
 
@@ -531,6 +532,7 @@ fn realistic_loop() -> InnerLoop {
         drift_std_mps: 0.0,
         drift_correlation_s: 1.0,
         velocity_noise_std_mps: 0.0,
+        thrust_margin_fraction_of_g: 0.5,
     })
 }
 

@@ -71,7 +71,7 @@ impl Default for PidConfig {
     fn default() -> Self {
         Self {
             lateral: PidGains {
-                kp: 0.75,
+                kp: 1.0,
                 ki: 0.075,
                 kd: 0.4,
             },
@@ -81,9 +81,9 @@ impl Default for PidConfig {
                 kd: 0.8,
             },
             depth: PidGains {
-                kp: 0.5,
+                kp: 0.25,
                 ki: 0.025,
-                kd: 0.2,
+                kd: 0.4,
             },
             max_speed_mps: 0.8,
             max_integral_mps: 0.2,
