@@ -17,6 +17,7 @@ pub mod flight;
 pub mod flight_export;
 pub mod flight_record;
 pub mod mission;
+pub mod paired;
 pub mod report;
 pub mod task;
 pub mod training;
@@ -78,6 +79,16 @@ pub enum ExperimentCommand {
     /// What `skyhook collect` brings back of what it is asked for, over many process seeds
     /// per cable (24 by default), flown as a user flies it.
     Collection(collection::CollectionArgs),
+    /// Pair two runs' trials by seed and compare one method of each, column by column (an
+    /// ablation's row against the reference's): the mean difference of the headline pixel
+    /// error with its 95 % interval, and the ratio of the means.
+    Compare {
+        /// The first side, `RUN:METHOD` (a run's output directory or its table.json, and the
+        /// method's name in it), e.g. `results/i35-c1:latent`.
+        a: String,
+        /// The second side, the same way, e.g. `results/table1:history`.
+        b: String,
+    },
     /// Tune the PID baseline as the paper did: on a path not used in the experiments, with
     /// one payload (24 cm), a coordinate search over each axis' gains; prints the gains.
     TunePid {
@@ -121,6 +132,11 @@ pub struct RunArgs {
     /// Keep checkpoints an earlier run left in the output directory, when their settings match.
     #[arg(long)]
     pub reuse_models: bool,
+    /// Score the flights an earlier run left in the output directory (flights/*.json) instead
+    /// of flying them: the table, the paired statistics and the figures again after a change
+    /// to the scoring or the report. Neither collects nor trains; every flight must be there.
+    #[arg(long)]
+    pub rescore: bool,
     /// Also copy the table and the figures here (docs/results/<table> for the results page).
     #[arg(long)]
     pub publish: Option<PathBuf>,
@@ -409,7 +425,7 @@ fn write_json(path: &Path, value: &impl serde::Serialize) -> anyhow::Result<()> 
 }
 
 /// Wall time of each stage, for the results page.
-#[derive(Debug, Default, serde::Serialize)]
+#[derive(Debug, Default, serde::Serialize, serde::Deserialize)]
 struct Timings {
     data_s: f64,
     training_s: f64,
@@ -418,13 +434,29 @@ struct Timings {
     flights: usize,
     jobs: usize,
     machine: String,
+    /// The flights were scored again by a later `--rescore`; the times are the run's.
+    #[serde(default)]
+    rescored: bool,
 }
 
 impl Timings {
+    /// The run's own times, for a `--rescore` of its flights (`None` when its table.json is
+    /// missing or has none).
+    fn of_earlier_run(out: &Path) -> Option<Self> {
+        let text = std::fs::read_to_string(out.join("table.json")).ok()?;
+        let json: serde_json::Value = serde_json::from_str(&text).ok()?;
+        serde_json::from_value(json.get("timings")?.clone()).ok()
+    }
+
     /// The line the tables end with.
     fn markdown(&self) -> String {
         format!(
-            "\nTook {:.1} min on {} ({} flights, {} at a time): data {:.0} s, training {:.0} s, flights {:.0} s.\n",
+            "\n{}Took {:.1} min on {} ({} flights, {} at a time): data {:.0} s, training {:.0} s, flights {:.0} s.\n",
+            if self.rescored {
+                "Scored again from the flight records (`--rescore`). The run that flew them: "
+            } else {
+                ""
+            },
             self.total_s / 60.0,
             self.machine,
             self.flights,
@@ -492,6 +524,21 @@ pub async fn run(command: ExperimentCommand) -> anyhow::Result<()> {
         ExperimentCommand::Magnetic(args) => run_magnetic(&args).await,
         ExperimentCommand::WallClock(args) => wall_clock::run(args).await,
         ExperimentCommand::Collection(args) => collection::run(args).await,
+        ExperimentCommand::Compare { a, b } => {
+            let side = |spec: &str| -> anyhow::Result<paired::RunSide> {
+                let (run, method) = spec.rsplit_once(':').with_context(|| {
+                    format!("`{spec}`: expected RUN:METHOD, e.g. results/table1:latent")
+                })?;
+                paired::RunSide::read(Path::new(run), method)
+            };
+            let comparison = paired::across_runs(&side(&a)?, &side(&b)?);
+            anyhow::ensure!(
+                !comparison.columns.is_empty(),
+                "`{a}` and `{b}` share no column"
+            );
+            println!("{}", comparison.markdown());
+            Ok(())
+        }
         ExperimentCommand::PickupMission { out } => {
             let text = task::committed_task()?.mission_toml();
             std::fs::write(&out, text).with_context(|| format!("writing {}", out.display()))?;
@@ -618,7 +665,15 @@ async fn run_magnetic(args: &RunArgs) -> anyhow::Result<()> {
         plan.trials,
         cm(PICKUP_CABLE_M)
     );
-    let model_of = prepare_models(&plan, args, &lab, &out, &mut timings).await?;
+    anyhow::ensure!(
+        !args.rescore,
+        "--rescore is for the tables (table1, table2, use-cases), not the pick-up task"
+    );
+    let model_of = if args.rescore {
+        earlier_models(&plan, &out)
+    } else {
+        prepare_models(&plan, args, &lab, &out, &mut timings).await?
+    };
 
     let t = Instant::now();
     let mut specs = Vec::new();
@@ -907,10 +962,15 @@ async fn run_table(which: TableKind, args: &RunArgs) -> anyhow::Result<()> {
         }
     }
     timings.flights = specs.len();
-    let records = fly_all(&specs, args.jobs.max(1)).await?;
-    for (spec, record) in specs.iter().zip(&records) {
-        write_json(&spec.log.with_extension("json"), record)?;
-    }
+    let records = if args.rescore {
+        earlier_flights(&specs)?
+    } else {
+        let records = fly_all(&specs, args.jobs.max(1)).await?;
+        for (spec, record) in specs.iter().zip(&records) {
+            write_json(&spec.log.with_extension("json"), record)?;
+        }
+        records
+    };
     timings.flights_s = t.elapsed().as_secs_f64();
 
     // 4. The table, the figures.
@@ -947,6 +1007,25 @@ async fn run_table(which: TableKind, args: &RunArgs) -> anyhow::Result<()> {
         if verdict {
             claim_failures.extend(failures);
         }
+    }
+    // Paired over the same seeds: the orderings above, and latent against the oracle (the
+    // gap a perfect model would close).
+    let mut pairs: Vec<(Method, Method)> = plan.claims.iter().chain(&plan.shown).copied().collect();
+    if !pairs.contains(&(Method::Latent, Method::Oracle)) {
+        pairs.push((Method::Latent, Method::Oracle));
+    }
+    let paired: Vec<paired::PairedComparison> = pairs
+        .iter()
+        .filter(|(a, b)| plan.methods.contains(a) && plan.methods.contains(b))
+        .map(|&(a, b)| paired::PairedComparison::within(&table, a, b))
+        .collect();
+    for comparison in &paired {
+        claims_md += &format!(
+            "\nPaired over the same seeds, {} − {} (the headline pixel error per trial):\n\n{}",
+            comparison.a,
+            comparison.b,
+            comparison.markdown()
+        );
     }
     // The adapting methods' end posteriors, per path: shown for every run; for the quick
     // check's latent method also a condition of the verdict.
@@ -1042,6 +1121,10 @@ async fn run_table(which: TableKind, args: &RunArgs) -> anyhow::Result<()> {
     println!("{claims_md}");
     figures_for(&plan, &records, &out)?;
     timings.total_s = started.elapsed().as_secs_f64();
+    if args.rescore {
+        timings = Timings::of_earlier_run(&out).unwrap_or(timings);
+        timings.rescored = true;
+    }
     let timing_md = timings.markdown();
     println!("{timing_md}");
     std::fs::write(
@@ -1052,6 +1135,7 @@ async fn run_table(which: TableKind, args: &RunArgs) -> anyhow::Result<()> {
     #[derive(serde::Serialize)]
     struct Summary<'a> {
         table: &'a Table,
+        paired: &'a [paired::PairedComparison],
         end_posteriors: &'a BTreeMap<String, Vec<report::EndPosterior>>,
         sabotage: Option<Sabotage>,
         lab: &'a str,
@@ -1066,6 +1150,7 @@ async fn run_table(which: TableKind, args: &RunArgs) -> anyhow::Result<()> {
         &out.join("table.json"),
         &Summary {
             table: &table,
+            paired: &paired,
             end_posteriors: &end_posteriors,
             sabotage: args.sabotage,
             lab: &lab.name,
@@ -1083,6 +1168,51 @@ async fn run_table(which: TableKind, args: &RunArgs) -> anyhow::Result<()> {
         anyhow::bail!("the quick check fails: {}", claim_failures.join("; "));
     }
     Ok(())
+}
+
+/// The checkpoints an earlier run left for the plan's methods (`--rescore`: only their paths
+/// go into the flight specs; nothing is flown with them).
+fn earlier_models(plan: &Plan, out: &Path) -> BTreeMap<Method, PathBuf> {
+    plan.methods
+        .iter()
+        .filter(|m| m.variant().is_some())
+        .map(|&m| {
+            let owner = m.model_owner();
+            (m, out.join("models").join(format!("{}.skm", owner.name())))
+        })
+        .collect()
+}
+
+/// The flight records an earlier run wrote for `specs` (`--rescore`), in their order.
+fn earlier_flights(specs: &[FlightSpec]) -> anyhow::Result<Vec<FlightRecord>> {
+    specs
+        .iter()
+        .map(|spec| {
+            let path = spec.log.with_extension("json");
+            let text = std::fs::read_to_string(&path).with_context(|| {
+                format!(
+                    "--rescore: reading {} (fly the run first; --rescore flies nothing)",
+                    path.display()
+                )
+            })?;
+            let record: FlightRecord = serde_json::from_str(&text)
+                .with_context(|| format!("--rescore: {} is not a flight record", path.display()))?;
+            anyhow::ensure!(
+                record.method == spec.method
+                    && record.seed == spec.seed
+                    && cm(record.cable_length_m) == cm(spec.cable_length_m),
+                "--rescore: {} is {} seed {} at {} cm, not the {} seed {} at {} cm the plan asks for",
+                path.display(),
+                record.method.name(),
+                record.seed,
+                cm(record.cable_length_m),
+                spec.method.name(),
+                spec.seed,
+                cm(spec.cable_length_m)
+            );
+            Ok(record)
+        })
+        .collect()
 }
 
 /// Steps 1 and 2 of every run: the training flights, then the models of the plan's methods

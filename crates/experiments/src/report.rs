@@ -69,6 +69,9 @@ impl Errors {
 /// One trial's scores.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct Outcome {
+    /// The trial's seed: every method of a table flies the same ones, and comparisons pair
+    /// trials by it ([`crate::paired`]).
+    pub seed: u64,
     pub ending: Ending,
     /// The mean over the ticks of the path it flew; `None` when it flew none.
     pub flown: Option<Errors>,
@@ -208,6 +211,7 @@ pub fn outcome(record: &FlightRecord) -> Outcome {
         (_, None) => penalty,
     };
     Outcome {
+        seed: record.seed,
         ending,
         flown,
         unseen_ticks,
@@ -662,6 +666,7 @@ mod tests {
             weighted_l1: px / 50.0,
         };
         Outcome {
+            seed: 0,
             ending: Ending::Flown,
             flown: Some(e),
             unseen_ticks: 0,
@@ -675,6 +680,7 @@ mod tests {
             weighted_l1: px / 50.0,
         };
         Outcome {
+            seed: 0,
             ending,
             flown: None,
             unseen_ticks: 0,

@@ -181,10 +181,16 @@ pub async fn collect(
         Recording::load(path).ok().filter(|r| r.source == source(f))
     };
 
+    // Tracked flights look for what an earlier run left as they go (a flight and its make-up
+    // flights, [`fly_with_make_ups`]).
     let mut recordings: Vec<Option<(PathBuf, Recording)>> = flights
         .iter()
-        .map(|(_, _, _, path, f)| kept(path, f).map(|r| (path.clone(), r)))
+        .map(|(_, _, _, path, f)| match plan.source {
+            TrainingData::Exact => kept(path, f).map(|r| (path.clone(), r)),
+            TrainingData::Tracked => None,
+        })
         .collect();
+    let mut make_ups: Vec<Vec<(PathBuf, Recording)>> = vec![Vec::new(); flights.len()];
     let reused = recordings.iter().filter(|r| r.is_some()).count();
     if reused > 0 {
         println!(
@@ -215,60 +221,153 @@ pub async fn collect(
         TrainingData::Tracked => {
             let logs_dir = dir.join("logs");
             std::fs::create_dir_all(&logs_dir)?;
+            let period_s = 1.0 / lab.scenario.physics.control_rate_hz;
             let semaphore = std::sync::Arc::new(tokio::sync::Semaphore::new(jobs.max(1)));
             let mut tasks = tokio::task::JoinSet::new();
             for (i, (_, _, _, path, f)) in flights.iter().enumerate() {
                 if recordings[i].is_some() {
                     continue;
                 }
-                let mut f = f.clone();
-                let log =
-                    logs_dir.join(path.with_extension("log").file_name().expect("a file name"));
-                f.logs = LogSink::file(&log)?;
-                let source = source(&f);
-                let final_path = path.clone();
-                let semaphore = semaphore.clone();
+                let (f, path, logs_dir, semaphore) =
+                    (f.clone(), path.clone(), logs_dir.clone(), semaphore.clone());
+                let lab_id = lab_id.clone();
                 tasks.spawn(async move {
                     let _permit = semaphore.acquire_owned().await.expect("never closed");
-                    let recorded = crate::collect::fly(&f, &source).await.with_context(|| {
-                        format!(
-                            "collecting {} (log: {})",
-                            final_path.display(),
-                            log.display()
-                        )
-                    });
-                    // A training flight short of its transitions would make a smaller
-                    // dataset than the experiment says it trains on: refused, its recording
-                    // kept where it was written.
-                    let recorded = recorded.and_then(|outcome| {
-                        if let Some(shortfall) = outcome.shortfall() {
-                            anyhow::bail!("{shortfall} (recording kept at {})", f.out.display());
-                        }
-                        std::fs::rename(&f.out, &final_path)
-                            .with_context(|| format!("writing {}", final_path.display()))?;
-                        Ok(outcome.recorded)
-                    });
-                    (i, final_path, recorded)
+                    let flown = fly_with_make_ups(f, path, &logs_dir, period_s, &lab_id).await;
+                    (i, flown)
                 });
             }
             while let Some(done) = tasks.join_next().await {
-                let (i, path, recorded) = done.context("a collection task panicked")?;
-                let recorded = recorded?;
-                let segments = recorded.steps.last().map_or(0, |s| s.segment + 1);
-                println!(
-                    "collected {}: {} transitions in {segments} unbroken segments",
-                    path.display(),
-                    recorded.steps.len()
-                );
-                recordings[i] = Some((path, recorded));
+                let (i, flown) = done.context("a collection task panicked")?;
+                let flown = match flown {
+                    Ok(flown) => flown,
+                    Err(e) => {
+                        // Said now, then the flights still running are stopped and waited
+                        // for: their buses close while the runtime still runs them.
+                        eprintln!("error: {e:#}");
+                        tasks.shutdown().await;
+                        return Err(e);
+                    }
+                };
+                for (path, recorded) in &flown {
+                    let segments = recorded.steps.last().map_or(0, |s| s.segment + 1);
+                    println!(
+                        "collected {}: {} transitions in {segments} unbroken segments",
+                        path.display(),
+                        recorded.steps.len()
+                    );
+                }
+                let mut flown = flown.into_iter();
+                recordings[i] = flown.next();
+                make_ups[i] = flown.collect();
             }
         }
     }
     let recordings: Vec<(PathBuf, Recording)> = recordings
         .into_iter()
-        .map(|r| r.expect("every flight collected"))
+        .zip(make_ups)
+        .flat_map(|(r, more)| std::iter::once(r.expect("every flight collected")).chain(more))
         .collect();
     Ok(Dataset::from_recordings(recordings)?)
+}
+
+/// Make-up flights a training flight may take when it comes back short.
+const MAX_MAKE_UPS: u64 = 3;
+
+/// The seed of a flight's `n`-th make-up flight: an episode of its own (another battery, so
+/// the drone and camera are drawn afresh), far from the plans' data seeds (1..) and the
+/// trials' (100.., 1100..).
+fn make_up_seed(seed: u64, n: u64) -> u64 {
+    1_000_000 + seed * 10 + n
+}
+
+/// Flies a training flight (or reuses the recording an earlier run left for it); when the
+/// payload is lost for good and the flight comes back short, flies make-up flights for the
+/// transitions it is missing, as a user would fly another battery, up to [`MAX_MAKE_UPS`].
+/// Returns the recordings in the order flown, each written to its own `.npz` beside the
+/// first (`…-seed<make-up seed>.npz`); a recording with no transition is left out.
+async fn fly_with_make_ups(
+    first: CollectFlight,
+    first_path: PathBuf,
+    logs_dir: &Path,
+    period_s: f64,
+    lab_id: &str,
+) -> anyhow::Result<Vec<(PathBuf, Recording)>> {
+    let task = skyhook_model::TaskLabel::for_cable(first.cable_length_m);
+    let first_seed = first.seed;
+    let (mut flight, mut path) = (first, first_path);
+    let mut flown = Vec::new();
+    for make_up in 1..=MAX_MAKE_UPS + 1 {
+        let source = flight.provenance(lab_id);
+        let requested = ((flight.minutes * 60.0 / period_s).round() as usize).max(1);
+        let earlier = Recording::load(&path).ok().filter(|r| r.source == source);
+        let recorded = match earlier {
+            Some(r) => {
+                println!("reusing {}", path.display());
+                r
+            }
+            None => {
+                let log =
+                    logs_dir.join(path.with_extension("log").file_name().expect("a file name"));
+                flight.logs = LogSink::file(&log)?;
+                flight.out = path.with_extension("npz.collecting");
+                let outcome = crate::collect::fly(&flight, &source)
+                    .await
+                    .with_context(|| {
+                        format!("collecting {} (log: {})", path.display(), log.display())
+                    })?;
+                if let Some(shortfall) = outcome.shortfall() {
+                    anyhow::ensure!(
+                        !matches!(outcome.end, crate::collect::FlightEnd::Interrupted),
+                        "{}: {shortfall} (recording kept at {})",
+                        path.display(),
+                        flight.out.display()
+                    );
+                    println!("{}: {shortfall}", path.display());
+                }
+                std::fs::rename(&flight.out, &path)
+                    .with_context(|| format!("writing {}", path.display()))?;
+                outcome.recorded
+            }
+        };
+        let got = recorded.steps.len();
+        if got > 0 {
+            flown.push((path.clone(), recorded));
+        }
+        if got >= requested {
+            return Ok(flown);
+        }
+        if make_up > MAX_MAKE_UPS {
+            break;
+        }
+        let seed = make_up_seed(first_seed, make_up);
+        println!(
+            "{}: {} of {requested} transitions; a make-up flight (seed {seed}) flies the other {}",
+            path.display(),
+            got,
+            requested - got
+        );
+        path = path.with_file_name(format!("{}-seed{seed}.npz", task.name));
+        flight = CollectFlight {
+            minutes: (requested - got) as f64 * period_s / 60.0,
+            seed,
+            ..flight
+        };
+    }
+    anyhow::bail!(
+        "the training flight with seed {first_seed} ({} cm) is still short after {MAX_MAKE_UPS} \
+         make-up flights: {}",
+        task_cable_cm(&flight),
+        flown
+            .iter()
+            .map(|(p, r)| format!("{} {} transitions", p.display(), r.steps.len()))
+            .collect::<Vec<_>>()
+            .join(", ")
+    )
+}
+
+fn task_cable_cm(flight: &CollectFlight) -> u32 {
+    (flight.cable_length_m * 100.0).round() as u32
 }
 
 /// FNV-1a, 64 bits: a stable fingerprint of a scenario's text.

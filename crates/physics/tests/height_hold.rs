@@ -175,7 +175,10 @@ fn a_load_heavier_than_the_thrust_beyond_hover_brings_the_drone_down() {
     let (low_g, high_g) = bounds(&lab.drone.thrust_beyond_hover_fraction_of_g);
     let heavy_kg = 0.050;
     let needed_g = heavy_kg / lab.drone.mass_kg.value();
-    assert!(low_g < needed_g && needed_g < high_g, "{low_g} {needed_g} {high_g}");
+    assert!(
+        low_g < needed_g && needed_g < high_g,
+        "{low_g} {needed_g} {high_g}"
+    );
     let with = |thrust_g: f64| {
         let mut s = lab.clone();
         s.drone.thrust_beyond_hover_fraction_of_g = Param::Fixed(thrust_g);
