@@ -459,9 +459,19 @@ pub fn train_all(
 
 /// Loads a checkpoint written by an earlier run if it was trained as `job` asks, so an
 /// interrupted experiment does not retrain what it has.
+/// Whether the checkpoint at the job's path was trained as the job would train it: the same
+/// model configuration and every training option (a checkpoint that does not record its
+/// options, written before they were, by its seed alone).
 pub fn reusable(job: &ModelJob) -> bool {
     match DynamicsModel::load(&job.out) {
-        Ok(m) => m.config == job.config && m.training.seed == job.options.seed,
+        Ok(m) => {
+            m.config == job.config
+                && m.training.seed == job.options.seed
+                && m.training
+                    .options
+                    .as_ref()
+                    .is_none_or(|o| o.trains_the_same_as(&job.options))
+        }
         Err(_) => false,
     }
 }

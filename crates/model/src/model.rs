@@ -65,6 +65,10 @@ pub struct TrainingSummary {
     /// Per-transition Gaussian NLL on the holdout set (standardised units, no constant).
     pub best_holdout_nll: f64,
     pub seed: u64,
+    /// The options it was trained with (learning rates, KL weight, epochs, seed); `None` in
+    /// checkpoints written before they were recorded.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub options: Option<crate::train::TrainConfig>,
 }
 
 #[derive(Clone)]

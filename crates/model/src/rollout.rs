@@ -266,6 +266,7 @@ mod tests {
             best_epoch: 0,
             best_holdout_nll: 0.0,
             seed: 0,
+            options: None,
         };
         DynamicsModel::from_parts(config, input_norm, target_norm, vec![], training, 0.25, net)
     }

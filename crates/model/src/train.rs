@@ -101,6 +101,18 @@ pub struct TrainConfig {
     pub device: TrainDevice,
 }
 
+impl TrainConfig {
+    /// Whether a model trained with `self` is what training with `other` gives: every option
+    /// but the device (the trained model does not depend on where it ran).
+    pub fn trains_the_same_as(&self, other: &TrainConfig) -> bool {
+        let on_cpu = |c: &TrainConfig| TrainConfig {
+            device: TrainDevice::Cpu,
+            ..c.clone()
+        };
+        on_cpu(self) == on_cpu(other)
+    }
+}
+
 impl Default for TrainConfig {
     fn default() -> Self {
         Self {
@@ -463,6 +475,7 @@ pub fn train(
             best_epoch,
             best_holdout_nll: best_nll,
             seed: options.seed,
+            options: Some(options.clone()),
         },
         dataset.control_period_s,
         best_net.valid(),
@@ -472,6 +485,26 @@ pub fn train(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn training_options_match_but_for_the_device_and_a_kl_weight_tells_them_apart() {
+        let base = TrainConfig::default();
+        let on_gpu = TrainConfig {
+            device: TrainDevice::Gpu(0),
+            ..base.clone()
+        };
+        assert!(base.trains_the_same_as(&on_gpu));
+        let tempered = TrainConfig {
+            kl_weight: 150.0,
+            ..base.clone()
+        };
+        assert!(!base.trains_the_same_as(&tempered));
+        let slower = TrainConfig {
+            latent_learning_rate: 5e-4,
+            ..base.clone()
+        };
+        assert!(!slower.trains_the_same_as(&base));
+    }
 
     #[test]
     fn devices_parse_and_a_build_without_cuda_says_so() {
