@@ -527,14 +527,23 @@ pub async fn run(command: ExperimentCommand) -> anyhow::Result<()> {
         ExperimentCommand::Compare { a, b } => {
             let side = |spec: &str| -> anyhow::Result<paired::RunSide> {
                 let (run, method) = spec.rsplit_once(':').with_context(|| {
-                    format!("`{spec}`: expected RUN:METHOD, e.g. results/table1:latent")
+                    if Path::new(spec).exists() {
+                        format!("`{spec}`: the method is missing (RUN:METHOD, e.g. {spec}:latent)")
+                    } else {
+                        format!("`{spec}`: expected RUN:METHOD, e.g. results/table1:latent")
+                    }
                 })?;
                 paired::RunSide::read(Path::new(run), method)
             };
-            let comparison = paired::across_runs(&side(&a)?, &side(&b)?);
+            let (side_a, side_b) = (side(&a)?, side(&b)?);
+            if let Some(why) = paired::labs_differ(&side_a, &side_b) {
+                println!("warning: {why}: the same seed is not the same episode in both\n");
+            }
+            let comparison = paired::across_runs(&side_a, &side_b);
             anyhow::ensure!(
-                !comparison.columns.is_empty(),
-                "`{a}` and `{b}` share no column"
+                comparison.columns.iter().any(|c| c.stat.is_some()),
+                "`{a}` and `{b}` share no trial (no column with a seed both flew: another \
+                 --seed, or other paths and cables)"
             );
             println!("{}", comparison.markdown());
             Ok(())
@@ -644,6 +653,10 @@ async fn run_magnetic(args: &RunArgs) -> anyhow::Result<()> {
     if let Some(methods) = &args.methods {
         plan.methods = methods.clone();
     }
+    anyhow::ensure!(
+        !args.rescore,
+        "--rescore is for the tables (table1, table2, use-cases), not the pick-up task"
+    );
     let (out, flights_dir) = output_dirs(&plan, args)?;
     let lab = Lab::write(&args.scenario, &out)?;
     // The task flies in the lab, with the task's cable, magnet and payloads laid over it.
@@ -665,15 +678,7 @@ async fn run_magnetic(args: &RunArgs) -> anyhow::Result<()> {
         plan.trials,
         cm(PICKUP_CABLE_M)
     );
-    anyhow::ensure!(
-        !args.rescore,
-        "--rescore is for the tables (table1, table2, use-cases), not the pick-up task"
-    );
-    let model_of = if args.rescore {
-        earlier_models(&plan, &out)
-    } else {
-        prepare_models(&plan, args, &lab, &out, &mut timings).await?
-    };
+    let model_of = prepare_models(&plan, args, &lab, &out, &mut timings).await?;
 
     let t = Instant::now();
     let mut specs = Vec::new();
@@ -921,14 +926,22 @@ async fn run_table(which: TableKind, args: &RunArgs) -> anyhow::Result<()> {
             .retain(|c| c.shape().is_some_and(|s| paths.contains(&s)));
     }
     let (out, flights_dir) = output_dirs(&plan, args)?;
-    let lab = Lab::write(&args.scenario, &out)?;
+    let lab = if args.rescore {
+        earlier_lab(&out, args)?
+    } else {
+        Lab::write(&args.scenario, &out)?
+    };
     let mut timings = Timings {
         jobs: args.jobs.max(1),
         machine: machine(),
         ..Timings::default()
     };
 
-    let model_of = prepare_models(&plan, args, &lab, &out, &mut timings).await?;
+    let model_of = if args.rescore {
+        earlier_models(&plan, &out)
+    } else {
+        prepare_models(&plan, args, &lab, &out, &mut timings).await?
+    };
 
     // 3. Flights, the same seeds for every method.
     let t = Instant::now();
@@ -1010,9 +1023,12 @@ async fn run_table(which: TableKind, args: &RunArgs) -> anyhow::Result<()> {
     }
     // Paired over the same seeds: the orderings above, and latent against the oracle (the
     // gap a perfect model would close).
-    let mut pairs: Vec<(Method, Method)> = plan.claims.iter().chain(&plan.shown).copied().collect();
-    if !pairs.contains(&(Method::Latent, Method::Oracle)) {
-        pairs.push((Method::Latent, Method::Oracle));
+    let mut pairs: Vec<(Method, Method)> = Vec::new();
+    let always = [(Method::Latent, Method::History), (Method::Latent, Method::Oracle)];
+    for &pair in plan.claims.iter().chain(&plan.shown).chain(&always) {
+        if !pairs.contains(&pair) {
+            pairs.push(pair);
+        }
     }
     let paired: Vec<paired::PairedComparison> = pairs
         .iter()
@@ -1122,8 +1138,12 @@ async fn run_table(which: TableKind, args: &RunArgs) -> anyhow::Result<()> {
     figures_for(&plan, &records, &out)?;
     timings.total_s = started.elapsed().as_secs_f64();
     if args.rescore {
-        timings = Timings::of_earlier_run(&out).unwrap_or(timings);
-        timings.rescored = true;
+        if let Some(earlier) = Timings::of_earlier_run(&out) {
+            timings = Timings {
+                rescored: true,
+                ..earlier
+            };
+        }
     }
     let timing_md = timings.markdown();
     println!("{timing_md}");
@@ -1168,6 +1188,36 @@ async fn run_table(which: TableKind, args: &RunArgs) -> anyhow::Result<()> {
         anyhow::bail!("the quick check fails: {}", claim_failures.join("; "));
     }
     Ok(())
+}
+
+/// The lab an earlier run flew (`--rescore`): its own `scenario.toml` and the lab's name from
+/// its table.json, which must have been flown with the sabotage asked for now.
+fn earlier_lab(out: &Path, args: &RunArgs) -> anyhow::Result<Lab> {
+    let file = out.join("scenario.toml");
+    anyhow::ensure!(
+        file.exists(),
+        "--rescore: {} is missing (fly the run first; --rescore flies nothing)",
+        file.display()
+    );
+    // Reads the run's scenario and writes the same text back.
+    let mut lab = Lab::write(&file.display().to_string(), out)?;
+    let summary = out.join("table.json");
+    if let Some(earlier) = std::fs::read_to_string(&summary)
+        .ok()
+        .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
+    {
+        if let Some(name) = earlier["lab"].as_str() {
+            lab.name = name.to_owned();
+        }
+        let asked = serde_json::to_value(args.sabotage)?;
+        anyhow::ensure!(
+            earlier["sabotage"] == asked,
+            "--rescore: {} was flown with sabotage {}, not {asked}: pass the same --sabotage",
+            summary.display(),
+            earlier["sabotage"]
+        );
+    }
+    Ok(lab)
 }
 
 /// The checkpoints an earlier run left for the plan's methods (`--rescore`: only their paths

@@ -31,8 +31,8 @@ pub struct PairedStat {
     /// Half-width of the 95 % Student-t interval of the mean difference, pixels; `None` with
     /// fewer than two seeds.
     pub ci95_half_px: Option<f64>,
-    /// Mean of `a` over mean of `b` on the same seeds.
-    pub ratio_of_means: f64,
+    /// Mean of `a` over mean of `b` on the same seeds (`None` when `b`'s is not positive).
+    pub ratio_of_means: Option<f64>,
 }
 
 /// Which side a paired interval puts the difference on.
@@ -70,7 +70,7 @@ impl PairedStat {
             mean_px,
             std_px,
             ci95_half_px,
-            ratio_of_means: mean_a / mean_b,
+            ratio_of_means: (mean_b > 0.0).then(|| mean_a / mean_b),
         })
     }
 
@@ -194,7 +194,11 @@ impl PairedComparison {
         );
         for c in &self.columns {
             let (diff, ratio) = match c.stat {
-                Some(s) => (s.describe(), format!("{:.2}", s.ratio_of_means)),
+                Some(s) => (
+                    s.describe(),
+                    s.ratio_of_means
+                        .map_or_else(|| "—".to_owned(), |r| format!("{r:.2}")),
+                ),
                 None => ("no shared seed".to_owned(), "—".to_owned()),
             };
             let verdict = match c.verdict {
@@ -245,6 +249,8 @@ pub struct RunSide {
     /// Column keys in the table's order.
     pub columns: Vec<String>,
     pub scores: BTreeMap<String, Vec<(u64, f64)>>,
+    /// The run's `scenario.toml` beside its table.json, when there is one.
+    pub scenario: Option<String>,
 }
 
 impl RunSide {
@@ -265,12 +271,15 @@ impl RunSide {
             .as_array()
             .with_context(|| format!("{}: no table.columns", file.display()))?
             .iter()
-            .map(|c| {
-                let path = c["path"].as_str().unwrap_or_default();
-                let cable = c["cable_cm"].as_u64().unwrap_or_default();
-                format!("{path}-{cable}cm")
+            .enumerate()
+            .map(|(i, c)| match (c["path"].as_str(), c["cable_cm"].as_u64()) {
+                (Some(path), Some(cable)) => Ok(format!("{path}-{cable}cm")),
+                _ => Err(anyhow::anyhow!(
+                    "{}: table.columns[{i}] is not {{path, cable_cm}}: {c}",
+                    file.display()
+                )),
             })
-            .collect();
+            .collect::<anyhow::Result<_>>()?;
         let cells = table["cells"][method].as_object().with_context(|| {
             let flown: Vec<&String> = table["cells"]
                 .as_object()
@@ -293,7 +302,8 @@ impl RunSide {
                     let seed = o["seed"].as_u64().with_context(|| {
                         format!(
                             "{}: {method} {key} trial {i} has no seed (written before trials \
-                             carried their seed: fly the run again to pair it)",
+                             carried their seed: score the run again with --rescore and its \
+                             own arguments to pair it)",
                             file.display()
                         )
                     })?;
@@ -308,11 +318,31 @@ impl RunSide {
                 .collect::<anyhow::Result<Vec<_>>>()?;
             scores.insert(key.clone(), list);
         }
+        let scenario = file
+            .parent()
+            .and_then(|dir| std::fs::read_to_string(dir.join("scenario.toml")).ok());
         Ok(Self {
             label: format!("{method} ({})", path.display()),
             columns,
             scores,
+            scenario,
         })
+    }
+}
+
+/// Why two runs' seeds are not the same episodes, if they are not: their scenario files
+/// differ (or one is missing).
+pub fn labs_differ(a: &RunSide, b: &RunSide) -> Option<String> {
+    match (&a.scenario, &b.scenario) {
+        (Some(x), Some(y)) if x == y => None,
+        (Some(_), Some(_)) => Some(format!(
+            "{} and {} flew different scenario files",
+            a.label, b.label
+        )),
+        _ => Some(format!(
+            "the scenario file of {} or {} is missing",
+            a.label, b.label
+        )),
     }
 }
 
@@ -349,7 +379,7 @@ mod tests {
         let half = 2.776_445 * 2.5f64.sqrt() / 5f64.sqrt();
         assert!((s.ci95_half_px.unwrap() - half).abs() < 1e-5, "{s:?}");
         assert_eq!(s.verdict(), Verdict::BAhead);
-        assert!((s.ratio_of_means - 13.0 / 10.0).abs() < 1e-12);
+        assert!((s.ratio_of_means.unwrap() - 13.0 / 10.0).abs() < 1e-12);
     }
 
     #[test]

@@ -127,7 +127,7 @@ impl Lab {
 }
 
 /// Flies the plan's training flights in `lab` (tracked flights `jobs` at a time), writes them
-/// to `dir` (one `.npz` per cable) and returns the dataset. A recording an earlier run left
+/// to `dir` (one `.npz` per flight, make-up flights included) and returns the dataset. A recording an earlier run left
 /// there is kept when it says it was flown the same way.
 pub async fn collect(
     plan: &DataPlan,
@@ -238,8 +238,10 @@ pub async fn collect(
                 });
             }
             while let Some(done) = tasks.join_next().await {
-                let (i, flown) = done.context("a collection task panicked")?;
-                let flown = match flown {
+                let flown = done
+                    .context("a collection task panicked")
+                    .and_then(|(i, flown)| flown.map(|f| (i, f)));
+                let (i, flown) = match flown {
                     Ok(flown) => flown,
                     Err(e) => {
                         // Said now, then the flights still running are stopped and waited
@@ -278,7 +280,7 @@ const MAX_MAKE_UPS: u64 = 3;
 /// the drone and camera are drawn afresh), far from the plans' data seeds (1..) and the
 /// trials' (100.., 1100..).
 fn make_up_seed(seed: u64, n: u64) -> u64 {
-    1_000_000 + seed * 10 + n
+    seed.saturating_mul(10).saturating_add(1_000_000 + n)
 }
 
 /// Flies a training flight (or reuses the recording an earlier run left for it); when the
@@ -317,16 +319,23 @@ async fn fly_with_make_ups(
                         format!("collecting {} (log: {})", path.display(), log.display())
                     })?;
                 if let Some(shortfall) = outcome.shortfall() {
+                    // Only a payload lost for good is what another battery makes up for; a
+                    // flight short for any other reason (out of time, interrupted) says
+                    // something is wrong, and its data are not trained on.
                     anyhow::ensure!(
-                        !matches!(outcome.end, crate::collect::FlightEnd::Interrupted),
+                        matches!(outcome.end, crate::collect::FlightEnd::PayloadLost { .. }),
                         "{}: {shortfall} (recording kept at {})",
                         path.display(),
                         flight.out.display()
                     );
                     println!("{}: {shortfall}", path.display());
                 }
-                std::fs::rename(&flight.out, &path)
-                    .with_context(|| format!("writing {}", path.display()))?;
+                // A flight with nothing recorded leaves no .npz (a dataset refuses an empty
+                // one); its partial file stays beside it for a look.
+                if !outcome.recorded.steps.is_empty() {
+                    std::fs::rename(&flight.out, &path)
+                        .with_context(|| format!("writing {}", path.display()))?;
+                }
                 outcome.recorded
             }
         };
@@ -348,8 +357,12 @@ async fn fly_with_make_ups(
             requested - got
         );
         path = path.with_file_name(format!("{}-seed{seed}.npz", task.name));
+        let minutes = (requested - got) as f64 * period_s / 60.0;
         flight = CollectFlight {
-            minutes: (requested - got) as f64 * period_s / 60.0,
+            minutes,
+            // The usual overtime, and a minute more: a short make-up flight still has the
+            // time to fly back to a payload that leaves the view.
+            max_minutes: Some(minutes * (1.0 + crate::collect::DEFAULT_OVERTIME_FRACTION) + 1.0),
             seed,
             ..flight
         };
@@ -457,11 +470,10 @@ pub fn train_all(
     Ok(jobs.iter().map(|j| j.out.clone()).collect())
 }
 
-/// Loads a checkpoint written by an earlier run if it was trained as `job` asks, so an
-/// interrupted experiment does not retrain what it has.
-/// Whether the checkpoint at the job's path was trained as the job would train it: the same
-/// model configuration and every training option (a checkpoint that does not record its
-/// options, written before they were, by its seed alone).
+/// Whether the checkpoint an earlier run left at the job's path was trained as the job would
+/// train it (so an interrupted experiment does not retrain what it has): the same model
+/// configuration and every training option (a checkpoint that does not record its options,
+/// written before they were, by its seed alone).
 pub fn reusable(job: &ModelJob) -> bool {
     match DynamicsModel::load(&job.out) {
         Ok(m) => {
@@ -470,7 +482,7 @@ pub fn reusable(job: &ModelJob) -> bool {
                 && m.training
                     .options
                     .as_ref()
-                    .is_none_or(|o| o.trains_the_same_as(&job.options))
+                    .is_none_or(|o| *o == job.options)
         }
         Err(_) => false,
     }

@@ -77,6 +77,7 @@ impl std::fmt::Display for TrainDevice {
 }
 
 #[derive(Serialize, Deserialize, Debug, Clone, PartialEq)]
+#[serde(default)]
 pub struct TrainConfig {
     /// Rows per member per step (each member draws its own bootstrap batch).
     pub batch_size: usize,
@@ -101,17 +102,7 @@ pub struct TrainConfig {
     pub device: TrainDevice,
 }
 
-impl TrainConfig {
-    /// Whether a model trained with `self` is what training with `other` gives: every option
-    /// but the device (the trained model does not depend on where it ran).
-    pub fn trains_the_same_as(&self, other: &TrainConfig) -> bool {
-        let on_cpu = |c: &TrainConfig| TrainConfig {
-            device: TrainDevice::Cpu,
-            ..c.clone()
-        };
-        on_cpu(self) == on_cpu(other)
-    }
-}
+
 
 impl Default for TrainConfig {
     fn default() -> Self {
@@ -487,23 +478,18 @@ mod tests {
     use super::*;
 
     #[test]
-    fn training_options_match_but_for_the_device_and_a_kl_weight_tells_them_apart() {
-        let base = TrainConfig::default();
-        let on_gpu = TrainConfig {
-            device: TrainDevice::Gpu(0),
-            ..base.clone()
-        };
-        assert!(base.trains_the_same_as(&on_gpu));
-        let tempered = TrainConfig {
+    fn a_checkpoint_written_now_records_options_that_an_older_reader_of_fewer_fields_loads() {
+        // Options recorded in a checkpoint with fields a later version drops or lacks: the
+        // container default fills what is missing instead of refusing the checkpoint.
+        let mut json = serde_json::to_value(TrainConfig {
             kl_weight: 150.0,
-            ..base.clone()
-        };
-        assert!(!base.trains_the_same_as(&tempered));
-        let slower = TrainConfig {
-            latent_learning_rate: 5e-4,
-            ..base.clone()
-        };
-        assert!(!slower.trains_the_same_as(&base));
+            ..TrainConfig::default()
+        })
+        .unwrap();
+        json.as_object_mut().unwrap().remove("patience");
+        let back: TrainConfig = serde_json::from_value(json).unwrap();
+        assert_eq!(back.kl_weight, 150.0);
+        assert_eq!(back.patience, TrainConfig::default().patience);
     }
 
     #[test]

@@ -81,8 +81,9 @@ pub struct InnerLoopParams {
     pub drift_std_mps: f64,
     pub drift_correlation_s: f64,
     pub velocity_noise_std_mps: f64,
-    /// Largest correction for weight, as a fraction of g: the thrust beyond hover that the
-    /// hover trim, the integrators and the height hold's feedback share.
+    /// Largest correction for weight, as a fraction of g: the thrust beyond hover that bounds
+    /// each of the vertical loop's corrections — the hover trim, the integrators and the
+    /// height hold's feedback are clamped to it one by one, not their sum.
     pub thrust_margin_fraction_of_g: f64,
 }
 

@@ -143,8 +143,9 @@ impl World {
             speed_per_rc_unit_mps: 0.0,
         };
         // Parameters that became ranges after the first two streams were laid out (the
-        // acceleration limits, the velocity noise, the height hold, the command latency) come
-        // from a fourth stream: the other draws of a seed keep their values.
+        // acceleration limits, the velocity noise, the height hold, the command latency, the
+        // JPEG quality, last the thrust beyond hover) come from a fourth stream: the other
+        // draws of a seed keep their values.
         let mut newest_draws = ChaCha8Rng::seed_from_u64(scenario.seed);
         newest_draws.set_stream(3);
         let max_horizontal_accel_mps2 = d.max_horizontal_accel_mps2.draw(&mut newest_draws);
