@@ -1024,7 +1024,10 @@ async fn run_table(which: TableKind, args: &RunArgs) -> anyhow::Result<()> {
     // Paired over the same seeds: the orderings above, and latent against the oracle (the
     // gap a perfect model would close).
     let mut pairs: Vec<(Method, Method)> = Vec::new();
-    let always = [(Method::Latent, Method::History), (Method::Latent, Method::Oracle)];
+    let always = [
+        (Method::Latent, Method::History),
+        (Method::Latent, Method::Oracle),
+    ];
     for &pair in plan.claims.iter().chain(&plan.shown).chain(&always) {
         if !pairs.contains(&pair) {
             pairs.push(pair);

@@ -272,13 +272,15 @@ impl RunSide {
             .with_context(|| format!("{}: no table.columns", file.display()))?
             .iter()
             .enumerate()
-            .map(|(i, c)| match (c["path"].as_str(), c["cable_cm"].as_u64()) {
-                (Some(path), Some(cable)) => Ok(format!("{path}-{cable}cm")),
-                _ => Err(anyhow::anyhow!(
-                    "{}: table.columns[{i}] is not {{path, cable_cm}}: {c}",
-                    file.display()
-                )),
-            })
+            .map(
+                |(i, c)| match (c["path"].as_str(), c["cable_cm"].as_u64()) {
+                    (Some(path), Some(cable)) => Ok(format!("{path}-{cable}cm")),
+                    _ => Err(anyhow::anyhow!(
+                        "{}: table.columns[{i}] is not {{path, cable_cm}}: {c}",
+                        file.display()
+                    )),
+                },
+            )
             .collect::<anyhow::Result<_>>()?;
         let cells = table["cells"][method].as_object().with_context(|| {
             let flown: Vec<&String> = table["cells"]

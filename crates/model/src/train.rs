@@ -102,8 +102,6 @@ pub struct TrainConfig {
     pub device: TrainDevice,
 }
 
-
-
 impl Default for TrainConfig {
     fn default() -> Self {
         Self {
