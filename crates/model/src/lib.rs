@@ -30,6 +30,7 @@ pub mod npz;
 pub mod rollout;
 pub mod spec;
 pub mod train;
+pub mod train_options;
 
 pub use dataset::{Dataset, Recording, RecordingWriter, Step, TaskLabel};
 pub use error::ModelError;

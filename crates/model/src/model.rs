@@ -68,7 +68,7 @@ pub struct TrainingSummary {
     /// The options it was trained with (learning rates, KL weight, epochs, seed); `None` in
     /// checkpoints written before they were recorded.
     #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub options: Option<crate::train::TrainConfig>,
+    pub options: Option<crate::train_options::TrainConfig>,
 }
 
 #[derive(Clone)]
