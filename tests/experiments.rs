@@ -9,12 +9,12 @@
 //! at their penalty) latent beats itself at the prior (adaptation pays), latent and history
 //! beat the PID; the latent posteriors of the two cables end separated and narrowed from the
 //! prior; at most one failed latent trial per cell; no missing cell. Latent against history is
-//! shown, not asserted: in the realistic lab which is ahead depends on the cable and the draw
-//! of training flights (docs/RESULTS.md: the full Table I has latent ahead on the three 30 cm
-//! columns and behind on the three 18 cm ones). The test asserts that the verdict is the table's and that it
-//! passes; then that the same seeds give the same flights; then that the verdict is *fail*,
-//! for the reason the break causes, when the latent controller ignores its posterior and when
-//! no adapter runs (one trial per cell is enough: broken that way latent flies exactly as
+//! shown, not asserted: in the realistic lab the two are within the trials' noise
+//! (docs/RESULTS.md: in the full Table I latent's mean is lower on 3 of 6 columns, none outside
+//! the paired 95 % interval, history's outside it on 2). The test asserts that the verdict is
+//! the table's and that it passes; then that the same seeds give the same flights; then that
+//! the verdict is *fail*, for the reason the break causes, when the latent controller ignores
+//! its posterior and when no adapter runs (one trial per cell is enough: broken that way latent flies exactly as
 //! latent-prior does). That training is a pure function of its data and seed is
 //! `tests/model_reproducible.rs`.
 

@@ -217,7 +217,7 @@ pub fn paths(
         let mut drawn = std::collections::BTreeSet::new();
         for f in flights {
             if f.path != course.name()
-                || (f.cable_length_m * 100.0).round() as u32 != cable_cm
+                || crate::report::cm(f.cable_length_m) != cable_cm
                 || !drawn.insert(f.method)
             {
                 continue;
@@ -370,7 +370,7 @@ pub fn test_time(
             if let Some(f) = flights.iter().find(|f| {
                 f.method == method
                     && f.path == course
-                    && (f.cable_length_m * 100.0).round() as u32 == cable_cm
+                    && crate::report::cm(f.cable_length_m) == cable_cm
             }) {
                 chosen.push(f);
             }

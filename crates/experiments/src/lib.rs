@@ -33,7 +33,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 use skyhook_planner::reference::PathShape;
 
 use flight_record::FlightRecord;
-use report::{Cell, Column, PaperCell, Table};
+use report::{cm, Cell, Column, PaperCell, Table};
 use training::{DataPlan, Lab, ModelJob, TrainingData};
 use trial::{Course, FlightSpec, Method, Sabotage};
 
@@ -410,10 +410,6 @@ fn plan(which: TableKind, args: &RunArgs) -> Plan {
             }
         }
     }
-}
-
-fn cm(cable_m: f64) -> u32 {
-    (cable_m * 100.0).round() as u32
 }
 
 fn write_json(path: &Path, value: &impl serde::Serialize) -> anyhow::Result<()> {
@@ -1021,8 +1017,8 @@ async fn run_table(which: TableKind, args: &RunArgs) -> anyhow::Result<()> {
             claim_failures.extend(failures);
         }
     }
-    // Paired over the same seeds: the orderings above, and latent against the oracle (the
-    // gap a perfect model would close).
+    // Paired over the same seeds: the orderings above, latent against history, and latent
+    // against the oracle (the gap a perfect model would close).
     let mut pairs: Vec<(Method, Method)> = Vec::new();
     let always = [
         (Method::Latent, Method::History),

@@ -88,6 +88,11 @@ impl Outcome {
     }
 }
 
+/// A cable's length in whole centimetres, as columns, files and logs name it.
+pub fn cm(cable_m: f64) -> u32 {
+    (cable_m * 100.0).round() as u32
+}
+
 /// The nearest-rank `p`-th percentile of sorted samples; `None` when there are none.
 pub fn nearest_rank_percentile<T: Copy + PartialOrd>(sorted: &[T], p: f64) -> Option<T> {
     if sorted.is_empty() {
@@ -540,7 +545,7 @@ pub fn end_posteriors(records: &[FlightRecord], method: Method, path: &str) -> V
         .iter()
         .filter(|r| r.method == method && r.path == path)
     {
-        let cable_cm = (r.cable_length_m * 100.0).round() as u32;
+        let cable_cm = cm(r.cable_length_m);
         let last = r
             .posteriors
             .last()

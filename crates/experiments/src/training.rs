@@ -127,8 +127,8 @@ impl Lab {
 }
 
 /// Flies the plan's training flights in `lab` (tracked flights `jobs` at a time), writes them
-/// to `dir` (one `.npz` per flight, make-up flights included) and returns the dataset. A recording an earlier run left
-/// there is kept when it says it was flown the same way.
+/// to `dir` (one `.npz` per flight, make-up flights included) and returns the dataset. A
+/// recording an earlier run left there is kept when it says it was flown the same way.
 pub async fn collect(
     plan: &DataPlan,
     lab: &Lab,
@@ -370,17 +370,13 @@ async fn fly_with_make_ups(
     anyhow::bail!(
         "the training flight with seed {first_seed} ({} cm) is still short after {MAX_MAKE_UPS} \
          make-up flights: {}",
-        task_cable_cm(&flight),
+        crate::report::cm(flight.cable_length_m),
         flown
             .iter()
             .map(|(p, r)| format!("{} {} transitions", p.display(), r.steps.len()))
             .collect::<Vec<_>>()
             .join(", ")
     )
-}
-
-fn task_cable_cm(flight: &CollectFlight) -> u32 {
-    (flight.cable_length_m * 100.0).round() as u32
 }
 
 /// FNV-1a, 64 bits: a stable fingerprint of a scenario's text.

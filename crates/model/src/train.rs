@@ -379,21 +379,6 @@ mod tests {
     use super::*;
 
     #[test]
-    fn a_checkpoint_written_now_records_options_that_an_older_reader_of_fewer_fields_loads() {
-        // Options recorded in a checkpoint with fields a later version drops or lacks: the
-        // container default fills what is missing instead of refusing the checkpoint.
-        let mut json = serde_json::to_value(TrainConfig {
-            kl_weight: 150.0,
-            ..TrainConfig::default()
-        })
-        .unwrap();
-        json.as_object_mut().unwrap().remove("patience");
-        let back: TrainConfig = serde_json::from_value(json).unwrap();
-        assert_eq!(back.kl_weight, 150.0);
-        assert_eq!(back.patience, TrainConfig::default().patience);
-    }
-
-    #[test]
     fn devices_parse_and_a_build_without_cuda_says_so() {
         assert_eq!("cpu".parse::<TrainDevice>(), Ok(TrainDevice::Cpu));
         assert_eq!("gpu".parse::<TrainDevice>(), Ok(TrainDevice::Gpu(0)));

@@ -81,7 +81,6 @@ pub struct TrainConfig {
     /// Steps per epoch; `None` = one pass's worth (train rows / batch size).
     pub steps_per_epoch: Option<usize>,
     pub seed: u64,
-    #[serde(default)]
     pub device: TrainDevice,
 }
 
@@ -101,5 +100,25 @@ impl Default for TrainConfig {
             seed: 0,
             device: TrainDevice::Cpu,
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn options_missing_a_field_load_with_the_fields_default() {
+        // A checkpoint's recorded options from a version with fewer fields: the container
+        // default fills what is missing instead of refusing the checkpoint.
+        let mut json = serde_json::to_value(TrainConfig {
+            kl_weight: 150.0,
+            ..TrainConfig::default()
+        })
+        .unwrap();
+        json.as_object_mut().unwrap().remove("patience");
+        let back: TrainConfig = serde_json::from_value(json).unwrap();
+        assert_eq!(back.kl_weight, 150.0);
+        assert_eq!(back.patience, TrainConfig::default().patience);
     }
 }

@@ -213,9 +213,9 @@ pub struct DroneConfig {
     /// climb-rate error), used when `height_hold` is not given.
     pub vertical_integral_gain_per_s2: Param,
     /// The thrust the motors have beyond hover for the vertical loop's corrections, as a
-    /// fraction of g: the hover trim, the hold's integrator and its feedback (the first wave's
-    /// integrator) are each clamped to it, not their sum. It bounds how heavy a load that
-    /// attaches in flight the drone can hold up.
+    /// fraction of g: the hover trim, the hold's integrator and its feedback (without a height
+    /// hold, the climb-rate integrator) are each clamped to it, not their sum. It bounds how
+    /// heavy a load that attaches in flight the drone can hold up.
     pub thrust_beyond_hover_fraction_of_g: Param,
     /// A flight controller's height hold (`[drone.height_hold]`): the vertical axis holds
     /// its height set-point, and a load that attaches makes the drone dip and come back.

@@ -150,8 +150,8 @@ fn a_load_attached_at_hover_dips_and_recovers_at_every_corner_of_the_lab() {
         let r = attach_at_hover(s);
         println!(
             "τ {tau_s} s, limit {accel_mps2} m/s², scale {scale}, delay {delay_s} s, \
-                         thrust {thrust_g} g: dip {:.1} cm, back within 2 cm after {:.2} s, \
-                         offset {:.2} cm",
+             thrust {thrust_g} g: dip {:.1} cm, back within 2 cm after {:.2} s, \
+             offset {:.2} cm",
             r.dip_m * 100.0,
             r.back_after_s,
             r.offset_m * 100.0
@@ -159,7 +159,7 @@ fn a_load_attached_at_hover_dips_and_recovers_at_every_corner_of_the_lab() {
         if let Err(why) = judge(&r) {
             failures.push(format!(
                 "τ {tau_s}, limit {accel_mps2}, scale {scale}, delay {delay_s}, \
-                             thrust {thrust_g}: {why}"
+                 thrust {thrust_g}: {why}"
             ));
         }
     }
@@ -167,8 +167,8 @@ fn a_load_attached_at_hover_dips_and_recovers_at_every_corner_of_the_lab() {
 }
 
 /// The thrust beyond hover bounds the load the hold can carry: 50 g on the 80 g drone needs
-/// 0.625 g of it, so at the range's low end (0.5 g) the drone sinks and keeps sinking, at its
-/// high end (0.75 g) it dips and comes back.
+/// 0.625 g of it, so at the range's low end (0.5 g) the drone sinks until the load rests on the
+/// floor, at its high end (0.75 g) it dips and comes back.
 #[test]
 fn a_load_heavier_than_the_thrust_beyond_hover_brings_the_drone_down() {
     let lab = Scenario::realistic();
@@ -187,8 +187,8 @@ fn a_load_heavier_than_the_thrust_beyond_hover_brings_the_drone_down() {
     let weak = with(low_g);
     let strong = with(high_g);
     println!("thrust {low_g} g: {weak:?}; thrust {high_g} g: {strong:?}");
-    // Short of thrust, the drone accelerates down at (needed - low) g of the total weight for
-    // the rest of the flight: far more than the hold's whole dip range, and still there.
+    // Short of thrust, the drone keeps sinking until the load rests on the floor (about 1 m
+    // down): far more than the hold's whole dip range, and still there at the end.
     assert!(weak.offset_m > 0.5, "{weak:?}");
     assert!(strong.offset_m.abs() < LASTING_OFFSET_M, "{strong:?}");
 }
