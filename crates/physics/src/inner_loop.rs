@@ -81,9 +81,10 @@ pub struct InnerLoopParams {
     pub drift_std_mps: f64,
     pub drift_correlation_s: f64,
     pub velocity_noise_std_mps: f64,
-    /// Largest correction for weight, as a fraction of g: the thrust beyond hover that bounds
-    /// each of the vertical loop's corrections — the hover trim, the integrators and the
-    /// height hold's feedback are clamped to it one by one, not their sum.
+    /// The thrust the motors have beyond hover, as a fraction of g. With the height hold it
+    /// bounds the sum of what the vertical axis asks at once (the hover trim, the commanded
+    /// climb, the feedback and the integrator); the first wave's climb-rate loop clamps its
+    /// integrator (trim included) to it.
     pub thrust_margin_fraction_of_g: f64,
 }
 
@@ -271,8 +272,8 @@ impl InnerLoop {
 
     /// One step of the height hold: the acceleration it asks for over this step, then the
     /// reference model and the integrator moved on. A commanded climb is flown within the
-    /// axis's acceleration limit (the stick response); the hold's corrections within the
-    /// thrust the motors have beyond hover.
+    /// axis's acceleration limit (the stick response); that climb, the hold's corrections and
+    /// the hover trim together within the thrust the motors have beyond hover.
     fn hold_height(&mut self, gains: HeightHoldGains, dt_s: f64, drone: DroneVertical) {
         let limit = self.params.max_vertical_accel_mps2;
         let thrust_margin = self.params.thrust_margin_fraction_of_g * drone.gravity_mps2;
@@ -296,13 +297,23 @@ impl InnerLoop {
         // climb-rate error the PI loop works on (the fast noise enters as a disturbance of it).
         let rate_error =
             climb_error_mps + gains.position_gain_per_s * height_error_m + self.noise_mps.z;
+        // The motors give at most the thrust beyond hover, for everything the axis asks at
+        // once: the hover trim, the stick's climb, the feedback and the integrator. The
+        // integrator stops where trim and integrator together reach the margin (anti-windup),
+        // and the step's command is what is left of it beside the trim.
+        let trim = self.integral_z_mps2;
+        // (The trim is within the margin, so the bounds straddle zero; `min`/`max` keep
+        // `clamp` well-defined all the same.)
+        let (lowest, highest) = (
+            (-thrust_margin - trim).min(0.0),
+            (thrust_margin - trim).max(0.0),
+        );
         h.integral_mps2 = (h.integral_mps2
             + gains.velocity_integral_gain_per_s2 * rate_error * dt_s)
-            .clamp(-thrust_margin, thrust_margin);
+            .clamp(lowest, highest);
         let model_accel = ((self.setpoint_mps.z - h.model_velocity_mps) / tau).clamp(-limit, limit);
-        h.command_mps2 = model_accel
-            + (gains.velocity_gain_per_s * rate_error + h.integral_mps2)
-                .clamp(-thrust_margin, thrust_margin);
+        h.command_mps2 = (model_accel + gains.velocity_gain_per_s * rate_error + h.integral_mps2)
+            .clamp(lowest, highest);
         h.setpoint_m += (h.model_velocity_mps + 0.5 * model_accel * dt_s) * dt_s;
         h.model_velocity_mps += model_accel * dt_s;
     }

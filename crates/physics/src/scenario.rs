@@ -212,10 +212,11 @@ pub struct DroneConfig {
     /// Integral gain of the first wave's vertical loop (climb-rate P plus an integrator on the
     /// climb-rate error), used when `height_hold` is not given.
     pub vertical_integral_gain_per_s2: Param,
-    /// The thrust the motors have beyond hover for the vertical loop's corrections, as a
-    /// fraction of g: the hover trim, the hold's integrator and its feedback (without a height
-    /// hold, the climb-rate integrator) are each clamped to it, not their sum. It bounds how
-    /// heavy a load that attaches in flight the drone can hold up.
+    /// The thrust the motors have beyond hover, as a fraction of g. With a height hold the
+    /// sum of what the vertical axis asks at once (the hover trim, the commanded climb, the
+    /// feedback and the integrator) is clamped to it, the same margin below hover for a
+    /// descent; without one, the climb-rate integrator (trim included). It bounds how heavy a
+    /// load that attaches in flight the drone can hold up, and how fast it climbs with one.
     pub thrust_beyond_hover_fraction_of_g: Param,
     /// A flight controller's height hold (`[drone.height_hold]`): the vertical axis holds
     /// its height set-point, and a load that attaches makes the drone dip and come back.

@@ -238,3 +238,63 @@ fn a_commanded_climb_moves_the_held_height_and_a_zero_stick_holds_it() {
     let held = world.system().drone_position_m().z - z0;
     assert!((held - climbed).abs() < 1e-4, "held {held} m");
 }
+
+/// The thrust beyond hover bounds everything the vertical axis asks at once, not each part
+/// alone: with a load that takes most of it for the trim, a full-stick climb gets only what is
+/// left. The bound is Newton's: the motors give the drone of mass m at most (1 + margin) m g,
+/// so the centre of mass of drone and load (M with the load) rises at most at
+/// (margin m − (M − m)) g / M; drag, the cable and the swing's damping are internal or act
+/// against the climb. Clamping the trim, the climb and the corrections one by one instead lets
+/// the drone climb at the stick's full acceleration, far past it.
+#[test]
+fn the_thrust_beyond_hover_bounds_a_climb_with_a_load_trimmed_for() {
+    let mut s = Scenario::realistic();
+    s.drone.drift_std_mps = Param::Fixed(0.0);
+    s.drone.velocity_noise_std_mps = Param::Fixed(0.0);
+    s.wind.gust_std_mps = Param::Fixed(0.0);
+    s.wind.mean_mps = [Param::Fixed(0.0), Param::Fixed(0.0), Param::Fixed(0.0)];
+    let margin_g = 0.5;
+    s.drone.thrust_beyond_hover_fraction_of_g = Param::Fixed(margin_g);
+    s.drone.max_vertical_accel_mps2 = Param::Fixed(3.0);
+    s.seed = 3;
+    let start = s.drone.start_position_m.map(|p| p.value());
+    s.payloads = vec![PayloadConfig {
+        mass_kg: Param::Fixed(0.037),
+        radius_m: Param::Fixed(0.0125),
+        attached: true,
+        position_m: start.map(Param::Fixed),
+        colour_bgr: [60, 170, 40],
+        hangs_below_magnet: true,
+    }];
+    let mut world = World::new(&s);
+    let g = world.params.bodies.gravity_mps2;
+    let drone_kg = world.params.bodies.drone_mass_kg;
+    let load_kg = world.system().bob_mass_kg();
+    let total_kg = drone_kg + load_kg;
+    let com_z = |w: &World| {
+        let sys = w.system();
+        (drone_kg * sys.drone_position_m().z + load_kg * sys.bob_position_m().z) / total_kg
+    };
+    let com_climb = |w: &World| {
+        let sys = w.system();
+        (drone_kg * sys.drone_velocity_mps().z + load_kg * sys.bob_velocity_mps().z) / total_kg
+    };
+    // Trimmed for the load, the drone holds its height.
+    world.advance_to(3.0);
+    let (z0, v0) = (com_z(&world), com_climb(&world));
+    assert!(v0.abs() < 1e-3, "settled at hover: {v0} m/s");
+    let left_mps2 = (margin_g * drone_kg - load_kg) * g / total_kg;
+    assert!(
+        left_mps2 > 0.0 && left_mps2 < 0.05 * 3.0,
+        "the load leaves {left_mps2} m/s²"
+    );
+    world.command_velocity(skyhook_physics::Vec3::new(0.0, 0.0, 1.0));
+    let climb_s = 1.0;
+    world.advance_to(3.0 + climb_s);
+    let climbed_m = com_z(&world) - z0;
+    let bound_m = v0.abs() * climb_s + 0.5 * left_mps2 * climb_s * climb_s;
+    println!("climbed {climbed_m:.4} m in {climb_s} s; Newton's bound {bound_m:.4} m");
+    assert!(climbed_m > 0.0, "it climbs: {climbed_m} m");
+    // The integration's own error is far below a millimetre over a second at 1 ms steps.
+    assert!(climbed_m <= bound_m + 1e-3, "climbed {climbed_m} m");
+}
