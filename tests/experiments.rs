@@ -105,28 +105,58 @@ async fn quick_table1_passes_as_shipped_reproduces_and_fails_when_adaptation_is_
         .map(|e| e.unwrap().path())
         .filter(|p| p.extension().is_some_and(|e| e == "npz"))
         .collect();
-    // Three battery flights per cable (13 minutes a battery: 33.3 minutes in three), together
-    // at least three quarters of the 8,000 transitions planned per cable (a flight whose payload
-    // stayed lost ends early, and frames the tracker missed give no transition).
-    assert_eq!(data.len(), 6, "{data:?}");
-    for cable in ["cable-0.18m", "cable-0.30m"] {
-        let flights: Vec<_> = data
-            .iter()
-            .filter(|p| p.file_name().unwrap().to_string_lossy().starts_with(cable))
-            .collect();
-        assert_eq!(flights.len(), 3, "{cable}: {flights:?}");
-        let mut steps = 0;
-        for path in flights {
-            let recording = skyhook_model::Recording::load(path).unwrap();
-            assert!(
-                recording.source.starts_with("skyhook collect"),
-                "{}: {}",
-                path.display(),
-                recording.source
-            );
-            steps += recording.steps.len();
-        }
-        assert!(steps > 6000, "{cable}: {steps} transitions");
+    // Three battery flights per cable (13 minutes a battery: 33.3 minutes in three, 8,000
+    // transitions), seeds 1-3 at 18 cm and 4-6 at 30 cm. A flight whose payload stayed lost
+    // comes back short and is followed by make-up flights (`…-seed<1000000 + 10 seed + n>`,
+    // n = 1..3) for the transitions it is missing, as a user flies another battery: each
+    // flight with its make-ups has the battery's share, and a make-up follows a short flight.
+    let requested = (8000.0f64 / 3.0).round() as usize;
+    let mut flights: std::collections::BTreeMap<(String, u64), Vec<(u64, usize)>> =
+        Default::default();
+    for path in &data {
+        let stem = path.file_stem().unwrap().to_string_lossy().into_owned();
+        let (cable, seed) = stem.split_once("-seed").expect("<cable>-seed<seed>.npz");
+        let seed: u64 = seed.parse().unwrap_or_else(|e| panic!("{stem}: {e}"));
+        let recording = skyhook_model::Recording::load(path).unwrap();
+        assert!(
+            recording.source.starts_with("skyhook collect"),
+            "{}: {}",
+            path.display(),
+            recording.source
+        );
+        let (planned, make_up) = match seed.checked_sub(1_000_000) {
+            Some(m) => (m / 10, m % 10),
+            None => (seed, 0),
+        };
+        assert!(make_up <= 3, "{stem}: more than three make-up flights");
+        flights
+            .entry((cable.to_owned(), planned))
+            .or_default()
+            .push((make_up, recording.steps.len()));
+    }
+    let planned: Vec<_> = flights.keys().cloned().collect();
+    let expected: Vec<_> = [(1, "cable-0.18m"), (2, "cable-0.18m"), (3, "cable-0.18m")]
+        .into_iter()
+        .chain([(4, "cable-0.30m"), (5, "cable-0.30m"), (6, "cable-0.30m")])
+        .map(|(seed, cable)| (cable.to_owned(), seed))
+        .collect();
+    assert_eq!(planned, expected, "{data:?}");
+    for ((cable, seed), mut parts) in flights {
+        parts.sort();
+        let steps: Vec<_> = parts.iter().map(|&(_, n)| n).collect();
+        assert_eq!(
+            parts[0].0, 0,
+            "{cable} seed {seed}: make-ups without their flight"
+        );
+        assert!(
+            steps.iter().sum::<usize>() >= requested,
+            "{cable} seed {seed}: {steps:?} transitions, fewer than {requested}"
+        );
+        // Every flight but the last came back short: that is what a make-up is flown for.
+        assert!(
+            steps[..steps.len() - 1].iter().all(|&n| n < requested),
+            "{cable} seed {seed}: a make-up after a full flight: {steps:?}"
+        );
     }
     assert_eq!(summary["lab"], "realistic");
     assert_eq!(summary["data"]["source"], "tracked");
