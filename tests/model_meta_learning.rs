@@ -147,6 +147,58 @@ fn a_latent_model_separates_the_tasks_and_infers_a_new_flight() {
     assert_eq!(before, model.parameters());
 }
 
+/// A floor on the task posteriors' σ holds through meta-training: every σ ends at or above
+/// it, where the run without one (the same data and seed) ends with a σ below it. Ignoring the
+/// floor would give exactly the unfloored run's σ, half the floor, and fail.
+#[test]
+fn a_floor_on_the_posteriors_std_holds_through_meta_training() {
+    let smallest_std = |m: &DynamicsModel| {
+        m.tasks
+            .iter()
+            .flat_map(|t| t.posterior.as_ref().unwrap().std.clone())
+            .fold(f64::INFINITY, f64::min)
+    };
+    let free = smallest_std(&trained(Variant::Latent));
+    let floor = 2.0 * free;
+    let floored = train(
+        data(),
+        &small(Variant::Latent),
+        &TrainConfig {
+            min_posterior_std: Some(floor),
+            ..options()
+        },
+        |_| {},
+    )
+    .unwrap();
+    // σ is exp(log σ) of an f32 parameter projected to ln(floor): equal to the floor to f32's
+    // rounding.
+    let kept = smallest_std(&floored);
+    println!("smallest σ {free:.4} without a floor, {kept:.4} with {floor:.4}");
+    assert!(
+        kept >= floor * (1.0 - 1e-6),
+        "σ {kept} below the floor {floor}"
+    );
+    assert_eq!(
+        floored.training.options.as_ref().unwrap().min_posterior_std,
+        Some(floor),
+        "the checkpoint records the floor"
+    );
+    for bad in [0.0, -0.1, f64::NAN] {
+        let err = train(
+            data(),
+            &small(Variant::Latent),
+            &TrainConfig {
+                min_posterior_std: Some(bad),
+                ..options()
+            },
+            |_| {},
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(err.contains("smallest standard deviation"), "{bad}: {err}");
+    }
+}
+
 #[test]
 fn known_and_latent_dynamics_variables_predict_better_than_plain_mbrl() {
     let mbrl = five_step_errors(&trained(Variant::Mbrl));

@@ -218,6 +218,10 @@ struct TrainArgs {
     /// Weight of the KL term of the ELBO (1 = the paper's).
     #[arg(long, default_value_t = 1.0)]
     kl_weight: f64,
+    /// Smallest standard deviation a task posterior may take (latent variant; none by
+    /// default, as in the paper): the network is trained on a band of z around each task.
+    #[arg(long, value_name = "SIGMA")]
+    posterior_std_floor: Option<f64>,
     #[arg(long, default_value_t = 300)]
     max_epochs: usize,
     /// Stop after this many epochs without a 0.005-nat holdout improvement.
@@ -417,6 +421,7 @@ async fn main() -> anyhow::Result<()> {
                 learning_rate: a.learning_rate,
                 latent_learning_rate: a.learning_rate,
                 kl_weight: a.kl_weight,
+                min_posterior_std: a.posterior_std_floor,
                 max_epochs: a.max_epochs,
                 patience: a.patience,
                 seed: a.seed,

@@ -149,6 +149,14 @@ pub struct RunArgs {
     /// Past steps the known and latent models see, instead of their default (an ablation).
     #[arg(long)]
     pub dynamics_variable_history: Option<usize>,
+    /// Weight of the KL term in the latent model's meta-training, instead of the paper's 1
+    /// (`skyhook train --kl-weight`; an ablation: larger keeps the tasks near the prior).
+    #[arg(long, value_name = "WEIGHT")]
+    pub latent_kl_weight: Option<f64>,
+    /// A floor on the latent model's task posteriors' σ in meta-training (`skyhook train
+    /// --posterior-std-floor`; an ablation: the network sees a band of z around each task).
+    #[arg(long, value_name = "SIGMA")]
+    pub latent_posterior_std_floor: Option<f64>,
     /// CEM settings for every model-based planner and the oracle, instead of the paper's
     /// (TOML, as `skyhook-planner --cem`; an ablation).
     #[arg(long)]
@@ -1324,7 +1332,14 @@ async fn prepare_models(
                             }
                             c
                         },
-                        options: training::train_config(plan.small_models, args.seed),
+                        options: {
+                            let mut o = training::train_config(plan.small_models, args.seed);
+                            if v == skyhook_model::Variant::Latent {
+                                o.kl_weight = args.latent_kl_weight.unwrap_or(o.kl_weight);
+                                o.min_posterior_std = args.latent_posterior_std_floor;
+                            }
+                            o
+                        },
                         out: models_dir.join(format!("{}.skm", m.name())),
                     },
                 )

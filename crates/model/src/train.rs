@@ -54,6 +54,25 @@ impl TaskPosteriors {
         }
     }
 
+    /// The same posteriors with every σ raised to at least `floor` (a projection after an
+    /// optimiser step: the means and the larger σ are untouched). The projected log σ is a
+    /// fresh leaf of the same parameter, so the optimiser's state for it carries on.
+    fn with_std_at_least(self, floor: f64) -> Self {
+        let ln_floor = floor.ln() as f32;
+        Self {
+            mu: self.mu,
+            log_sigma: self.log_sigma.map(|t| {
+                let (device, shape) = (t.device(), t.dims());
+                let values: Vec<f32> = t
+                    .into_data()
+                    .iter::<f32>()
+                    .map(|v| v.max(ln_floor))
+                    .collect();
+                Tensor::from_data(TensorData::new(values, shape), &device).require_grad()
+            }),
+        }
+    }
+
     /// Σ_k KL(q_k || N(0, I)).
     fn kl(&self) -> Tensor<1> {
         kl_to_standard_normal(self.mu.val(), self.log_sigma.val())
@@ -231,6 +250,14 @@ pub fn train(
             "holdout fraction must be within [0, 0.5)".into(),
         ));
     }
+    if let Some(floor) = options
+        .min_posterior_std
+        .filter(|f| !(f.is_finite() && *f > 0.0))
+    {
+        return Err(ModelError::Config(format!(
+            "the posteriors' smallest standard deviation must be positive and finite, not {floor}"
+        )));
+    }
     if dataset.tasks.is_empty() {
         return Err(ModelError::Data("the dataset has no tasks".into()));
     }
@@ -307,7 +334,11 @@ pub fn train(
             let net_grads = GradientsParams::from_module(&mut grads, &net);
             if let Some(q) = posteriors.take() {
                 let q_grads = GradientsParams::from_module(&mut grads, &q);
-                posteriors = Some(q_opt.step(options.latent_learning_rate, q, q_grads));
+                let q = q_opt.step(options.latent_learning_rate, q, q_grads);
+                posteriors = Some(match options.min_posterior_std {
+                    Some(floor) => q.with_std_at_least(floor),
+                    None => q,
+                });
             }
             net = net_opt.step(options.learning_rate, net, net_grads);
         }

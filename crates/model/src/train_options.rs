@@ -69,6 +69,11 @@ pub struct TrainConfig {
     pub latent_learning_rate: f64,
     /// Weight of KL(q_φk || N(0, I)) against the data term (1 = the paper's ELBO).
     pub kl_weight: f64,
+    /// Smallest standard deviation a task posterior may take in meta-training, per dimension
+    /// (`None`: unbounded, the paper's). With a floor the network is trained on a band of z
+    /// around each task rather than near a point (the paper's "distribution with full
+    /// support"); the floor is kept by projecting log σ after each step.
+    pub min_posterior_std: Option<f64>,
     pub holdout_fraction: f64,
     pub max_epochs: usize,
     /// Epochs without a holdout improvement of `min_improvement_nats` before stopping.
@@ -91,6 +96,7 @@ impl Default for TrainConfig {
             learning_rate: 1e-3,
             latent_learning_rate: 1e-3,
             kl_weight: 1.0,
+            min_posterior_std: None,
             holdout_fraction: 0.05,
             max_epochs: 300,
             patience: 12,
