@@ -133,3 +133,95 @@ async fn a_flight_short_of_its_transitions_fails_loudly_unless_accepted() {
         assert!(Recording::load(&path).is_ok(), "the recording is kept");
     }
 }
+
+/// `skyhook experiment` stops on SIGTERM whatever it is doing, here in the middle of a
+/// collection flight (which takes the signal for itself: before the experiment watched for it,
+/// the flight ended "interrupted", the run wrote its table and exited 0), with the status of an
+/// interrupted command, and the nodes it started stop with it.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_experiment_stops_on_sigterm_and_its_nodes_with_it() {
+    let dir = fresh_temp_dir("experiment-sigterm");
+    let mut command = Command::new(bin_path("skyhook"));
+    command
+        .args([
+            "experiment",
+            "collection",
+            "--seeds",
+            "1",
+            "--cables",
+            "0.18",
+            "--minutes",
+            "10",
+            "--jobs",
+            "1",
+        ])
+        .arg("--out")
+        .arg(&dir)
+        .current_dir(workspace_root())
+        .env("RUST_LOG", "warn")
+        .stdin(Stdio::null())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .kill_on_drop(true)
+        // Its own process group, to see that the nodes it started are gone afterwards.
+        .process_group(0);
+    let child = command.spawn().unwrap();
+    let pid = nix::unistd::Pid::from_raw(child.id().unwrap() as i32);
+    let path = dir.join("data").join("cable-0.18m-seed1.npz");
+    let deadline = tokio::time::Instant::now() + Duration::from_secs(60);
+    while Recording::load(&path).map_or(0, |r| r.steps.len()) < 20 {
+        assert!(
+            tokio::time::Instant::now() < deadline,
+            "the collection flight recorded no 20 transitions within a minute"
+        );
+        tokio::time::sleep(Duration::from_millis(200)).await;
+    }
+    // The experiment's own process only, as a service manager stops it.
+    nix::sys::signal::kill(pid, nix::sys::signal::Signal::SIGTERM).unwrap();
+    let output = tokio::time::timeout(Duration::from_secs(15), child.wait_with_output())
+        .await
+        .expect("the experiment stopped within 15 s of SIGTERM")
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert_eq!(output.status.code(), Some(130), "{}\n{stderr}", output.status);
+    assert!(stderr.contains("interrupted"), "{stderr}");
+    assert!(!dir.join("table.md").exists(), "an interrupted run wrote its table");
+    // The nodes see their launcher gone (one 100 ms poll) and stop within the orphans'
+    // deadline. Exited nodes may stay zombies until init reaps them: those do not count.
+    let gone_by = tokio::time::Instant::now()
+        + skyhook_bus::node::ORPHAN_EXIT_DEADLINE
+        + Duration::from_secs(5);
+    loop {
+        let running = running_in_group(pid.as_raw());
+        if running.is_empty() {
+            break;
+        }
+        assert!(
+            tokio::time::Instant::now() < gone_by,
+            "nodes of the interrupted experiment are still running: {running:?}"
+        );
+        tokio::time::sleep(Duration::from_millis(200)).await;
+    }
+    // What was recorded before the signal is still readable.
+    assert!(Recording::load(&path).unwrap().steps.len() >= 20);
+}
+
+/// The processes of process group `pgid` that have not exited (zombies left out), from /proc.
+fn running_in_group(pgid: i32) -> Vec<i32> {
+    let Ok(entries) = std::fs::read_dir("/proc") else {
+        return Vec::new();
+    };
+    entries
+        .flatten()
+        .filter_map(|entry| {
+            let pid: i32 = entry.file_name().to_str()?.parse().ok()?;
+            let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).ok()?;
+            // After the command's closing parenthesis: state, parent, process group.
+            let mut fields = stat[stat.rfind(')')? + 1..].split_whitespace();
+            let state = fields.next()?;
+            let _parent = fields.next()?;
+            let group: i32 = fields.next()?.parse().ok()?;
+            (group == pgid && state != "Z").then_some(pid)
+        })
+        .collect()
+}

@@ -341,6 +341,10 @@ fn seconds(s: f64, flag: &str) -> anyhow::Result<Duration> {
     Ok(Duration::from_secs_f64(s))
 }
 
+/// The exit status of an experiment stopped by Ctrl-C or SIGTERM (128 + SIGINT, the shell's
+/// convention for an interrupted command).
+const INTERRUPTED_EXIT_CODE: i32 = 130;
+
 #[tokio::main]
 async fn main() -> anyhow::Result<()> {
     init_tracing();
@@ -542,7 +546,23 @@ async fn main() -> anyhow::Result<()> {
         Command::Dataset {
             command: DatasetCommand::Build(args),
         } => flight_log::dataset_build(&args),
-        Command::Experiment { command } => experiment::run(command).await,
+        Command::Experiment { command } => {
+            // An experiment runs for minutes to hours, much of it in blocking training or
+            // waiting on many flights' nodes, and a collection flight inside it takes the
+            // process's SIGTERM and Ctrl-C for itself: a watcher of its own stops the whole
+            // run on the first one, whatever it is doing. The nodes it started see their
+            // launcher gone and stop; what finished stays in the output directory.
+            tokio::spawn(async {
+                skyhook_bus::shutdown_signal().await;
+                eprintln!(
+                    "interrupted: the experiment stops here; the recordings, checkpoints and \
+                     flights that finished are kept in its output directory (--reuse-models \
+                     goes on from them)"
+                );
+                std::process::exit(INTERRUPTED_EXIT_CODE);
+            });
+            experiment::run(command).await
+        }
         Command::Bench { part } => match part {
             BenchPart::View { phase_s, rounds } => viewer_load::run(phase_s, rounds).await,
             BenchPart::Bus {
