@@ -183,9 +183,17 @@ async fn an_experiment_stops_on_sigterm_and_its_nodes_with_it() {
         .expect("the experiment stopped within 15 s of SIGTERM")
         .unwrap();
     let stderr = String::from_utf8_lossy(&output.stderr);
-    assert_eq!(output.status.code(), Some(130), "{}\n{stderr}", output.status);
+    assert_eq!(
+        output.status.code(),
+        Some(130),
+        "{}\n{stderr}",
+        output.status
+    );
     assert!(stderr.contains("interrupted"), "{stderr}");
-    assert!(!dir.join("table.md").exists(), "an interrupted run wrote its table");
+    assert!(
+        !dir.join("table.md").exists(),
+        "an interrupted run wrote its table"
+    );
     // The nodes see their launcher gone (one 100 ms poll) and stop within the orphans'
     // deadline. Exited nodes may stay zombies until init reaps them: those do not count.
     let gone_by = tokio::time::Instant::now()

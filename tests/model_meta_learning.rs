@@ -158,18 +158,16 @@ fn a_floor_on_the_posteriors_std_holds_through_meta_training() {
             .flat_map(|t| t.posterior.as_ref().unwrap().std.clone())
             .fold(f64::INFINITY, f64::min)
     };
-    let free = smallest_std(&trained(Variant::Latent));
-    let floor = 2.0 * free;
-    let floored = train(
-        data(),
-        &small(Variant::Latent),
-        &TrainConfig {
+    let with_floor = |floor: f64| {
+        let options = TrainConfig {
             min_posterior_std: Some(floor),
             ..options()
-        },
-        |_| {},
-    )
-    .unwrap();
+        };
+        train(data(), &small(Variant::Latent), &options, |_| {})
+    };
+    let free = smallest_std(&trained(Variant::Latent));
+    let floor = 2.0 * free;
+    let floored = with_floor(floor).unwrap();
     // σ is exp(log σ) of an f32 parameter projected to ln(floor): equal to the floor to f32's
     // rounding.
     let kept = smallest_std(&floored);
@@ -184,17 +182,7 @@ fn a_floor_on_the_posteriors_std_holds_through_meta_training() {
         "the checkpoint records the floor"
     );
     for bad in [0.0, -0.1, f64::NAN] {
-        let err = train(
-            data(),
-            &small(Variant::Latent),
-            &TrainConfig {
-                min_posterior_std: Some(bad),
-                ..options()
-            },
-            |_| {},
-        )
-        .unwrap_err()
-        .to_string();
+        let err = with_floor(bad).unwrap_err().to_string();
         assert!(err.contains("smallest standard deviation"), "{bad}: {err}");
     }
 }

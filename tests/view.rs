@@ -394,14 +394,23 @@ fn check_plans(
     // The tracking error as the experiments score it: this tick's payload against the goal
     // the tick before aimed at.
     let by_tick: BTreeMap<u64, &PlanPreview> = on_bus.iter().map(|p| (p.tick, p)).collect();
+    // The viewer scores a tick only when it saw the tick before itself: one it served. (This
+    // test's own subscriber may have a plan the viewer missed, under load.)
+    let served_ticks: std::collections::BTreeSet<u64> =
+        served.plans.iter().map(|v| v.tick).collect();
     let mut measured = 0;
     for v in &served.plans {
         let (Some(p), Some(before)) = (by_tick.get(&v.tick), by_tick.get(&(v.tick - 1))) else {
             continue;
         };
+        if !served_ticks.contains(&(v.tick - 1)) {
+            continue;
+        }
         let (a, b) = (px(&p.state), px(&before.goals[0]));
         let want = (a.0 - b.0).hypot(a.1 - b.1);
-        let got = v.tracking_error_px.expect("the tick before planned");
+        let got = v
+            .tracking_error_px
+            .expect("the tick before planned and served");
         assert!(
             (got - want).abs() < 1e-9,
             "tick {}: {got} vs {want}",
