@@ -135,9 +135,10 @@ async fn a_flight_short_of_its_transitions_fails_loudly_unless_accepted() {
 }
 
 /// `skyhook experiment` stops on SIGTERM whatever it is doing, here in the middle of a
-/// collection flight (which takes the signal for itself: before the experiment watched for it,
-/// the flight ended "interrupted", the run wrote its table and exited 0), with the status of an
-/// interrupted command, and the nodes it started stop with it.
+/// collection flight, with the status of an interrupted command, and the nodes it started stop
+/// with it. A collection flight takes the signal for itself (it ends "interrupted" and keeps
+/// its recording): without the experiment's own watcher the run would go on, write its table
+/// and exit 0.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn an_experiment_stops_on_sigterm_and_its_nodes_with_it() {
     let dir = fresh_temp_dir("experiment-sigterm");
@@ -200,7 +201,11 @@ async fn an_experiment_stops_on_sigterm_and_its_nodes_with_it() {
         + skyhook_bus::node::ORPHAN_EXIT_DEADLINE
         + Duration::from_secs(5);
     loop {
-        let running = running_in_group(pid.as_raw());
+        let running: Vec<i32> = processes()
+            .into_iter()
+            .filter(|p| p.group == pid.as_raw() && p.running())
+            .map(|p| p.pid)
+            .collect();
         if running.is_empty() {
             break;
         }
@@ -212,24 +217,4 @@ async fn an_experiment_stops_on_sigterm_and_its_nodes_with_it() {
     }
     // What was recorded before the signal is still readable.
     assert!(Recording::load(&path).unwrap().steps.len() >= 20);
-}
-
-/// The processes of process group `pgid` that have not exited (zombies left out), from /proc.
-fn running_in_group(pgid: i32) -> Vec<i32> {
-    let Ok(entries) = std::fs::read_dir("/proc") else {
-        return Vec::new();
-    };
-    entries
-        .flatten()
-        .filter_map(|entry| {
-            let pid: i32 = entry.file_name().to_str()?.parse().ok()?;
-            let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).ok()?;
-            // After the command's closing parenthesis: state, parent, process group.
-            let mut fields = stat[stat.rfind(')')? + 1..].split_whitespace();
-            let state = fields.next()?;
-            let _parent = fields.next()?;
-            let group: i32 = fields.next()?.parse().ok()?;
-            (group == pgid && state != "Z").then_some(pid)
-        })
-        .collect()
 }

@@ -338,15 +338,7 @@ async fn every_node_killed_mid_flight_is_restarted_and_the_drone_hovers_until_it
     .unwrap();
     let _ = launcher.wait().await;
     let launcher_killed = Instant::now();
-    let running = |pid: i32| {
-        std::fs::read_to_string(format!("/proc/{pid}/stat"))
-            .ok()
-            .and_then(|s| {
-                let after = &s[s.rfind(')')? + 1..];
-                after.split_whitespace().next().map(|state| state != "Z")
-            })
-            .unwrap_or(false)
-    };
+    let running = |pid: i32| process_stat(pid).is_some_and(|p| p.running());
     // A node notices within one poll of its parent (100 ms, `skyhook_bus::node::parent_gone`)
     // and leaves the bus within the close bound (the hub is gone with the launcher); whatever
     // else its shutdown waits on, it exits by the orphan deadline.

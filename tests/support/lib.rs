@@ -489,3 +489,44 @@ pub fn add_transition(
     states.insert(t.tick, t.state);
     states.insert(t.tick + 1, t.next_state);
 }
+
+/// A process as Linux's `/proc/<pid>/stat` describes it: the fields the tests look at.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ProcessStat {
+    pub pid: i32,
+    /// `R`, `S`, `Z` (exited, not yet reaped), …
+    pub state: char,
+    pub parent: i32,
+    pub group: i32,
+}
+
+impl ProcessStat {
+    /// Whether it still runs: not gone, and not a zombie waiting to be reaped.
+    pub fn running(&self) -> bool {
+        self.state != 'Z'
+    }
+}
+
+/// `/proc/<pid>/stat` of one process; `None` when it is gone.
+pub fn process_stat(pid: i32) -> Option<ProcessStat> {
+    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).ok()?;
+    // pid (comm) state ppid pgrp ...: comm may hold spaces, so split after the last ')'.
+    let mut fields = stat[stat.rfind(')')? + 1..].split_whitespace();
+    Some(ProcessStat {
+        pid,
+        state: fields.next()?.chars().next()?,
+        parent: fields.next()?.parse().ok()?,
+        group: fields.next()?.parse().ok()?,
+    })
+}
+
+/// Every process `/proc` lists now.
+pub fn processes() -> Vec<ProcessStat> {
+    let Ok(entries) = std::fs::read_dir("/proc") else {
+        return Vec::new();
+    };
+    entries
+        .flatten()
+        .filter_map(|entry| process_stat(entry.file_name().to_str()?.parse().ok()?))
+        .collect()
+}

@@ -83,8 +83,8 @@ pub struct InnerLoopParams {
     pub velocity_noise_std_mps: f64,
     /// The thrust the motors have beyond hover, as a fraction of g. With the height hold it
     /// bounds the sum of what the vertical axis asks at once (the hover trim, the commanded
-    /// climb, the feedback and the integrator); the first wave's climb-rate loop clamps its
-    /// integrator (trim included) to it.
+    /// climb, the feedback and the integrator); the climb-rate loop
+    /// ([`VerticalHold::VelocityIntegral`]) clamps its integrator (trim included) to it.
     pub thrust_margin_fraction_of_g: f64,
 }
 
