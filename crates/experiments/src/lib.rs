@@ -119,7 +119,8 @@ pub struct RunArgs {
     /// Output directory [default: results/<table>, results/<table>-quick].
     #[arg(long)]
     pub out: Option<PathBuf>,
-    /// Seed of the training data, the training and the trials.
+    /// Seed of the training data, the training and the trials; also the lab's drone and
+    /// webcam (seed N flies drone N of the scenario: its `drone_seed` and `camera_seed` + N).
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
     /// Trials per cell [default: Table I 5, Table II 5 (quick 2), use cases 3 (quick 1),
@@ -662,7 +663,7 @@ async fn run_magnetic(args: &RunArgs) -> anyhow::Result<()> {
         "--rescore is for the tables (table1, table2, use-cases), not the pick-up task"
     );
     let (out, flights_dir) = output_dirs(&plan, args)?;
-    let lab = Lab::write(&args.scenario, &out)?;
+    let lab = Lab::write(&args.scenario, &out, args.seed)?;
     // The task flies in the lab, with the task's cable, magnet and payloads laid over it.
     let scenario_file = out.join("pickup.toml");
     let lab_text = std::fs::read_to_string(&lab.file)?;
@@ -933,7 +934,7 @@ async fn run_table(which: TableKind, args: &RunArgs) -> anyhow::Result<()> {
     let lab = if args.rescore {
         earlier_lab(&out, args)?
     } else {
-        Lab::write(&args.scenario, &out)?
+        Lab::write(&args.scenario, &out, args.seed)?
     };
     let mut timings = Timings {
         jobs: args.jobs.max(1),
@@ -1207,7 +1208,8 @@ fn earlier_lab(out: &Path, args: &RunArgs) -> anyhow::Result<Lab> {
         file.display()
     );
     // Reads the run's scenario and writes the same text back.
-    let mut lab = Lab::write(&file.display().to_string(), out)?;
+    // Its drone is already in the file.
+    let mut lab = Lab::write(&file.display().to_string(), out, 0)?;
     let summary = out.join("table.json");
     if let Some(earlier) = std::fs::read_to_string(&summary)
         .ok()

@@ -84,13 +84,32 @@ pub struct Lab {
 }
 
 impl Lab {
-    /// Writes `name_or_path`'s scenario (a built-in name or a file) into `dir`.
-    pub fn write(name_or_path: &str, dir: &Path) -> anyhow::Result<Self> {
+    /// Writes `name_or_path`'s scenario (a built-in name or a file) into `dir`, with its drone
+    /// and camera `unit_offset` places on from the file's (`drone_seed`, `camera_seed`): an
+    /// experiment's `--seed N` flies drone N of the lab, so an independent draw of training
+    /// flights is also another drone and webcam, as another lab's would be.
+    pub fn write(name_or_path: &str, dir: &Path, unit_offset: u64) -> anyhow::Result<Self> {
         let text = match name_or_path {
             "realistic" => skyhook_physics::scenario::REALISTIC_TOML.to_owned(),
             "simple" => skyhook_physics::scenario::SIMPLE_TOML.to_owned(),
             path => std::fs::read_to_string(path)
                 .with_context(|| format!("reading the scenario {path}"))?,
+        };
+        let text = if unit_offset == 0 {
+            text
+        } else {
+            let file = Scenario::parse(&text, name_or_path)?;
+            let (drone, camera) = (
+                file.drone_seed.checked_add(unit_offset),
+                file.camera_seed.checked_add(unit_offset),
+            );
+            let (Some(drone), Some(camera)) = (drone, camera) else {
+                anyhow::bail!("--seed {unit_offset} takes the lab's drone seed past u64");
+            };
+            Scenario::layered_toml(
+                &text,
+                &format!("drone_seed = {drone}\ncamera_seed = {camera}\n"),
+            )?
         };
         let scenario = Scenario::parse(&text, name_or_path)?;
         let file = dir.join("scenario.toml");

@@ -8,6 +8,7 @@
 //! - [`world`]: one episode: flight states, magnet pick-up, release, payloads.
 //! - [`camera`]: OpenCV's pinhole model and the frame renderer.
 //! - [`scenario`]: the TOML scenario files, validated before anything starts.
+//! - [`unit_draws`]: ranges drawn once per drone or camera rather than per flight.
 //! - [`offline`]: flights in process, without the bus, one control period at a time.
 
 pub mod camera;
@@ -15,6 +16,7 @@ pub mod dynamics;
 pub mod inner_loop;
 pub mod offline;
 pub mod scenario;
+pub mod unit_draws;
 pub mod world;
 
 /// A vector in the world frame (x right as the camera sees it, y away from it, z up).

@@ -4,12 +4,15 @@
 //! with comments; `deploy/scenarios/realistic.toml`, flown by default, overrides them with
 //! measured figures), unknown keys are refused, and [`Scenario::validate`] checks every value once,
 //! before anything starts, naming the offending field. Any scalar can be given as a range
-//! `{ min = .., max = .. }` to be drawn uniformly per episode from the scenario's seed.
+//! `{ min = .., max = .. }` to be drawn uniformly per episode from the scenario's seed, or
+//! once per drone or camera (`per = "drone"`, [`crate::unit_draws`]).
 
 use std::path::Path;
 
 use rand::Rng;
 use serde::Deserialize;
+
+use crate::unit_draws::{self, Units};
 
 /// The text of `deploy/scenarios/realistic.toml`, built in.
 pub const REALISTIC_TOML: &str = include_str!("../../../deploy/scenarios/realistic.toml");
@@ -129,6 +132,13 @@ fn describe(param: &Param) -> String {
 pub struct Scenario {
     /// Seed of everything random in the episode (parameter draws, noise, wind).
     pub seed: u64,
+    /// The drone the episode flies: ranges marked `per = "drone"` were drawn once from it
+    /// (when the file was parsed), so every flight with this seed flies the same drone.
+    #[serde(default)]
+    pub drone_seed: u64,
+    /// The camera that watches it: ranges marked `per = "camera"` were drawn from it.
+    #[serde(default)]
+    pub camera_seed: u64,
     #[serde(default)]
     pub physics: PhysicsConfig,
     #[serde(default)]
@@ -471,7 +481,13 @@ impl CameraConfig {
 fn merge_tables(base: &mut toml::Table, overlay: toml::Table) {
     for (key, value) in overlay {
         match (base.get_mut(&key), value) {
-            (Some(toml::Value::Table(b)), toml::Value::Table(o)) => merge_tables(b, o),
+            // A parameter's range is one value: the overlay's replaces the base's whole, so
+            // that a plain `{ min, max }` does not inherit the base's `per`.
+            (Some(toml::Value::Table(b)), toml::Value::Table(o))
+                if !unit_draws::is_parameter(&o) =>
+            {
+                merge_tables(b, o)
+            }
             (_, value) => {
                 base.insert(key, value);
             }
@@ -546,6 +562,22 @@ impl Scenario {
     }
 
     fn parse_in(text: &str, origin: &str, dir: Option<&Path>) -> Result<Self, ScenarioError> {
+        Self::parse_units(text, origin, dir, Units::Drawn)
+    }
+
+    /// The scenario with every drone and camera it can draw: ranges marked `per = "drone"` or
+    /// `per = "camera"` stay ranges (widened by their flight jitter). For checks that must
+    /// hold across the lab, not on one drone; a flight is always of one drone.
+    pub fn parse_every_unit(text: &str, origin: &str) -> Result<Self, ScenarioError> {
+        Self::parse_units(text, origin, None, Units::Every)
+    }
+
+    fn parse_units(
+        text: &str,
+        origin: &str,
+        dir: Option<&Path>,
+        units: Units,
+    ) -> Result<Self, ScenarioError> {
         let parse_error = |message: String| ScenarioError::Parse {
             path: origin.to_owned(),
             message,
@@ -553,9 +585,11 @@ impl Scenario {
         let table: toml::Table = text
             .parse()
             .map_err(|e: toml::de::Error| parse_error(e.to_string()))?;
-        let scenario: Scenario = if table.contains_key("base") {
-            let merged = resolve_bases(table, origin, dir, 0)?;
-            toml::Value::Table(merged)
+        let based = table.contains_key("base");
+        let mut table = resolve_bases(table, origin, dir, 0)?;
+        let per_unit = unit_draws::resolve(&mut table, units)?;
+        let scenario: Scenario = if based || per_unit > 0 {
+            toml::Value::Table(table)
                 .try_into()
                 .map_err(|e: toml::de::Error| parse_error(e.to_string()))?
         } else {
@@ -951,6 +985,27 @@ mod tests {
         let err = Scenario::parse("base = 3\nseed = 1\n", "t.toml").unwrap_err();
         assert!(err.to_string().contains("base"), "{err}");
         let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    #[test]
+    fn an_overlay_range_replaces_a_per_drone_range_whole() {
+        // realistic.toml draws the dead time per drone; a file that gives its own range means
+        // that range, drawn per flight, not the base's `per` with the file's bounds.
+        let s = Scenario::parse(
+            "base = \"realistic\"\nseed = 2\n[drone]\ntransport_delay_s = { min = 0.1, max = 0.2 }\n",
+            "t.toml",
+        )
+        .unwrap();
+        assert_eq!(
+            s.drone.transport_delay_s,
+            Param::Range { min: 0.1, max: 0.2 }
+        );
+        // The base's own per-drone draw: one value with its flight jitter around it.
+        let lab = Scenario::realistic();
+        let Param::Range { min, max } = lab.drone.transport_delay_s else {
+            panic!("the realistic dead time has a flight jitter");
+        };
+        assert!((max - min - 0.04).abs() < 1e-12 && min >= 0.2 && max <= 0.37);
     }
 
     #[test]

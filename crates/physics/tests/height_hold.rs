@@ -25,6 +25,16 @@ struct Response {
     offset_m: f64,
 }
 
+/// The realistic lab with every drone it can draw: its per-drone ranges kept as ranges, so the
+/// corners are the lab's, not one drone's.
+fn every_drone() -> Scenario {
+    Scenario::parse_every_unit(
+        skyhook_physics::scenario::REALISTIC_TOML,
+        "realistic, every drone",
+    )
+    .expect("the realistic lab parses")
+}
+
 fn bounds(p: &Param) -> (f64, f64) {
     match *p {
         Param::Fixed(v) => (v, v),
@@ -113,7 +123,7 @@ fn judge(r: &Response) -> Result<(), String> {
 
 #[test]
 fn a_load_attached_at_hover_dips_and_recovers_at_every_corner_of_the_lab() {
-    let lab = Scenario::realistic();
+    let lab = every_drone();
     let hold = lab
         .drone
         .height_hold

@@ -724,3 +724,81 @@ fn the_newest_ranges_leave_the_older_draws_alone() {
         VerticalHold::Height(g) if (0.85 * 6.8..=2.0 * 6.8).contains(&g.velocity_gain_per_s)
     ));
 }
+
+/// The spread over `seeds` of what `pick` reads from each flight's drawn parameters.
+fn spread_over_flights(
+    lab: &Scenario,
+    seeds: std::ops::Range<u64>,
+    pick: impl Fn(&skyhook_physics::world::EpisodeParams) -> f64,
+) -> f64 {
+    let values: Vec<f64> = seeds
+        .map(|seed| {
+            let mut s = lab.clone();
+            s.seed = seed;
+            pick(&World::new(&s).params)
+        })
+        .collect();
+    let (lo, hi) = values
+        .iter()
+        .fold((f64::MAX, f64::MIN), |(a, b), &v| (a.min(v), b.max(v)));
+    hi - lo
+}
+
+#[test]
+fn the_flights_of_one_drone_share_its_response_and_drones_differ() {
+    let lab = Scenario::realistic();
+    let dead_time =
+        |p: &skyhook_physics::world::EpisodeParams| p.inner_loop.horizontal.transport_delay_s;
+    let response = |p: &skyhook_physics::world::EpisodeParams| {
+        p.inner_loop.horizontal.transport_delay_s + p.inner_loop.horizontal.time_constant_s
+    };
+    let gain =
+        |p: &skyhook_physics::world::EpisodeParams| p.inner_loop.horizontal.speed_per_rc_unit_mps;
+    let camera = |p: &skyhook_physics::world::EpisodeParams| p.camera.latency_s.value();
+    let thrust =
+        |p: &skyhook_physics::world::EpisodeParams| p.inner_loop.thrust_margin_fraction_of_g;
+    // Twenty flights of drone 0: each per-drone value moves only within its flight jitter
+    // (realistic.toml: dead time ±0.02 s, θ+τ ±0.03 s, gain ±0.0003 per rc unit), the
+    // vertical loop and the webcam not at all; the battery's thrust still varies per flight.
+    assert!(spread_over_flights(&lab, 1..21, dead_time) <= 0.04 + 1e-12);
+    assert!(spread_over_flights(&lab, 1..21, response) <= 0.06 + 1e-12);
+    assert!(spread_over_flights(&lab, 1..21, gain) <= 0.0006 + 1e-12);
+    assert_eq!(spread_over_flights(&lab, 1..21, camera), 0.0);
+    assert_eq!(
+        spread_over_flights(&lab, 1..21, |p| p.inner_loop.vertical.transport_delay_s),
+        0.0
+    );
+    assert!(
+        spread_over_flights(&lab, 1..21, thrust) > 0.1,
+        "per flight: 0.5-0.75 g"
+    );
+    // Twenty drones, one flight each: the dead time spans most of its 0.22-0.35 s range
+    // (the expected range of 20 uniform draws is 19/21 of it, 0.118 s; below 0.08 s has
+    // probability under 1e-6).
+    let drones = |drone_seed: u64| {
+        let text = Scenario::layered_toml(
+            skyhook_physics::scenario::REALISTIC_TOML,
+            &format!("drone_seed = {drone_seed}"),
+        )
+        .unwrap();
+        let drone = Scenario::parse(&text, "realistic, another drone").unwrap();
+        assert_eq!(drone.drone_seed, drone_seed);
+        World::new(&drone)
+            .params
+            .inner_loop
+            .horizontal
+            .transport_delay_s
+    };
+    let delays: Vec<f64> = (0..20).map(drones).collect();
+    let spread = delays.iter().cloned().fold(f64::MIN, f64::max)
+        - delays.iter().cloned().fold(f64::MAX, f64::min);
+    assert!(spread > 0.08, "drones' dead times {delays:?}");
+    // The check above catches a lab that draws the drone per flight again: with every
+    // drone's range drawn per flight, twenty flights spread far past the jitter.
+    let per_flight = Scenario::parse_every_unit(
+        skyhook_physics::scenario::REALISTIC_TOML,
+        "realistic, every drone",
+    )
+    .unwrap();
+    assert!(spread_over_flights(&per_flight, 1..21, dead_time) > 0.08);
+}
