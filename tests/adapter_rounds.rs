@@ -4,7 +4,7 @@
 
 use std::sync::{Arc, OnceLock};
 
-use skyhook_adapter::{Adapter, AdapterOptions, AfterFlush, Round};
+use skyhook_adapter::{Adapter, AdapterOptions, AfterFlush, Round, StartFrom};
 use skyhook_model::inference::Budget;
 use skyhook_model::{train, Dataset, DynamicsModel, ModelConfig, TrainConfig, Variant};
 use skyhook_msgs::{Header, HistoryStep, Phase, PhaseEvent, Transition, Velocity3};
@@ -240,4 +240,53 @@ fn after_a_flush_the_settling_transitions_are_left_out_and_keep_starts_from_the_
         adapter.push(t.clone());
     }
     assert_eq!(adapter.transitions(), 1, "two settled, the third taken");
+}
+
+#[test]
+fn a_best_task_start_begins_at_the_training_task_the_flight_resembles() {
+    // A model whose training tasks are the posterior a 30 cm flight's data lead to (300
+    // steps from the prior) and one far from it (μ −3): of the prior and the two, that
+    // posterior explains the flight best by the test-time ELBO, so one gradient step (Adam
+    // moves μ by at most its learning rate, 0.01) leaves μ within 0.01 of it; the paper's
+    // start leaves μ within 0.01 of the prior's 0.
+    let data = flight(40);
+    let mut learner = Adapter::new(Some(model()), AdapterOptions::default()).unwrap();
+    for t in &data {
+        learner.push(t.clone());
+    }
+    learner.round(Budget::Steps(300), 2).unwrap();
+    let learnt = learner.posterior().clone();
+    assert!(learnt.mean[0].abs() > 0.1, "off the prior: {learnt:?}");
+    let mut tasks_model = (*model()).clone();
+    tasks_model.tasks[0].posterior = Some(skyhook_model::Posterior {
+        mean: vec![-3.0],
+        std: vec![0.5],
+    });
+    tasks_model.tasks[1].posterior = Some(learnt.clone());
+    let tasks_model = Arc::new(tasks_model);
+    let first_round = |start| {
+        let mut adapter = Adapter::new(
+            Some(tasks_model.clone()),
+            AdapterOptions {
+                start,
+                ..AdapterOptions::default()
+            },
+        )
+        .unwrap();
+        for t in &data {
+            adapter.push(t.clone());
+        }
+        adapter.round(Budget::Steps(1), 4).unwrap();
+        adapter.posterior().clone()
+    };
+    let best = first_round(StartFrom::BestTask);
+    assert!(
+        (best.mean[0] - learnt.mean[0]).abs() <= 0.0101,
+        "{best:?} vs {learnt:?}"
+    );
+    // Its σ starts at least at the floor (one step moves log σ by at most 0.01).
+    let floor = learnt.std[0].max(skyhook_adapter::TASK_START_MIN_STD);
+    assert!(best.std[0] >= floor * (-0.0101f64).exp(), "{best:?}");
+    let prior = first_round(StartFrom::Prior);
+    assert!(prior.mean[0].abs() <= 0.0101, "{prior:?}");
 }

@@ -54,7 +54,43 @@ pub struct AdapterOptions {
     /// Transitions after a phase event that are not taken in: the change's own transient (a
     /// drone settling under a new load), which no training flight shows.
     pub settle_transitions: u64,
+    /// Where inference starts on a new flight or phase.
+    pub start: StartFrom,
 }
+
+/// Where test-time inference starts.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum StartFrom {
+    /// The prior N(0, I), the paper's (section IV-C: "initialize q to be the prior").
+    #[default]
+    Prior,
+    /// An ablation (issue 35): once [`START_TRANSITIONS`] transitions are in, the prior or one
+    /// of the training tasks' posteriors (their σ widened to at least [`TASK_START_MIN_STD`]),
+    /// whichever explains them best by the test-time ELBO; gradient steps go on from there.
+    /// It spares the posterior the walk from the prior to a task far from it, and uses only
+    /// what the checkpoint stores.
+    BestTask,
+}
+
+impl std::str::FromStr for StartFrom {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        match s {
+            "prior" => Ok(Self::Prior),
+            "best-task" => Ok(Self::BestTask),
+            other => Err(format!("`{other}`: expected prior or best-task")),
+        }
+    }
+}
+
+/// Transitions [`StartFrom::BestTask`] waits for before it compares the starts: one second
+/// of flight at 4 Hz.
+pub const START_TRANSITIONS: usize = 4;
+
+/// The least σ a training task's posterior starts with under [`StartFrom::BestTask`]: the
+/// meta-trained ones are far narrower (σ 0.04-0.9), and a start that narrow would leave the
+/// gradient steps no room to move from it.
+pub const TASK_START_MIN_STD: f64 = 0.3;
 
 /// Transitions left out after a phase event by default: 2 s at 4 Hz. Chosen by measurement
 /// (the pick-up task, latent, 20 trials, docs/RESULTS.md): with none the posterior ran off
@@ -98,6 +134,7 @@ impl Default for AdapterOptions {
             divergence_nats: 1.0,
             after_flush: AfterFlush::Prior,
             settle_transitions: DEFAULT_SETTLE_TRANSITIONS,
+            start: StartFrom::Prior,
         }
     }
 }
@@ -170,6 +207,42 @@ pub struct Adapter {
     settled_from: u64,
     pub discarded_rounds: u64,
     pub accepted_rounds: u64,
+    /// The start of this flight or phase is still to be chosen ([`StartFrom`]).
+    start_pending: bool,
+}
+
+/// The best start for inference on `data` among `current` and the model's training tasks'
+/// posteriors (σ widened to [`TASK_START_MIN_STD`]), by the test-time ELBO; `None` when
+/// `current` is best.
+fn best_start(
+    model: &DynamicsModel,
+    data: &skyhook_model::inference::TestTimeData,
+    current: &Posterior,
+    seed: u64,
+) -> anyhow::Result<Option<Posterior>> {
+    // Several samples of z each: the comparison is between starts, not between draws.
+    const SAMPLES: usize = 8;
+    let check_seed = seed ^ 0x57a7;
+    let mut best = (
+        model.test_time_elbo(data, current, SAMPLES, check_seed)?,
+        None,
+    );
+    for task in &model.tasks {
+        let Some(q) = &task.posterior else { continue };
+        if q.dim() != current.dim() {
+            continue;
+        }
+        let start = Posterior {
+            mean: q.mean.clone(),
+            std: q.std.iter().map(|s| s.max(TASK_START_MIN_STD)).collect(),
+        };
+        let elbo = model.test_time_elbo(data, &start, SAMPLES, check_seed)?;
+        if elbo.is_finite() && elbo > best.0 {
+            tracing::info!(task = %task.name, elbo, over = best.0, "starting inference from a training task");
+            best = (elbo, Some(start));
+        }
+    }
+    Ok(best.1)
 }
 
 impl Adapter {
@@ -199,6 +272,7 @@ impl Adapter {
             settled_from: 0,
             discarded_rounds: 0,
             accepted_rounds: 0,
+            start_pending: true,
         })
     }
 
@@ -250,6 +324,7 @@ impl Adapter {
         }
         self.elbo = 0.0;
         self.steps_since_reset = 0;
+        self.start_pending = true;
     }
 
     /// One inference round from the current posterior.
@@ -266,6 +341,14 @@ impl Adapter {
             seed,
             ..self.options.inference.clone()
         };
+        if self.start_pending && self.data.len() >= START_TRANSITIONS {
+            self.start_pending = false;
+            if self.options.start == StartFrom::BestTask {
+                if let Some(start) = best_start(model, &data, &self.posterior, seed)? {
+                    self.posterior = start;
+                }
+            }
+        }
         let outcome = model.infer_posterior(&data, &self.posterior, budget, &options)?;
         let candidate = outcome.posterior;
         let check_seed = seed ^ 0xe1b0;

@@ -6,7 +6,7 @@ use std::time::Duration;
 
 use anyhow::Context;
 use clap::Parser;
-use skyhook_adapter::{AdapterOptions, AfterFlush};
+use skyhook_adapter::{AdapterOptions, AfterFlush, StartFrom};
 use skyhook_bus::{init_tracing, shutdown_signal, Bus, BusArgs, ClockRole};
 use skyhook_model::inference::InferenceOptions;
 use skyhook_model::DynamicsModel;
@@ -56,6 +56,11 @@ struct Args {
     /// drone settling under a new load), which no training flight has.
     #[arg(long, default_value_t = skyhook_adapter::DEFAULT_SETTLE_TRANSITIONS)]
     settle_transitions: u64,
+    /// Where inference starts on a flight or after a phase event: prior (N(0, I), the
+    /// paper's) or best-task (an ablation: after 4 transitions, the prior or a training task's
+    /// posterior, σ at least 0.3, whichever the test-time ELBO prefers).
+    #[arg(long, default_value = "prior")]
+    start: StartFrom,
     #[arg(long, default_value_t = 0)]
     seed: u64,
 }
@@ -105,6 +110,7 @@ async fn main() -> anyhow::Result<()> {
         divergence_nats: args.divergence_nats,
         after_flush: args.after_flush,
         settle_transitions: args.settle_transitions,
+        start: args.start,
     };
     let bus = Bus::open(&args.bus, "adapter", ClockRole::Follower)
         .await

@@ -147,6 +147,11 @@ pub struct RunArgs {
     /// Only these paths (comma-separated: circle, square, figure8).
     #[arg(long, value_delimiter = ',')]
     pub paths: Option<Vec<PathShape>>,
+    /// Fly these cable lengths, centimetres (comma-separated), instead of the table's: for
+    /// Table II, `14,21,27,36` adds cables shorter and longer than any in training (18-30 cm)
+    /// beside the paper's interpolation columns. The training data stay the table's.
+    #[arg(long, value_delimiter = ',', value_name = "CM", value_parser = clap::value_parser!(u32).range(2..=200))]
+    pub test_cables_cm: Option<Vec<u32>>,
     /// Past steps the known and latent models see, instead of their default (an ablation).
     #[arg(long)]
     pub dynamics_variable_history: Option<usize>,
@@ -929,6 +934,13 @@ async fn run_table(which: TableKind, args: &RunArgs) -> anyhow::Result<()> {
     if let Some(paths) = &args.paths {
         plan.courses
             .retain(|c| c.shape().is_some_and(|s| paths.contains(&s)));
+    }
+    if let Some(cables) = &args.test_cables_cm {
+        anyhow::ensure!(
+            !cables.is_empty(),
+            "--test-cables-cm needs at least one length"
+        );
+        plan.test_cables_m = cables.iter().map(|&c| f64::from(c) / 100.0).collect();
     }
     let (out, flights_dir) = output_dirs(&plan, args)?;
     let lab = if args.rescore {

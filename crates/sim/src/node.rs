@@ -139,6 +139,8 @@ fn log_episode(world: &World, scenario: &Scenario) {
         command_latency_s = p.command_latency_s,
         vertical_hold = ?p.inner_loop.vertical_hold,
         seed = scenario.seed,
+        drone_seed = scenario.drone_seed,
+        camera_seed = scenario.camera_seed,
         "episode parameters"
     );
 }
