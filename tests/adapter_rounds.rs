@@ -245,10 +245,10 @@ fn after_a_flush_the_settling_transitions_are_left_out_and_keep_starts_from_the_
 #[test]
 fn a_best_task_start_begins_at_the_training_task_the_flight_resembles() {
     // A model whose training tasks are the posterior a 30 cm flight's data lead to (300
-    // steps from the prior) and one far from it (μ −3): of the prior and the two, that
-    // posterior explains the flight best by the test-time ELBO, so one gradient step (Adam
-    // moves μ by at most its learning rate, 0.01) leaves μ within 0.01 of it; the paper's
-    // start leaves μ within 0.01 of the prior's 0.
+    // steps from the prior) and one far on the other side of the prior (μ ∓3): of the three
+    // starts, that posterior explains the flight best (its expected log-likelihood), so one
+    // gradient step (Adam moves μ by at most its learning rate, 0.01) leaves μ within 0.01
+    // of it; the paper's start leaves μ within 0.01 of the prior's 0.
     let data = flight(40);
     let mut learner = Adapter::new(Some(model()), AdapterOptions::default()).unwrap();
     for t in &data {
@@ -259,7 +259,7 @@ fn a_best_task_start_begins_at_the_training_task_the_flight_resembles() {
     assert!(learnt.mean[0].abs() > 0.1, "off the prior: {learnt:?}");
     let mut tasks_model = (*model()).clone();
     tasks_model.tasks[0].posterior = Some(skyhook_model::Posterior {
-        mean: vec![-3.0],
+        mean: vec![-3.0 * learnt.mean[0].signum()],
         std: vec![0.5],
     });
     tasks_model.tasks[1].posterior = Some(learnt.clone());

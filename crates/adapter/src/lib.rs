@@ -66,9 +66,12 @@ pub enum StartFrom {
     Prior,
     /// An ablation (issue 35): once [`START_TRANSITIONS`] transitions are in, the prior or one
     /// of the training tasks' posteriors (their σ widened to at least [`TASK_START_MIN_STD`]),
-    /// whichever explains them best by the test-time ELBO; gradient steps go on from there.
-    /// It spares the posterior the walk from the prior to a task far from it, and uses only
-    /// what the checkpoint stores.
+    /// whichever explains them best (the expected log-likelihood under it); gradient steps on
+    /// the test-time ELBO go on from there. It spares the posterior the walk from the prior to
+    /// a task far from it, and uses only what the checkpoint stores. The choice leaves out the
+    /// KL term: on 4 transitions it weighs a task start's distance from the prior 4 times a
+    /// transition's likelihood, so the prior wins unless the data scream (measured: with the
+    /// ELBO, 2 of 10 flights started from a task); the steps that follow weigh it as usual.
     BestTask,
 }
 
@@ -212,8 +215,8 @@ pub struct Adapter {
 }
 
 /// The best start for inference on `data` among `current` and the model's training tasks'
-/// posteriors (σ widened to [`TASK_START_MIN_STD`]), by the test-time ELBO; `None` when
-/// `current` is best.
+/// posteriors (σ widened to [`TASK_START_MIN_STD`]), by the expected log-likelihood per
+/// transition (the test-time ELBO with its KL term added back); `None` when `current` is best.
 fn best_start(
     model: &DynamicsModel,
     data: &skyhook_model::inference::TestTimeData,
@@ -223,10 +226,11 @@ fn best_start(
     // Several samples of z each: the comparison is between starts, not between draws.
     const SAMPLES: usize = 8;
     let check_seed = seed ^ 0x57a7;
-    let mut best = (
-        model.test_time_elbo(data, current, SAMPLES, check_seed)?,
-        None,
-    );
+    let rows = data.len().max(1) as f64;
+    let log_likelihood = |q: &Posterior| -> anyhow::Result<f64> {
+        Ok(model.test_time_elbo(data, q, SAMPLES, check_seed)? + q.kl_to_prior() / rows)
+    };
+    let mut best = (log_likelihood(current)?, None);
     for task in &model.tasks {
         let Some(q) = &task.posterior else { continue };
         if q.dim() != current.dim() {
@@ -236,10 +240,10 @@ fn best_start(
             mean: q.mean.clone(),
             std: q.std.iter().map(|s| s.max(TASK_START_MIN_STD)).collect(),
         };
-        let elbo = model.test_time_elbo(data, &start, SAMPLES, check_seed)?;
-        if elbo.is_finite() && elbo > best.0 {
-            tracing::info!(task = %task.name, elbo, over = best.0, "starting inference from a training task");
-            best = (elbo, Some(start));
+        let ll = log_likelihood(&start)?;
+        if ll.is_finite() && ll > best.0 {
+            tracing::info!(task = %task.name, log_likelihood = ll, over = best.0, "starting inference from a training task");
+            best = (ll, Some(start));
         }
     }
     Ok(best.1)

@@ -58,7 +58,7 @@ struct Args {
     settle_transitions: u64,
     /// Where inference starts on a flight or after a phase event: prior (N(0, I), the
     /// paper's) or best-task (an ablation: after 4 transitions, the prior or a training task's
-    /// posterior, σ at least 0.3, whichever the test-time ELBO prefers).
+    /// posterior, σ at least 0.3, whichever explains them best).
     #[arg(long, default_value = "prior")]
     start: StartFrom,
     #[arg(long, default_value_t = 0)]
