@@ -306,9 +306,15 @@ async fn adapting_the_posterior_online_tracks_the_circle_better_than_the_prior()
             oracle.tracking_error_px(),
         );
         eprintln!("seed {seed}: tracking error {a:.1} px adapted, {p:.1} px at the prior, {o:.1} px for the oracle");
+        // The oracle plans on the simulator itself with the same CEM budget: the limit for a
+        // learned model on average, not on every flight. One flight's score spreads by about
+        // 1 px (the oracle's circle at 30 cm in Table I: σ 1.0-1.1 px over ten seeds), so two
+        // planners' single flights differ by noise alone with σ ≈ √2 px: the learned model may
+        // come out ahead of the oracle by up to 3 of those (4.2 px), not by more.
         assert!(
-            o < a,
-            "seed {seed}: the oracle ({o:.1} px) is the limit for the learned model ({a:.1} px)"
+            a > o - 3.0 * std::f64::consts::SQRT_2,
+            "seed {seed}: the learned model ({a:.1} px) beat the oracle ({o:.1} px) by more than \
+             a single flight's noise allows"
         );
         // The posterior leaves the prior toward the 30 cm task and settles.
         let mu = mean_of(&adapted.posteriors);
