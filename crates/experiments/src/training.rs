@@ -295,8 +295,8 @@ pub async fn collect(
 /// Make-up flights a training flight may take when it comes back short.
 const MAX_MAKE_UPS: u64 = 3;
 
-/// The seed of a flight's `n`-th make-up flight: an episode of its own (another battery, so
-/// the drone and camera are drawn afresh), far from the plans' data seeds (1..) and the
+/// The seed of a flight's `n`-th make-up flight: an episode of its own (another battery on
+/// the same drone: what varies per flight is drawn afresh), far from the plans' data seeds (1..) and the
 /// trials' (100.., 1100..).
 fn make_up_seed(seed: u64, n: u64) -> u64 {
     seed.saturating_mul(10).saturating_add(1_000_000 + n)
