@@ -74,6 +74,15 @@ pub enum ScenarioError {
     Invalid { field: String, reason: String },
 }
 
+impl From<unit_draws::UnitDrawError> for ScenarioError {
+    fn from(e: unit_draws::UnitDrawError) -> Self {
+        ScenarioError::Invalid {
+            field: e.field,
+            reason: e.reason,
+        }
+    }
+}
+
 fn invalid(field: &str, reason: impl Into<String>) -> ScenarioError {
     ScenarioError::Invalid {
         field: field.to_owned(),

@@ -5,7 +5,7 @@
 //! scenario's `drone_seed` (`per = "camera"`: from `camera_seed`), so every flight with that
 //! seed flies the same drone; `flight_jitter` (the parameter's units, half-width) then varies
 //! it per flight within `value ± flight_jitter`. The per-unit value is resolved on the TOML
-//! table before it becomes a [`crate::scenario::Scenario`], which therefore holds only ranges
+//! table before it becomes a `Scenario`, which therefore holds only ranges
 //! drawn per flight and fixed numbers.
 //!
 //! Each parameter draws from its own stream of the unit's seed, keyed by the parameter's path
@@ -14,7 +14,13 @@
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-use crate::scenario::ScenarioError;
+/// A per-unit range that cannot be drawn: the field's path in the file and why.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("scenario field `{field}`: {reason}")]
+pub struct UnitDrawError {
+    pub field: String,
+    pub reason: String,
+}
 
 /// Which ranges become single values.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -37,8 +43,8 @@ pub(crate) fn is_parameter(table: &toml::Table) -> bool {
 
 /// Resolves every `per = "drone"` or `per = "camera"` range in `table` (a whole scenario) and
 /// returns how many there were.
-pub(crate) fn resolve(table: &mut toml::Table, units: Units) -> Result<usize, ScenarioError> {
-    let seed = |key: &str| -> Result<u64, ScenarioError> {
+pub(crate) fn resolve(table: &mut toml::Table, units: Units) -> Result<usize, UnitDrawError> {
+    let seed = |key: &str| -> Result<u64, UnitDrawError> {
         match table.get(key) {
             None => Ok(0),
             Some(toml::Value::Integer(v)) if *v >= 0 => Ok(*v as u64),
@@ -68,7 +74,7 @@ fn resolve_value(
     seeds: UnitSeeds,
     units: Units,
     resolved: &mut usize,
-) -> Result<(), ScenarioError> {
+) -> Result<(), UnitDrawError> {
     match value {
         toml::Value::Table(t) if t.contains_key("per") => {
             *value = resolve_parameter(path, t, seeds, units)?;
@@ -94,14 +100,14 @@ fn resolve_parameter(
     table: &toml::Table,
     seeds: UnitSeeds,
     units: Units,
-) -> Result<toml::Value, ScenarioError> {
+) -> Result<toml::Value, UnitDrawError> {
     if let Some(key) = table.keys().find(|k| !RANGE_KEYS.contains(&k.as_str())) {
         return Err(invalid(
             path,
             format!("unknown key `{key}` in a range (it takes min, max, per, flight_jitter)"),
         ));
     }
-    let number = |key: &str| -> Result<Option<f64>, ScenarioError> {
+    let number = |key: &str| -> Result<Option<f64>, UnitDrawError> {
         match table.get(key) {
             None => Ok(None),
             Some(toml::Value::Float(v)) => Ok(Some(*v)),
@@ -177,8 +183,8 @@ fn range(min: f64, max: f64) -> toml::Value {
     toml::Value::Table(t)
 }
 
-fn invalid(field: &str, reason: impl Into<String>) -> ScenarioError {
-    ScenarioError::Invalid {
+fn invalid(field: &str, reason: impl Into<String>) -> UnitDrawError {
+    UnitDrawError {
         field: field.to_owned(),
         reason: reason.into(),
     }
