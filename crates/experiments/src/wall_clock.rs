@@ -65,7 +65,7 @@ pub struct ClockRun {
     /// Gradient steps between consecutive posteriors: median, p10, p90.
     pub adapter_steps_per_round: Option<(u64, u64, u64)>,
     /// How long after its tick each command was sent (wall clock only), ms: what the
-    /// realistic lab's `command_latency_s` stands on.
+    /// realistic lab's `command_latency_s` and `command_latency_tick_log_std` stand on.
     pub command_delay_ms: Option<DelayPercentiles>,
     pub wall_s: f64,
 }

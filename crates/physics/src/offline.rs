@@ -41,7 +41,8 @@ pub fn fly(
         let action = policy(tick, state.as_ref());
         // As the sim node does in simulation time: the command acts the deployment's latency
         // after the observation.
-        world.advance_to(now_s + world.params.command_latency_s);
+        let latency_s = world.next_command_latency_s();
+        world.advance_to(now_s + latency_s);
         world.command_velocity(Vec3::new(action.x_mps, action.y_mps, action.z_mps));
         out.push(ControlTick {
             tick,

@@ -187,10 +187,13 @@ pub struct PhysicsConfig {
     pub gravity_mps2: f64,
     /// Simulation time: from the observation a control tick plans on to its command reaching
     /// the drone's link (the deployment's compute and bus time; the link's own dead time is
-    /// the drone's `transport_delay_s`), drawn per episode. The previous command flies until
-    /// then. Shorter than a control period. On the wall clock the latency is real and this is
-    /// not added.
+    /// the drone's `transport_delay_s`): the episode's median, drawn per episode. The previous
+    /// command flies until then. Shorter than a control period. On the wall clock the latency
+    /// is real and this is not added.
     pub command_latency_s: Param,
+    /// How a tick's latency spreads about the episode's median: the standard deviation of its
+    /// logarithm (log-normal per tick, drawn per episode; 0 keeps every tick at the median).
+    pub command_latency_tick_log_std: Param,
 }
 
 impl Default for PhysicsConfig {
@@ -200,6 +203,7 @@ impl Default for PhysicsConfig {
             control_rate_hz: 4.0,
             gravity_mps2: 9.81,
             command_latency_s: 0.0.into(),
+            command_latency_tick_log_std: 0.0.into(),
         }
     }
 }
@@ -702,6 +706,12 @@ impl Scenario {
             &p.command_latency_s,
             0.0,
             period_s - 1.0 / p.rate_hz,
+        )?;
+        check(
+            "physics.command_latency_tick_log_std",
+            &p.command_latency_tick_log_std,
+            0.0,
+            1.0,
         )?;
         let d = &self.drone;
         check("drone.mass_kg", &d.mass_kg, 0.01, 10.0)?;

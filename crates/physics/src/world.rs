@@ -3,8 +3,9 @@
 
 use std::collections::VecDeque;
 
-use rand::SeedableRng;
+use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
+use rand_distr::StandardNormal;
 use skyhook_msgs::{FlightAction, Header, PayloadProjection, SimGroundTruth};
 
 use crate::camera::{PinholeCamera, Scene, SphereSprite};
@@ -90,8 +91,12 @@ pub struct EpisodeParams {
     pub camera: CameraConfig,
     /// From the observation a control tick plans on to its command reaching the drone's
     /// link, seconds: what the deployment's own compute and bus take (simulation time; on the
-    /// wall clock it is real).
+    /// wall clock it is real). The episode's median: each tick draws its own latency around it
+    /// ([`World::next_command_latency_s`]).
     pub command_latency_s: f64,
+    /// The spread of a tick's latency about the median: the standard deviation of its
+    /// logarithm (0: every tick takes the median).
+    pub command_latency_tick_log_std: f64,
 }
 
 pub struct World {
@@ -108,6 +113,11 @@ pub struct World {
     magnet_colour_bgr: [u8; 3],
     tracked: Tracked,
     rng: ChaCha8Rng,
+    /// The ticks' command latencies, a stream of their own so that the other draws and noise
+    /// of a seed do not depend on how many ticks were flown.
+    latency_draws: ChaCha8Rng,
+    /// The longest latency a tick's command may take: it acts within its tick.
+    max_command_latency_s: f64,
     /// What the camera would see at each recent physics instant, oldest first: kept for as
     /// long as a frame can lag behind (its latency and jitter), empty when it cannot.
     recent: VecDeque<Glimpse>,
@@ -227,6 +237,15 @@ impl World {
         // The last draw of the fourth stream, so that the draws before it keep their values.
         inner_loop.thrust_margin_fraction_of_g =
             d.thrust_beyond_hover_fraction_of_g.draw(&mut newest_draws);
+        // Drawn after the thrust beyond hover, so that every draw before it keeps its value.
+        let command_latency_tick_log_std = scenario
+            .physics
+            .command_latency_tick_log_std
+            .draw(&mut newest_draws);
+        let mut latency_draws = ChaCha8Rng::seed_from_u64(scenario.seed);
+        latency_draws.set_stream(4);
+        let dt_s = 1.0 / scenario.physics.rate_hz;
+        let max_command_latency_s = 1.0 / scenario.physics.control_rate_hz - dt_s;
         let capture_radius_m = scenario.cable.capture_radius_m.draw(&mut draws);
         let exposure_gain_range = match scenario.camera.exposure_gain {
             Param::Fixed(g) => (g, g),
@@ -312,6 +331,7 @@ impl World {
                 exposure_gain_range,
                 camera: camera.clone(),
                 command_latency_s,
+                command_latency_tick_log_std,
             },
             camera: PinholeCamera::from_config(&camera),
             system,
@@ -319,12 +339,14 @@ impl World {
             distractors,
             flight,
             time_s: 0.0,
-            dt_s: 1.0 / scenario.physics.rate_hz,
+            dt_s,
             capture_radius_m,
             magnet_radius_m,
             magnet_colour_bgr: scenario.cable.magnet_colour_bgr,
             tracked: scenario.tracked,
             rng,
+            latency_draws,
+            max_command_latency_s,
             recent: VecDeque::new(),
             recent_s: camera.latency_s.value() + camera.latency_jitter_s.value(),
         };
@@ -409,6 +431,21 @@ impl World {
     }
     pub fn rng(&mut self) -> &mut ChaCha8Rng {
         &mut self.rng
+    }
+
+    /// The next tick's command latency, seconds: log-normal about the episode's median
+    /// (`median · exp(σ·n)`, n standard normal, σ the episode's
+    /// `command_latency_tick_log_std`), at most a physics step short of a control period so
+    /// that the command still acts within its tick. Consecutive calls give consecutive ticks'
+    /// latencies, the same for every flight of the seed.
+    pub fn next_command_latency_s(&mut self) -> f64 {
+        let median_s = self.params.command_latency_s;
+        let log_std = self.params.command_latency_tick_log_std;
+        if log_std == 0.0 {
+            return median_s;
+        }
+        let n: f64 = self.latency_draws.sample(StandardNormal);
+        (median_s * (log_std * n).exp()).min(self.max_command_latency_s)
     }
     pub fn attached_payload(&self) -> Option<usize> {
         self.payloads

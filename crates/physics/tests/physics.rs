@@ -725,6 +725,55 @@ fn the_newest_ranges_leave_the_older_draws_alone() {
     ));
 }
 
+#[test]
+fn each_tick_draws_its_command_latency_log_normal_about_the_flights_median() {
+    let lab = |seed: u64, log_std: f64| {
+        scenario(&format!(
+            "seed = {seed}\n[physics]\ncommand_latency_s = 0.08\n\
+             command_latency_tick_log_std = {log_std}\n"
+        ))
+    };
+    let ticks = 4000;
+    let draws = |seed: u64, log_std: f64| -> Vec<f64> {
+        let mut world = World::new(&lab(seed, log_std));
+        (0..ticks).map(|_| world.next_command_latency_s()).collect()
+    };
+    let log_std = 0.22;
+    let latencies = draws(5, log_std);
+    let mut logs: Vec<f64> = latencies.iter().map(|l| (l / 0.08).ln()).collect();
+    logs.sort_by(f64::total_cmp);
+    let n = ticks as f64;
+    // The sample median of a normal has a standard error of √(π/2)·σ/√n, the sample standard
+    // deviation σ/√(2n): each is allowed four of them.
+    let median = logs[ticks / 2];
+    let median_tolerance = 4.0 * (std::f64::consts::PI / 2.0).sqrt() * log_std / n.sqrt();
+    assert!(
+        median.abs() < median_tolerance,
+        "ln(median / 0.08) = {median:.4}, allowed ±{median_tolerance:.4}"
+    );
+    let mean = logs.iter().sum::<f64>() / n;
+    let sd = (logs.iter().map(|l| (l - mean).powi(2)).sum::<f64>() / (n - 1.0)).sqrt();
+    let sd_tolerance = 4.0 * log_std / (2.0 * n).sqrt();
+    assert!(
+        (sd - log_std).abs() < sd_tolerance,
+        "sd of ln(latency) {sd:.4} against {log_std}, allowed ±{sd_tolerance:.4}"
+    );
+    // The flights of one seed see the same ticks' latencies (methods compared on a seed fly
+    // the same draws); another seed sees others.
+    assert_eq!(latencies, draws(5, log_std));
+    assert_ne!(latencies, draws(6, log_std));
+    // Without a spread every tick takes the median.
+    assert!(draws(5, 0.0).iter().all(|&l| l == 0.08));
+    // However wide the spread, a command acts within its tick (0.25 s, less a physics step).
+    let mut wide = World::new(&scenario(
+        "seed = 5\n[physics]\ncommand_latency_s = 0.2\ncommand_latency_tick_log_std = 1.0\n",
+    ));
+    let longest = (0..ticks)
+        .map(|_| wide.next_command_latency_s())
+        .fold(0.0, f64::max);
+    assert!(longest <= 0.249 + 1e-12, "a latency of {longest} s");
+}
+
 /// The spread over `seeds` of what `pick` reads from each flight's drawn parameters.
 fn spread_over_flights(
     lab: &Scenario,

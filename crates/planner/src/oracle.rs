@@ -35,7 +35,9 @@ pub struct OraclePlanner {
     recent_commands_mps: std::collections::VecDeque<Vec3>,
     /// How many ticks of commands the delay line can hold.
     commands_in_flight: usize,
-    /// The episode's command latency: a tick's command acts this long after the tick.
+    /// The episode's median command latency: the oracle plans as if each tick's command acted
+    /// this long after the tick. The lab draws every tick's own latency about it; the oracle
+    /// knows the median and not the draws, as it knows the wind's mean and not its gusts.
     command_latency_s: f64,
 }
 

@@ -71,19 +71,19 @@ impl Default for PidConfig {
     fn default() -> Self {
         Self {
             lateral: PidGains {
-                kp: 1.0,
-                ki: 0.075,
+                kp: 0.75,
+                ki: 0.0375,
                 kd: 0.4,
             },
             vertical: PidGains {
-                kp: 2.5,
-                ki: 0.075,
+                kp: 3.0,
+                ki: 0.0375,
                 kd: 0.8,
             },
             depth: PidGains {
                 kp: 0.25,
-                ki: 0.025,
-                kd: 0.4,
+                ki: 0.0125,
+                kd: 0.2,
             },
             max_speed_mps: 0.8,
             max_integral_mps: 0.2,

@@ -137,6 +137,7 @@ fn log_episode(world: &World, scenario: &Scenario) {
         vertical_delay_s = p.inner_loop.vertical.transport_delay_s,
         camera_latency_s = p.camera.latency_s.value(),
         command_latency_s = p.command_latency_s,
+        command_latency_tick_log_std = p.command_latency_tick_log_std,
         vertical_hold = ?p.inner_loop.vertical_hold,
         seed = scenario.seed,
         drone_seed = scenario.drone_seed,
@@ -327,9 +328,9 @@ impl SimNode {
             // first.
             self.take_flight_commands_at(tick).await?;
             // The tick's commands reach the drone the deployment's latency after the
-            // observation they were planned on (the episode's `command_latency_s`); the
-            // previous tick's velocity flies until then.
-            let mut pending = Some((t_k + self.world.params.command_latency_s, command));
+            // observation they were planned on (this tick's draw about the episode's
+            // `command_latency_s`); the previous tick's velocity flies until then.
+            let mut pending = Some((t_k + self.world.next_command_latency_s(), command));
             for j in 1..=frames_per_tick {
                 let t = t_k + j as f64 * self.frame_period_s;
                 if let Some((at_s, command)) = pending.filter(|(at_s, _)| *at_s < t - 1e-9) {
