@@ -64,7 +64,7 @@ pub enum StartFrom {
     /// The prior N(0, I), the paper's (section IV-C: "initialize q to be the prior").
     #[default]
     Prior,
-    /// An ablation (issue 35): once [`START_TRANSITIONS`] transitions are in, the prior or one
+    /// An ablation: once [`START_TRANSITIONS`] transitions are in, the prior or one
     /// of the training tasks' posteriors (their σ widened to at least [`TASK_START_MIN_STD`]),
     /// whichever explains them best (the expected log-likelihood under it); gradient steps on
     /// the test-time ELBO go on from there. It spares the posterior the walk from the prior to

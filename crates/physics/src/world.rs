@@ -154,8 +154,8 @@ impl World {
         };
         // Parameters that became ranges after the first two streams were laid out (the
         // acceleration limits, the velocity noise, the height hold, the command latency, the
-        // JPEG quality, last the thrust beyond hover) come from a fourth stream: the other
-        // draws of a seed keep their values.
+        // JPEG quality, the thrust beyond hover, last the command latency's spread per tick)
+        // come from a fourth stream: the other draws of a seed keep their values.
         let mut newest_draws = ChaCha8Rng::seed_from_u64(scenario.seed);
         newest_draws.set_stream(3);
         let max_horizontal_accel_mps2 = d.max_horizontal_accel_mps2.draw(&mut newest_draws);
@@ -234,10 +234,11 @@ impl World {
             .camera
             .jpeg_quality
             .map(|q| Param::Fixed(q.draw(&mut newest_draws).round()));
-        // The last draw of the fourth stream, so that the draws before it keep their values.
+        // Drawn after the others of the fourth stream, so that the draws before it keep their
+        // values.
         inner_loop.thrust_margin_fraction_of_g =
             d.thrust_beyond_hover_fraction_of_g.draw(&mut newest_draws);
-        // Drawn after the thrust beyond hover, so that every draw before it keeps its value.
+        // The fourth stream's last draw, so that every draw before it keeps its value.
         let command_latency_tick_log_std = scenario
             .physics
             .command_latency_tick_log_std
