@@ -382,6 +382,96 @@ pub fn test_time(
         .with_context(|| format!("writing {}", out.display()))
 }
 
+/// Every flight's posterior over time, one panel per cable: each trial of `method` on every
+/// path its mean (first dimension) as a line, coloured by path, with a faint ±σ band: where
+/// the posteriors overshoot, how far they scatter across episodes, when they settle.
+pub fn posterior_trajectories(
+    out: &Path,
+    flights: &[FlightRecord],
+    method: Method,
+    cables_cm: &[u32],
+) -> anyhow::Result<()> {
+    font()?;
+    let root = BitMapBackend::new(out, (800 * cables_cm.len() as u32, 500)).into_drawing_area();
+    root.fill(&WHITE).map_err(draw_err)?;
+    let path_colours = [
+        RGBColor(214, 39, 40),
+        RGBColor(31, 119, 180),
+        RGBColor(44, 160, 44),
+        RGBColor(148, 103, 189),
+    ];
+    let mut paths: Vec<&str> = Vec::new();
+    for f in flights.iter().filter(|f| f.method == method) {
+        if !paths.contains(&f.path.as_str()) {
+            paths.push(&f.path);
+        }
+    }
+    for (panel, &cable_cm) in root
+        .split_evenly((1, cables_cm.len()))
+        .iter()
+        .zip(cables_cm)
+    {
+        let chosen: Vec<&FlightRecord> = flights
+            .iter()
+            .filter(|f| {
+                f.method == method
+                    && crate::report::cm(f.cable_length_m) == cable_cm
+                    && !f.posteriors.is_empty()
+            })
+            .collect();
+        let (mut lo, mut hi, mut t_max) = (-1.0f64, 1.0f64, 1.0f64);
+        for f in &chosen {
+            for (tick, mean, var) in &f.posteriors {
+                let (m, sd) = (mean[0], var[0].max(0.0).sqrt());
+                (lo, hi) = (lo.min(m - sd), hi.max(m + sd));
+                t_max = t_max.max(*tick as f64 * PERIOD_S);
+            }
+        }
+        let caption = format!(
+            "{} {cable_cm} cm: z over time, {} flights (μ, ±σ faint)",
+            method.name(),
+            chosen.len()
+        );
+        let mut chart = panel_chart(panel, &caption, 20, 0.0..t_max, lo..hi, "time (s)", "z")?;
+        for (i, path) in paths.iter().enumerate() {
+            let c = path_colours[i % path_colours.len()];
+            let mut labelled = false;
+            for f in chosen.iter().filter(|f| f.path == *path) {
+                let at = |t: &u64| *t as f64 * PERIOD_S;
+                let band: Vec<(f64, f64)> = f
+                    .posteriors
+                    .iter()
+                    .map(|(t, m, v)| (at(t), m[0] + v[0].max(0.0).sqrt()))
+                    .chain(
+                        f.posteriors
+                            .iter()
+                            .rev()
+                            .map(|(t, m, v)| (at(t), m[0] - v[0].max(0.0).sqrt())),
+                    )
+                    .collect();
+                chart
+                    .draw_series(std::iter::once(Polygon::new(band, c.mix(0.06).filled())))
+                    .map_err(draw_err)?;
+                let line = chart
+                    .draw_series(LineSeries::new(
+                        f.posteriors.iter().map(|(t, m, _)| (at(t), m[0])),
+                        c.mix(0.8).stroke_width(1),
+                    ))
+                    .map_err(draw_err)?;
+                if !labelled {
+                    labelled = true;
+                    line.label(*path)
+                        .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], c));
+                }
+            }
+        }
+        legend(&mut chart)?;
+    }
+    root.present()
+        .map_err(draw_err)
+        .with_context(|| format!("writing {}", out.display()))
+}
+
 /// The thumbnail: one flight of the circle with its latent and error over time.
 pub fn thumbnail(out: &Path, flight: &FlightRecord) -> anyhow::Result<()> {
     font()?;

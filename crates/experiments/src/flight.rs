@@ -138,22 +138,30 @@ fn deployment(
                 "prior".into(),
             ]);
         }
-        Method::Oracle => {
-            planner.extend([
-                "--oracle-seed".into(),
-                seed.clone(),
-                "--oracle-cable-length-m".into(),
-                cable.clone(),
-            ]);
-            if let Some(scenario) = &spec.scenario {
-                planner.extend(["--oracle-scenario".into(), scenario.display().to_string()]);
-            }
-        }
+        Method::Oracle => {}
         Method::Pid => {
             if let Some(pid) = &spec.pid {
                 planner.extend(["--pid".into(), pid.display().to_string()]);
             }
         }
+    }
+    // The oracle, and the plan audit's oracles, copy the sim's episode.
+    if spec.method == Method::Oracle || spec.audited() {
+        planner.extend([
+            "--oracle-seed".into(),
+            seed.clone(),
+            "--oracle-cable-length-m".into(),
+            cable.clone(),
+        ]);
+        if let Some(scenario) = &spec.scenario {
+            planner.extend(["--oracle-scenario".into(), scenario.display().to_string()]);
+        }
+    }
+    if spec.audited() {
+        planner.extend([
+            "--audit-out".into(),
+            spec.audit_file().display().to_string(),
+        ]);
     }
     if spec.method.adapts() && spec.sabotage == Some(Sabotage::PosteriorAtPrior) {
         planner.extend(["--posterior".into(), "prior".into()]);

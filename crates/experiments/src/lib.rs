@@ -16,6 +16,7 @@ pub mod figures;
 pub mod flight;
 pub mod flight_export;
 pub mod flight_record;
+pub mod gap;
 pub mod mission;
 pub mod paired;
 pub mod report;
@@ -89,6 +90,12 @@ pub enum ExperimentCommand {
         /// The second side, the same way, e.g. `results/table1:history`.
         b: String,
     },
+    /// Where a learned controller's gap to the oracle is, from the plan audits of a run
+    /// flown with --audit: per method and column, the model's error along its own plans
+    /// against the simulator's physics step by step, the plans' cost on the physics against
+    /// what the model expected and against the oracle's plans from the same state at the
+    /// same CEM budget and at 4 times it. Writes gap.md and gap.json in the run.
+    Gap(gap::GapArgs),
     /// Tune the PID baseline as the paper did: on a path not used in the experiments, with
     /// one payload (24 cm), a coordinate search over each axis' gains; prints the gains.
     TunePid {
@@ -185,6 +192,11 @@ pub struct RunArgs {
     /// repeat for several: `--adapter-arg=--settle-transitions=8`).
     #[arg(long = "adapter-arg", allow_hyphen_values = true)]
     pub adapter_args: Vec<String>,
+    /// Audit every plan of the model-based planners and the oracle on the simulator's
+    /// physics (`skyhook-planner --audit-out`): flights/*.audit.jsonl beside each flight,
+    /// for `skyhook experiment gap`. The flights fly as without it.
+    #[arg(long)]
+    pub audit: bool,
 }
 
 impl RunArgs {
@@ -558,6 +570,7 @@ pub async fn run(command: ExperimentCommand) -> anyhow::Result<()> {
             println!("{}", comparison.markdown());
             Ok(())
         }
+        ExperimentCommand::Gap(args) => gap::run(&args),
         ExperimentCommand::PickupMission { out } => {
             let text = task::committed_task()?.mission_toml();
             std::fs::write(&out, text).with_context(|| format!("writing {}", out.display()))?;
@@ -707,6 +720,7 @@ async fn run_magnetic(args: &RunArgs) -> anyhow::Result<()> {
                 pid: lab.pid_gains.clone(),
                 sabotage: args.sabotage,
                 adapter_args: args.adapter_args.clone(),
+                audit: args.audit,
                 log: flights_dir.join(format!("{}-pickup-seed{seed}.log", method.name())),
             });
         }
@@ -980,6 +994,7 @@ async fn run_table(which: TableKind, args: &RunArgs) -> anyhow::Result<()> {
                         pid: lab.pid_gains.clone(),
                         sabotage: args.sabotage,
                         adapter_args: args.adapter_args.clone(),
+                        audit: args.audit,
                         log: flights_dir.join(format!(
                             "{}-{}-{}cm-seed{seed}.log",
                             method.name(),
@@ -1076,12 +1091,16 @@ async fn run_table(which: TableKind, args: &RunArgs) -> anyhow::Result<()> {
                     format!("- {label}: no posterior in any of {} flights\n", e.flights)
                 } else {
                     format!(
-                        "- {label}: last posterior μ {:+.2} (spread σ {:.2}, posterior σ {:.2}) over {} flights{}\n",
+                        "- {label}: last posterior μ {:+.2} (spread σ {:.2}, posterior σ {:.2}) over {} flights{}; settled after {} s (p50; longest {} s), overshoot {} (mean; largest {})\n",
                         e.mean,
                         e.std,
                         e.mean_posterior_std,
                         e.flights,
-                        if e.without > 0 { format!(", {} without any", e.without) } else { String::new() }
+                        if e.without > 0 { format!(", {} without any", e.without) } else { String::new() },
+                        e.settling_s_p50.map_or("–".into(), |s| format!("{s:.1}")),
+                        e.settling_s_max.map_or("–".into(), |s| format!("{s:.1}")),
+                        e.overshoot_mean.map_or("–".into(), |o| format!("{o:.2}")),
+                        e.overshoot_max.map_or("–".into(), |o| format!("{o:.2}")),
                     )
                 };
             }
@@ -1099,7 +1118,9 @@ async fn run_table(which: TableKind, args: &RunArgs) -> anyhow::Result<()> {
         ));
     }
     if !posteriors_md.is_empty() {
-        claims_md += &format!("\nThe posteriors the flights ended with:\n\n{posteriors_md}");
+        claims_md += &format!(
+            "\nThe posteriors the flights ended with (settled: from where the mean stays within two of its last σ, and at least 0.1, of its last value; overshoot: how far it went past that value, away from the prior):\n\n{posteriors_md}"
+        );
     }
     // Every flight's vision watches for a cargo as the pick-up deployment does; on these
     // paths no pick-up happens, so every phase event is false.
@@ -1518,6 +1539,14 @@ fn figures_for(plan: &Plan, records: &[FlightRecord], out: &Path) -> anyhow::Res
     figures::paths(&out.join("paths.png"), &first, &plan.courses, &cables)?;
     let timeline = plan.courses.first().expect("a course").name();
     figures::test_time(&out.join("test-time.png"), &first, timeline, &cables)?;
+    if plan.methods.contains(&Method::Latent) {
+        figures::posterior_trajectories(
+            &out.join("posteriors.png"),
+            records,
+            Method::Latent,
+            &cables,
+        )?;
+    }
     if let Some(circle) = first.iter().find(|r| {
         r.method == Method::Latent
             && r.path == PathShape::Circle.name()

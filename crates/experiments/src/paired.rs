@@ -93,7 +93,7 @@ impl PairedStat {
 
 /// The 97.5 % quantile of Student's t with `dof` degrees of freedom (a two-sided 95 %
 /// interval's multiplier).
-fn t_975(dof: usize) -> f64 {
+pub(crate) fn t_975(dof: usize) -> f64 {
     StudentsT::new(0.0, 1.0, dof as f64)
         .expect("a standard t with at least one degree of freedom")
         .inverse_cdf(0.975)

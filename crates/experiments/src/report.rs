@@ -536,11 +536,58 @@ pub struct EndPosterior {
     pub std: f64,
     /// Mean of the last posterior's standard deviation (the prior's is 1).
     pub mean_posterior_std: f64,
+    /// How long the posterior took to settle, over the flights that published one: the
+    /// median and the longest, s from the flight's first tick ([`settling_tick`]).
+    pub settling_s_p50: Option<f64>,
+    pub settling_s_max: Option<f64>,
+    /// How far the posterior went past where it ended, away from the prior it starts at
+    /// (z units; 0 when it never did): the mean and the largest over the flights.
+    pub overshoot_mean: Option<f64>,
+    pub overshoot_max: Option<f64>,
+}
+
+/// The control period the flights' ticks count, s.
+pub const CONTROL_PERIOD_S: f64 = 0.25;
+
+/// The settling band about a flight's last posterior mean: two of its last standard
+/// deviations, and never narrower than a tenth of the prior's.
+fn settling_band(last_std: f64) -> f64 {
+    (2.0 * last_std).max(0.1)
+}
+
+/// The tick from which a flight's posterior mean (first dimension) stays within
+/// [`settling_band`] of its last value; `None` without a posterior.
+pub fn settling_tick(posteriors: &[(u64, Vec<f64>, Vec<f64>)]) -> Option<u64> {
+    let (_, last_mean, last_var) = posteriors.last()?;
+    let (end, band) = (*last_mean.first()?, settling_band(last_var.first()?.sqrt()));
+    // The newest posterior outside the band; the one after it is where the mean settled.
+    let outside = posteriors
+        .iter()
+        .rposition(|(_, m, _)| m.first().is_some_and(|m| (m - end).abs() > band));
+    Some(match outside {
+        Some(i) => posteriors[(i + 1).min(posteriors.len() - 1)].0,
+        None => posteriors[0].0,
+    })
+}
+
+/// How far a flight's posterior mean went past its last value on the far side from the
+/// prior's mean 0 (z units, 0 when it never did); `None` without a posterior.
+pub fn overshoot(posteriors: &[(u64, Vec<f64>, Vec<f64>)]) -> Option<f64> {
+    let end = *posteriors.last()?.1.first()?;
+    let away = end.signum();
+    Some(
+        posteriors
+            .iter()
+            .filter_map(|(_, m, _)| m.first())
+            .map(|m| (m - end) * away)
+            .fold(0.0, f64::max),
+    )
 }
 
 /// The last posterior of each of `method`'s flights on `path`, grouped by cable.
 pub fn end_posteriors(records: &[FlightRecord], method: Method, path: &str) -> Vec<EndPosterior> {
     let mut by_cable: BTreeMap<u32, Vec<Option<(f64, f64)>>> = BTreeMap::new();
+    let mut paths_by_cable: BTreeMap<u32, Vec<(f64, f64)>> = BTreeMap::new();
     for r in records
         .iter()
         .filter(|r| r.method == method && r.path == path)
@@ -551,10 +598,33 @@ pub fn end_posteriors(records: &[FlightRecord], method: Method, path: &str) -> V
             .last()
             .and_then(|(_, mean, var)| Some((*mean.first()?, *var.first()?)));
         by_cable.entry(cable_cm).or_default().push(last);
+        if let (Some(tick), Some(past)) = (settling_tick(&r.posteriors), overshoot(&r.posteriors)) {
+            paths_by_cable
+                .entry(cable_cm)
+                .or_default()
+                .push((tick as f64 * CONTROL_PERIOD_S, past));
+        }
     }
     by_cable
         .into_iter()
         .map(|(cable_cm, ends)| {
+            let mut settling: Vec<f64> = Vec::new();
+            let mut overshoots: Vec<f64> = Vec::new();
+            for &(s, o) in paths_by_cable.get(&cable_cm).into_iter().flatten() {
+                settling.push(s);
+                overshoots.push(o);
+            }
+            settling.sort_by(f64::total_cmp);
+            let median = |v: &[f64]| -> Option<f64> {
+                (!v.is_empty()).then(|| {
+                    let n = v.len();
+                    if n % 2 == 1 {
+                        v[n / 2]
+                    } else {
+                        0.5 * (v[n / 2 - 1] + v[n / 2])
+                    }
+                })
+            };
             let flights = ends.len();
             let seen: Vec<(f64, f64)> = ends.into_iter().flatten().collect();
             let n = seen.len().max(1) as f64;
@@ -568,6 +638,11 @@ pub fn end_posteriors(records: &[FlightRecord], method: Method, path: &str) -> V
                 mean,
                 std: (variance + spread).sqrt(),
                 mean_posterior_std: seen.iter().map(|e| e.1.sqrt()).sum::<f64>() / n,
+                settling_s_p50: median(&settling),
+                settling_s_max: settling.last().copied(),
+                overshoot_mean: (!overshoots.is_empty())
+                    .then(|| overshoots.iter().sum::<f64>() / overshoots.len() as f64),
+                overshoot_max: overshoots.iter().copied().reduce(f64::max),
             }
         })
         .collect()
@@ -656,6 +731,32 @@ pub fn failure_count_failures(table: &Table, method: Method, allowed: usize) -> 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    fn posterior_path(means: &[f64], std: f64) -> Vec<(u64, Vec<f64>, Vec<f64>)> {
+        means
+            .iter()
+            .enumerate()
+            .map(|(i, m)| (i as u64 + 4, vec![*m], vec![std * std]))
+            .collect()
+    }
+
+    #[test]
+    fn a_posterior_settles_where_it_last_leaves_the_band_about_its_end() {
+        // Walks from the prior to -3, past it to -3.5, back to -3.05: the band is 0.1 (two
+        // σ of 0.02 would be narrower), so it settles at the first of the last three.
+        let walk = posterior_path(&[0.0, -1.0, -2.0, -3.5, -3.2, -3.02, -3.06, -3.05], 0.02);
+        assert_eq!(settling_tick(&walk), Some(4 + 5));
+        assert!((overshoot(&walk).unwrap() - 0.45).abs() < 1e-12);
+        // A wide posterior's band is two of its σ: everything within ±1 of the end.
+        let wide = posterior_path(&[0.0, 0.8, 1.6, 1.2, 1.5], 0.5);
+        assert_eq!(settling_tick(&wide), Some(4 + 1));
+        assert!((overshoot(&wide).unwrap() - 0.1).abs() < 1e-12);
+        // One that never went past its end, from the first posterior on.
+        let steady = posterior_path(&[-2.0, -1.99, -2.0], 0.02);
+        assert_eq!(settling_tick(&steady), Some(4));
+        assert_eq!(overshoot(&steady), Some(0.0));
+        assert_eq!(settling_tick(&[]), None);
+    }
 
     #[test]
     fn stats_are_the_sample_mean_and_deviation() {

@@ -177,6 +177,20 @@ pub struct FlightSpec {
     pub sabotage: Option<Sabotage>,
     /// Appended to the adapter's command line (an ablation; empty: as shipped).
     pub adapter_args: Vec<String>,
+    /// Audit the planner's plans on the simulator's physics ([`FlightSpec::audit_file`]).
+    pub audit: bool,
     /// Node logs go here.
     pub log: PathBuf,
+}
+
+impl FlightSpec {
+    /// Where the planner writes its plan audit (`audit`): beside the flight's record.
+    pub fn audit_file(&self) -> PathBuf {
+        self.log.with_extension("audit.jsonl")
+    }
+
+    /// Whether this flight's planner is audited: asked for, and a planner that plans.
+    pub fn audited(&self) -> bool {
+        self.audit && self.method != Method::Pid
+    }
 }

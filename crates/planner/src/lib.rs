@@ -7,6 +7,8 @@
 //!   `mbrl` and `history` controllers).
 //! - [`oracle`]: the same CEM over the simulator's own physics and true parameters, the
 //!   limit a perfect model would reach (experiments only).
+//! - [`audit`]: each plan replayed on the simulator's physics beside the oracle's, to find
+//!   where a learned controller's gap to the oracle is (experiments only).
 //! - [`pid`]: the PID baseline controller; [`pid_tuning`]: its gains, tuned on a held-out path.
 //! - [`mission`]: tasks in legs (fly to the payload until attached, carry it to the goal and
 //!   release it, fly back), flown by the planner on its control ticks.
@@ -18,6 +20,7 @@
 //! - [`random_pilot`]: step noise on every axis, kept in view: the data-collection pilot.
 //! - [`simulated`]: that pilot flying the simulator in process, for quick training data.
 
+pub mod audit;
 pub mod controller;
 pub mod mission;
 pub mod mpc;

@@ -9,6 +9,7 @@ use clap::Parser;
 use skyhook_bus::{init_tracing, shutdown_signal, Bus, BusArgs, ClockRole};
 use skyhook_model::{DynamicsModel, Posterior, Variant};
 use skyhook_physics::scenario::Scenario;
+use skyhook_planner::audit::AuditSettings;
 use skyhook_planner::controller::{Controller, LatentSource, ModelControl};
 use skyhook_planner::mission::Mission;
 use skyhook_planner::mpc::CemConfig;
@@ -44,15 +45,24 @@ struct Args {
     /// `known` only: plan with the true cable length (metres) instead of an inferred z.
     #[arg(long, conflicts_with = "posterior")]
     known_cable_m: Option<f64>,
-    /// `oracle` only: the scenario file the sim flies (its built-in one when absent).
+    /// `oracle` and --audit-out: the scenario file the sim flies (its built-in one when
+    /// absent).
     #[arg(long)]
     oracle_scenario: Option<PathBuf>,
-    /// `oracle` only: the sim's --seed.
+    /// `oracle` and --audit-out: the sim's --seed.
     #[arg(long)]
     oracle_seed: Option<u64>,
-    /// `oracle` only: the sim's --cable-length-m.
+    /// `oracle` and --audit-out: the sim's --cable-length-m.
     #[arg(long)]
     oracle_cable_length_m: Option<f64>,
+    /// Experiments only: audit every plan of a model (or oracle) controller on the
+    /// simulator's physics from its exact state (`sim/truth`), beside the oracle's plans at
+    /// the same CEM budget and at 4 times it, one JSON line per tick to this file (the gap
+    /// to the oracle, `skyhook experiment gap`). Needs the sim's --oracle-seed and
+    /// --oracle-cable-length-m (and --oracle-scenario for a scenario file); changes nothing
+    /// the controller does.
+    #[arg(long, requires_all = ["oracle_seed", "oracle_cable_length_m"])]
+    audit_out: Option<PathBuf>,
     /// CEM settings (TOML: horizon, samples, elites, iterations, particles, action_bound_mps,
     /// initial_std_mps, cost = { kind = "weighted_l1" | "pixels", ... }, sample_next_state,
     /// keep_elites, solution = "elite_mean" | "best_candidate"); keys left out keep the
@@ -216,6 +226,31 @@ fn controller(args: &Args) -> anyhow::Result<Controller> {
     })
 }
 
+/// The plan audit `--audit-out` asks for.
+fn audit(args: &Args) -> anyhow::Result<Option<AuditSettings>> {
+    let Some(out) = &args.audit_out else {
+        return Ok(None);
+    };
+    anyhow::ensure!(
+        !matches!(
+            args.controller,
+            ControllerKind::Pid | ControllerKind::Random
+        ),
+        "--audit-out audits plans: the {:?} controller makes none",
+        args.controller
+    );
+    Ok(Some(AuditSettings {
+        scenario: Box::new(Scenario::for_episode(
+            args.oracle_scenario.as_deref(),
+            args.oracle_seed,
+            args.oracle_cable_length_m,
+        )?),
+        cem: read_cem(args)?,
+        seed: args.seed,
+        out: out.clone(),
+    }))
+}
+
 /// The failsafe `--failsafe` and `--failsafe-after-s` ask for (none for 0 s).
 fn failsafe(args: &Args) -> anyhow::Result<Option<Failsafe>> {
     if args.failsafe_after_s == 0.0 {
@@ -270,6 +305,7 @@ async fn main() -> anyhow::Result<()> {
         stale_after: Duration::from_millis(args.stale_after_ms),
         silence_after: Duration::from_millis(args.silence_after_ms),
         failsafe: failsafe(&args)?,
+        audit: audit(&args)?,
         ..PlannerOptions::default()
     };
     let bus = Bus::open(&args.bus, "planner", ClockRole::Follower)

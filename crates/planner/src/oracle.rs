@@ -12,7 +12,7 @@
 //! at the drone's height, trimmed for the carried load.
 
 use rand::{Rng, SeedableRng};
-use skyhook_msgs::{PayloadState, SimGroundTruth};
+use skyhook_msgs::{PayloadState, SimGroundTruth, Velocity3};
 use skyhook_physics::camera::PinholeCamera;
 use skyhook_physics::dynamics::{CableSystem, Wind};
 use skyhook_physics::scenario::Scenario;
@@ -39,6 +39,10 @@ pub struct OraclePlanner {
     /// this long after the tick. The lab draws every tick's own latency about it; the oracle
     /// knows the median and not the draws, as it knows the wind's mean and not its gusts.
     command_latency_s: f64,
+    /// How far an observation lags its tick: the camera's capture latency with the mean of
+    /// its per-frame jitter (the state a planner's tick sees shows the payload this long
+    /// before the tick).
+    observation_lag_s: f64,
 }
 
 impl OraclePlanner {
@@ -76,6 +80,7 @@ impl OraclePlanner {
             recent_commands_mps: std::collections::VecDeque::new(),
             commands_in_flight,
             command_latency_s,
+            observation_lag_s: world.frame_latency_s(0.5),
         })
     }
 
@@ -83,9 +88,27 @@ impl OraclePlanner {
         &self.config
     }
 
+    /// Starts the next plan from `sequence` shifted by a step, as if this oracle had chosen
+    /// it (the plan audit starts its oracles where the audited controller's CEM starts).
+    pub fn warm_start_from(&mut self, sequence: &[[f64; 3]]) {
+        self.warm_start = Some(WarmStart::from_sequence(sequence));
+    }
+
+    /// Forgets the warm start, keeping the delay line (a tick the audited controller did not
+    /// plan).
+    pub fn forget_warm_start(&mut self) {
+        self.warm_start = None;
+    }
+
     pub fn reset(&mut self) {
         self.warm_start = None;
         self.recent_commands_mps.clear();
+    }
+
+    /// How far an observation lags its tick, s: the camera's capture latency with the mean of
+    /// its per-frame jitter.
+    pub fn observation_lag_s(&self) -> f64 {
+        self.observation_lag_s
     }
 
     /// The payload states a sequence of commands leads to from `truth`, one per control step
@@ -94,6 +117,33 @@ impl OraclePlanner {
         &self,
         truth: &SimGroundTruth,
         actions: &[[f64; 3]],
+    ) -> Vec<Option<PayloadState>> {
+        self.rollout_sampled(truth, actions, 0.0)
+    }
+
+    /// The payload states a sequence of commands leads to from `truth` as the camera would
+    /// show them: the state of step `k` is the projection [`Self::observation_lag_s`] before
+    /// the end of control step `k` (what the learned models predict: the observation of the
+    /// frame at tick `t + k + 1`). A lag beyond a control period is taken as one period (the
+    /// rollout starts at the tick and cannot look back).
+    pub fn rollout_observed(
+        &self,
+        truth: &SimGroundTruth,
+        actions: &[[f64; 3]],
+    ) -> Vec<Option<PayloadState>> {
+        self.rollout_sampled(
+            truth,
+            actions,
+            self.observation_lag_s.min(self.control_period_s),
+        )
+    }
+
+    /// The rollout, each step's projection taken `lag_s` (≤ one period) before its end.
+    fn rollout_sampled(
+        &self,
+        truth: &SimGroundTruth,
+        actions: &[[f64; 3]],
+        lag_s: f64,
     ) -> Vec<Option<PayloadState>> {
         let mut system = self.template.clone();
         system.set_state(
@@ -131,20 +181,58 @@ impl OraclePlanner {
                     .inner_loop
                     .command(tick_s + latency_s, Vec3::from(*a));
                 tick_s += self.control_period_s;
+                // The substep nearest `lag_s` before the step's end (the last one for no lag).
+                let sample_at_s = tick_s - lag_s - 0.5 * self.physics_dt_s;
+                let mut sampled = None;
                 for _ in 0..substeps {
                     now_s += self.physics_dt_s;
                     system.step(now_s, self.physics_dt_s, &mut rng);
+                    if sampled.is_none() && now_s >= sample_at_s {
+                        sampled = Some(
+                            self.camera
+                                .payload_projection(system.bob_position_m(), self.payload_radius_m),
+                        );
+                    }
                 }
-                let p = self
-                    .camera
-                    .payload_projection(system.bob_position_m(), self.payload_radius_m);
+                let p = sampled.unwrap_or_else(|| {
+                    self.camera
+                        .payload_projection(system.bob_position_m(), self.payload_radius_m)
+                });
                 p.in_view.then_some(p.state)
             })
             .collect()
     }
 
-    /// Plans from the simulator's exact state toward `goals` (one per horizon step).
+    /// Plans from the simulator's exact state toward `goals` (one per horizon step), and
+    /// takes the plan's first command as sent (it joins the delay line the next tick's
+    /// rollouts replay).
     pub fn plan(
+        &mut self,
+        truth: &SimGroundTruth,
+        goals: &[PayloadState],
+        rng: &mut impl Rng,
+    ) -> Result<Plan, String> {
+        let plan = self.propose(truth, goals, rng)?;
+        self.commanded(plan.action);
+        Ok(plan)
+    }
+
+    /// The command the drone was sent this tick, whoever chose it: the next tick's rollouts
+    /// replay it in the delay line. [`Self::plan`] records its own; a planner that only
+    /// [`Self::propose`]s (the plan audit) records what was really sent.
+    pub fn commanded(&mut self, velocity: Velocity3) {
+        self.recent_commands_mps.push_back(Vec3::new(
+            velocity.x_mps,
+            velocity.y_mps,
+            velocity.z_mps,
+        ));
+        while self.recent_commands_mps.len() > self.commands_in_flight {
+            self.recent_commands_mps.pop_front();
+        }
+    }
+
+    /// The plan [`Self::plan`] would make, without taking its command as sent.
+    pub fn propose(
         &mut self,
         truth: &SimGroundTruth,
         goals: &[PayloadState],
@@ -180,12 +268,6 @@ impl OraclePlanner {
             .into_iter()
             .map_while(|s| s)
             .collect();
-        let a = plan.action;
-        self.recent_commands_mps
-            .push_back(Vec3::new(a.x_mps, a.y_mps, a.z_mps));
-        while self.recent_commands_mps.len() > self.commands_in_flight {
-            self.recent_commands_mps.pop_front();
-        }
         Ok(plan)
     }
 }

@@ -15,6 +15,10 @@ pub struct Horizon {
     pub goals: Vec<PayloadState>,
     /// `predicted[k]`: the state `k + 1` steps ahead; empty for PID and random.
     pub predicted: Vec<PayloadState>,
+    /// The command sequence the plan chose, `[x, y, z]` m/s per horizon step (its first is
+    /// the tick's velocity); empty for PID and random. Not on the bus: the plan audit
+    /// (`crate::audit`) replays it on the simulator.
+    pub sequence: Vec<[f64; 3]>,
 }
 
 /// What a tick gives its controller: a fresh valid state and what is known around it.
@@ -53,6 +57,7 @@ impl ControlOutput {
                 state: input.state,
                 goals: vec![input.follower.goal(0)],
                 predicted: Vec::new(),
+                sequence: Vec::new(),
             },
             posterior: None,
         }
@@ -61,7 +66,9 @@ impl ControlOutput {
     /// A plan's first action, aimed at `goals`, with the path the plan expects.
     pub fn planned(input: &TickInput, goals: Vec<PayloadState>, plan: crate::mpc::Plan) -> Self {
         let mut output = Self::toward_goal(input, plan.action);
-        (output.horizon.goals, output.horizon.predicted) = (goals, plan.predicted);
+        let horizon = &mut output.horizon;
+        (horizon.goals, horizon.predicted, horizon.sequence) =
+            (goals, plan.predicted, plan.sequence);
         output
     }
 }

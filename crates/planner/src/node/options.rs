@@ -49,6 +49,8 @@ pub struct PlannerOptions {
     /// What to do once the payload, seen before, has been out of view for a while. Not for
     /// the data-collection pilot, which searches.
     pub failsafe: Option<Failsafe>,
+    /// Audit every plan on the simulator's physics (experiments only; [`crate::audit`]).
+    pub audit: Option<crate::audit::AuditSettings>,
 }
 
 /// The failsafe for a lost payload.
@@ -86,6 +88,7 @@ impl Default for PlannerOptions {
                 after: Duration::from_secs(3),
                 action: FailsafeAction::Land,
             }),
+            audit: None,
         }
     }
 }

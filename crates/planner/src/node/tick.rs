@@ -8,6 +8,7 @@ use skyhook_model::Posterior;
 use skyhook_msgs::*;
 
 use super::options::{FailsafeAction, PlannerOptions, RETURN_LIMIT};
+use crate::audit::PlanAuditor;
 use crate::controller::{Control, Horizon, TickInput};
 use crate::mission::{LegAction, MissionProgress, MissionStatus, MissionStep};
 use crate::reference::ReferenceFollower;
@@ -85,6 +86,8 @@ pub struct Planner {
     /// Following a live target (a reference with `start_tick` > 0): the last tick its
     /// waypoints cover.
     live_through: Option<u64>,
+    /// Every plan replayed on the simulator's physics (experiments only).
+    auditor: Option<PlanAuditor>,
 }
 
 impl Planner {
@@ -112,7 +115,13 @@ impl Planner {
                 ),
             },
         };
+        let auditor = options
+            .audit
+            .as_ref()
+            .map(PlanAuditor::create)
+            .transpose()?;
         Ok(Self {
+            auditor,
             controller,
             guide,
             options,
@@ -129,9 +138,9 @@ impl Planner {
         })
     }
 
-    /// Whether ticks need the simulator's exact state.
+    /// Whether ticks need the simulator's exact state (the oracle, or the plan audit).
     pub fn needs_truth(&self) -> bool {
-        self.controller.needs_truth()
+        self.controller.needs_truth() || self.auditor.is_some()
     }
 
     /// The simulator's exact state for the coming tick (the oracle plans from it).
@@ -233,6 +242,24 @@ impl Planner {
     /// observation completes, the mission's leg, the controller's command, and the step the
     /// next transition starts from.
     pub fn decide(&mut self, tick: u64, fresh_state: Option<PayloadState>) -> Decision {
+        let decision = self.decide_unaudited(tick, fresh_state);
+        if let Some(auditor) = &mut self.auditor {
+            // The audit is a measurement: a failure to write it stops the audit, never the
+            // flight.
+            if let Err(e) = auditor.tick(
+                tick,
+                self.truth.as_ref(),
+                decision.horizon.as_ref(),
+                decision.velocity,
+            ) {
+                tracing::error!(tick, "plan audit stopped: {e}");
+                self.auditor = None;
+            }
+        }
+        decision
+    }
+
+    fn decide_unaudited(&mut self, tick: u64, fresh_state: Option<PayloadState>) -> Decision {
         let dt_s = self.options.control_period.as_secs_f64();
         self.track_displacement(fresh_state.as_ref(), dt_s);
         let Some(state) = fresh_state else {
