@@ -88,6 +88,9 @@ pub struct GapCell {
     pub model_vs_physics_rms_px: Vec<f64>,
     /// The length of the mean of those distances as vectors, px: the systematic part.
     pub model_vs_physics_bias_px: Vec<f64>,
+    /// The depth channel the pixels leave out: RMS of the model's predicted blob area off the
+    /// physics', per cent of the physics', per horizon step.
+    pub model_vs_physics_area_rms_pct: Vec<f64>,
     /// One step ahead, RMS pixel distance from the next observation: the model's prediction,
     /// and the physics' (the floor of a model of the mean dynamics).
     pub next_observation_model_rms_px: Option<f64>,
@@ -118,6 +121,8 @@ struct CellAccumulator {
     ticks: usize,
     /// Per horizon step: (sum of squared distance, sum of du, sum of dv, count).
     steps: Vec<(f64, f64, f64, usize)>,
+    /// Per horizon step: (sum of squared relative area error, count).
+    area_steps: Vec<(f64, usize)>,
     next_model: (f64, usize),
     next_physics: (f64, usize),
     /// Per trial: mean expected, physics, oracle, oracle at the larger budget.
@@ -138,12 +143,18 @@ impl CellAccumulator {
             let h = line.predicted.len().min(line.physics_observed.len());
             if self.steps.len() < h {
                 self.steps.resize(h, (0.0, 0.0, 0.0, 0));
+                self.area_steps.resize(h, (0.0, 0));
             }
             for k in 0..h {
                 if let Some(physics) = line.physics_observed[k] {
                     let (du, dv) = pixels(line.predicted[k], physics);
                     let s = &mut self.steps[k];
                     (s.0, s.1, s.2, s.3) = (s.0 + du * du + dv * dv, s.1 + du, s.2 + dv, s.3 + 1);
+                    if physics[2] > 0.0 {
+                        let relative = (line.predicted[k][2] - physics[2]) / physics[2];
+                        let a = &mut self.area_steps[k];
+                        (a.0, a.1) = (a.0 + relative * relative, a.1 + 1);
+                    }
                 }
             }
             if let Some(next) = record.states.get(&(line.tick + 1)).map(|s| s.to_array()) {
@@ -190,6 +201,11 @@ impl CellAccumulator {
                 .steps
                 .iter()
                 .map(|s| (s.1 / s.3.max(1) as f64).hypot(s.2 / s.3.max(1) as f64))
+                .collect(),
+            model_vs_physics_area_rms_pct: self
+                .area_steps
+                .iter()
+                .map(|a| 100.0 * (a.0 / a.1.max(1) as f64).sqrt())
                 .collect(),
             next_observation_model_rms_px: rms(self.next_model),
             next_observation_physics_rms_px: rms(self.next_physics),
@@ -292,8 +308,10 @@ pub fn markdown(run: &Path, cells: &[GapCell]) -> String {
         "\n**The model along its own plan**: RMS pixel distance of its predicted observation \
          from the physics' per horizon step (the length of the mean distance, the systematic \
          part, in brackets); then one step ahead against the observation that came, the \
-         model's and the physics' (the floor of a model of the mean dynamics).\n\n\
-         | method | column | {} | next obs.: model | next obs.: physics |\n|---|---|{}---|---|\n",
+         model's and the physics' (the floor of a model of the mean dynamics); last, the \
+         depth the pixels leave out: the RMS of the predicted blob area off the physics', per \
+         cent, one and {steps} steps ahead.\n\n\
+         | method | column | {} | next obs.: model | next obs.: physics | area, step 1 / {steps} |\n|---|---|{}---|---|---|\n",
         (1..=steps)
             .map(|k| format!("step {k}"))
             .collect::<Vec<_>>()
@@ -313,13 +331,20 @@ pub fn markdown(run: &Path, cells: &[GapCell]) -> String {
                 }
             })
             .collect();
+        let area = |k: usize| {
+            c.model_vs_physics_area_rms_pct
+                .get(k)
+                .map_or("–".into(), |a| format!("{a:.0} %"))
+        };
         text += &format!(
-            "| {} | {} | {} | {} | {} |\n",
+            "| {} | {} | {} | {} | {} | {} / {} |\n",
             c.method,
             c.column,
             per_step.join(" | "),
             px(c.next_observation_model_rms_px),
             px(c.next_observation_physics_rms_px),
+            area(0),
+            area(steps.saturating_sub(1)),
         );
     }
     text
@@ -367,8 +392,8 @@ mod tests {
     }
 
     /// Ticks 0..6 of a flight whose model is `du_frac` off the physics at every step from the
-    /// path's start (tick 2) and 100 px off before it; the observation that comes is 0.01 of
-    /// the height below the physics' prediction.
+    /// path's start (tick 2) and 100 px off before it, its blob a tenth larger throughout;
+    /// the observation that comes is 0.01 of the height below the physics' prediction.
     fn flight(du_frac: f64) -> (FlightRecord, Vec<PlanAuditLine>) {
         let physics = |t: u64, k: usize| [0.3 + 0.01 * t as f64 + 0.02 * k as f64, 0.4, 0.001];
         let lines: Vec<PlanAuditLine> = (0..6)
@@ -385,7 +410,7 @@ mod tests {
                     predicted: (0..3)
                         .map(|k| {
                             let p = physics(t, k);
-                            [p[0] + off, p[1], p[2]]
+                            [p[0] + off, p[1], p[2] * 1.1]
                         })
                         .collect(),
                     physics_observed: (0..3).map(|k| Some(physics(t, k))).collect(),
@@ -429,6 +454,11 @@ mod tests {
         let close = |s: Option<OverTrials>, v: f64| (s.unwrap().mean - v).abs() < 1e-12;
         assert!(close(cell.optimism, 1.0) && close(cell.regret, 0.5));
         assert!(close(cell.budget_headroom, 0.25));
+        // The model's blob is a tenth larger than the physics' at every step.
+        assert!(cell
+            .model_vs_physics_area_rms_pct
+            .iter()
+            .all(|a| (a - 10.0).abs() < 1e-9));
         assert_eq!(cell.regret.unwrap().ci95, 0.0, "the same in both trials");
 
         // One flight alone: the same offset every tick is all bias.

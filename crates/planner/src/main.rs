@@ -211,11 +211,7 @@ fn controller(args: &Args) -> anyhow::Result<Controller> {
             seed: args.seed,
         },
         ControllerKind::Oracle => Controller::Oracle {
-            scenario: Box::new(Scenario::for_episode(
-                args.oracle_scenario.as_deref(),
-                args.oracle_seed,
-                args.oracle_cable_length_m,
-            )?),
+            scenario: oracle_episode(args)?,
             cem: read_cem(args)?,
             seed: args.seed,
         },
@@ -224,6 +220,16 @@ fn controller(args: &Args) -> anyhow::Result<Controller> {
         ControllerKind::Mbrl => model_controller(args, Variant::Mbrl)?,
         ControllerKind::History => model_controller(args, Variant::History)?,
     })
+}
+
+/// The sim's episode the oracle (and the plan audit's oracles) copy: --oracle-scenario,
+/// --oracle-seed, --oracle-cable-length-m.
+fn oracle_episode(args: &Args) -> anyhow::Result<Box<Scenario>> {
+    Ok(Box::new(Scenario::for_episode(
+        args.oracle_scenario.as_deref(),
+        args.oracle_seed,
+        args.oracle_cable_length_m,
+    )?))
 }
 
 /// The plan audit `--audit-out` asks for.
@@ -240,11 +246,7 @@ fn audit(args: &Args) -> anyhow::Result<Option<AuditSettings>> {
         args.controller
     );
     Ok(Some(AuditSettings {
-        scenario: Box::new(Scenario::for_episode(
-            args.oracle_scenario.as_deref(),
-            args.oracle_seed,
-            args.oracle_cable_length_m,
-        )?),
+        scenario: oracle_episode(args)?,
         cem: read_cem(args)?,
         seed: args.seed,
         out: out.clone(),
