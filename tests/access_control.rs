@@ -72,6 +72,30 @@ async fn command_and_watch(
     fastest
 }
 
+/// A subscription to the sim's truth that has delivered: truth must be flowing before speeds
+/// are judged on it. Once a run saw none at all in either phase (0.000 m/s twice, where hover
+/// noise alone gives about 0.01), the subscription not yet through the hub while the other
+/// test's handshakes loaded the cores; and a subscription waited on for 15 s has got nothing
+/// while the sim published at 30 Hz (2 of 10 runs on a 2-core machine, the cause not yet
+/// found). So the subscription is declared again every 5 s, three times at most; each attempt
+/// that gets nothing is printed.
+async fn truth_flowing(observer: &Bus) -> skyhook_bus::TypedSubscriber<SimGroundTruth> {
+    for attempt in 1..=3 {
+        let mut truths = observer
+            .subscriber(SIM_TRUTH, Delivery::Fifo { capacity: 4096 })
+            .await
+            .unwrap();
+        match tokio::time::timeout(Duration::from_secs(5), truths.recv()).await {
+            Ok(Some(_)) => return truths,
+            Ok(None) => panic!("the truth subscription closed"),
+            Err(_) => eprintln!(
+                "attempt {attempt}: no truth within 5 s; declaring the subscription again"
+            ),
+        }
+    }
+    panic!("the sim's truth did not reach the observer in three 5 s attempts");
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn only_the_planner_commands_and_only_the_bridge_reports_telemetry() {
     let hub = Hub::start_with_config("deploy/zenoh/secure/hub.json5").await;
@@ -88,21 +112,11 @@ async fn only_the_planner_commands_and_only_the_bridge_reports_telemetry() {
         .unwrap();
     let observer = join(&hub, &drone, "node", "observer").await;
     wait_alive(&observer, &drone, "sim", Duration::from_secs(20)).await;
-    let mut truths = observer
-        .subscriber(SIM_TRUTH, Delivery::Fifo { capacity: 4096 })
-        .await
-        .unwrap();
+    let mut truths = truth_flowing(&observer).await;
     let mut telemetry = observer
         .subscriber(TELEMETRY, Delivery::Fifo { capacity: 4096 })
         .await
         .unwrap();
-    // Truth must be flowing before speeds are judged on it: once a run saw none at all in
-    // either phase (0.000 m/s twice, where hover noise alone gives about 0.01), the
-    // subscription not yet through the hub while the other test's handshakes loaded the cores.
-    tokio::time::timeout(Duration::from_secs(15), truths.recv())
-        .await
-        .expect("the sim's truth reaches the observer within 15 s")
-        .expect("the truth subscription stays open");
 
     // A node of the deployment (a valid certificate, CN=node) without the planner's right:
     // commands and fake telemetry.
