@@ -3,9 +3,10 @@
 //!
 //! For every tick of the tracking part (from the path's start) the audit holds the model's
 //! predicted path of its chosen sequence, the simulator's physics' path of the same sequence
-//! from the exact state, and four costs of the horizon: what the model expected of its plan,
-//! what the plan does on the physics, and what the oracle's own plans from the same state do
-//! at the same CEM budget and at four times it. From them:
+//! from the exact state, and the costs of the horizon: what the model expected of its plan,
+//! what the plan does on the physics (as the camera shows it, and at the ticks, the oracle's
+//! objective), and what the oracle's own plans from the same state do at the same CEM budget
+//! and at four times it. From them:
 //!
 //! - **model error along its own plan**, per horizon step: the RMS pixel distance of the
 //!   model's prediction from the physics', and its mean (a bias the planner can exploit
@@ -13,9 +14,11 @@
 //! - **one step, against what happened**: the model's and the physics' predictions of the
 //!   next observation against the observation (the physics' is the floor no model of the
 //!   mean dynamics passes: gusts, per-tick latency, tracking noise);
-//! - **optimism**: the plan's physics cost minus what the model expected;
-//! - **regret**: the plan's physics cost minus the oracle's at the same budget (what the
-//!   model, and the observation it plans from instead of the exact state, cost);
+//! - **optimism**: the plan's physics cost as the camera shows it minus what the model
+//!   expected (both of observations, a camera latency behind the ticks);
+//! - **regret**: the plan's physics cost at the ticks minus the oracle's at the same budget
+//!   (both the oracle's objective: what the model, and the observation it plans from instead
+//!   of the exact state, cost);
 //! - **budget headroom**: the oracle's cost at the budget minus at four times it.
 //!
 //! Costs are per tick (the CEM's weighted L1 summed over the horizon), each a mean over the
@@ -26,7 +29,8 @@ use std::path::{Path, PathBuf};
 
 use anyhow::Context;
 use serde::Serialize;
-use skyhook_planner::audit::{read_audit, PlanAuditLine};
+use skyhook_msgs::PayloadState;
+use skyhook_planner::audit::{horizon_cost, read_audit, PlanAuditLine};
 
 use crate::flight_record::FlightRecord;
 use crate::report::{IMAGE_HEIGHT_PX, IMAGE_WIDTH_PX};
@@ -96,12 +100,15 @@ pub struct GapCell {
     pub next_observation_model_rms_px: Option<f64>,
     pub next_observation_physics_rms_px: Option<f64>,
     pub expected_cost: Option<OverTrials>,
+    /// The plan on the physics as the camera shows it (the like of `expected_cost`).
+    pub physics_observed_cost: Option<OverTrials>,
+    /// The plan on the physics at the ticks (the like of the oracle's costs).
     pub physics_cost: Option<OverTrials>,
     pub oracle_cost: Option<OverTrials>,
     pub oracle_larger_budget_cost: Option<OverTrials>,
-    /// Physics cost − expected cost, per trial.
+    /// Physics cost as the camera shows it − expected cost, per trial.
     pub optimism: Option<OverTrials>,
-    /// Physics cost − the oracle's at the same budget, per trial.
+    /// Physics cost at the ticks − the oracle's at the same budget, per trial.
     pub regret: Option<OverTrials>,
     /// The oracle's cost at the budget − at four times it, per trial.
     pub budget_headroom: Option<OverTrials>,
@@ -125,8 +132,9 @@ struct CellAccumulator {
     area_steps: Vec<(f64, usize)>,
     next_model: (f64, usize),
     next_physics: (f64, usize),
-    /// Per trial: mean expected, physics, oracle, oracle at the larger budget.
-    per_trial: Vec<[f64; 4]>,
+    /// Per trial: mean expected, physics at the ticks, oracle, oracle at the larger budget,
+    /// physics as the camera shows it.
+    per_trial: Vec<[f64; 5]>,
 }
 
 impl CellAccumulator {
@@ -138,7 +146,7 @@ impl CellAccumulator {
         }
         self.trials += 1;
         self.ticks += tracked.len();
-        let mut sums = [0.0; 4];
+        let mut sums = [0.0; 5];
         for line in &tracked {
             let h = line.predicted.len().min(line.physics_observed.len());
             if self.steps.len() < h {
@@ -169,11 +177,23 @@ impl CellAccumulator {
                     self.next_physics.1 += 1;
                 }
             }
+            let observed_cost = horizon_cost(
+                &line.cost,
+                line.physics_observed
+                    .iter()
+                    .map(|s| s.map(PayloadState::from_array)),
+                &line
+                    .goals
+                    .iter()
+                    .map(|g| PayloadState::from_array(*g))
+                    .collect::<Vec<_>>(),
+            );
             for (sum, cost) in sums.iter_mut().zip([
                 line.expected_cost,
                 line.physics_cost,
                 line.oracle_cost,
                 line.oracle_larger_budget_cost,
+                observed_cost,
             ]) {
                 *sum += cost;
             }
@@ -210,10 +230,11 @@ impl CellAccumulator {
             next_observation_model_rms_px: rms(self.next_model),
             next_observation_physics_rms_px: rms(self.next_physics),
             expected_cost: OverTrials::of(&column_of(0)),
+            physics_observed_cost: OverTrials::of(&column_of(4)),
             physics_cost: OverTrials::of(&column_of(1)),
             oracle_cost: OverTrials::of(&column_of(2)),
             oracle_larger_budget_cost: OverTrials::of(&column_of(3)),
-            optimism: OverTrials::of(&difference(1, 0)),
+            optimism: OverTrials::of(&difference(4, 0)),
             regret: OverTrials::of(&difference(1, 2)),
             budget_headroom: OverTrials::of(&difference(2, 3)),
         }
@@ -276,21 +297,25 @@ pub fn markdown(run: &Path, cells: &[GapCell]) -> String {
          simulator's physics (noise off) from the exact state, beside the oracle's plans from \
          the same state at the same CEM budget and at 4 times it.\n\n\
          **Costs per tick** (the CEM's weighted L1 summed over the horizon; mean over trials \
-         ± 95 % interval): what the model expected of its plan, what the plan does on the \
-         physics, the oracle's plan at the budget and at 4×; optimism = physics − expected, \
-         regret = physics − oracle, headroom = oracle − oracle at 4×.\n\n\
-         | method | column | trials (ticks) | expected | physics | oracle | oracle 4× | \
-         optimism | regret | headroom |\n|---|---|---|---|---|---|---|---|---|---|\n",
+         ± 95 % interval): what the model expected of its plan (its predicted observations), \
+         what the plan does on the physics as the camera shows it and at the ticks (the \
+         oracle's objective), the oracle's plan at the budget and at 4× (at the ticks); \
+         optimism = physics as seen − expected, regret = physics at the ticks − oracle, \
+         headroom = oracle − oracle at 4×.\n\n\
+         | method | column | trials (ticks) | expected | physics as seen | physics at the ticks \
+         | oracle | oracle 4× | optimism | regret | headroom |\n\
+         |---|---|---|---|---|---|---|---|---|---|---|\n",
         run.display()
     );
     for c in cells {
         text += &format!(
-            "| {} | {} | {} ({}) | {} | {} | {} | {} | {} | {} | {} |\n",
+            "| {} | {} | {} ({}) | {} | {} | {} | {} | {} | {} | {} | {} |\n",
             c.method,
             c.column,
             c.trials,
             c.ticks,
             OverTrials::text(c.expected_cost),
+            OverTrials::text(c.physics_observed_cost),
             OverTrials::text(c.physics_cost),
             OverTrials::text(c.oracle_cost),
             OverTrials::text(c.oracle_larger_budget_cost),
@@ -393,7 +418,8 @@ mod tests {
 
     /// Ticks 0..6 of a flight whose model is `du_frac` off the physics at every step from the
     /// path's start (tick 2) and 100 px off before it, its blob a tenth larger throughout;
-    /// the observation that comes is 0.01 of the height below the physics' prediction.
+    /// the observation that comes is 0.01 of the height below the physics' prediction, and
+    /// the goals are the physics' path.
     fn flight(du_frac: f64) -> (FlightRecord, Vec<PlanAuditLine>) {
         let physics = |t: u64, k: usize| [0.3 + 0.01 * t as f64 + 0.02 * k as f64, 0.4, 0.001];
         let lines: Vec<PlanAuditLine> = (0..6)
@@ -406,7 +432,7 @@ mod tests {
                 PlanAuditLine {
                     tick: t,
                     state: physics(t, 0),
-                    goals: vec![[0.5, 0.5, 0.001]; 3],
+                    goals: (0..3).map(|k| physics(t, k)).collect(),
                     predicted: (0..3)
                         .map(|k| {
                             let p = physics(t, k);
@@ -414,6 +440,7 @@ mod tests {
                         })
                         .collect(),
                     physics_observed: (0..3).map(|k| Some(physics(t, k))).collect(),
+                    cost: skyhook_planner::mpc::TrackingCost::WeightedL1,
                     expected_cost: 1.0,
                     physics_cost: 2.0,
                     oracle_cost: 1.5,
@@ -452,7 +479,10 @@ mod tests {
         assert!((cell.next_observation_physics_rms_px.unwrap() - 4.8).abs() < 1e-9);
         assert!((cell.next_observation_model_rms_px.unwrap() - 8.0).abs() < 1e-9);
         let close = |s: Option<OverTrials>, v: f64| (s.unwrap().mean - v).abs() < 1e-12;
-        assert!(close(cell.optimism, 1.0) && close(cell.regret, 0.5));
+        // The goals are the physics' path as seen: it costs nothing, a tick below the 1.0
+        // the model expected; at the ticks the plan costs 2.0, 0.5 above the oracle's.
+        assert!(close(cell.physics_observed_cost, 0.0) && close(cell.optimism, -1.0));
+        assert!(close(cell.regret, 0.5));
         assert!(close(cell.budget_headroom, 0.25));
         // The model's blob is a tenth larger than the physics' at every step.
         assert!(cell

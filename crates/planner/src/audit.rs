@@ -61,15 +61,42 @@ pub struct PlanAuditLine {
     /// What the physics makes of the same sequence from the truth, as the camera would show
     /// it at each step (`None`: out of view).
     pub physics_observed: Vec<Option<[f64; 3]>>,
+    /// The cost every cost of the line is in (the CEM's; a line without it was scored with
+    /// the CEM's default).
+    #[serde(default = "default_cost")]
+    pub cost: TrackingCost,
     /// The controller's predicted path scored against the goals.
     pub expected_cost: f64,
     /// The controller's sequence flown on the physics from the truth, scored as the oracle
-    /// scores its candidates.
+    /// scores its candidates: the states at the ticks. (`physics_observed` scored the same
+    /// way, [`horizon_cost`], is the like of `expected_cost`: the camera's view, a latency
+    /// behind the ticks.)
     pub physics_cost: f64,
     /// The oracle's plan from the same truth, at the controller's budget, on the physics.
     pub oracle_cost: f64,
     /// The same at [`LARGER_BUDGET_FACTOR`] times the samples and elites.
     pub oracle_larger_budget_cost: f64,
+}
+
+fn default_cost() -> TrackingCost {
+    CemConfig::default().cost
+}
+
+/// A horizon's states scored against its goals with `cost`, a state out of view (`None`) at
+/// the cost's out-of-view price.
+pub fn horizon_cost(
+    cost: &TrackingCost,
+    states: impl IntoIterator<Item = Option<PayloadState>>,
+    goals: &[PayloadState],
+) -> f64 {
+    states
+        .into_iter()
+        .zip(goals)
+        .map(|(s, g)| match s {
+            Some(s) => cost.of(&s, g),
+            None => cost.out_of_view(),
+        })
+        .sum()
 }
 
 /// Why the audit could not start or write.
@@ -159,21 +186,9 @@ impl PlanAuditor {
     fn audit(&mut self, tick: u64, truth: &SimGroundTruth, h: &Horizon) -> PlanAuditLine {
         let cost = self.cost;
         let score = |states: &[Option<PayloadState>], goals: &[PayloadState]| -> f64 {
-            states
-                .iter()
-                .zip(goals)
-                .map(|(s, g)| match s {
-                    Some(s) => cost.of(s, g),
-                    None => cost.out_of_view(),
-                })
-                .sum()
+            horizon_cost(&cost, states.iter().copied(), goals)
         };
-        let expected_cost = h
-            .predicted
-            .iter()
-            .zip(&h.goals)
-            .map(|(s, g)| cost.of(s, g))
-            .sum();
+        let expected_cost = horizon_cost(&cost, h.predicted.iter().copied().map(Some), &h.goals);
         let physics_cost = score(&self.same_budget.rollout(truth, &h.sequence), &h.goals);
         let physics_observed = self
             .same_budget
@@ -201,6 +216,7 @@ impl PlanAuditor {
             goals: h.goals.iter().map(|g| g.to_array()).collect(),
             predicted: h.predicted.iter().map(|p| p.to_array()).collect(),
             physics_observed,
+            cost,
             expected_cost,
             physics_cost,
             oracle_cost: oracle,
