@@ -36,6 +36,9 @@ const REACTION: Duration = Duration::from_millis(1400);
 /// every axis, for the blackout and one reaction after it: √3 × 1.47 m/s × 3.4 s.
 const BLACKOUT_DRIFT_BOUND_M: f64 = 1.732_050_8 * 0.8 * 1.84 * 3.4;
 
+/// Blackout flights flown at most, for one that is still flying when the blackout begins.
+const BLACKOUT_FLIGHTS: usize = 3;
+
 /// The realistic lab's Wi-Fi: 30 ± 20 ms one way.
 fn wifi(loss: f64) -> Impairment {
     Impairment {
@@ -66,6 +69,8 @@ struct Flown {
     rc_sent: Vec<SentRc>,
     counts: (Counts, Counts),
     relay_started_ns: u64,
+    /// When the test killed the planner (wall clock, ns): its failsafe acts no later.
+    planner_killed_ns: u64,
     bridge_log: String,
 }
 
@@ -121,15 +126,16 @@ impl Flown {
     }
 
     /// Stretches of the flight in which vision found no payload (what the planner's failsafe
-    /// goes by) that lasted past the failsafe's 3 s plus a tick without a `Land` commanded
-    /// within them: (start, seconds).
+    /// goes by) that lasted past the failsafe's 3 s plus a tick, while the planner lived,
+    /// without a `Land` commanded within them: (start, seconds). What vision sees after the
+    /// test has killed the planner no failsafe can answer, so a stretch counts up to then.
     fn lost_without_failsafe(&self) -> Vec<(f64, f64)> {
         let limit_ns = 3_250_000_000;
         let mut stretches: Vec<(u64, u64)> = Vec::new();
         for (at, valid) in self
             .observations
             .iter()
-            .filter(|(at, _)| *at >= self.started_ns)
+            .filter(|(at, _)| (self.started_ns..self.planner_killed_ns).contains(at))
         {
             if *valid {
                 continue;
@@ -301,6 +307,7 @@ async fn fly(up: Impairment, down: Impairment) -> Flown {
 
     // The planner dies without a word (no hover on the way out): its last command stops
     // flying by its time-to-live.
+    let planner_killed_ns = bus.clock().stamp().wall_time_ns;
     nix::sys::signal::kill(
         nix::unistd::Pid::from_raw(planner.pid() as i32),
         nix::sys::signal::Signal::SIGKILL,
@@ -350,6 +357,7 @@ async fn fly(up: Impairment, down: Impairment) -> Flown {
         rc_sent,
         counts: relay.counts(),
         relay_started_ns: relay.started_unix_ns,
+        planner_killed_ns,
         bridge_log,
     };
     drop(relay);
@@ -391,8 +399,10 @@ static SERIAL: tokio::sync::Mutex<()> = tokio::sync::Mutex::const_new(());
 /// The bridge's rules through a bad link (run in CI): with 20 % of the datagrams lost each way
 /// and through a 2 s blackout, no moving `rc` leaves the bridge without a live command; the
 /// blackout is noticed, hover goes out while the link is lost and first when it is back; the
-/// drone's drift in the blackout stays within what its last `rc` can do; vision never goes
-/// without the payload past the failsafe's 3 s without the planner landing the drone.
+/// drone's drift in the blackout stays within what its last `rc` can do (measured on a flight
+/// whose drone is still up when the blackout begins: one the failsafe landed earlier is
+/// flown again, at most three in all); while the planner runs, vision never goes without the
+/// payload past the failsafe's 3 s without the planner landing the drone.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn through_a_lossy_wifi_hop_and_a_blackout_no_stale_command_flies_and_the_drift_is_bounded() {
     let _serial = SERIAL.lock().await;
@@ -402,17 +412,39 @@ async fn through_a_lossy_wifi_hop_and_a_blackout_no_stale_command_flies_and_the_
         blackout: Some((BLACKOUT_AT, BLACKOUT)),
         ..wifi(0.0)
     };
-    let dark = fly(blackout, blackout).await;
-    report("30 ± 20 ms, 2 s blackout", &dark);
+    // The drift is measured on a drone that flies into the blackout. One the failsafe has
+    // landed before it (the payload lost for 3 s: the wall-clock latent controller on two
+    // shared cores loses it in some flights, and landing is then the right answer, which the
+    // checks below hold it to) measures nothing, and its flight is flown again, at most
+    // BLACKOUT_FLIGHTS times in all. The bridge's rules are checked on every flight flown.
+    let mut landed_early = Vec::new();
+    let dark = loop {
+        let dark = fly(blackout, blackout).await;
+        report("30 ± 20 ms, 2 s blackout", &dark);
+        let at_blackout = dark.drone_at(dark.relay_started_ns + BLACKOUT_AT.as_nanos() as u64);
+        if at_blackout[2] > 0.2 {
+            break dark;
+        }
+        println!(
+            "the drone was down when the blackout began ({at_blackout:?}): its drift measures nothing; flying again"
+        );
+        landed_early.push(dark);
+        assert!(
+            landed_early.len() < BLACKOUT_FLIGHTS,
+            "in {BLACKOUT_FLIGHTS} flights the drone was never flying when the blackout began"
+        );
+    };
     let drift_m = dark.blackout_drift_m();
-    let at_blackout = dark.drone_at(dark.relay_started_ns + BLACKOUT_AT.as_nanos() as u64);
-    assert!(
-        at_blackout[2] > 0.2,
-        "the drone was not flying when the blackout began ({at_blackout:?}): its drift measures nothing"
-    );
     println!("blackout: the drone moved {drift_m:.2} m from its start to 1.4 s after its end");
 
-    for (name, f) in [("20 %", &very_lossy), ("blackout", &dark)] {
+    let flown = [("20 %", &very_lossy), ("blackout", &dark)]
+        .into_iter()
+        .chain(
+            landed_early
+                .iter()
+                .map(|f| ("blackout, landed before it", f)),
+        );
+    for (name, f) in flown {
         assert_eq!(
             f.stale_rc(),
             0,
