@@ -90,6 +90,63 @@ pub struct DatasetBuildArgs {
     pub control_period_s: f64,
 }
 
+#[derive(clap::Args, Debug)]
+pub struct DatasetFromFlightsArgs {
+    /// Flight records (`results/<run>/flights/*.json`, `on-policy/flights/*.json`).
+    #[arg(required = true)]
+    pub flights: Vec<PathBuf>,
+    /// Dataset directory to write into (one `<flight>.npz` per flight).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// The flights' control period (flight records do not keep it; the paper's 4 Hz).
+    #[arg(long, default_value_t = 0.25)]
+    pub control_period_s: f64,
+}
+
+/// Turns flight records into dataset files, one per flight. A record without commands
+/// (written before records kept them) is refused by name; a flight without a single
+/// transition is skipped with a line saying so.
+pub fn dataset_from_flights(args: &DatasetFromFlightsArgs) -> anyhow::Result<()> {
+    anyhow::ensure!(
+        args.control_period_s.is_finite() && args.control_period_s > 0.0,
+        "--control-period-s must be a positive number of seconds"
+    );
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("creating {}", args.out.display()))?;
+    let mut written = 0;
+    for path in &args.flights {
+        let record = skyhook_experiments::flight_record::FlightRecord::read(path)?;
+        anyhow::ensure!(
+            !record.actions.is_empty() || record.states.is_empty(),
+            "{}: the record keeps no commands (written before flight records kept them): fly it again",
+            path.display()
+        );
+        let recording = record.recording(
+            args.control_period_s,
+            format!("skyhook dataset from-flights {}", path.display()),
+        );
+        if recording.steps.is_empty() {
+            println!("{}: no transitions; skipped", path.display());
+            continue;
+        }
+        let stem = path.file_stem().context("a flight record's file name")?;
+        let out = args.out.join(stem).with_extension("npz");
+        recording
+            .save(&out)
+            .with_context(|| format!("writing {}", out.display()))?;
+        println!(
+            "{}: {} transitions of {} into {}",
+            path.display(),
+            recording.steps.len(),
+            recording.task.name,
+            out.display()
+        );
+        written += 1;
+    }
+    println!("{written} dataset files in {}", args.out.display());
+    Ok(())
+}
+
 /// Turns recordings into dataset files, one per recording.
 pub fn dataset_build(args: &DatasetBuildArgs) -> anyhow::Result<()> {
     let task = match (&args.cable, &args.task) {

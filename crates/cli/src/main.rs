@@ -240,6 +240,10 @@ enum DatasetCommand {
     /// files: the planner's transitions when recorded, otherwise rebuilt at the control rate
     /// from observations and commands.
     Build(flight_log::DatasetBuildArgs),
+    /// An experiment's flight records (`results/<run>/flights/*.json`) to dataset files, one
+    /// per flight, of its cable's task: a controller's own flights as training data (what an
+    /// on-policy round trains on, `skyhook experiment table1 --on-policy-trials`).
+    FromFlights(flight_log::DatasetFromFlightsArgs),
 }
 
 #[derive(Subcommand, Debug)]
@@ -546,6 +550,9 @@ async fn main() -> anyhow::Result<()> {
         Command::Dataset {
             command: DatasetCommand::Build(args),
         } => flight_log::dataset_build(&args),
+        Command::Dataset {
+            command: DatasetCommand::FromFlights(args),
+        } => flight_log::dataset_from_flights(&args),
         Command::Experiment { command } => {
             // An experiment runs for minutes to hours, much of it in blocking training or
             // waiting on many flights' nodes, and a collection flight inside it takes the

@@ -6,6 +6,7 @@
 use std::collections::BTreeMap;
 
 use serde::{Deserialize, Serialize};
+use skyhook_model::{Recording, TaskLabel};
 use skyhook_msgs::PayloadState;
 
 use crate::trial::{Course, FlightSpec, Method};
@@ -70,6 +71,11 @@ pub struct FlightRecord {
     pub seed: u64,
     /// The payload state the planner saw at each tick.
     pub states: BTreeMap<u64, PayloadState>,
+    /// The velocity the planner commanded at each tick of a transition, `[x, y, z]` m/s: with
+    /// `states`, the flight's transitions, which [`FlightRecord::recording`] turns into
+    /// training data (empty in records written before they were kept).
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub actions: BTreeMap<u64, [f64; 3]>,
     pub truth: BTreeMap<u64, TruthSample>,
     /// (tick of the newest transition behind it, mean, variance) of each posterior published.
     pub posteriors: Vec<(u64, Vec<f64>, Vec<f64>)>,
@@ -109,6 +115,7 @@ impl FlightRecord {
             cable_length_m: spec.cable_length_m,
             seed: spec.seed,
             states: BTreeMap::new(),
+            actions: BTreeMap::new(),
             truth: BTreeMap::new(),
             posteriors: Vec::new(),
             started_at: None,
@@ -146,6 +153,34 @@ impl FlightRecord {
     pub fn take_transition(&mut self, t: &skyhook_msgs::Transition) {
         self.states.insert(t.tick, t.state);
         self.states.insert(t.tick + 1, t.next_state);
+        self.actions.insert(t.tick, t.action.to_array());
+    }
+
+    /// Reads a record `flights/*.json` holds.
+    pub fn read(path: &std::path::Path) -> anyhow::Result<Self> {
+        use anyhow::Context;
+        let text =
+            std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+        serde_json::from_str(&text)
+            .with_context(|| format!("{} is not a flight record", path.display()))
+    }
+
+    /// The flight's transitions as a dataset recording of its cable's task: (s_t, a_t,
+    /// s_{t+1}) for every tick with a command and both states, in tick order, a gap (the
+    /// payload out of view) starting a new segment. Training data from a controller's own
+    /// flights (the on-policy rounds of [`crate::on_policy`]).
+    pub fn recording(&self, control_period_s: f64, source: impl Into<String>) -> Recording {
+        let mut recording = Recording::new(
+            TaskLabel::for_cable(self.cable_length_m),
+            control_period_s,
+            source,
+        );
+        for (&tick, action) in &self.actions {
+            if let (Some(s), Some(next)) = (self.states.get(&tick), self.states.get(&(tick + 1))) {
+                recording.push_transition(tick, s.to_array(), *action, next.to_array());
+            }
+        }
+        recording
     }
 
     /// Keeps the sim's view of a tick (its first frame). Returns false when the flight is
@@ -171,5 +206,77 @@ impl FlightRecord {
     pub fn take_posterior(&mut self, p: &skyhook_msgs::LatentPosterior) {
         self.posteriors
             .push((p.tick, p.mean.clone(), p.variance.clone()));
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use skyhook_msgs::{Header, Transition, Velocity3};
+
+    fn spec() -> FlightSpec {
+        FlightSpec {
+            method: Method::Latent,
+            course: Course::Path(skyhook_planner::reference::PathShape::Circle),
+            cable_length_m: 0.3,
+            seed: 500,
+            model: None,
+            cem: None,
+            lead_in_ticks: 60,
+            scenario: None,
+            pid: None,
+            sabotage: None,
+            adapter_args: Vec::new(),
+            audit: false,
+            log: "flight.log".into(),
+        }
+    }
+
+    fn state(tick: u64) -> PayloadState {
+        PayloadState {
+            u_frac: 0.5 + 0.01 * tick as f64,
+            v_frac: 0.4,
+            area_frac: 0.001,
+        }
+    }
+
+    fn transition(tick: u64) -> Transition {
+        Transition {
+            header: Header::default(),
+            tick,
+            state: state(tick),
+            action: Velocity3 {
+                x_mps: 0.1 * tick as f64,
+                y_mps: -0.2,
+                z_mps: 0.0,
+            },
+            next_state: state(tick + 1),
+            history: Vec::new(),
+        }
+    }
+
+    #[test]
+    fn a_flight_becomes_its_cables_transitions_with_a_new_segment_after_a_gap() {
+        let mut record = FlightRecord::new(&spec());
+        // Ticks 3-5, the payload out of view at 6, then 8-9.
+        for tick in [3, 4, 5, 8, 9] {
+            record.take_transition(&transition(tick));
+        }
+        let r = record.recording(0.25, "test");
+        assert_eq!(r.task.name, "cable-0.30m");
+        assert_eq!(r.task.cable_length_m, Some(0.3));
+        let ticks: Vec<u64> = r.steps.iter().map(|s| s.tick).collect();
+        assert_eq!(ticks, [3, 4, 5, 8, 9]);
+        let segments: Vec<u64> = r.steps.iter().map(|s| s.segment).collect();
+        assert_eq!(segments, [0, 0, 0, 1, 1]);
+        for step in &r.steps {
+            // Each step pairs the command of its own tick with the states around it.
+            assert_eq!(step.action, [0.1 * step.tick as f64, -0.2, 0.0]);
+            assert_eq!(step.state, state(step.tick).to_array());
+            assert_eq!(step.next_state, state(step.tick + 1).to_array());
+        }
+        // A record without commands (written before they were kept) gives nothing.
+        record.actions.clear();
+        assert!(record.recording(0.25, "test").steps.is_empty());
     }
 }

@@ -18,6 +18,7 @@ pub mod flight_export;
 pub mod flight_record;
 pub mod gap;
 pub mod mission;
+pub mod on_policy;
 pub mod paired;
 pub mod report;
 pub mod task;
@@ -197,6 +198,13 @@ pub struct RunArgs {
     /// for `skyhook experiment gap`. The flights fly as without it.
     #[arg(long)]
     pub audit: bool,
+    /// One on-policy round before the test flights (PETS' loop; an ablation, the paper trains
+    /// once on its pilot's flights): every learned method flies the circle, square and
+    /// figure-8 with each training cable on this many seeds of its own (from 1000 × seed +
+    /// 500, never a test trial's), and its model is trained again on the table's data plus
+    /// its own flights. The round-0 models stay in models/round0/, the flights in on-policy/.
+    #[arg(long, value_name = "TRIALS", value_parser = clap::value_parser!(u64).range(1..))]
+    pub on_policy_trials: Option<u64>,
 }
 
 impl RunArgs {
@@ -213,6 +221,9 @@ impl RunArgs {
         }
         if self.training_data == TrainingData::Exact {
             name += "-exact";
+        }
+        if self.on_policy_trials.is_some() {
+            name += "-on-policy";
         }
         if self.quick {
             name += "-quick";
@@ -438,7 +449,7 @@ fn plan(which: TableKind, args: &RunArgs) -> Plan {
     }
 }
 
-fn write_json(path: &Path, value: &impl serde::Serialize) -> anyhow::Result<()> {
+pub(crate) fn write_json(path: &Path, value: &impl serde::Serialize) -> anyhow::Result<()> {
     let text = serde_json::to_string_pretty(value)?;
     // Whole or not at all: a reader never sees half a file.
     let partial = path.with_extension("json.partial");
@@ -1348,7 +1359,13 @@ async fn prepare_models(
     // 2. Models.
     let t = Instant::now();
     let models_dir = out.join("models");
-    std::fs::create_dir_all(&models_dir)?;
+    // With an on-policy round the first models are its start, and the round's own are flown.
+    let round0_dir = if args.on_policy_trials.is_some() {
+        models_dir.join("round0")
+    } else {
+        models_dir.clone()
+    };
+    std::fs::create_dir_all(&round0_dir)?;
     let mut owners: Vec<Method> = plan.methods.iter().map(|m| m.model_owner()).collect();
     owners.sort();
     owners.dedup();
@@ -1375,7 +1392,7 @@ async fn prepare_models(
                             }
                             o
                         },
-                        out: models_dir.join(format!("{}.skm", m.name())),
+                        out: round0_dir.join(format!("{}.skm", m.name())),
                     },
                 )
             })
@@ -1394,7 +1411,35 @@ async fn prepare_models(
         );
         tokio::task::block_in_place(|| training::train_all(&dataset, &to_train, args.jobs))?;
     }
-    let trained: BTreeMap<Method, PathBuf> = jobs.into_iter().map(|(m, j)| (m, j.out)).collect();
+    let trained: BTreeMap<Method, PathBuf> = match args.on_policy_trials {
+        None => jobs.into_iter().map(|(m, j)| (m, j.out)).collect(),
+        Some(trials) => {
+            let round = on_policy::Round {
+                models: &jobs,
+                data_dir: &out.join("data"),
+                cables_m: plan
+                    .data
+                    .flights
+                    .iter()
+                    .fold(Vec::new(), |mut cables, (c, _)| {
+                        if !cables.contains(c) {
+                            cables.push(*c);
+                        }
+                        cables
+                    }),
+                trials: trials as usize,
+                data_seed: args.seed,
+                lab,
+                cem: args.cem.clone(),
+                adapter_args: args.adapter_args.clone(),
+                lead_in_ticks: LEAD_IN_TICKS,
+                out,
+                jobs: args.jobs,
+                reuse_models: args.reuse_models,
+            };
+            round.run().await?
+        }
+    };
     let model_of: BTreeMap<Method, PathBuf> = plan
         .methods
         .iter()
@@ -1405,7 +1450,10 @@ async fn prepare_models(
     Ok(model_of)
 }
 
-async fn fly_all(specs: &[FlightSpec], jobs: usize) -> anyhow::Result<Vec<FlightRecord>> {
+pub(crate) async fn fly_all(
+    specs: &[FlightSpec],
+    jobs: usize,
+) -> anyhow::Result<Vec<FlightRecord>> {
     let bar = ProgressBar::new(specs.len() as u64);
     bar.set_style(
         ProgressStyle::with_template("{elapsed_precise} [{bar:30}] flight {pos}/{len} {msg}")

@@ -856,6 +856,7 @@ mod tests {
             cable_length_m: 0.18,
             seed: 0,
             states: BTreeMap::new(),
+            actions: BTreeMap::new(),
             truth: BTreeMap::new(),
             posteriors: Vec::new(),
             started_at: None,

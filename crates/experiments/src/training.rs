@@ -413,13 +413,24 @@ pub struct ModelJob {
     pub out: PathBuf,
 }
 
-/// Trains every job, `parallel` at a time, each on a one-thread pool; returns the checkpoints'
-/// paths in the jobs' order.
+/// Trains every job on `dataset`, `parallel` at a time, each on a one-thread pool; returns
+/// the checkpoints' paths in the jobs' order.
 pub fn train_all(
     dataset: &Dataset,
     jobs: &[ModelJob],
     parallel: usize,
 ) -> anyhow::Result<Vec<PathBuf>> {
+    let pairs: Vec<(&Dataset, &ModelJob)> = jobs.iter().map(|j| (dataset, j)).collect();
+    train_jobs(&pairs, parallel)
+}
+
+/// Trains every job on its own dataset, as [`train_all`] does.
+pub fn train_each(jobs: &[(Dataset, ModelJob)], parallel: usize) -> anyhow::Result<Vec<PathBuf>> {
+    let pairs: Vec<(&Dataset, &ModelJob)> = jobs.iter().map(|(d, j)| (d, j)).collect();
+    train_jobs(&pairs, parallel)
+}
+
+fn train_jobs(jobs: &[(&Dataset, &ModelJob)], parallel: usize) -> anyhow::Result<Vec<PathBuf>> {
     let bars = MultiProgress::new();
     let style = ProgressStyle::with_template("{prefix:>8} [{bar:25}] epoch {pos}/{len} {msg}")
         .expect("valid template")
@@ -436,7 +447,9 @@ pub fn train_all(
                     };
                     loop {
                         let i = next.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
-                        let Some(job) = jobs.get(i) else { break };
+                        let Some(&(dataset, job)) = jobs.get(i) else {
+                            break;
+                        };
                         let bar = bars.add(ProgressBar::new(job.options.max_epochs as u64));
                         bar.set_style(style.clone());
                         bar.set_prefix(job.config.variant.to_string());
@@ -482,7 +495,7 @@ pub fn train_all(
     for r in results {
         r?;
     }
-    Ok(jobs.iter().map(|j| j.out.clone()).collect())
+    Ok(jobs.iter().map(|(_, j)| j.out.clone()).collect())
 }
 
 /// Whether the checkpoint an earlier run left at the job's path was trained as the job would
