@@ -222,6 +222,10 @@ struct TrainArgs {
     /// default, as in the paper): the network is trained on a band of z around each task.
     #[arg(long, value_name = "SIGMA")]
     posterior_std_floor: Option<f64>,
+    /// Control steps each training example is rolled out, the model's own predictions fed
+    /// back into its state and history (1 = the paper's one-step loss; an ablation).
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u64).range(1..=50))]
+    rollout_steps: u64,
     #[arg(long, default_value_t = 300)]
     max_epochs: usize,
     /// Stop after this many epochs without a 0.005-nat holdout improvement.
@@ -430,6 +434,7 @@ async fn main() -> anyhow::Result<()> {
                 latent_learning_rate: a.learning_rate,
                 kl_weight: a.kl_weight,
                 min_posterior_std: a.posterior_std_floor,
+                rollout_steps: a.rollout_steps as usize,
                 max_epochs: a.max_epochs,
                 patience: a.patience,
                 seed: a.seed,

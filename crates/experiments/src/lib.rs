@@ -205,6 +205,10 @@ pub struct RunArgs {
     /// its own flights. The round-0 models stay in models/round0/, the flights in on-policy/.
     #[arg(long, value_name = "TRIALS", value_parser = clap::value_parser!(u64).range(1..))]
     pub on_policy_trials: Option<u64>,
+    /// Train every learned model on rollouts of this many control steps, its own predictions
+    /// fed back (`skyhook train --rollout-steps`; an ablation, the paper's loss is one step).
+    #[arg(long, value_name = "STEPS", value_parser = clap::value_parser!(u64).range(2..=50))]
+    pub rollout_loss_steps: Option<u64>,
 }
 
 impl RunArgs {
@@ -224,6 +228,9 @@ impl RunArgs {
         }
         if self.on_policy_trials.is_some() {
             name += "-on-policy";
+        }
+        if let Some(k) = self.rollout_loss_steps {
+            name += &format!("-rollout{k}");
         }
         if self.quick {
             name += "-quick";
@@ -1386,6 +1393,9 @@ async fn prepare_models(
                         },
                         options: {
                             let mut o = training::train_config(plan.small_models, args.seed);
+                            if let Some(k) = args.rollout_loss_steps {
+                                o.rollout_steps = k as usize;
+                            }
                             if v == skyhook_model::Variant::Latent {
                                 o.kl_weight = args.latent_kl_weight.unwrap_or(o.kl_weight);
                                 o.min_posterior_std = args.latent_posterior_std_floor;

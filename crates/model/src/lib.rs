@@ -7,7 +7,8 @@
 //! - [`frozen`]: the trained ensemble on plain f32 matrices, for prediction and inference
 //!   (its dense layers in `skyhook-dense`, on AVX2 + FMA where the CPU has them);
 //! - [`rollout`]: particles carried through the ensemble step by step, as the planner scores;
-//! - [`train`]: maximum likelihood and the meta-training ELBO;
+//! - [`train`]: maximum likelihood and the meta-training ELBO; [`multi_step`]: the same
+//!   rolled out several steps on the model's own predictions (an ablation);
 //! - [`inference`]: test-time inference of q(z) with θ frozen, by steps or until a deadline;
 //! - [`checkpoint`]: saved models with their variant, normalisation and training summary;
 //! - [`dataset`], [`npz`]: per-task recordings of (s, a, s') as `.npz` files;
@@ -24,6 +25,7 @@ pub mod features;
 pub mod frozen;
 pub mod inference;
 pub mod model;
+pub mod multi_step;
 pub mod net;
 pub mod normalize;
 pub mod npz;

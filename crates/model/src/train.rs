@@ -17,6 +17,7 @@ use rand_distr::StandardNormal;
 use crate::dataset::{Dataset, STATE_DIM};
 use crate::features::{design, Design};
 use crate::model::{DynamicsModel, Posterior, TaskSummary, TrainingSummary};
+use crate::multi_step::{continues, Chains};
 use crate::net::{gaussian_nll, EnsembleNet};
 use crate::normalize::Standardizer;
 use crate::spec::{ModelConfig, Variant};
@@ -71,6 +72,20 @@ impl TaskPosteriors {
                 Tensor::from_data(TensorData::new(values, shape), &device).require_grad()
             }),
         }
+    }
+
+    /// A reparameterised draw of z for each of `task`'s rows from its task's posterior,
+    /// `[rows, dim]`.
+    pub(crate) fn sample(
+        &self,
+        task: Tensor<1, Int>,
+        rng: &mut impl Rng,
+        device: &Device,
+    ) -> Tensor<2> {
+        let mu = self.mu.val().select(0, task.clone());
+        let [n, dz] = mu.dims();
+        let sigma = self.log_sigma.val().select(0, task).exp();
+        mu + sigma * standard_normal(n * dz, [n, dz], rng, device)
     }
 
     /// Σ_k KL(q_k || N(0, I)).
@@ -258,6 +273,11 @@ pub fn train(
             "the posteriors' smallest standard deviation must be positive and finite, not {floor}"
         )));
     }
+    if options.rollout_steps == 0 {
+        return Err(ModelError::Config(
+            "the training rollout needs at least one step (1 = the paper's one-step loss)".into(),
+        ));
+    }
     if dataset.tasks.is_empty() {
         return Err(ModelError::Data("the dataset has no tasks".into()));
     }
@@ -281,6 +301,31 @@ pub fn train(
     let hold_t = (hold_design.rows() > 0)
         .then(|| to_tensors(&hold_design, &input_norm, &target_norm, &device));
 
+    let chains = if options.rollout_steps > 1 {
+        let mut is_train = vec![false; design.rows()];
+        for &r in &train_rows {
+            is_train[r] = true;
+        }
+        let chains = Chains::new(
+            &design,
+            &continues(dataset),
+            &is_train,
+            options.rollout_steps,
+            layout.history_steps,
+            &input_norm,
+            &target_norm,
+            &device,
+        );
+        if chains.starts.is_empty() {
+            return Err(ModelError::Data(format!(
+                "no {} consecutive training steps of one flight to roll the model out on",
+                options.rollout_steps
+            )));
+        }
+        Some(chains)
+    } else {
+        None
+    };
     let mut net = EnsembleNet::new(config, layout.input_dim(), STATE_DIM, &mut rng, &device);
     let latent = config.variant == Variant::Latent;
     let mut posteriors =
@@ -300,19 +345,30 @@ pub fn train(
         let epoch_start = Instant::now();
         let mut loss_sum = 0.0;
         for _ in 0..steps {
-            // Each member its own bootstrap draw.
-            let idx: Vec<usize> = (0..m * b).map(|_| rng.random_range(0..n_train)).collect();
-            let (x, y) = batch_input(
-                &train_t,
-                index_tensor(&idx, &device),
-                m,
-                b,
-                posteriors.as_ref().map(|q| (q, true)),
-                &mut rng,
-                &device,
-            );
-            let (mean, logvar) = net.forward(x);
-            let mut loss = gaussian_nll(mean, logvar, y).mean();
+            // Each member its own bootstrap draw: of rows, or of rollouts' starts.
+            let mut loss = match &chains {
+                None => {
+                    let idx: Vec<usize> =
+                        (0..m * b).map(|_| rng.random_range(0..n_train)).collect();
+                    let (x, y) = batch_input(
+                        &train_t,
+                        index_tensor(&idx, &device),
+                        m,
+                        b,
+                        posteriors.as_ref().map(|q| (q, true)),
+                        &mut rng,
+                        &device,
+                    );
+                    let (mean, logvar) = net.forward(x);
+                    gaussian_nll(mean, logvar, y).mean()
+                }
+                Some(c) => {
+                    let starts: Vec<usize> = (0..m * b)
+                        .map(|_| c.starts[rng.random_range(0..c.starts.len())])
+                        .collect();
+                    c.loss(&net, posteriors.as_ref(), &starts, m, b, &mut rng, &device)
+                }
+            };
             if let Some(q) = &posteriors {
                 loss = loss + q.kl() * (options.kl_weight / n_train as f64);
             }

@@ -85,6 +85,10 @@ pub struct TrainConfig {
     pub weight_decays: Vec<f64>,
     /// Steps per epoch; `None` = one pass's worth (train rows / batch size).
     pub steps_per_epoch: Option<usize>,
+    /// Control steps each training example is rolled out, the model's own predictions fed
+    /// back (`crate::multi_step`); 1 is the paper's one-step loss. The holdout NLL that picks
+    /// the model and stops training stays one step ahead.
+    pub rollout_steps: usize,
     pub seed: u64,
     pub device: TrainDevice,
 }
@@ -103,6 +107,7 @@ impl Default for TrainConfig {
             min_improvement_nats: 0.005,
             weight_decays: vec![2.5e-5, 5e-5, 7.5e-5, 7.5e-5, 1e-4],
             steps_per_epoch: None,
+            rollout_steps: 1,
             seed: 0,
             device: TrainDevice::Cpu,
         }
