@@ -85,9 +85,9 @@ impl Chains {
         for i in 0..rows {
             let row = design.observed_row(i);
             input.apply(row, &mut observed);
-            for c in 0..STATE_DIM {
-                state.push(row[c] as f32);
-                next_state.push((row[c] + design.delta_row(i)[c]) as f32);
+            for (s, d) in row[..STATE_DIM].iter().zip(design.delta_row(i)) {
+                state.push(*s as f32);
+                next_state.push((s + d) as f32);
             }
         }
         let starts = (0..rows)
@@ -178,8 +178,8 @@ impl Chains {
         members: usize,
         per_member: usize,
         rng: &mut impl Rng,
-        device: &Device,
     ) -> Tensor<1> {
+        let device = &self.observed.device();
         let shape = |t: Tensor<2>| {
             let cols = t.dims()[1];
             t.reshape([members, per_member, cols])
@@ -316,7 +316,7 @@ mod tests {
         let c = chains(&f, 1, &is_train);
         let starts = [0, 5, 9, 14, 20, 29];
         let mut rng = ChaCha8Rng::seed_from_u64(0);
-        let loss = c.loss(&f.net, None, &starts, 2, 3, &mut rng, &f.device);
+        let loss = c.loss(&f.net, None, &starts, 2, 3, &mut rng);
         // The paper's: the recorded rows' standardised inputs against their standardised
         // state changes.
         let (mut x, mut y) = (Vec::new(), Vec::new());

@@ -366,7 +366,7 @@ pub fn train(
                     let starts: Vec<usize> = (0..m * b)
                         .map(|_| c.starts[rng.random_range(0..c.starts.len())])
                         .collect();
-                    c.loss(&net, posteriors.as_ref(), &starts, m, b, &mut rng, &device)
+                    c.loss(&net, posteriors.as_ref(), &starts, m, b, &mut rng)
                 }
             };
             if let Some(q) = &posteriors {
