@@ -285,7 +285,7 @@ impl FlightSession {
 }
 
 /// Flies `spec`'s path, waypoints or moving target on drone id `drone` (unique among flights
-/// running at once). A mission is [`crate::mission::fly`]'s; [`crate::fly_trial`] picks.
+/// running at once). A mission is [`crate::mission::fly`]'s; [`crate::flights::fly_trial`] picks.
 pub async fn fly(spec: &FlightSpec, drone: &str) -> anyhow::Result<FlightRecord> {
     anyhow::ensure!(
         !matches!(spec.course, Course::Mission(_)),

@@ -16,6 +16,7 @@ pub mod figures;
 pub mod flight;
 pub mod flight_export;
 pub mod flight_record;
+pub mod flights;
 pub mod gap;
 pub mod mission;
 pub mod on_policy;
@@ -31,7 +32,6 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::Context;
-use indicatif::{ProgressBar, ProgressStyle};
 use skyhook_planner::reference::PathShape;
 
 use flight_record::FlightRecord;
@@ -39,14 +39,8 @@ use report::{cm, Cell, Column, PaperCell, Table};
 use training::{DataPlan, Lab, ModelJob, TrainingData};
 use trial::{Course, FlightSpec, Method, Sabotage};
 
-/// Flies one trial on drone id `drone` (unique among flights running at once): a mission
-/// through [`mission::fly`], any other course through [`flight::fly`].
-pub async fn fly_trial(spec: &FlightSpec, drone: &str) -> anyhow::Result<FlightRecord> {
-    match &spec.course {
-        Course::Mission(task) => mission::fly(spec, task, drone).await,
-        _ => flight::fly(spec, drone).await,
-    }
-}
+pub use flights::fly_trial;
+use flights::{fly_all, write_json};
 
 #[derive(clap::Subcommand, Debug)]
 pub enum ExperimentCommand {
@@ -454,14 +448,6 @@ fn plan(which: TableKind, args: &RunArgs) -> Plan {
             }
         }
     }
-}
-
-pub(crate) fn write_json(path: &Path, value: &impl serde::Serialize) -> anyhow::Result<()> {
-    let text = serde_json::to_string_pretty(value)?;
-    // Whole or not at all: a reader never sees half a file.
-    let partial = path.with_extension("json.partial");
-    std::fs::write(&partial, text).with_context(|| format!("writing {}", partial.display()))?;
-    std::fs::rename(&partial, path).with_context(|| format!("writing {}", path.display()))
 }
 
 /// Wall time of each stage, for the results page.
@@ -1458,82 +1444,6 @@ async fn prepare_models(
     timings.training_s = t.elapsed().as_secs_f64();
 
     Ok(model_of)
-}
-
-pub(crate) async fn fly_all(
-    specs: &[FlightSpec],
-    jobs: usize,
-) -> anyhow::Result<Vec<FlightRecord>> {
-    let bar = ProgressBar::new(specs.len() as u64);
-    bar.set_style(
-        ProgressStyle::with_template("{elapsed_precise} [{bar:30}] flight {pos}/{len} {msg}")
-            .expect("valid template")
-            .progress_chars("=> "),
-    );
-    let semaphore = std::sync::Arc::new(tokio::sync::Semaphore::new(jobs));
-    let mut tasks = tokio::task::JoinSet::new();
-    for (i, spec) in specs.iter().cloned().enumerate() {
-        let semaphore = semaphore.clone();
-        tasks.spawn(async move {
-            let _permit = semaphore.acquire_owned().await.expect("never closed");
-            let drone = format!("exp-{}-{i}", std::process::id());
-            (i, fly_trial(&spec, &drone).await)
-        });
-    }
-    let mut records: Vec<Option<FlightRecord>> = vec![None; specs.len()];
-    while let Some(done) = tasks.join_next().await {
-        let (i, record) = done.context("a flight task panicked")?;
-        let spec = &specs[i];
-        let record = match record.with_context(|| {
-            format!(
-                "flight {} {} {} cm seed {}",
-                spec.method.name(),
-                spec.course.name(),
-                cm(spec.cable_length_m),
-                spec.seed
-            )
-        }) {
-            Ok(record) => record,
-            Err(e) => {
-                // Said now: the flights still running are stopped on the way out, and
-                // nothing after this may get printed if one of them fails to stop.
-                bar.suspend(|| eprintln!("error: {e:#}"));
-                tasks.shutdown().await;
-                return Err(e);
-            }
-        };
-        let how = match &spec.course {
-            Course::Mission(task) => mission::score(&record, task).outcome.describe().to_owned(),
-            _ => {
-                let o = report::outcome(&record);
-                match (o.ending, o.flown) {
-                    (report::Ending::Flown, Some(e)) => format!("{:.1} px", e.pixel_error),
-                    (ending, _) => ending.describe().to_owned(),
-                }
-            }
-        };
-        bar.inc(1);
-        let line = format!(
-            "{:>8} {:>8} {} cm seed {}: {how} ({:.0} s)",
-            spec.method.name(),
-            spec.course.name(),
-            cm(spec.cable_length_m),
-            spec.seed,
-            record.wall_s
-        );
-        if bar.is_hidden() {
-            // No terminal (a log, CI): the bar draws nothing, the lines still go out.
-            println!("[{}/{}] {line}", bar.position(), specs.len());
-        } else {
-            bar.println(line);
-        }
-        records[i] = Some(record);
-    }
-    bar.finish_and_clear();
-    Ok(records
-        .into_iter()
-        .map(|r| r.expect("every flight reported"))
-        .collect())
 }
 
 fn build_table(plan: &Plan, specs: &[FlightSpec], records: &[FlightRecord]) -> Table {

@@ -125,13 +125,13 @@ impl Round<'_> {
                 std::fs::create_dir_all(dir)
                     .with_context(|| format!("creating {}", dir.display()))?;
             }
-            let records = crate::fly_all(&specs, self.jobs.max(1)).await?;
+            let records = crate::flights::fly_all(&specs, self.jobs.max(1)).await?;
             let data_dir = self.out.join("on-policy").join(method.name());
             std::fs::create_dir_all(&data_dir)
                 .with_context(|| format!("creating {}", data_dir.display()))?;
             let mut own = Vec::new();
             for (spec, record) in specs.iter().zip(&records) {
-                crate::write_json(&spec.log.with_extension("json"), record)?;
+                crate::flights::write_json(&spec.log.with_extension("json"), record)?;
                 if let Some(r) = self.recording_of(spec, record, &round0.out) {
                     let path = data_dir.join(
                         spec.log

@@ -31,6 +31,7 @@ pub mod normalize;
 pub mod npz;
 pub mod rollout;
 pub mod spec;
+pub mod task_posteriors;
 pub mod train;
 pub mod train_options;
 

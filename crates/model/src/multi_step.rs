@@ -17,7 +17,7 @@ use crate::dataset::{Dataset, STATE_DIM};
 use crate::features::Design;
 use crate::net::{gaussian_nll, EnsembleNet};
 use crate::normalize::Standardizer;
-use crate::train::TaskPosteriors;
+use crate::task_posteriors::TaskPosteriors;
 
 /// Columns of one (state, action) slot of the input.
 const SLOT: usize = STATE_DIM + crate::dataset::ACTION_DIM;
