@@ -1412,17 +1412,7 @@ async fn prepare_models(
         Some(trials) => {
             let round = on_policy::Round {
                 models: &jobs,
-                data_dir: &out.join("data"),
-                cables_m: plan
-                    .data
-                    .flights
-                    .iter()
-                    .fold(Vec::new(), |mut cables, (c, _)| {
-                        if !cables.contains(c) {
-                            cables.push(*c);
-                        }
-                        cables
-                    }),
+                base: &dataset,
                 trials: trials as usize,
                 data_seed: args.seed,
                 lab,

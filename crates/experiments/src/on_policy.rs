@@ -4,7 +4,7 @@
 //! and trains again. Here each learned controller flies the paper's three paths with each
 //! training cable on seeds of its own (never a test trial's), its flights become recordings
 //! of their cable's task beside the table's training flights, and its model is trained again,
-//! from scratch, on both, with the same configuration and options. The plan audits (issue 35)
+//! from scratch, on both, with the same configuration and options. The plan audits (`crate::gap`)
 //! say why this may matter: along their own plans the models miss the next observation by
 //! 5-12 px, against about 3 px on flights like their training data (`skyhook model eval`),
 //! so CEM plans where the pilot's data are thin.
@@ -29,10 +29,10 @@ pub struct Round<'a> {
     /// The round-0 models: each learned method's job, its checkpoint trained on the table's
     /// data alone.
     pub models: &'a [(Method, ModelJob)],
-    /// The table's training recordings (`data/*.npz`).
-    pub data_dir: &'a Path,
-    /// The training cables, metres.
-    pub cables_m: Vec<f64>,
+    /// The table's training data, which the round-0 models were trained on: the round's
+    /// datasets are its files with the round's flights beside them, and its tasks' cables
+    /// are the ones the round flies.
+    pub base: &'a Dataset,
     /// Flights per path and cable.
     pub trials: usize,
     /// The run's data seed (`--seed`).
@@ -48,6 +48,15 @@ pub struct Round<'a> {
 }
 
 impl Round<'_> {
+    /// The training tasks' cable lengths, metres.
+    fn cables_m(&self) -> Vec<f64> {
+        self.base
+            .tasks
+            .iter()
+            .filter_map(|t| t.label.cable_length_m)
+            .collect()
+    }
+
     /// The checkpoint a method's round writes.
     pub fn checkpoint(&self, method: Method) -> PathBuf {
         self.out
@@ -62,7 +71,7 @@ impl Round<'_> {
         let mut specs = Vec::new();
         for shape in [PathShape::Circle, PathShape::Square, PathShape::Figure8] {
             let course = Course::Path(shape);
-            for &cable in &self.cables_m {
+            for cable in self.cables_m() {
                 for trial in 0..self.trials {
                     let seed = 1000 * self.data_seed + FIRST_SEED + trial as u64;
                     specs.push(FlightSpec {
@@ -117,7 +126,7 @@ impl Round<'_> {
                 "on-policy round: {} flies {} flights (3 paths x {} cables x {} seeds from {})",
                 method.name(),
                 specs.len(),
-                self.cables_m.len(),
+                self.cables_m().len(),
                 self.trials,
                 1000 * self.data_seed + FIRST_SEED
             );
@@ -145,7 +154,7 @@ impl Round<'_> {
                 }
             }
             let added: usize = own.iter().map(|(_, r)| r.steps.len()).sum();
-            let dataset = Dataset::from_recordings([recordings_in(self.data_dir)?, own].concat())
+            let dataset = Dataset::from_recordings([self.base_recordings()?, own].concat())
                 .context("the table's data with the on-policy flights")?;
             println!(
                 "on-policy round: {} trains again on {} transitions ({added} of its own flights)",
@@ -158,6 +167,16 @@ impl Round<'_> {
             tokio::task::block_in_place(|| crate::training::train_each(&to_train, self.jobs))?;
         }
         Ok(checkpoints)
+    }
+
+    /// The recordings the base dataset was made of, read again from its files.
+    fn base_recordings(&self) -> anyhow::Result<Vec<(PathBuf, Recording)>> {
+        self.base
+            .tasks
+            .iter()
+            .flat_map(|t| &t.files)
+            .map(|f| Ok((f.clone(), Recording::load(f)?)))
+            .collect()
     }
 
     /// A flight's transitions as training data, `None` for a flight without any.
@@ -179,18 +198,4 @@ impl Round<'_> {
         let r = record.recording(period_s, source);
         (!r.steps.is_empty()).then_some(r)
     }
-}
-
-/// The recordings of a dataset directory (`.npz`, not recursing), in name order.
-fn recordings_in(dir: &Path) -> anyhow::Result<Vec<(PathBuf, Recording)>> {
-    let mut files: Vec<PathBuf> = std::fs::read_dir(dir)
-        .with_context(|| format!("reading {}", dir.display()))?
-        .filter_map(|e| e.ok().map(|e| e.path()))
-        .filter(|p| p.extension().is_some_and(|e| e == "npz"))
-        .collect();
-    files.sort();
-    files
-        .into_iter()
-        .map(|f| Ok((f.clone(), Recording::load(&f)?)))
-        .collect()
 }

@@ -1,4 +1,4 @@
-//! Multi-step training (an ablation of issue 35; the paper trains one step ahead): from a
+//! Multi-step training (an ablation; the paper trains one step ahead): from a
 //! recorded start the model is rolled out `steps` control steps on the recorded actions, each
 //! member's own mean prediction fed back as the state and into the history slots, as the
 //! planner's rollouts feed them ([`crate::rollout`]). The loss is the mean over the steps of

@@ -85,12 +85,7 @@ fn kl_to_standard_normal(mu: Tensor<2>, log_sigma: Tensor<2>) -> Tensor<1> {
     ((var + mu.powi_scalar(2) - 1.0) * 0.5 - log_sigma).sum()
 }
 
-pub(crate) fn standard_normal(
-    n: usize,
-    shape: [usize; 2],
-    rng: &mut impl Rng,
-    device: &Device,
-) -> Tensor<2> {
+fn standard_normal(n: usize, shape: [usize; 2], rng: &mut impl Rng, device: &Device) -> Tensor<2> {
     let eps: Vec<f32> = (0..n)
         .map(|_| rng.sample::<f32, _>(StandardNormal))
         .collect();

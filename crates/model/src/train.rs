@@ -20,7 +20,7 @@ use crate::multi_step::{continues, Chains};
 use crate::net::{gaussian_nll, EnsembleNet};
 use crate::normalize::Standardizer;
 use crate::spec::{ModelConfig, Variant};
-use crate::task_posteriors::{standard_normal, TaskPosteriors};
+use crate::task_posteriors::TaskPosteriors;
 use crate::ModelError;
 
 pub use crate::train_options::{TrainConfig, TrainDevice};
@@ -84,7 +84,6 @@ fn batch_input(
     rng: &mut impl Rng,
     device: &Device,
 ) -> (Tensor<3>, Tensor<3>) {
-    let n = members * per_member;
     let obs = t.observed.clone().select(0, idx.clone());
     let od = obs.dims()[1];
     let y = t
@@ -96,14 +95,12 @@ fn batch_input(
         None => obs.reshape([members, per_member, od]),
         Some((q, sample)) => {
             let task = t.task.clone().select(0, idx);
-            let mu = q.mu.val().select(0, task.clone());
-            let dz = mu.dims()[1];
             let z = if sample {
-                let sigma = q.log_sigma.val().select(0, task).exp();
-                mu + sigma * standard_normal(n * dz, [n, dz], rng, device)
+                q.sample(task, rng, device)
             } else {
-                mu
+                q.mu.val().select(0, task)
             };
+            let dz = z.dims()[1];
             Tensor::cat(vec![obs, z], 1).reshape([members, per_member, od + dz])
         }
     };
