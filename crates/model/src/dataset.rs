@@ -225,129 +225,195 @@ impl Recording {
     }
 
     fn from_arrays(path: &Path, arrays: &BTreeMap<String, Array>) -> Result<Self, DatasetError> {
-        let invalid = |reason: String| DatasetError::Invalid {
-            path: path.to_path_buf(),
+        let arrays = RecordingArrays { path, arrays };
+        arrays.check_schema_version()?;
+        let task = arrays.task()?;
+        let control_period_s = arrays.control_period_s()?;
+        let columns = arrays.step_columns()?;
+        let mut steps = Vec::with_capacity(columns.rows());
+        for row in 0..columns.rows() {
+            steps.push(columns.step(path, row)?);
+        }
+        Ok(Self {
+            task,
+            control_period_s,
+            source: arrays.text("source")?,
+            steps,
+        })
+    }
+}
+
+/// The arrays of one recording file, read by name: an array that is missing or of the wrong
+/// kind or shape is an error that names the file and the array.
+struct RecordingArrays<'a> {
+    path: &'a Path,
+    arrays: &'a BTreeMap<String, Array>,
+}
+
+impl<'a> RecordingArrays<'a> {
+    fn invalid(&self, reason: String) -> DatasetError {
+        DatasetError::Invalid {
+            path: self.path.to_path_buf(),
             reason,
-        };
-        let get = |name: &str| {
-            arrays
-                .get(name)
-                .ok_or_else(|| invalid(format!("array {name:?} is missing")))
-        };
-        let version = scalar_i64(get("schema_version")?)
-            .ok_or_else(|| invalid("schema_version must be a 0-d integer".into()))?;
+        }
+    }
+
+    fn get(&self, name: &str) -> Result<&'a Array, DatasetError> {
+        self.arrays
+            .get(name)
+            .ok_or_else(|| self.invalid(format!("array {name:?} is missing")))
+    }
+
+    fn text(&self, name: &str) -> Result<String, DatasetError> {
+        match &self.get(name)?.elements {
+            Elements::Text(s) => Ok(s.clone()),
+            _ => Err(self.invalid(format!("{name:?} must be a string"))),
+        }
+    }
+
+    fn scalar(&self, name: &str) -> Result<f64, DatasetError> {
+        scalar_f64(self.get(name)?)
+            .ok_or_else(|| self.invalid(format!("{name:?} must be a 0-d float")))
+    }
+
+    /// A float array of shape `[N, cols]`, its rows one after the other.
+    fn matrix(&self, name: &str, cols: usize) -> Result<&'a [f64], DatasetError> {
+        let a = self.get(name)?;
+        match (&a.elements, a.shape.as_slice()) {
+            (Elements::F64(v), [_, c]) if *c == cols => Ok(v.as_slice()),
+            _ => Err(self.invalid(format!(
+                "{name:?} must be a float array of shape [N, {cols}], got shape {:?}",
+                a.shape
+            ))),
+        }
+    }
+
+    /// An integer array of shape `[N]`.
+    fn vector(&self, name: &str) -> Result<&'a [i64], DatasetError> {
+        let a = self.get(name)?;
+        match (&a.elements, a.shape.as_slice()) {
+            (Elements::I64(v), [_]) => Ok(v.as_slice()),
+            _ => Err(self.invalid(format!(
+                "{name:?} must be an integer array of shape [N], got shape {:?}",
+                a.shape
+            ))),
+        }
+    }
+
+    /// Refuses a file of another layout than the one this build reads.
+    fn check_schema_version(&self) -> Result<(), DatasetError> {
+        let version = scalar_i64(self.get("schema_version")?)
+            .ok_or_else(|| self.invalid("schema_version must be a 0-d integer".into()))?;
         if version != DATASET_SCHEMA_VERSION {
-            return Err(invalid(format!(
+            return Err(self.invalid(format!(
                 "dataset schema version {version}, this build reads {DATASET_SCHEMA_VERSION}"
             )));
         }
-        let text = |name: &str| -> Result<String, DatasetError> {
-            match &get(name)?.elements {
-                Elements::Text(s) => Ok(s.clone()),
-                _ => Err(invalid(format!("{name:?} must be a string"))),
-            }
-        };
-        let scalar = |name: &str| -> Result<f64, DatasetError> {
-            scalar_f64(get(name)?).ok_or_else(|| invalid(format!("{name:?} must be a 0-d float")))
-        };
-        let task_name = text("task")?;
-        if task_name.trim().is_empty() {
-            return Err(invalid("the task label is empty".into()));
+        Ok(())
+    }
+
+    /// The task's label: a name that is not blank, and a cable length that is positive, or
+    /// NaN where it is unknown.
+    fn task(&self) -> Result<TaskLabel, DatasetError> {
+        let name = self.text("task")?;
+        if name.trim().is_empty() {
+            return Err(self.invalid("the task label is empty".into()));
         }
-        let cable = scalar("cable_length_m")?;
+        let cable = self.scalar("cable_length_m")?;
         let cable_length_m = if cable.is_nan() {
             None
         } else if cable.is_finite() && cable > 0.0 {
             Some(cable)
         } else {
-            return Err(invalid(format!(
+            return Err(self.invalid(format!(
                 "cable_length_m must be positive or NaN, got {cable}"
             )));
         };
-        let control_period_s = scalar("control_period_s")?;
+        Ok(TaskLabel {
+            name,
+            cable_length_m,
+        })
+    }
+
+    fn control_period_s(&self) -> Result<f64, DatasetError> {
+        let control_period_s = self.scalar("control_period_s")?;
         if !(control_period_s.is_finite() && control_period_s > 0.0) {
-            return Err(invalid(format!(
+            return Err(self.invalid(format!(
                 "control_period_s must be positive, got {control_period_s}"
             )));
         }
-        let matrix = |name: &str, cols: usize| -> Result<&[f64], DatasetError> {
-            let a = get(name)?;
-            match (&a.elements, a.shape.as_slice()) {
-                (Elements::F64(v), [_, c]) if *c == cols => Ok(v.as_slice()),
-                _ => Err(invalid(format!(
-                    "{name:?} must be a float array of shape [N, {cols}], got shape {:?}",
-                    a.shape
-                ))),
-            }
+        Ok(control_period_s)
+    }
+
+    /// The per-step arrays, each with as many rows as `tick`.
+    fn step_columns(&self) -> Result<StepColumns<'a>, DatasetError> {
+        let columns = StepColumns {
+            state: self.matrix("state", STATE_DIM)?,
+            action: self.matrix("action", ACTION_DIM)?,
+            next_state: self.matrix("next_state", STATE_DIM)?,
+            tick: self.vector("tick")?,
+            segment: self.vector("segment")?,
         };
-        let vector = |name: &str| -> Result<&[i64], DatasetError> {
-            let a = get(name)?;
-            match (&a.elements, a.shape.as_slice()) {
-                (Elements::I64(v), [_]) => Ok(v.as_slice()),
-                _ => Err(invalid(format!(
-                    "{name:?} must be an integer array of shape [N], got shape {:?}",
-                    a.shape
-                ))),
-            }
-        };
-        let state = matrix("state", STATE_DIM)?;
-        let action = matrix("action", ACTION_DIM)?;
-        let next_state = matrix("next_state", STATE_DIM)?;
-        let tick = vector("tick")?;
-        let segment = vector("segment")?;
-        let n = tick.len();
+        let n = columns.rows();
         for (name, rows) in [
-            ("state", state.len() / STATE_DIM),
-            ("action", action.len() / ACTION_DIM),
-            ("next_state", next_state.len() / STATE_DIM),
-            ("segment", segment.len()),
+            ("state", columns.state.len() / STATE_DIM),
+            ("action", columns.action.len() / ACTION_DIM),
+            ("next_state", columns.next_state.len() / STATE_DIM),
+            ("segment", columns.segment.len()),
         ] {
             if rows != n {
-                return Err(invalid(format!(
-                    "{name:?} has {rows} rows, \"tick\" has {n}"
-                )));
+                return Err(self.invalid(format!("{name:?} has {rows} rows, \"tick\" has {n}")));
             }
         }
-        let mut steps = Vec::with_capacity(n);
-        for row in 0..n {
-            let bad = |reason: String| DatasetError::BadRow {
-                path: path.to_path_buf(),
-                row,
-                reason,
-            };
-            let take3 = |m: &[f64]| -> [f64; 3] { [m[3 * row], m[3 * row + 1], m[3 * row + 2]] };
-            let step = Step {
-                state: take3(state),
-                action: take3(action),
-                next_state: take3(next_state),
-                tick: u64::try_from(tick[row])
-                    .map_err(|_| bad(format!("negative tick {}", tick[row])))?,
-                segment: u64::try_from(segment[row])
-                    .map_err(|_| bad(format!("negative segment {}", segment[row])))?,
-            };
-            for (name, values) in [
-                ("state", step.state),
-                ("action", step.action),
-                ("next_state", step.next_state),
-            ] {
-                if let Some(i) = values.iter().position(|v| !v.is_finite()) {
-                    return Err(bad(format!("{name}[{i}] is {}", values[i])));
-                }
+        Ok(columns)
+    }
+}
+
+/// The per-step arrays of one recording, of equal row counts: row `i` of each is step `i`.
+struct StepColumns<'a> {
+    state: &'a [f64],
+    action: &'a [f64],
+    next_state: &'a [f64],
+    tick: &'a [i64],
+    segment: &'a [i64],
+}
+
+impl StepColumns<'_> {
+    fn rows(&self) -> usize {
+        self.tick.len()
+    }
+
+    /// Step `row`, refused (naming the file `path` and the row) where its tick or segment is
+    /// negative, a value is not finite or a blob area is negative.
+    fn step(&self, path: &Path, row: usize) -> Result<Step, DatasetError> {
+        let bad = |reason: String| DatasetError::BadRow {
+            path: path.to_path_buf(),
+            row,
+            reason,
+        };
+        let take3 = |m: &[f64]| -> [f64; 3] { [m[3 * row], m[3 * row + 1], m[3 * row + 2]] };
+        let step = Step {
+            state: take3(self.state),
+            action: take3(self.action),
+            next_state: take3(self.next_state),
+            tick: u64::try_from(self.tick[row])
+                .map_err(|_| bad(format!("negative tick {}", self.tick[row])))?,
+            segment: u64::try_from(self.segment[row])
+                .map_err(|_| bad(format!("negative segment {}", self.segment[row])))?,
+        };
+        for (name, values) in [
+            ("state", step.state),
+            ("action", step.action),
+            ("next_state", step.next_state),
+        ] {
+            if let Some(i) = values.iter().position(|v| !v.is_finite()) {
+                return Err(bad(format!("{name}[{i}] is {}", values[i])));
             }
-            if step.state[2] < 0.0 || step.next_state[2] < 0.0 {
-                return Err(bad("negative blob area".into()));
-            }
-            steps.push(step);
         }
-        Ok(Self {
-            task: TaskLabel {
-                name: task_name,
-                cable_length_m,
-            },
-            control_period_s,
-            source: text("source")?,
-            steps,
-        })
+        if step.state[2] < 0.0 || step.next_state[2] < 0.0 {
+            return Err(bad("negative blob area".into()));
+        }
+        Ok(step)
     }
 }
 

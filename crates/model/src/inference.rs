@@ -205,29 +205,7 @@ impl DynamicsModel {
         budget: Budget,
         options: &InferenceOptions,
     ) -> Result<InferenceOutcome, ModelError> {
-        let dz = self.dynamics_variable_dim();
-        if dz == 0 {
-            return Err(ModelError::Config(format!(
-                "test-time inference needs a model with a dynamics variable (latent or known); this one is {}",
-                self.variant()
-            )));
-        }
-        if start.dim() != dz
-            || start.std.iter().chain(&start.mean).any(|s| !s.is_finite())
-            || start.std.iter().any(|s| *s <= 0.0)
-        {
-            return Err(ModelError::Shape(format!(
-                "starting posterior has dimension {} (mean {:?}, std {:?}); the model's latent has {dz}",
-                start.dim(),
-                start.mean,
-                start.std
-            )));
-        }
-        if data.observed_dim != self.conditioning_dim() {
-            return Err(ModelError::Shape(
-                "test-time data was prepared for another model".into(),
-            ));
-        }
+        let dz = self.check_inference_inputs(data, start)?;
         if data.is_empty() {
             return Ok(InferenceOutcome {
                 posterior: start.clone(),
@@ -239,7 +217,6 @@ impl DynamicsModel {
         let net = &self.frozen;
         let m = net.members();
         let od = data.observed_dim;
-        let d_in = od + dz;
         let n = data.rows;
         let kl_scale = options.kl_weight / n as f64;
         // φ = (μ, log σ), flattened.
@@ -251,13 +228,10 @@ impl DynamicsModel {
             .collect();
         let mut adam = Adam::new(options.learning_rate, 2 * dz);
         let mut rng = ChaCha8Rng::seed_from_u64(options.seed);
-        let batch = options.batch_size.unwrap_or(n).clamp(1, n);
+        let batch_rows = options.batch_size.unwrap_or(n).clamp(1, n);
         let mut good = (phi.clone(), 0.0f64);
         let (mut steps, mut discarded) = (0usize, 0usize);
-        let mut x = vec![0.0f32; m * batch * d_in];
-        let mut eps = vec![0.0f32; m * batch * dz];
-        let mut targets = vec![0.0f32; batch * STATE_DIM];
-        let mut rows: Vec<usize> = (0..batch).collect();
+        let mut batch = ElboBatch::new(m, batch_rows, od, dz);
         loop {
             match budget {
                 Budget::Steps(limit) if steps + discarded >= limit => break,
@@ -266,39 +240,9 @@ impl DynamicsModel {
                 }
                 _ => {}
             }
-            if batch < n {
-                rows.iter_mut().for_each(|r| *r = rng.random_range(0..n));
-            }
-            for (b, &r) in rows.iter().enumerate() {
-                targets[b * STATE_DIM..(b + 1) * STATE_DIM]
-                    .copy_from_slice(&data.targets[r * STATE_DIM..(r + 1) * STATE_DIM]);
-            }
-            eps.iter_mut()
-                .for_each(|e| *e = rng.sample::<f32, _>(StandardNormal));
-            for mm in 0..m {
-                for (b, &r) in rows.iter().enumerate() {
-                    let at = (mm * batch + b) * d_in;
-                    x[at..at + od].copy_from_slice(&data.observed[r * od..(r + 1) * od]);
-                    for j in 0..dz {
-                        let e = eps[(mm * batch + b) * dz + j];
-                        x[at + od + j] = (phi[j] + phi[dz + j].exp() * f64::from(e)) as f32;
-                    }
-                }
-            }
-            let (nll, gz) = net.nll_with_input_grad(&x, batch, &targets, od);
-            let mut grad = vec![0.0f64; 2 * dz];
-            let mut kl = 0.0;
-            for j in 0..dz {
-                let (mu, sigma) = (phi[j], phi[dz + j].exp());
-                kl += 0.5 * (sigma * sigma + mu * mu - 1.0) - phi[dz + j];
-                grad[j] = kl_scale * mu;
-                grad[dz + j] = kl_scale * (sigma * sigma - 1.0);
-                for i in 0..m * batch {
-                    let g = f64::from(gz[i * dz + j]);
-                    grad[j] += g;
-                    grad[dz + j] += g * sigma * f64::from(eps[i * dz + j]);
-                }
-            }
+            batch.draw(data, &phi, m, &mut rng);
+            let (nll, gz) = net.nll_with_input_grad(&batch.x, batch_rows, &batch.targets, od);
+            let (kl, grad) = kl_and_gradient(&phi, dz, &gz, &batch.eps, m * batch_rows, kl_scale);
             let loss = nll + kl_scale * kl;
             if !loss.is_finite() || grad.iter().any(|g| !g.is_finite()) {
                 // Undo: back to the last good posterior with a fresh optimiser.
@@ -325,6 +269,40 @@ impl DynamicsModel {
             discarded_steps: discarded,
             elbo_per_transition: good.1,
         })
+    }
+
+    /// Refuses inference this model cannot run: without a dynamics variable, from a starting
+    /// posterior of another dimension or with a σ that is not positive, or on data prepared
+    /// for another model. Returns the dynamics variable's dimension.
+    fn check_inference_inputs(
+        &self,
+        data: &TestTimeData,
+        start: &Posterior,
+    ) -> Result<usize, ModelError> {
+        let dz = self.dynamics_variable_dim();
+        if dz == 0 {
+            return Err(ModelError::Config(format!(
+                "test-time inference needs a model with a dynamics variable (latent or known); this one is {}",
+                self.variant()
+            )));
+        }
+        if start.dim() != dz
+            || start.std.iter().chain(&start.mean).any(|s| !s.is_finite())
+            || start.std.iter().any(|s| *s <= 0.0)
+        {
+            return Err(ModelError::Shape(format!(
+                "starting posterior has dimension {} (mean {:?}, std {:?}); the model's latent has {dz}",
+                start.dim(),
+                start.mean,
+                start.std
+            )));
+        }
+        if data.observed_dim != self.conditioning_dim() {
+            return Err(ModelError::Shape(
+                "test-time data was prepared for another model".into(),
+            ));
+        }
+        Ok(dz)
     }
 
     /// A Monte-Carlo estimate of the test-time ELBO per transition (nats) of `posterior` on
@@ -376,4 +354,91 @@ impl DynamicsModel {
         let nll_per_transition = nll / (m * rows) as f64;
         Ok(-nll_per_transition - posterior.kl_to_prior() / n as f64)
     }
+}
+
+/// One mini-batch of the ELBO's Monte-Carlo estimate, its buffers kept from step to step: the
+/// rows drawn, their targets, the standard normal draws and the network input with each
+/// member's z reparameterised from φ.
+struct ElboBatch {
+    /// Rows of the test-time data, one per batch entry.
+    rows: Vec<usize>,
+    /// `[batch][STATE_DIM]`.
+    targets: Vec<f32>,
+    /// `[members][batch][dz]`.
+    eps: Vec<f32>,
+    /// `[members][batch][observed_dim + dz]`.
+    x: Vec<f32>,
+    /// The dimension of z.
+    dz: usize,
+}
+
+impl ElboBatch {
+    /// Buffers for `batch` rows of every member; the rows start as `0..batch`.
+    fn new(members: usize, batch: usize, observed_dim: usize, dz: usize) -> Self {
+        Self {
+            rows: (0..batch).collect(),
+            targets: vec![0.0f32; batch * STATE_DIM],
+            eps: vec![0.0f32; members * batch * dz],
+            x: vec![0.0f32; members * batch * (observed_dim + dz)],
+            dz,
+        }
+    }
+
+    /// Draws the batch from `rng`, its rows (kept when the batch is every row) and then the
+    /// noise, and lays out the input at φ = (μ, log σ).
+    fn draw(&mut self, data: &TestTimeData, phi: &[f64], members: usize, rng: &mut ChaCha8Rng) {
+        let (od, n) = (data.observed_dim, data.rows);
+        let batch = self.rows.len();
+        let dz = self.dz;
+        let d_in = od + dz;
+        if batch < n {
+            self.rows
+                .iter_mut()
+                .for_each(|r| *r = rng.random_range(0..n));
+        }
+        for (b, &r) in self.rows.iter().enumerate() {
+            self.targets[b * STATE_DIM..(b + 1) * STATE_DIM]
+                .copy_from_slice(&data.targets[r * STATE_DIM..(r + 1) * STATE_DIM]);
+        }
+        self.eps
+            .iter_mut()
+            .for_each(|e| *e = rng.sample::<f32, _>(StandardNormal));
+        for mm in 0..members {
+            for (b, &r) in self.rows.iter().enumerate() {
+                let at = (mm * batch + b) * d_in;
+                self.x[at..at + od].copy_from_slice(&data.observed[r * od..(r + 1) * od]);
+                for j in 0..dz {
+                    let e = self.eps[(mm * batch + b) * dz + j];
+                    self.x[at + od + j] = (phi[j] + phi[dz + j].exp() * f64::from(e)) as f32;
+                }
+            }
+        }
+    }
+}
+
+/// KL(q_φ || N(0, I)) and the gradient with respect to φ = (μ, log σ), z of dimension `dz`, of the loss
+/// `nll + kl_scale · KL`, from the gradient `gz` of the NLL with respect to each of the
+/// `samples` reparameterised z (drawn with noise `eps`).
+fn kl_and_gradient(
+    phi: &[f64],
+    dz: usize,
+    gz: &[f32],
+    eps: &[f32],
+    samples: usize,
+    kl_scale: f64,
+) -> (f64, Vec<f64>) {
+    let mut grad = vec![0.0f64; 2 * dz];
+    let mut kl = 0.0;
+    for j in 0..dz {
+        let (mu, sigma) = (phi[j], phi[dz + j].exp());
+        kl += 0.5 * (sigma * sigma + mu * mu - 1.0) - phi[dz + j];
+        grad[j] = kl_scale * mu;
+        grad[dz + j] = kl_scale * (sigma * sigma - 1.0);
+        for i in 0..samples {
+            let g = f64::from(gz[i * dz + j]);
+            grad[j] += g;
+            grad[dz + j] += g * sigma * f64::from(eps[i * dz + j]);
+        }
+    }
+    (kl, grad)
 }

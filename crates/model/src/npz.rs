@@ -137,6 +137,29 @@ impl Array {
 
     /// Parses one `.npy` file; `name` is used in errors.
     pub fn from_npy(name: &str, bytes: &[u8]) -> Result<Self, NpzError> {
+        let header = NpyHeader::parse(name, bytes)?;
+        let elements = header.elements(name, &bytes[header.data_start..])?;
+        Ok(Self {
+            shape: header.shape,
+            elements,
+        })
+    }
+}
+
+/// What the header of one `.npy` file says its data bytes hold.
+struct NpyHeader<'a> {
+    /// The dtype, e.g. `<f8`.
+    descr: &'a str,
+    shape: Vec<usize>,
+    /// Elements in the shape (a 0-d array holds one).
+    count: usize,
+    /// Where the data bytes start.
+    data_start: usize,
+}
+
+impl<'a> NpyHeader<'a> {
+    /// Reads the magic, the version and the header dict of `bytes`; `name` is used in errors.
+    fn parse(name: &str, bytes: &'a [u8]) -> Result<Self, NpzError> {
         if bytes.len() < 10 || &bytes[..6] != b"\x93NUMPY" {
             return Err(bad(name, "not an .npy array (bad magic)"));
         }
@@ -173,24 +196,18 @@ impl Array {
             .iter()
             .try_fold(1usize, |n, &d| n.checked_mul(d))
             .ok_or_else(|| bad(name, format!("shape {shape_text} is too large")))?;
-        let data = &bytes[data_start..];
-        let need = |width: usize| -> Result<(), NpzError> {
-            if count.checked_mul(width) != Some(data.len()) {
-                Err(bad(
-                    name,
-                    format!(
-                        "holds {} data bytes, shape {:?} of {}-byte elements needs {} (truncated?)",
-                        data.len(),
-                        shape,
-                        width,
-                        count.saturating_mul(width)
-                    ),
-                ))
-            } else {
-                Ok(())
-            }
-        };
-        let elements = match descr {
+        Ok(Self {
+            descr,
+            shape,
+            count,
+            data_start,
+        })
+    }
+
+    /// Decodes `data`, the bytes after the header, as the header's dtype and shape.
+    fn elements(&self, name: &str, data: &[u8]) -> Result<Elements, NpzError> {
+        let need = |width: usize| self.check_data_len(name, data, width);
+        let elements = match self.descr {
             "<f8" => {
                 need(8)?;
                 Elements::F64(
@@ -223,25 +240,45 @@ impl Array {
                         .collect(),
                 )
             }
-            d if d.starts_with("<U") => {
-                if !shape.is_empty() {
-                    return Err(bad(name, "only 0-d strings are supported"));
-                }
-                let width: usize = d[2..]
-                    .parse()
-                    .map_err(|_| bad(name, format!("bad dtype {d}")))?;
-                need(4 * width)?;
-                let text: String = data
-                    .chunks_exact(4)
-                    .map(|c| u32::from_le_bytes(c.try_into().expect("4 bytes")))
-                    .take_while(|&c| c != 0)
-                    .map(|c| char::from_u32(c).ok_or_else(|| bad(name, "invalid character")))
-                    .collect::<Result<_, _>>()?;
-                Elements::Text(text)
-            }
+            d if d.starts_with("<U") => Elements::Text(self.text(name, d, data)?),
             other => return Err(bad(name, format!("unsupported dtype {other}"))),
         };
-        Ok(Self { shape, elements })
+        Ok(elements)
+    }
+
+    /// A 0-d unicode string of dtype `descr` (`<U` and its width in characters), UTF-32
+    /// padded with NULs.
+    fn text(&self, name: &str, descr: &str, data: &[u8]) -> Result<String, NpzError> {
+        if !self.shape.is_empty() {
+            return Err(bad(name, "only 0-d strings are supported"));
+        }
+        let width: usize = descr[2..]
+            .parse()
+            .map_err(|_| bad(name, format!("bad dtype {descr}")))?;
+        self.check_data_len(name, data, 4 * width)?;
+        data.chunks_exact(4)
+            .map(|c| u32::from_le_bytes(c.try_into().expect("4 bytes")))
+            .take_while(|&c| c != 0)
+            .map(|c| char::from_u32(c).ok_or_else(|| bad(name, "invalid character")))
+            .collect()
+    }
+
+    /// Refuses `data` unless it holds exactly the shape's elements of `width` bytes.
+    fn check_data_len(&self, name: &str, data: &[u8], width: usize) -> Result<(), NpzError> {
+        if self.count.checked_mul(width) != Some(data.len()) {
+            Err(bad(
+                name,
+                format!(
+                    "holds {} data bytes, shape {:?} of {}-byte elements needs {} (truncated?)",
+                    data.len(),
+                    self.shape,
+                    width,
+                    self.count.saturating_mul(width)
+                ),
+            ))
+        } else {
+            Ok(())
+        }
     }
 }
 

@@ -19,7 +19,7 @@ use crate::model::{DynamicsModel, TaskSummary, TrainingSummary};
 use crate::multi_step::{continues, Chains};
 use crate::net::{gaussian_nll, EnsembleNet};
 use crate::normalize::Standardizer;
-use crate::spec::{ModelConfig, Variant};
+use crate::spec::{InputLayout, ModelConfig, Variant};
 use crate::task_posteriors::TaskPosteriors;
 use crate::ModelError;
 
@@ -169,6 +169,93 @@ pub fn train(
     options: &TrainConfig,
     mut on_epoch: impl FnMut(&EpochReport),
 ) -> Result<DynamicsModel, ModelError> {
+    check_training_inputs(dataset, config, options)?;
+    let layout = config.layout();
+    let mut rng = ChaCha8Rng::seed_from_u64(options.seed);
+    let data = TrainingData::prepare(dataset, &layout, options, &mut rng)?;
+    let device = &data.device;
+    let mut net = EnsembleNet::new(config, layout.input_dim(), STATE_DIM, &mut rng, device);
+    let latent = config.variant == Variant::Latent;
+    let mut posteriors =
+        latent.then(|| TaskPosteriors::new(dataset.tasks.len(), layout.latent_dim, device));
+    let mut net_opt = AdamConfig::new().init();
+    let mut q_opt = AdamConfig::new().init();
+
+    let m = config.members;
+    let b = options.batch_size;
+    let steps = options
+        .steps_per_epoch
+        .unwrap_or((data.train.rows / b).max(1));
+    let mut stopping = EarlyStopping::default();
+    let mut epochs_run = 0;
+    let started = Instant::now();
+    for epoch in 1..=options.max_epochs {
+        let epoch_start = Instant::now();
+        let mut loss_sum = 0.0;
+        for _ in 0..steps {
+            let loss =
+                data.batch_loss(&net, posteriors.as_ref(), m, b, options.kl_weight, &mut rng);
+            let objective = training_objective(loss.clone(), &net, config, options);
+            let loss_value = scalar(loss);
+            if !loss_value.is_finite() {
+                return Err(ModelError::Diverged(format!(
+                    "training loss became {loss_value} in epoch {epoch}; try a lower learning rate"
+                )));
+            }
+            loss_sum += loss_value;
+            let mut grads = objective.backward();
+            let net_grads = GradientsParams::from_module(&mut grads, &net);
+            if let Some(q) = posteriors.take() {
+                let q_grads = GradientsParams::from_module(&mut grads, &q);
+                let q = q_opt.step(options.latent_learning_rate, q, q_grads);
+                posteriors = Some(match options.min_posterior_std {
+                    Some(floor) => q.with_std_at_least(floor),
+                    None => q,
+                });
+            }
+            net = net_opt.step(options.learning_rate, net, net_grads);
+        }
+        epochs_run = epoch;
+        let train_loss = loss_sum / steps as f64;
+        let hold = match &data.holdout {
+            Some(h) => holdout_nll(&net, posteriors.as_ref(), h, &mut rng, device),
+            None => train_loss,
+        };
+        let best_so_far = stopping.best_holdout_nll();
+        let improved = stopping.record(
+            hold,
+            epoch,
+            &net,
+            posteriors.as_ref(),
+            options.min_improvement_nats,
+        );
+        let elapsed = epoch_start.elapsed();
+        on_epoch(&EpochReport {
+            epoch,
+            max_epochs: options.max_epochs,
+            train_loss,
+            holdout_nll: hold,
+            best_holdout_nll: hold.min(best_so_far),
+            improved,
+            elapsed: started.elapsed(),
+            transitions_per_s: (steps * m * b) as f64 / elapsed.as_secs_f64(),
+        });
+        if stopping.epochs_since_improvement >= options.patience {
+            break;
+        }
+    }
+    let best = stopping.best.expect("at least one epoch ran");
+    Ok(trained_model(
+        dataset, config, options, data, epochs_run, best,
+    ))
+}
+
+/// Refuses options, configurations and datasets that training cannot run on.
+fn check_training_inputs(
+    dataset: &Dataset,
+    config: &ModelConfig,
+    options: &TrainConfig,
+) -> Result<(), ModelError> {
     config.check().map_err(ModelError::Config)?;
     if options.batch_size == 0 || options.max_epochs == 0 {
         return Err(ModelError::Config(
@@ -202,150 +289,208 @@ pub fn train(
             t.label.name
         )));
     }
-    let layout = config.layout();
-    let design = design(dataset, &layout)?;
-    let mut rng = ChaCha8Rng::seed_from_u64(options.seed);
-    let (train_rows, hold_rows) = split(&design, options.holdout_fraction, &mut rng);
-    let train_design = design.subset(&train_rows);
-    let hold_design = design.subset(&hold_rows);
-    let input_norm = Standardizer::fit(&train_design.observed, layout.observed_dim());
-    let target_norm = Standardizer::fit(&train_design.deltas, STATE_DIM);
+    Ok(())
+}
 
-    let device = options.device.device()?.autodiff();
-    let train_t = to_tensors(&train_design, &input_norm, &target_norm, &device);
-    let hold_t = (hold_design.rows() > 0)
-        .then(|| to_tensors(&hold_design, &input_norm, &target_norm, &device));
+/// The dataset as training reads it: its rows split into training and holdout rows,
+/// standardisers fitted on the training rows, both sets as tensors on the training device,
+/// and the training rows' rollouts where the loss is rolled out.
+struct TrainingData {
+    device: Device,
+    input_norm: Standardizer,
+    target_norm: Standardizer,
+    train: Tensors,
+    /// `None` where no row is held out: the training loss stands in for the holdout NLL.
+    holdout: Option<Tensors>,
+    /// Rollouts of `rollout_steps` training steps; `None` for the one-step loss.
+    chains: Option<Chains>,
+    train_transitions: usize,
+    holdout_transitions: usize,
+}
 
-    let chains = if options.rollout_steps > 1 {
-        let mut is_train = vec![false; design.rows()];
-        for &r in &train_rows {
-            is_train[r] = true;
-        }
-        let chains = Chains::new(
-            &design,
-            &continues(dataset),
-            &is_train,
-            options.rollout_steps,
-            layout.history_steps,
-            &input_norm,
-            &target_norm,
-            &device,
-        );
-        if chains.starts.is_empty() {
-            return Err(ModelError::Data(format!(
-                "no {} consecutive training steps of one flight to roll the model out on",
-                options.rollout_steps
-            )));
-        }
-        Some(chains)
-    } else {
-        None
-    };
-    let mut net = EnsembleNet::new(config, layout.input_dim(), STATE_DIM, &mut rng, &device);
-    let latent = config.variant == Variant::Latent;
-    let mut posteriors =
-        latent.then(|| TaskPosteriors::new(dataset.tasks.len(), layout.latent_dim, &device));
-    let mut net_opt = AdamConfig::new().init();
-    let mut q_opt = AdamConfig::new().init();
+impl TrainingData {
+    /// Splits the rows with draws from `rng` and puts both sets on `options.device`.
+    fn prepare(
+        dataset: &Dataset,
+        layout: &InputLayout,
+        options: &TrainConfig,
+        rng: &mut ChaCha8Rng,
+    ) -> Result<Self, ModelError> {
+        let design = design(dataset, layout)?;
+        let (train_rows, hold_rows) = split(&design, options.holdout_fraction, rng);
+        let train_design = design.subset(&train_rows);
+        let hold_design = design.subset(&hold_rows);
+        let input_norm = Standardizer::fit(&train_design.observed, layout.observed_dim());
+        let target_norm = Standardizer::fit(&train_design.deltas, STATE_DIM);
 
-    let m = config.members;
-    let b = options.batch_size;
-    let n_train = train_t.rows;
-    let steps = options.steps_per_epoch.unwrap_or((n_train / b).max(1));
-    let mut best: Option<(f64, usize, EnsembleNet, Option<TaskPosteriors>)> = None;
-    let mut since_improvement = 0;
-    let mut epochs_run = 0;
-    let started = Instant::now();
-    for epoch in 1..=options.max_epochs {
-        let epoch_start = Instant::now();
-        let mut loss_sum = 0.0;
-        for _ in 0..steps {
-            // Each member its own bootstrap draw: of rows, or of rollouts' starts.
-            let mut loss = match &chains {
-                None => {
-                    let idx: Vec<usize> =
-                        (0..m * b).map(|_| rng.random_range(0..n_train)).collect();
-                    let (x, y) = batch_input(
-                        &train_t,
-                        index_tensor(&idx, &device),
-                        m,
-                        b,
-                        posteriors.as_ref().map(|q| (q, true)),
-                        &mut rng,
-                        &device,
-                    );
-                    let (mean, logvar) = net.forward(x);
-                    gaussian_nll(mean, logvar, y).mean()
-                }
-                Some(c) => {
-                    let starts: Vec<usize> = (0..m * b)
-                        .map(|_| c.starts[rng.random_range(0..c.starts.len())])
-                        .collect();
-                    c.loss(&net, posteriors.as_ref(), &starts, m, b, &mut rng)
-                }
-            };
-            if let Some(q) = &posteriors {
-                loss = loss + q.kl() * (options.kl_weight / n_train as f64);
+        let device = options.device.device()?.autodiff();
+        let train = to_tensors(&train_design, &input_norm, &target_norm, &device);
+        let holdout = (hold_design.rows() > 0)
+            .then(|| to_tensors(&hold_design, &input_norm, &target_norm, &device));
+
+        let chains = if options.rollout_steps > 1 {
+            let mut is_train = vec![false; design.rows()];
+            for &r in &train_rows {
+                is_train[r] = true;
             }
-            let mut objective = loss.clone();
-            if let Some(wd) = net.weight_decay(&options.weight_decays) {
-                objective = objective + wd;
-            }
-            if config.learn_logvar_bounds {
-                objective = objective + net.bound_penalty();
-            }
-            let loss_value = scalar(loss);
-            if !loss_value.is_finite() {
-                return Err(ModelError::Diverged(format!(
-                    "training loss became {loss_value} in epoch {epoch}; try a lower learning rate"
+            let chains = Chains::new(
+                &design,
+                &continues(dataset),
+                &is_train,
+                options.rollout_steps,
+                layout.history_steps,
+                &input_norm,
+                &target_norm,
+                &device,
+            );
+            if chains.starts.is_empty() {
+                return Err(ModelError::Data(format!(
+                    "no {} consecutive training steps of one flight to roll the model out on",
+                    options.rollout_steps
                 )));
             }
-            loss_sum += loss_value;
-            let mut grads = objective.backward();
-            let net_grads = GradientsParams::from_module(&mut grads, &net);
-            if let Some(q) = posteriors.take() {
-                let q_grads = GradientsParams::from_module(&mut grads, &q);
-                let q = q_opt.step(options.latent_learning_rate, q, q_grads);
-                posteriors = Some(match options.min_posterior_std {
-                    Some(floor) => q.with_std_at_least(floor),
-                    None => q,
-                });
-            }
-            net = net_opt.step(options.learning_rate, net, net_grads);
-        }
-        epochs_run = epoch;
-        let train_loss = loss_sum / steps as f64;
-        let hold = match &hold_t {
-            Some(h) => holdout_nll(&net, posteriors.as_ref(), h, &mut rng, &device),
-            None => train_loss,
+            Some(chains)
+        } else {
+            None
         };
-        let best_so_far = best.as_ref().map(|b| b.0).unwrap_or(f64::INFINITY);
-        let improved = hold < best_so_far - options.min_improvement_nats;
-        if hold < best_so_far {
-            best = Some((hold, epoch, net.clone(), posteriors.clone()));
+        Ok(Self {
+            device,
+            input_norm,
+            target_norm,
+            train,
+            holdout,
+            chains,
+            train_transitions: train_rows.len(),
+            holdout_transitions: hold_rows.len(),
+        })
+    }
+
+    /// The loss of one step on a fresh bootstrap batch, each member its own draw of `batch`
+    /// rows (or of rollouts' starts): the NLL, rolled out where there are rollouts, plus the
+    /// posteriors' KL at `kl_weight` per training row.
+    fn batch_loss(
+        &self,
+        net: &EnsembleNet,
+        posteriors: Option<&TaskPosteriors>,
+        members: usize,
+        batch: usize,
+        kl_weight: f64,
+        rng: &mut ChaCha8Rng,
+    ) -> Tensor<1> {
+        let (m, b) = (members, batch);
+        let n_train = self.train.rows;
+        let mut loss = match &self.chains {
+            None => {
+                let idx: Vec<usize> = (0..m * b).map(|_| rng.random_range(0..n_train)).collect();
+                let (x, y) = batch_input(
+                    &self.train,
+                    index_tensor(&idx, &self.device),
+                    m,
+                    b,
+                    posteriors.map(|q| (q, true)),
+                    rng,
+                    &self.device,
+                );
+                let (mean, logvar) = net.forward(x);
+                gaussian_nll(mean, logvar, y).mean()
+            }
+            Some(c) => {
+                let starts: Vec<usize> = (0..m * b)
+                    .map(|_| c.starts[rng.random_range(0..c.starts.len())])
+                    .collect();
+                c.loss(net, posteriors, &starts, m, b, rng)
+            }
+        };
+        if let Some(q) = posteriors {
+            loss = loss + q.kl() * (kl_weight / n_train as f64);
+        }
+        loss
+    }
+}
+
+/// What a step descends: the loss, plus PETS' weight decay and, where the log-variance bounds
+/// are learned, their penalty.
+fn training_objective(
+    loss: Tensor<1>,
+    net: &EnsembleNet,
+    config: &ModelConfig,
+    options: &TrainConfig,
+) -> Tensor<1> {
+    let mut objective = loss;
+    if let Some(wd) = net.weight_decay(&options.weight_decays) {
+        objective = objective + wd;
+    }
+    if config.learn_logvar_bounds {
+        objective = objective + net.bound_penalty();
+    }
+    objective
+}
+
+/// The epoch with the lowest holdout NLL so far: its network and posteriors are the trained
+/// model.
+struct BestEpoch {
+    holdout_nll: f64,
+    epoch: usize,
+    net: EnsembleNet,
+    posteriors: Option<TaskPosteriors>,
+}
+
+/// The epoch with the lowest holdout NLL so far, and the epochs since the NLL last improved
+/// by the minimum that counts: training stops when they reach the patience.
+#[derive(Default)]
+struct EarlyStopping {
+    best: Option<BestEpoch>,
+    epochs_since_improvement: usize,
+}
+
+impl EarlyStopping {
+    /// The lowest holdout NLL so far, infinite before the first epoch.
+    fn best_holdout_nll(&self) -> f64 {
+        self.best
+            .as_ref()
+            .map(|b| b.holdout_nll)
+            .unwrap_or(f64::INFINITY)
+    }
+
+    /// Records `epoch`'s holdout NLL, keeping its network and posteriors where it is the
+    /// lowest yet, and returns whether it improved on the best by `min_improvement_nats`.
+    fn record(
+        &mut self,
+        holdout_nll: f64,
+        epoch: usize,
+        net: &EnsembleNet,
+        posteriors: Option<&TaskPosteriors>,
+        min_improvement_nats: f64,
+    ) -> bool {
+        let best_so_far = self.best_holdout_nll();
+        let improved = holdout_nll < best_so_far - min_improvement_nats;
+        if holdout_nll < best_so_far {
+            self.best = Some(BestEpoch {
+                holdout_nll,
+                epoch,
+                net: net.clone(),
+                posteriors: posteriors.cloned(),
+            });
         }
         if improved {
-            since_improvement = 0;
+            self.epochs_since_improvement = 0;
         } else {
-            since_improvement += 1;
+            self.epochs_since_improvement += 1;
         }
-        let elapsed = epoch_start.elapsed();
-        on_epoch(&EpochReport {
-            epoch,
-            max_epochs: options.max_epochs,
-            train_loss,
-            holdout_nll: hold,
-            best_holdout_nll: hold.min(best_so_far),
-            improved,
-            elapsed: started.elapsed(),
-            transitions_per_s: (steps * m * b) as f64 / elapsed.as_secs_f64(),
-        });
-        if since_improvement >= options.patience {
-            break;
-        }
+        improved
     }
-    let (best_nll, best_epoch, best_net, best_q) = best.expect("at least one epoch ran");
-    let task_posteriors = best_q.map(|q| q.valid().posteriors());
+}
+
+/// The model of the `best` epoch, with its tasks' summaries and how training went.
+fn trained_model(
+    dataset: &Dataset,
+    config: &ModelConfig,
+    options: &TrainConfig,
+    data: TrainingData,
+    epochs_run: usize,
+    best: BestEpoch,
+) -> DynamicsModel {
+    let task_posteriors = best.posteriors.map(|q| q.valid().posteriors());
     let tasks = dataset
         .tasks
         .iter()
@@ -357,23 +502,23 @@ pub fn train(
             posterior: task_posteriors.as_ref().map(|p| p[k].clone()),
         })
         .collect();
-    Ok(DynamicsModel::from_parts(
+    DynamicsModel::from_parts(
         config.clone(),
-        input_norm,
-        target_norm,
+        data.input_norm,
+        data.target_norm,
         tasks,
         TrainingSummary {
-            train_transitions: train_rows.len(),
-            holdout_transitions: hold_rows.len(),
+            train_transitions: data.train_transitions,
+            holdout_transitions: data.holdout_transitions,
             epochs_run,
-            best_epoch,
-            best_holdout_nll: best_nll,
+            best_epoch: best.epoch,
+            best_holdout_nll: best.holdout_nll,
             seed: options.seed,
             options: Some(options.clone()),
         },
         dataset.control_period_s,
-        best_net.valid(),
-    ))
+        best.net.valid(),
+    )
 }
 
 #[cfg(test)]

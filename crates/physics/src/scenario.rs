@@ -7,6 +7,7 @@
 //! `{ min = .., max = .. }` to be drawn uniformly per episode from the scenario's seed, or
 //! once per drone or camera (`per = "drone"`, [`crate::unit_draws`]).
 
+use std::ops::RangeInclusive;
 use std::path::Path;
 
 use rand::Rng;
@@ -90,29 +91,101 @@ fn invalid(field: &str, reason: impl Into<String>) -> ScenarioError {
     }
 }
 
-/// Checks that every value `param` can take is finite and within `lo..=hi`.
-fn check(field: &str, param: &Param, lo: f64, hi: f64) -> Result<(), ScenarioError> {
-    let (min, max) = param.bounds();
-    if !min.is_finite() || !max.is_finite() {
-        return Err(invalid(field, "must be a finite number"));
-    }
-    if min > max {
-        return Err(invalid(field, format!("range min {min} > max {max}")));
-    }
-    if min < lo || max > hi {
-        return Err(invalid(
-            field,
-            format!("{} outside the allowed {lo}..={hi}", describe(param)),
-        ));
-    }
-    Ok(())
+/// A scenario value whose every possible value must be finite and within an allowed range: a
+/// parameter or a number fixed in the file, each coordinate of an array of parameters, an
+/// optional one where it is given.
+trait RangeChecked {
+    /// Checks the value against `allowed`, naming `field` in the error.
+    fn check_within(&self, field: &str, allowed: &RangeInclusive<f64>)
+        -> Result<(), ScenarioError>;
 }
 
-fn check3(field: &str, params: &[Param; 3], lo: f64, hi: f64) -> Result<(), ScenarioError> {
-    for (i, p) in params.iter().enumerate() {
-        check(&format!("{field}[{i}]"), p, lo, hi)?;
+impl RangeChecked for Param {
+    fn check_within(
+        &self,
+        field: &str,
+        allowed: &RangeInclusive<f64>,
+    ) -> Result<(), ScenarioError> {
+        let (lo, hi) = (*allowed.start(), *allowed.end());
+        let (min, max) = self.bounds();
+        if !min.is_finite() || !max.is_finite() {
+            return Err(invalid(field, "must be a finite number"));
+        }
+        if min > max {
+            return Err(invalid(field, format!("range min {min} > max {max}")));
+        }
+        if min < lo || max > hi {
+            return Err(invalid(
+                field,
+                format!("{} outside the allowed {lo}..={hi}", describe(self)),
+            ));
+        }
+        Ok(())
     }
-    Ok(())
+}
+
+impl RangeChecked for f64 {
+    fn check_within(
+        &self,
+        field: &str,
+        allowed: &RangeInclusive<f64>,
+    ) -> Result<(), ScenarioError> {
+        Param::Fixed(*self).check_within(field, allowed)
+    }
+}
+
+impl RangeChecked for u32 {
+    fn check_within(
+        &self,
+        field: &str,
+        allowed: &RangeInclusive<f64>,
+    ) -> Result<(), ScenarioError> {
+        f64::from(*self).check_within(field, allowed)
+    }
+}
+
+/// Each coordinate in turn, named `field[i]`.
+impl<const N: usize> RangeChecked for [Param; N] {
+    fn check_within(
+        &self,
+        field: &str,
+        allowed: &RangeInclusive<f64>,
+    ) -> Result<(), ScenarioError> {
+        for (i, p) in self.iter().enumerate() {
+            p.check_within(&format!("{field}[{i}]"), allowed)?;
+        }
+        Ok(())
+    }
+}
+
+/// A value left out is not checked.
+impl<T: RangeChecked> RangeChecked for Option<T> {
+    fn check_within(
+        &self,
+        field: &str,
+        allowed: &RangeInclusive<f64>,
+    ) -> Result<(), ScenarioError> {
+        match self {
+            Some(value) => value.check_within(field, allowed),
+            None => Ok(()),
+        }
+    }
+}
+
+/// Checks each `field: allowed_range` of one section of `config` in turn and returns the
+/// first failure from the enclosing function, naming the field `section.field`: a field's
+/// name is written once, as the code that reads it.
+macro_rules! check_fields {
+    ($section:expr, $config:expr, { $($field:ident: $allowed:expr),+ $(,)? }) => {{
+        let section = $section;
+        $(
+            RangeChecked::check_within(
+                &$config.$field,
+                &format!("{section}.{}", stringify!($field)),
+                &$allowed,
+            )?;
+        )+
+    }};
 }
 
 /// Three fixed coordinates.
@@ -689,267 +762,196 @@ impl Scenario {
             .expect("the built-in simple scenario is valid")
     }
 
+    /// Checks every value once, before anything starts: each must be finite and within the
+    /// range its field allows, and the fields must agree with each other (a command acts
+    /// within its tick, the camera looks somewhere). The error names the first field that
+    /// fails, in the order of the sections and fields below.
     pub fn validate(&self) -> Result<(), ScenarioError> {
-        let p = &self.physics;
-        check("physics.rate_hz", &p.rate_hz.into(), 200.0, 100_000.0)?;
-        check(
-            "physics.control_rate_hz",
-            &p.control_rate_hz.into(),
-            0.5,
-            100.0,
-        )?;
-        check("physics.gravity_mps2", &p.gravity_mps2.into(), 0.0, 100.0)?;
-        // The command of a tick acts within that tick: at least a physics step before the next.
-        let period_s = 1.0 / p.control_rate_hz;
-        check(
-            "physics.command_latency_s",
-            &p.command_latency_s,
-            0.0,
-            period_s - 1.0 / p.rate_hz,
-        )?;
-        check(
-            "physics.command_latency_tick_log_std",
-            &p.command_latency_tick_log_std,
-            0.0,
-            1.0,
-        )?;
-        let d = &self.drone;
-        check("drone.mass_kg", &d.mass_kg, 0.01, 10.0)?;
-        check(
-            "drone.velocity_time_constant_s",
-            &d.velocity_time_constant_s,
-            0.01,
-            5.0,
-        )?;
-        check("drone.transport_delay_s", &d.transport_delay_s, 0.0, 1.0)?;
-        if let Some(response) = &d.velocity_response_time_s {
-            check("drone.velocity_response_time_s", response, 0.01, 6.0)?;
-            // The shortest response less the longest dead time leaves a time constant.
-            let (shortest, _) = response.bounds();
-            let (_, longest_delay) = d.transport_delay_s.bounds();
-            if shortest - longest_delay < 0.01 {
-                return Err(invalid(
-                    "drone.velocity_response_time_s",
-                    format!(
-                        "its shortest {shortest} s less the longest transport_delay_s {longest_delay} s leaves no time constant (at least 0.01 s)"
-                    ),
-                ));
-            }
-        }
-        if let Some(tau) = &d.vertical_time_constant_s {
-            check("drone.vertical_time_constant_s", tau, 0.01, 5.0)?;
-        }
-        if let Some(delay) = &d.vertical_transport_delay_s {
-            check("drone.vertical_transport_delay_s", delay, 0.0, 1.0)?;
-        }
-        if let Some(gain) = &d.vertical_speed_per_rc_unit_mps {
-            check("drone.vertical_speed_per_rc_unit_mps", gain, 0.0001, 1.0)?;
-        }
-        check(
-            "drone.max_horizontal_accel_mps2",
-            &d.max_horizontal_accel_mps2,
-            0.1,
-            100.0,
-        )?;
-        check(
-            "drone.max_vertical_accel_mps2",
-            &d.max_vertical_accel_mps2,
-            0.1,
-            100.0,
-        )?;
-        check(
-            "drone.vertical_integral_gain_per_s2",
-            &d.vertical_integral_gain_per_s2,
-            0.0,
-            1000.0,
-        )?;
-        check(
-            "drone.thrust_beyond_hover_fraction_of_g",
-            &d.thrust_beyond_hover_fraction_of_g,
-            0.05,
-            3.0,
-        )?;
-        if let Some(hold) = &d.height_hold {
-            check(
-                "drone.height_hold.position_gain_per_s",
-                &hold.position_gain_per_s,
-                0.0,
-                100.0,
-            )?;
-            check(
-                "drone.height_hold.velocity_gain_per_s",
-                &hold.velocity_gain_per_s,
-                0.0,
-                1000.0,
-            )?;
-            check(
-                "drone.height_hold.velocity_integral_gain_per_s2",
-                &hold.velocity_integral_gain_per_s2,
-                0.0,
-                1000.0,
-            )?;
-            check(
-                "drone.height_hold.velocity_gains_scale",
-                &hold.velocity_gains_scale,
-                0.0,
-                100.0,
-            )?;
-            check(
-                "drone.height_hold.reaction_delay_s",
-                &hold.reaction_delay_s,
-                0.0,
-                1.0,
-            )?;
-        }
-        check(
-            "drone.speed_per_rc_unit_mps",
-            &d.speed_per_rc_unit_mps,
-            0.0001,
-            1.0,
-        )?;
-        check("drone.drift_std_mps", &d.drift_std_mps, 0.0, 1.0)?;
-        check(
-            "drone.drift_correlation_s",
-            &d.drift_correlation_s,
-            0.01,
-            1000.0,
-        )?;
-        check(
-            "drone.velocity_noise_std_mps",
-            &d.velocity_noise_std_mps,
-            0.0,
-            1.0,
-        )?;
-        check("drone.drag_n_per_mps", &d.drag_n_per_mps, 0.0, 10.0)?;
-        check3("drone.start_position_m", &d.start_position_m, -100.0, 100.0)?;
-        // The floor is z = 0.
-        check(
-            "drone.start_position_m[2]",
-            &d.start_position_m[2],
-            0.0,
-            100.0,
-        )?;
-        let c = &self.cable;
-        check("cable.length_m", &c.length_m, 0.01, 5.0)?;
-        check("cable.magnet_mass_kg", &c.magnet_mass_kg, 0.0001, 1.0)?;
-        check(
-            "cable.swing_damping_n_per_mps",
-            &c.swing_damping_n_per_mps,
-            0.0,
-            10.0,
-        )?;
-        check("cable.capture_radius_m", &c.capture_radius_m, 0.0, 1.0)?;
-        check(
-            "cable.magnet_radius_m",
-            &c.magnet_radius_m.into(),
-            0.001,
-            0.1,
-        )?;
-        if self.payloads.len() > 8 {
-            return Err(invalid(
-                "payloads",
-                format!("{} payloads, at most 8", self.payloads.len()),
-            ));
-        }
-        if self.payloads.iter().filter(|p| p.attached).count() > 1 {
-            return Err(invalid(
-                "payloads",
-                "at most one payload can start attached",
-            ));
-        }
-        for (i, pl) in self.payloads.iter().enumerate() {
-            check(&format!("payloads[{i}].mass_kg"), &pl.mass_kg, 0.0001, 5.0)?;
-            check(&format!("payloads[{i}].radius_m"), &pl.radius_m, 0.001, 0.5)?;
-            check3(
-                &format!("payloads[{i}].position_m"),
-                &pl.position_m,
-                -100.0,
-                100.0,
-            )?;
-        }
-        let w = &self.wind;
-        check3("wind.mean_mps", &w.mean_mps, -20.0, 20.0)?;
-        check("wind.gust_std_mps", &w.gust_std_mps, 0.0, 20.0)?;
-        check(
-            "wind.gust_correlation_s",
-            &w.gust_correlation_s,
-            0.01,
-            1000.0,
-        )?;
-        check(
-            "wind.payload_drag_n_per_mps",
-            &w.payload_drag_n_per_mps,
-            0.0,
-            10.0,
-        )?;
-        let cam = &self.camera;
-        check(
-            "camera.width_px",
-            &f64::from(cam.width_px).into(),
-            16.0,
-            4096.0,
-        )?;
-        check(
-            "camera.height_px",
-            &f64::from(cam.height_px).into(),
-            16.0,
-            4096.0,
-        )?;
-        check(
-            "camera.frame_rate_hz",
-            &cam.frame_rate_hz.into(),
-            1.0,
-            1000.0,
-        )?;
-        check("camera.fx_px", &cam.fx_px, 1.0, 100_000.0)?;
-        check("camera.fy_px", &cam.fy_px, 1.0, 100_000.0)?;
-        check("camera.cx_px", &cam.cx_px, 0.0, f64::from(cam.width_px))?;
-        check("camera.cy_px", &cam.cy_px, 0.0, f64::from(cam.height_px))?;
-        for (i, k) in cam.distortion.iter().enumerate() {
-            check(&format!("camera.distortion[{i}]"), k, -10.0, 10.0)?;
-        }
-        check3("camera.position_m", &cam.position_m, -100.0, 100.0)?;
-        check3("camera.look_at_m", &cam.look_at_m, -100.0, 100.0)?;
-        // Checked on the nominal pose; ranges are expected to stay near it.
-        let axis: Vec<f64> = (0..3)
-            .map(|i| cam.look_at_m[i].value() - cam.position_m[i].value())
-            .collect();
-        if axis.iter().map(|a| a * a).sum::<f64>().sqrt() < 1e-6 {
-            return Err(invalid(
-                "camera.look_at_m",
-                "must differ from camera.position_m",
-            ));
-        }
-        if axis[0].hypot(axis[1]) < 1e-6 {
-            return Err(invalid(
-                "camera.look_at_m",
-                "a camera looking straight up or down is not supported",
-            ));
-        }
-        check("camera.noise_std", &cam.noise_std, 0.0, 100.0)?;
-        check("camera.exposure_gain", &cam.exposure_gain, 0.05, 20.0)?;
-        check("camera.exposure_time_s", &cam.exposure_time_s, 0.0, 0.5)?;
-        check("camera.latency_s", &cam.latency_s, 0.0, 1.0)?;
-        check("camera.latency_jitter_s", &cam.latency_jitter_s, 0.0, 1.0)?;
-        if let Some(q) = &cam.jpeg_quality {
-            check("camera.jpeg_quality", q, 1.0, 100.0)?;
-        }
-        for (i, dist) in self.distractors.iter().enumerate() {
-            check(
-                &format!("distractors[{i}].radius_m"),
-                &dist.radius_m,
-                0.001,
-                1.0,
-            )?;
-            check3(
-                &format!("distractors[{i}].position_m"),
-                &dist.position_m,
-                -100.0,
-                100.0,
-            )?;
-        }
-        Ok(())
+        validate_physics(&self.physics)?;
+        validate_drone(&self.drone)?;
+        validate_cable(&self.cable)?;
+        validate_payloads(&self.payloads)?;
+        validate_wind(&self.wind)?;
+        validate_camera(&self.camera)?;
+        validate_distractors(&self.distractors)
     }
+}
+
+/// `[physics]`: the rates, gravity and the command latency.
+fn validate_physics(p: &PhysicsConfig) -> Result<(), ScenarioError> {
+    // The command of a tick acts within that tick: at least a physics step before the next.
+    let period_s = 1.0 / p.control_rate_hz;
+    check_fields!("physics", p, {
+        rate_hz: 200.0..=100_000.0,
+        control_rate_hz: 0.5..=100.0,
+        gravity_mps2: 0.0..=100.0,
+        command_latency_s: 0.0..=period_s - 1.0 / p.rate_hz,
+        command_latency_tick_log_std: 0.0..=1.0,
+    });
+    Ok(())
+}
+
+/// `[drone]` and its `[drone.height_hold]`.
+fn validate_drone(d: &DroneConfig) -> Result<(), ScenarioError> {
+    check_fields!("drone", d, {
+        mass_kg: 0.01..=10.0,
+        velocity_time_constant_s: 0.01..=5.0,
+        transport_delay_s: 0.0..=1.0,
+        velocity_response_time_s: 0.01..=6.0,
+    });
+    check_response_leaves_time_constant(d)?;
+    check_fields!("drone", d, {
+        vertical_time_constant_s: 0.01..=5.0,
+        vertical_transport_delay_s: 0.0..=1.0,
+        vertical_speed_per_rc_unit_mps: 0.0001..=1.0,
+        max_horizontal_accel_mps2: 0.1..=100.0,
+        max_vertical_accel_mps2: 0.1..=100.0,
+        vertical_integral_gain_per_s2: 0.0..=1000.0,
+        thrust_beyond_hover_fraction_of_g: 0.05..=3.0,
+    });
+    if let Some(hold) = &d.height_hold {
+        check_fields!("drone.height_hold", hold, {
+            position_gain_per_s: 0.0..=100.0,
+            velocity_gain_per_s: 0.0..=1000.0,
+            velocity_integral_gain_per_s2: 0.0..=1000.0,
+            velocity_gains_scale: 0.0..=100.0,
+            reaction_delay_s: 0.0..=1.0,
+        });
+    }
+    check_fields!("drone", d, {
+        speed_per_rc_unit_mps: 0.0001..=1.0,
+        drift_std_mps: 0.0..=1.0,
+        drift_correlation_s: 0.01..=1000.0,
+        velocity_noise_std_mps: 0.0..=1.0,
+        drag_n_per_mps: 0.0..=10.0,
+        start_position_m: -100.0..=100.0,
+    });
+    // The floor is z = 0.
+    d.start_position_m[2].check_within("drone.start_position_m[2]", &(0.0..=100.0))
+}
+
+/// A horizontal response time, where given, less the longest dead time must leave a time
+/// constant: the shortest response is checked against the longest delay.
+fn check_response_leaves_time_constant(d: &DroneConfig) -> Result<(), ScenarioError> {
+    let Some(response) = &d.velocity_response_time_s else {
+        return Ok(());
+    };
+    let (shortest, _) = response.bounds();
+    let (_, longest_delay) = d.transport_delay_s.bounds();
+    if shortest - longest_delay < 0.01 {
+        return Err(invalid(
+            "drone.velocity_response_time_s",
+            format!(
+                "its shortest {shortest} s less the longest transport_delay_s {longest_delay} s leaves no time constant (at least 0.01 s)"
+            ),
+        ));
+    }
+    Ok(())
+}
+
+/// `[cable]`.
+fn validate_cable(c: &CableConfig) -> Result<(), ScenarioError> {
+    check_fields!("cable", c, {
+        length_m: 0.01..=5.0,
+        magnet_mass_kg: 0.0001..=1.0,
+        swing_damping_n_per_mps: 0.0..=10.0,
+        capture_radius_m: 0.0..=1.0,
+        magnet_radius_m: 0.001..=0.1,
+    });
+    Ok(())
+}
+
+/// `[[payloads]]`: at most 8, at most one of them attached at the start.
+fn validate_payloads(payloads: &[PayloadConfig]) -> Result<(), ScenarioError> {
+    if payloads.len() > 8 {
+        return Err(invalid(
+            "payloads",
+            format!("{} payloads, at most 8", payloads.len()),
+        ));
+    }
+    if payloads.iter().filter(|p| p.attached).count() > 1 {
+        return Err(invalid(
+            "payloads",
+            "at most one payload can start attached",
+        ));
+    }
+    for (i, pl) in payloads.iter().enumerate() {
+        check_fields!(format!("payloads[{i}]"), pl, {
+            mass_kg: 0.0001..=5.0,
+            radius_m: 0.001..=0.5,
+            position_m: -100.0..=100.0,
+        });
+    }
+    Ok(())
+}
+
+/// `[wind]`.
+fn validate_wind(w: &WindConfig) -> Result<(), ScenarioError> {
+    check_fields!("wind", w, {
+        mean_mps: -20.0..=20.0,
+        gust_std_mps: 0.0..=20.0,
+        gust_correlation_s: 0.01..=1000.0,
+        payload_drag_n_per_mps: 0.0..=10.0,
+    });
+    Ok(())
+}
+
+/// `[camera]`: the image, the intrinsics, a pose that looks somewhere, the sensor.
+fn validate_camera(cam: &CameraConfig) -> Result<(), ScenarioError> {
+    check_fields!("camera", cam, {
+        width_px: 16.0..=4096.0,
+        height_px: 16.0..=4096.0,
+        frame_rate_hz: 1.0..=1000.0,
+        fx_px: 1.0..=100_000.0,
+        fy_px: 1.0..=100_000.0,
+        cx_px: 0.0..=f64::from(cam.width_px),
+        cy_px: 0.0..=f64::from(cam.height_px),
+        distortion: -10.0..=10.0,
+        position_m: -100.0..=100.0,
+        look_at_m: -100.0..=100.0,
+    });
+    check_optical_axis(cam)?;
+    check_fields!("camera", cam, {
+        noise_std: 0.0..=100.0,
+        exposure_gain: 0.05..=20.0,
+        exposure_time_s: 0.0..=0.5,
+        latency_s: 0.0..=1.0,
+        latency_jitter_s: 0.0..=1.0,
+        jpeg_quality: 1.0..=100.0,
+    });
+    Ok(())
+}
+
+/// The camera must look from its position towards a distinct point, not straight up or down.
+/// Checked on the nominal pose; ranges are expected to stay near it.
+fn check_optical_axis(cam: &CameraConfig) -> Result<(), ScenarioError> {
+    let axis: Vec<f64> = (0..3)
+        .map(|i| cam.look_at_m[i].value() - cam.position_m[i].value())
+        .collect();
+    if axis.iter().map(|a| a * a).sum::<f64>().sqrt() < 1e-6 {
+        return Err(invalid(
+            "camera.look_at_m",
+            "must differ from camera.position_m",
+        ));
+    }
+    if axis[0].hypot(axis[1]) < 1e-6 {
+        return Err(invalid(
+            "camera.look_at_m",
+            "a camera looking straight up or down is not supported",
+        ));
+    }
+    Ok(())
+}
+
+/// `[[distractors]]`.
+fn validate_distractors(distractors: &[DistractorConfig]) -> Result<(), ScenarioError> {
+    for (i, dist) in distractors.iter().enumerate() {
+        check_fields!(format!("distractors[{i}]"), dist, {
+            radius_m: 0.001..=1.0,
+            position_m: -100.0..=100.0,
+        });
+    }
+    Ok(())
 }
 
 #[cfg(test)]

@@ -11,7 +11,9 @@ use skyhook_msgs::{FlightAction, Header, PayloadProjection, SimGroundTruth};
 use crate::camera::{PinholeCamera, Scene, SphereSprite};
 use crate::dynamics::{BodyParams, CableSystem, DroneDrive, Wind};
 use crate::inner_loop::{AxisResponse, HeightHoldGains, InnerLoop, InnerLoopParams, VerticalHold};
-use crate::scenario::{draw3, CameraConfig, Param, Scenario, Tracked};
+use crate::scenario::{
+    draw3, CameraConfig, DistractorConfig, DroneConfig, Param, Scenario, Tracked, WindConfig,
+};
 use crate::Vec3;
 
 /// Height the drone climbs to on `takeoff`, metres above the floor (the Tello's is about 0.8–1 m).
@@ -133,141 +135,138 @@ struct Glimpse {
     tracked: Option<(Vec3, f64)>,
 }
 
-impl World {
-    pub fn new(scenario: &Scenario) -> Self {
-        // Parameter draws and noise come from separate streams of the one seed, so adding a
-        // noise source does not change the drawn parameters.
-        let mut draws = ChaCha8Rng::seed_from_u64(scenario.seed);
-        let mut rng = ChaCha8Rng::seed_from_u64(scenario.seed);
-        rng.set_stream(1);
-        // Parameters added after the first scenarios were written (the vertical loop's own
-        // response, the camera's latency) come from a third stream: a scenario that does not
-        // set them keeps the episodes it always had.
-        let mut later_draws = ChaCha8Rng::seed_from_u64(scenario.seed);
-        later_draws.set_stream(2);
+/// The seed's streams of parameter draws. Each stream draws its parameters in a fixed order,
+/// and a parameter that scenarios may leave out is drawn from a stream of its own or at the
+/// end of one: a scenario that does not set it keeps the episodes its seed gives without it.
+struct ParameterDraws {
+    /// Stream 0: the velocity loop's response, gains and drift, the bodies, the wind, the
+    /// camera's pose and intrinsics, the payloads and the distractors.
+    first: ChaCha8Rng,
+    /// Stream 2: the vertical loop's own response, the camera's latency.
+    later: ChaCha8Rng,
+    /// Stream 3: the acceleration limits, the height hold, the response time, the velocity
+    /// noise, the command latency, the JPEG quality, the thrust beyond hover, last the
+    /// command latency's spread per tick.
+    newest: ChaCha8Rng,
+}
 
-        let d = &scenario.drone;
-        let horizontal = AxisResponse {
-            time_constant_s: d.velocity_time_constant_s.draw(&mut draws),
-            transport_delay_s: d.transport_delay_s.draw(&mut draws),
-            speed_per_rc_unit_mps: 0.0,
-        };
-        // Parameters that became ranges after the first two streams were laid out (the
-        // acceleration limits, the velocity noise, the height hold, the command latency, the
-        // JPEG quality, the thrust beyond hover, last the command latency's spread per tick)
-        // come from a fourth stream: the other draws of a seed keep their values.
-        let mut newest_draws = ChaCha8Rng::seed_from_u64(scenario.seed);
-        newest_draws.set_stream(3);
-        let max_horizontal_accel_mps2 = d.max_horizontal_accel_mps2.draw(&mut newest_draws);
-        let max_vertical_accel_mps2 = d.max_vertical_accel_mps2.draw(&mut newest_draws);
-        let vertical_hold = match &d.height_hold {
-            Some(hold) => {
-                let scale = hold.velocity_gains_scale.draw(&mut newest_draws);
-                VerticalHold::Height(HeightHoldGains {
-                    position_gain_per_s: hold.position_gain_per_s.draw(&mut newest_draws),
-                    velocity_gain_per_s: scale * hold.velocity_gain_per_s.draw(&mut newest_draws),
-                    velocity_integral_gain_per_s2: scale
-                        * hold.velocity_integral_gain_per_s2.draw(&mut newest_draws),
-                    reaction_delay_s: hold.reaction_delay_s.draw(&mut newest_draws),
-                })
-            }
-            None => VerticalHold::VelocityIntegral {
-                integral_gain_per_s2: d.vertical_integral_gain_per_s2.draw(&mut draws),
-            },
-        };
+impl ParameterDraws {
+    fn new(seed: u64) -> Self {
+        let first = ChaCha8Rng::seed_from_u64(seed);
+        let mut later = ChaCha8Rng::seed_from_u64(seed);
+        later.set_stream(2);
+        let mut newest = ChaCha8Rng::seed_from_u64(seed);
+        newest.set_stream(3);
+        Self {
+            first,
+            later,
+            newest,
+        }
+    }
+
+    /// The drone's velocity loop. Its thrust margin is drawn after the camera (see
+    /// [`World::new`]) and is 0 here.
+    fn inner_loop(&mut self, d: &DroneConfig) -> InnerLoopParams {
+        let time_constant_s = d.velocity_time_constant_s.draw(&mut self.first);
+        let transport_delay_s = d.transport_delay_s.draw(&mut self.first);
+        let max_horizontal_accel_mps2 = d.max_horizontal_accel_mps2.draw(&mut self.newest);
+        let max_vertical_accel_mps2 = d.max_vertical_accel_mps2.draw(&mut self.newest);
+        let vertical_hold = self.vertical_hold(d);
         let mut horizontal = AxisResponse {
-            speed_per_rc_unit_mps: d.speed_per_rc_unit_mps.draw(&mut draws),
-            ..horizontal
+            time_constant_s,
+            transport_delay_s,
+            speed_per_rc_unit_mps: d.speed_per_rc_unit_mps.draw(&mut self.first),
         };
         if let Some(response) = &d.velocity_response_time_s {
             horizontal.time_constant_s =
-                response.draw(&mut newest_draws) - horizontal.transport_delay_s;
+                response.draw(&mut self.newest) - horizontal.transport_delay_s;
         }
-        let mut inner_loop = InnerLoopParams {
+        InnerLoopParams {
             horizontal,
-            vertical: horizontal,
+            vertical: self.vertical_response(d, horizontal),
             max_horizontal_accel_mps2,
             max_vertical_accel_mps2,
             vertical_hold,
-            drift_std_mps: d.drift_std_mps.draw(&mut draws),
-            drift_correlation_s: d.drift_correlation_s.draw(&mut draws),
-            velocity_noise_std_mps: d.velocity_noise_std_mps.draw(&mut newest_draws),
-            // Drawn last of all (below): a placeholder until then.
+            drift_std_mps: d.drift_std_mps.draw(&mut self.first),
+            drift_correlation_s: d.drift_correlation_s.draw(&mut self.first),
+            velocity_noise_std_mps: d.velocity_noise_std_mps.draw(&mut self.newest),
             thrust_margin_fraction_of_g: 0.0,
-        };
-        let command_latency_s = scenario.physics.command_latency_s.draw(&mut newest_draws);
+        }
+    }
+
+    /// How the vertical axis holds: a height hold, its two climb-rate gains scaled by one
+    /// draw, or the climb-rate integrator.
+    fn vertical_hold(&mut self, d: &DroneConfig) -> VerticalHold {
+        match &d.height_hold {
+            Some(hold) => {
+                let scale = hold.velocity_gains_scale.draw(&mut self.newest);
+                VerticalHold::Height(HeightHoldGains {
+                    position_gain_per_s: hold.position_gain_per_s.draw(&mut self.newest),
+                    velocity_gain_per_s: scale * hold.velocity_gain_per_s.draw(&mut self.newest),
+                    velocity_integral_gain_per_s2: scale
+                        * hold.velocity_integral_gain_per_s2.draw(&mut self.newest),
+                    reaction_delay_s: hold.reaction_delay_s.draw(&mut self.newest),
+                })
+            }
+            None => VerticalHold::VelocityIntegral {
+                integral_gain_per_s2: d.vertical_integral_gain_per_s2.draw(&mut self.first),
+            },
+        }
+    }
+
+    /// The vertical loop's response: its own where the scenario gives it, the horizontal
+    /// loop's otherwise.
+    fn vertical_response(&mut self, d: &DroneConfig, horizontal: AxisResponse) -> AxisResponse {
         let mut later =
-            |p: &Option<Param>, otherwise: f64| p.map_or(otherwise, |p| p.draw(&mut later_draws));
-        inner_loop.vertical = AxisResponse {
+            |p: &Option<Param>, otherwise: f64| p.map_or(otherwise, |p| p.draw(&mut self.later));
+        AxisResponse {
             time_constant_s: later(&d.vertical_time_constant_s, horizontal.time_constant_s),
             transport_delay_s: later(&d.vertical_transport_delay_s, horizontal.transport_delay_s),
             speed_per_rc_unit_mps: later(
                 &d.vertical_speed_per_rc_unit_mps,
                 horizontal.speed_per_rc_unit_mps,
             ),
-        };
-        let bodies = BodyParams {
-            gravity_mps2: scenario.physics.gravity_mps2,
-            drone_mass_kg: d.mass_kg.draw(&mut draws),
-            drone_drag_n_per_mps: d.drag_n_per_mps.draw(&mut draws),
-            cable_length_m: scenario.cable.length_m.draw(&mut draws),
-            magnet_mass_kg: scenario.cable.magnet_mass_kg.draw(&mut draws),
-            swing_damping_n_per_mps: scenario.cable.swing_damping_n_per_mps.draw(&mut draws),
-            bob_drag_n_per_mps: scenario.wind.payload_drag_n_per_mps.draw(&mut draws),
-            bob_radius_m: scenario.cable.magnet_radius_m,
-        };
-        let payload_masses_kg: Vec<f64> = scenario
-            .payloads
-            .iter()
-            .map(|p| p.mass_kg.draw(&mut draws))
-            .collect();
-        let wind = Wind::new(
-            Vec3::from(draw3(&scenario.wind.mean_mps, &mut draws)),
-            scenario.wind.gust_std_mps.draw(&mut draws),
-            scenario.wind.gust_correlation_s.draw(&mut draws),
-        );
-        let mut camera = scenario.camera.drawn(&mut draws);
-        camera.latency_s = Param::Fixed(scenario.camera.latency_s.draw(&mut later_draws));
-        camera.latency_jitter_s =
-            Param::Fixed(scenario.camera.latency_jitter_s.draw(&mut later_draws));
-        camera.jpeg_quality = scenario
-            .camera
-            .jpeg_quality
-            .map(|q| Param::Fixed(q.draw(&mut newest_draws).round()));
-        // Drawn after the others of the fourth stream, so that the draws before it keep their
-        // values.
-        inner_loop.thrust_margin_fraction_of_g =
-            d.thrust_beyond_hover_fraction_of_g.draw(&mut newest_draws);
-        // The fourth stream's last draw, so that every draw before it keeps its value.
-        let command_latency_tick_log_std = scenario
-            .physics
-            .command_latency_tick_log_std
-            .draw(&mut newest_draws);
-        let mut latency_draws = ChaCha8Rng::seed_from_u64(scenario.seed);
-        latency_draws.set_stream(4);
-        let dt_s = 1.0 / scenario.physics.rate_hz;
-        let max_command_latency_s = 1.0 / scenario.physics.control_rate_hz - dt_s;
-        let capture_radius_m = scenario.cable.capture_radius_m.draw(&mut draws);
-        let exposure_gain_range = match scenario.camera.exposure_gain {
-            Param::Fixed(g) => (g, g),
-            Param::Range { min, max } => (min, max),
-        };
+        }
+    }
 
-        let start = Vec3::from(draw3(&d.start_position_m, &mut draws));
-        let flight = if d.start_flying && start.z > 0.0 {
-            FlightState::Flying
-        } else {
-            FlightState::Landed
-        };
-        let mut system = CableSystem::hanging(
-            bodies.clone(),
-            DroneDrive::Off,
-            InnerLoop::new(inner_loop.clone()),
-            start,
-        );
-        system.wind = wind;
+    fn bodies(&mut self, scenario: &Scenario) -> BodyParams {
+        BodyParams {
+            gravity_mps2: scenario.physics.gravity_mps2,
+            drone_mass_kg: scenario.drone.mass_kg.draw(&mut self.first),
+            drone_drag_n_per_mps: scenario.drone.drag_n_per_mps.draw(&mut self.first),
+            cable_length_m: scenario.cable.length_m.draw(&mut self.first),
+            magnet_mass_kg: scenario.cable.magnet_mass_kg.draw(&mut self.first),
+            swing_damping_n_per_mps: scenario.cable.swing_damping_n_per_mps.draw(&mut self.first),
+            bob_drag_n_per_mps: scenario.wind.payload_drag_n_per_mps.draw(&mut self.first),
+            bob_radius_m: scenario.cable.magnet_radius_m,
+        }
+    }
+
+    fn wind(&mut self, wind: &WindConfig) -> Wind {
+        Wind::new(
+            Vec3::from(draw3(&wind.mean_mps, &mut self.first)),
+            wind.gust_std_mps.draw(&mut self.first),
+            wind.gust_correlation_s.draw(&mut self.first),
+        )
+    }
+
+    /// The episode's camera with every range drawn: the latency from the later stream, the
+    /// JPEG quality (a whole number) from the newest.
+    fn camera(&mut self, config: &CameraConfig) -> CameraConfig {
+        let mut camera = config.drawn(&mut self.first);
+        camera.latency_s = Param::Fixed(config.latency_s.draw(&mut self.later));
+        camera.latency_jitter_s = Param::Fixed(config.latency_jitter_s.draw(&mut self.later));
+        camera.jpeg_quality = config
+            .jpeg_quality
+            .map(|q| Param::Fixed(q.draw(&mut self.newest).round()));
+        camera
+    }
+
+    /// The payloads where they start: hanging from the magnet or resting where the scenario
+    /// puts them (an attached one is moved to the tether's end by [`starting_system`]).
+    fn payloads(&mut self, scenario: &Scenario, masses_kg: &[f64]) -> Vec<PayloadBody> {
         let mut payloads = Vec::new();
-        for (cfg, mass_kg) in scenario.payloads.iter().zip(&payload_masses_kg) {
+        for (cfg, mass_kg) in scenario.payloads.iter().zip(masses_kg) {
             let place = if cfg.attached {
                 PayloadPlace::Attached
             } else {
@@ -275,54 +274,137 @@ impl World {
             };
             payloads.push(PayloadBody {
                 mass_kg: *mass_kg,
-                radius_m: cfg.radius_m.draw(&mut draws),
+                radius_m: cfg.radius_m.draw(&mut self.first),
                 colour_bgr: cfg.colour_bgr,
-                position_m: Vec3::from(draw3(&cfg.position_m, &mut draws)),
+                position_m: Vec3::from(draw3(&cfg.position_m, &mut self.first)),
                 velocity_mps: Vec3::zeros(),
                 place,
                 hangs_below_magnet: cfg.hangs_below_magnet,
             });
         }
-        let magnet_radius_m = scenario.cable.magnet_radius_m;
-        if let Some(p) = payloads.iter().find(|p| p.place == PayloadPlace::Attached) {
-            system.attach_mass(p.mass_kg);
-            system.set_bob_radius(p.contact_radius_m(magnet_radius_m));
-        }
-        if flight == FlightState::Landed {
-            // Sitting on the floor with the tether lying slack beside it.
-            let bob = Vec3::new(
-                start.x + bodies.cable_length_m * 0.5,
-                start.y,
-                system.params.bob_radius_m,
-            );
-            system.set_state(
-                Vec3::new(start.x, start.y, 0.0),
-                Vec3::zeros(),
-                bob,
-                Vec3::zeros(),
-            );
-        }
-        for p in payloads
-            .iter_mut()
-            .filter(|p| p.place == PayloadPlace::Attached)
-        {
-            p.position_m = system.bob_position_m() - p.offset_below_magnet_m(magnet_radius_m);
-        }
-        let carried = system.bob_mass_kg();
-        system
-            .inner_loop
-            .trim_for_load(bodies.drone_mass_kg, carried, bodies.gravity_mps2);
+        payloads
+    }
 
-        let distractors = scenario
-            .distractors
+    fn distractors(&mut self, distractors: &[DistractorConfig]) -> Vec<SphereSprite> {
+        distractors
             .iter()
             .map(|d| SphereSprite {
-                centre_m: Vec3::from(draw3(&d.position_m, &mut draws)),
-                radius_m: d.radius_m.draw(&mut draws),
+                centre_m: Vec3::from(draw3(&d.position_m, &mut self.first)),
+                radius_m: d.radius_m.draw(&mut self.first),
                 colour_bgr: d.colour_bgr,
                 velocity_mps: Vec3::zeros(),
             })
+            .collect()
+    }
+}
+
+/// The drone and its tether at the start: hanging from the drone at `start` when it flies,
+/// lying slack beside it when it is landed, carrying the attached payload (placed at the
+/// tether's end) with the velocity loop trimmed for that load.
+fn starting_system(
+    bodies: &BodyParams,
+    inner_loop: &InnerLoopParams,
+    wind: Wind,
+    start: Vec3,
+    flight: FlightState,
+    payloads: &mut [PayloadBody],
+    magnet_radius_m: f64,
+) -> CableSystem {
+    let mut system = CableSystem::hanging(
+        bodies.clone(),
+        DroneDrive::Off,
+        InnerLoop::new(inner_loop.clone()),
+        start,
+    );
+    system.wind = wind;
+    if let Some(p) = payloads.iter().find(|p| p.place == PayloadPlace::Attached) {
+        system.attach_mass(p.mass_kg);
+        system.set_bob_radius(p.contact_radius_m(magnet_radius_m));
+    }
+    if flight == FlightState::Landed {
+        // Sitting on the floor with the tether lying slack beside it.
+        let bob = Vec3::new(
+            start.x + bodies.cable_length_m * 0.5,
+            start.y,
+            system.params.bob_radius_m,
+        );
+        system.set_state(
+            Vec3::new(start.x, start.y, 0.0),
+            Vec3::zeros(),
+            bob,
+            Vec3::zeros(),
+        );
+    }
+    for p in payloads
+        .iter_mut()
+        .filter(|p| p.place == PayloadPlace::Attached)
+    {
+        p.position_m = system.bob_position_m() - p.offset_below_magnet_m(magnet_radius_m);
+    }
+    let carried = system.bob_mass_kg();
+    system
+        .inner_loop
+        .trim_for_load(bodies.drone_mass_kg, carried, bodies.gravity_mps2);
+    system
+}
+
+impl World {
+    /// The episode of `scenario`, every range drawn from its seed, at its start.
+    pub fn new(scenario: &Scenario) -> Self {
+        // Parameter draws and noise come from separate streams of the one seed, so adding a
+        // noise source does not change the drawn parameters.
+        let mut draws = ParameterDraws::new(scenario.seed);
+        let mut rng = ChaCha8Rng::seed_from_u64(scenario.seed);
+        rng.set_stream(1);
+
+        let d = &scenario.drone;
+        let mut inner_loop = draws.inner_loop(d);
+        let command_latency_s = scenario.physics.command_latency_s.draw(&mut draws.newest);
+        let bodies = draws.bodies(scenario);
+        let payload_masses_kg: Vec<f64> = scenario
+            .payloads
+            .iter()
+            .map(|p| p.mass_kg.draw(&mut draws.first))
             .collect();
+        let wind = draws.wind(&scenario.wind);
+        let camera = draws.camera(&scenario.camera);
+        // Drawn after the others of the newest stream, so that the draws before it keep their
+        // values.
+        inner_loop.thrust_margin_fraction_of_g =
+            d.thrust_beyond_hover_fraction_of_g.draw(&mut draws.newest);
+        // The newest stream's last draw, so that every draw before it keeps its value.
+        let command_latency_tick_log_std = scenario
+            .physics
+            .command_latency_tick_log_std
+            .draw(&mut draws.newest);
+        let mut latency_draws = ChaCha8Rng::seed_from_u64(scenario.seed);
+        latency_draws.set_stream(4);
+        let dt_s = 1.0 / scenario.physics.rate_hz;
+        let max_command_latency_s = 1.0 / scenario.physics.control_rate_hz - dt_s;
+        let capture_radius_m = scenario.cable.capture_radius_m.draw(&mut draws.first);
+        let exposure_gain_range = match scenario.camera.exposure_gain {
+            Param::Fixed(g) => (g, g),
+            Param::Range { min, max } => (min, max),
+        };
+
+        let start = Vec3::from(draw3(&d.start_position_m, &mut draws.first));
+        let flight = if d.start_flying && start.z > 0.0 {
+            FlightState::Flying
+        } else {
+            FlightState::Landed
+        };
+        let mut payloads = draws.payloads(scenario, &payload_masses_kg);
+        let magnet_radius_m = scenario.cable.magnet_radius_m;
+        let system = starting_system(
+            &bodies,
+            &inner_loop,
+            wind,
+            start,
+            flight,
+            &mut payloads,
+            magnet_radius_m,
+        );
+        let distractors = draws.distractors(&scenario.distractors);
 
         let mut world = Self {
             params: EpisodeParams {
