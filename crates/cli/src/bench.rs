@@ -274,31 +274,12 @@ pub fn vision(frames: usize) -> anyhow::Result<()> {
 /// `transitions`-row dataset of simulated 18 cm and 30 cm flights, and the time of one
 /// test-time gradient step for 50, 200 and 1,000 transitions.
 pub fn model(transitions: usize, max_epochs: usize, seed: u64) -> anyhow::Result<()> {
-    use skyhook_model::inference::{Budget, InferenceOptions, TestTransition};
-    use skyhook_model::{ModelConfig, Posterior, TrainConfig, Variant};
+    use skyhook_model::{ModelConfig, Variant};
 
     anyhow::ensure!(transitions >= 2000, "--transitions must be at least 2000");
     let scenario = skyhook_physics::scenario::Scenario::default_scenario();
-    // Fly half again as long as needed (out-of-view ticks give no transition), then trim.
-    let per_task = transitions / 2;
-    let per_task_minutes = 1.5 * per_task as f64 / scenario.physics.control_rate_hz / 60.0;
     let started = Instant::now();
-    let recordings: Vec<(std::path::PathBuf, skyhook_model::Recording)> = [0.18, 0.30]
-        .iter()
-        .enumerate()
-        .map(|(i, cable)| {
-            let mut r = skyhook_planner::simulated::random_pilot_recording(
-                &scenario,
-                *cable,
-                per_task_minutes,
-                seed + i as u64,
-                skyhook_planner::random_pilot::PilotBounds::default(),
-            );
-            r.steps.truncate(per_task);
-            (format!("bench-{i}.npz").into(), r)
-        })
-        .collect();
-    let dataset = skyhook_model::Dataset::from_recordings(recordings)?;
+    let dataset = two_cable_dataset(&scenario, transitions, seed)?;
     figure(
         "model.data.transitions",
         dataset.transitions() as f64,
@@ -311,15 +292,57 @@ pub fn model(transitions: usize, max_epochs: usize, seed: u64) -> anyhow::Result
     );
 
     let config = ModelConfig::paper(Variant::Latent);
-    let options = TrainConfig {
+    let model = train_and_report(&dataset, &config, max_epochs, seed, started)?;
+    report_test_time_steps(&model, &dataset.tasks[1], &config)
+}
+
+/// Random-pilot flights of at most `transitions / 2` steps each on an 18 cm and on a 30 cm
+/// cable (seeds `seed` and `seed + 1`), as one dataset.
+fn two_cable_dataset(
+    scenario: &skyhook_physics::scenario::Scenario,
+    transitions: usize,
+    seed: u64,
+) -> anyhow::Result<skyhook_model::Dataset> {
+    // Fly half again as long as needed (out-of-view ticks give no transition), then trim.
+    let per_task = transitions / 2;
+    let per_task_minutes = 1.5 * per_task as f64 / scenario.physics.control_rate_hz / 60.0;
+    let recordings: Vec<(std::path::PathBuf, skyhook_model::Recording)> = [0.18, 0.30]
+        .iter()
+        .enumerate()
+        .map(|(i, cable)| {
+            let mut r = skyhook_planner::simulated::random_pilot_recording(
+                scenario,
+                *cable,
+                per_task_minutes,
+                seed + i as u64,
+                skyhook_planner::random_pilot::PilotBounds::default(),
+            );
+            r.steps.truncate(per_task);
+            (format!("bench-{i}.npz").into(), r)
+        })
+        .collect();
+    Ok(skyhook_model::Dataset::from_recordings(recordings)?)
+}
+
+/// Trains `config` on `dataset` for up to `max_epochs` with a progress bar, and prints the
+/// training figures: throughput, epochs, and the times to the best holdout epoch and to the
+/// early stop (the latter counted from `started`, so it includes the data generation).
+fn train_and_report(
+    dataset: &skyhook_model::Dataset,
+    config: &skyhook_model::ModelConfig,
+    max_epochs: usize,
+    seed: u64,
+    started: Instant,
+) -> anyhow::Result<skyhook_model::DynamicsModel> {
+    let options = skyhook_model::TrainConfig {
         max_epochs,
         seed,
-        ..TrainConfig::default()
+        ..skyhook_model::TrainConfig::default()
     };
     let bar = indicatif::ProgressBar::new(max_epochs as u64);
     let mut rates = Vec::new();
     let mut best_at = Duration::ZERO;
-    let model = skyhook_model::train(&dataset, &config, &options, |r| {
+    let model = skyhook_model::train(dataset, config, &options, |r| {
         rates.push(r.transitions_per_s);
         if r.holdout_nll <= r.best_holdout_nll {
             best_at = r.elapsed;
@@ -353,8 +376,20 @@ pub fn model(transitions: usize, max_epochs: usize, seed: u64) -> anyhow::Result
         total.as_secs_f64(),
         "s (incl. data generation)",
     );
+    Ok(model)
+}
 
-    let task = &dataset.tasks[1];
+/// Prints the p50 time of one test-time gradient step on the first 50, 200 and 1,000
+/// transitions of `task`, over 7 inferences from the prior (40 steps each, 10 for 1,000
+/// transitions).
+fn report_test_time_steps(
+    model: &skyhook_model::DynamicsModel,
+    task: &skyhook_model::dataset::Task,
+    config: &skyhook_model::ModelConfig,
+) -> anyhow::Result<()> {
+    use skyhook_model::inference::{Budget, InferenceOptions, TestTransition};
+    use skyhook_model::Posterior;
+
     for n in [50usize, 200, 1000] {
         let test: Vec<TestTransition> = (0..n)
             .map(|i| TestTransition::from_steps(&task.steps, i, config.history_steps))
@@ -489,7 +524,6 @@ fn member_rows(c: &skyhook_planner::mpc::CemConfig) -> usize {
 /// oracle plan over the simulator.
 pub fn planner(plans: usize, cem_file: Option<&std::path::Path>) -> anyhow::Result<()> {
     use skyhook_model::{Kernel, ModelConfig, Variant};
-    use skyhook_planner::mpc::CemConfig;
 
     anyhow::ensure!(plans >= 1, "--plans must be at least 1");
     let scenario = skyhook_physics::scenario::Scenario::default_scenario();
@@ -503,56 +537,102 @@ pub fn planner(plans: usize, cem_file: Option<&std::path::Path>) -> anyhow::Resu
     let dataset = skyhook_model::Dataset::from_recordings(vec![("bench.npz".into(), recording)])?;
     let steps = &dataset.tasks[0].steps;
     let paper = ModelConfig::paper(Variant::Latent);
-    let mut model = bench_model(&dataset, &paper)?;
-    let config: CemConfig = match cem_file {
-        Some(p) => toml::from_str(
-            &std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?,
-        )
-        .with_context(|| format!("CEM settings {}", p.display()))?,
-        None => CemConfig::default(),
-    };
+    let model = bench_model(&dataset, &paper)?;
+    let config = cem_config(cem_file)?;
     let rows = member_rows(&config);
-    // Multiply-adds per member-row: the layers' d_in × d_out.
-    let layout = paper.layout();
-    let widths: Vec<usize> = std::iter::once(layout.input_dim())
-        .chain(std::iter::repeat_n(paper.hidden_width, paper.hidden_layers))
-        .chain(std::iter::once(6))
-        .collect();
-    let flops_per_row: usize = widths.windows(2).map(|w| 2 * w[0] * w[1]).sum();
+    let flop_per_plan = rows * flops_per_member_row(&paper);
     figure("planner.cem.rows_per_plan", rows as f64, "member-rows");
     figure(
         "planner.cem.gflop_per_plan",
-        (rows * flops_per_row) as f64 / 1e9,
+        flop_per_plan as f64 / 1e9,
         "GFLOP (every input column; the planner skips the real past's)",
     );
     let detected = Kernel::detect();
     println!("planner.kernel: {}", detected.name());
-    if let Some(peak) = skyhook_dense::fma_peak_gflops(detected, 300) {
-        let cores = rayon::current_num_threads();
-        figure("planner.fma_peak_one_core", peak, "GFLOP/s");
-        figure(
-            "planner.fma_peak_all_cores",
-            peak * cores as f64,
-            &format!("GFLOP/s ({cores} threads, one core's × threads)"),
-        );
-    }
-    if let Some(peak) = skyhook_dense::fma_peak_gflops(detected, 300) {
-        let gflops = hidden_layer_gflops(detected, &paper);
-        figure(
-            "planner.kernel.hidden_layer",
-            gflops,
-            &format!(
-                "GFLOP/s ({:.0} % of the FMA peak; {} members x 200 rows x {w}x{w}, SiLU, in 100-row items on all threads)",
-                100.0 * gflops / (peak * rayon::current_num_threads() as f64),
-                paper.members,
-                w = paper.hidden_width
-            ),
-        );
-    }
+    report_fma_peak_and_hidden_layer(detected, &paper);
     println!(
         "planner.cem.bf16: not built (no bf16 path; this CPU's AMX/AVX-512 BF16: {})",
         if cpu_has_bf16() { "present" } else { "absent" }
     );
+    let mut model =
+        report_plan_times_per_kernel(model, &config, steps, plans, detected, flop_per_plan)?;
+    model.set_kernel(detected)?;
+    let model = std::sync::Arc::new(model);
+    report_one_network_plan_times(&dataset, &paper, &config, steps, plans)?;
+    report_largest_population_within_budget(&model, &config, steps, plans)?;
+    report_oracle_plan_time(&scenario, config, plans)
+}
+
+/// The CEM settings in the TOML file `cem_file`, or the defaults without one.
+fn cem_config(
+    cem_file: Option<&std::path::Path>,
+) -> anyhow::Result<skyhook_planner::mpc::CemConfig> {
+    Ok(match cem_file {
+        Some(p) => toml::from_str(
+            &std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?,
+        )
+        .with_context(|| format!("CEM settings {}", p.display()))?,
+        None => skyhook_planner::mpc::CemConfig::default(),
+    })
+}
+
+/// Floating-point operations per member-row through `config`'s network, every input column
+/// counted: two per multiply-add, and the layers' d_in × d_out multiply-adds.
+fn flops_per_member_row(config: &skyhook_model::ModelConfig) -> usize {
+    let layout = config.layout();
+    let widths: Vec<usize> = std::iter::once(layout.input_dim())
+        .chain(std::iter::repeat_n(
+            config.hidden_width,
+            config.hidden_layers,
+        ))
+        .chain(std::iter::once(6))
+        .collect();
+    widths.windows(2).map(|w| 2 * w[0] * w[1]).sum()
+}
+
+/// Prints one core's measured multiply-add peak on `kernel`, that peak times the threads, and
+/// one hidden layer's throughput as a share of the latter. The peak is measured once and both
+/// figures use it; a kernel with no vector peak to measure (the portable one) prints neither.
+fn report_fma_peak_and_hidden_layer(
+    kernel: skyhook_model::Kernel,
+    paper: &skyhook_model::ModelConfig,
+) {
+    let Some(peak_one_core_gflops) = skyhook_dense::fma_peak_gflops(kernel, 300) else {
+        return;
+    };
+    let threads = rayon::current_num_threads();
+    let peak_all_cores_gflops = peak_one_core_gflops * threads as f64;
+    figure("planner.fma_peak_one_core", peak_one_core_gflops, "GFLOP/s");
+    figure(
+        "planner.fma_peak_all_cores",
+        peak_all_cores_gflops,
+        &format!("GFLOP/s ({threads} threads, one core's × threads)"),
+    );
+    let gflops = hidden_layer_gflops(kernel, paper);
+    figure(
+        "planner.kernel.hidden_layer",
+        gflops,
+        &format!(
+            "GFLOP/s ({:.0} % of the FMA peak; {} members x 200 rows x {w}x{w}, SiLU, in 100-row items on all threads)",
+            100.0 * gflops / peak_all_cores_gflops,
+            paper.members,
+            w = paper.hidden_width
+        ),
+    );
+}
+
+/// Prints the plan times and whole-plan throughput of `model` under `config` on each kernel
+/// this CPU runs (and says which it does not), and the planner's own plan times: those on
+/// `detected`, the kernel it runs on. Gives the model back, its kernel the last one timed.
+fn report_plan_times_per_kernel(
+    mut model: skyhook_model::DynamicsModel,
+    config: &skyhook_planner::mpc::CemConfig,
+    steps: &[skyhook_model::Step],
+    plans: usize,
+    detected: skyhook_model::Kernel,
+    flop_per_plan: usize,
+) -> anyhow::Result<skyhook_model::DynamicsModel> {
+    use skyhook_model::Kernel;
     for kernel in [Kernel::Avx2Fma, Kernel::Portable] {
         if !kernel.available() {
             println!("planner.cem.{}: not available on this CPU", kernel.name());
@@ -560,7 +640,7 @@ pub fn planner(plans: usize, cem_file: Option<&std::path::Path>) -> anyhow::Resu
         }
         model.set_kernel(kernel)?;
         let shared = std::sync::Arc::new(model);
-        let times = plan_times(shared.clone(), &config, steps, plans)?;
+        let times = plan_times(shared.clone(), config, steps, plans)?;
         model = std::sync::Arc::try_unwrap(shared).expect("the planner is gone");
         let name = kernel.name().replace('-', "_");
         let p50 = percentile(&times, 50.0);
@@ -572,7 +652,7 @@ pub fn planner(plans: usize, cem_file: Option<&std::path::Path>) -> anyhow::Resu
         );
         figure(
             &format!("planner.cem.{name}.throughput"),
-            (rows * flops_per_row) as f64 / p50 / 1e6,
+            flop_per_plan as f64 / p50 / 1e6,
             "GFLOP/s at p50 (whole plan)",
         );
         if kernel == detected {
@@ -581,17 +661,25 @@ pub fn planner(plans: usize, cem_file: Option<&std::path::Path>) -> anyhow::Resu
             figure("planner.cem.plan_p99", percentile(&times, 99.0), "ms");
         }
     }
-    model.set_kernel(detected)?;
-    let model = std::sync::Arc::new(model);
+    Ok(model)
+}
 
-    // The authors' configuration: one deterministic network of 3×200, no particles.
-    let authors = ModelConfig {
+/// Prints the plan times of the authors' configuration: one deterministic network of 3×200,
+/// no particles, `config`'s population otherwise.
+fn report_one_network_plan_times(
+    dataset: &skyhook_model::Dataset,
+    paper: &skyhook_model::ModelConfig,
+    config: &skyhook_planner::mpc::CemConfig,
+    steps: &[skyhook_model::Step],
+    plans: usize,
+) -> anyhow::Result<()> {
+    let authors = skyhook_model::ModelConfig {
         members: 1,
         hidden_layers: 3,
         ..paper.clone()
     };
-    let authors_model = std::sync::Arc::new(bench_model(&dataset, &authors)?);
-    let authors_cem = CemConfig {
+    let authors_model = std::sync::Arc::new(bench_model(dataset, &authors)?);
+    let authors_cem = skyhook_planner::mpc::CemConfig {
         particles: 1,
         sample_next_state: false,
         ..config.clone()
@@ -607,25 +695,45 @@ pub fn planner(plans: usize, cem_file: Option<&std::path::Path>) -> anyhow::Resu
         percentile(&times, 99.0),
         "ms",
     );
+    Ok(())
+}
 
-    // The largest population within 50 ms at p99: samples doubled, then bisected, elites a
-    // fifth of them as in the paper's 50/10, the paper's iterations. Each probe times at least
-    // 50 plans; the figure printed is the chosen probe's own p99 (a p99 of 50 plans moves by
-    // several ms from run to run on this machine).
-    let budget_ms = 50.0;
-    let with_samples = |samples: usize| CemConfig {
+/// The plan-time budget the largest population is searched for, at p99.
+const PLAN_BUDGET_MS: f64 = 50.0;
+
+/// `config` with `samples` samples per iteration and a fifth of them (at least one) as
+/// elites, as in the paper's 50/10.
+fn cem_with_samples(
+    config: &skyhook_planner::mpc::CemConfig,
+    samples: usize,
+) -> skyhook_planner::mpc::CemConfig {
+    skyhook_planner::mpc::CemConfig {
         samples,
         elites: (samples / 5).max(1),
         ..config.clone()
-    };
+    }
+}
+
+/// The largest population within [`PLAN_BUDGET_MS`] at p99, and that probe's own p99 (ms):
+/// samples doubled from `config`'s, then bisected to within a tenth, the paper's iterations.
+/// Each probe times at least 50 plans; the p99 given is the chosen probe's own (a p99 of 50
+/// plans moves by several ms from run to run on this machine). `(0, NaN)` where even
+/// `config`'s population is over the budget.
+fn largest_population_within_budget(
+    model: &std::sync::Arc<skyhook_model::DynamicsModel>,
+    config: &skyhook_planner::mpc::CemConfig,
+    steps: &[skyhook_model::Step],
+    plans: usize,
+) -> anyhow::Result<(usize, f64)> {
     let p99_of = |samples: usize| -> anyhow::Result<f64> {
-        let times = plan_times(model.clone(), &with_samples(samples), steps, plans.max(50))?;
+        let c = cem_with_samples(config, samples);
+        let times = plan_times(model.clone(), &c, steps, plans.max(50))?;
         Ok(percentile(&times, 99.0))
     };
     let (mut fits, mut fits_p99, mut over) = (0, f64::NAN, config.samples);
     loop {
         let p99 = p99_of(over)?;
-        if p99 > budget_ms {
+        if p99 > PLAN_BUDGET_MS {
             break;
         }
         (fits, fits_p99) = (over, p99);
@@ -637,18 +745,30 @@ pub fn planner(plans: usize, cem_file: Option<&std::path::Path>) -> anyhow::Resu
     while over - fits > (fits / 10).max(1) {
         let mid = (fits + over) / 2;
         let p99 = p99_of(mid)?;
-        if p99 <= budget_ms {
+        if p99 <= PLAN_BUDGET_MS {
             (fits, fits_p99) = (mid, p99);
         } else {
             over = mid;
         }
     }
+    Ok((fits, fits_p99))
+}
+
+/// Prints the largest population that plans within [`PLAN_BUDGET_MS`] at p99: its samples,
+/// iterations, p99 and member-rows per plan, or that there is none.
+fn report_largest_population_within_budget(
+    model: &std::sync::Arc<skyhook_model::DynamicsModel>,
+    config: &skyhook_planner::mpc::CemConfig,
+    steps: &[skyhook_model::Step],
+    plans: usize,
+) -> anyhow::Result<()> {
+    let (fits, fits_p99) = largest_population_within_budget(model, config, steps, plans)?;
     if fits == 0 {
         println!(
             "planner.cem.largest_within_50ms: none (the paper's population is over 50 ms at p99)"
         );
     } else {
-        let c = with_samples(fits);
+        let c = cem_with_samples(config, fits);
         figure(
             "planner.cem.largest_within_50ms.samples",
             fits as f64,
@@ -666,13 +786,22 @@ pub fn planner(plans: usize, cem_file: Option<&std::path::Path>) -> anyhow::Resu
             "member-rows",
         );
     }
+    Ok(())
+}
 
+/// Prints the p50 time of `plans` (at most 20) oracle plans over the simulator, from the
+/// scenario's state 2 s in toward the circle's first waypoints.
+fn report_oracle_plan_time(
+    scenario: &skyhook_physics::scenario::Scenario,
+    config: skyhook_planner::mpc::CemConfig,
+    plans: usize,
+) -> anyhow::Result<()> {
     let goals: Vec<_> =
         skyhook_planner::reference::PathShape::Circle.waypoints()[..config.horizon].to_vec();
     let mut rng = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(0);
-    let mut oracle = skyhook_planner::oracle::OraclePlanner::new(&scenario, config)
+    let mut oracle = skyhook_planner::oracle::OraclePlanner::new(scenario, config)
         .map_err(anyhow::Error::msg)?;
-    let mut world = skyhook_physics::world::World::new(&scenario);
+    let mut world = skyhook_physics::world::World::new(scenario);
     world.advance_to(2.0);
     let truth = world.ground_truth(0);
     let mut times = Vec::with_capacity(plans);

@@ -5,7 +5,7 @@ use std::io::IsTerminal;
 use std::time::{Duration, Instant};
 
 use skyhook_bus::{unix_time_ns, Bus};
-use skyhook_msgs::{decode_any, keys, AnyMessage};
+use skyhook_msgs::{decode_any, keys, AnyMessage, LatentPosterior, PlanPreview, SimGroundTruth};
 
 /// Window over which rates are measured.
 const RATE_WINDOW: Duration = Duration::from_secs(2);
@@ -58,19 +58,7 @@ pub fn summarise(message: &AnyMessage) -> String {
             t.action.z_mps,
             t.history.len()
         ),
-        AnyMessage::LatentPosterior(p) => format!(
-            "mean {:?} var {:?} from {} transitions, {} steps",
-            p.mean
-                .iter()
-                .map(|m| (m * 1000.0).round() / 1000.0)
-                .collect::<Vec<_>>(),
-            p.variance
-                .iter()
-                .map(|v| (v * 1000.0).round() / 1000.0)
-                .collect::<Vec<_>>(),
-            p.transitions_used,
-            p.steps
-        ),
+        AnyMessage::LatentPosterior(p) => posterior_summary(p),
         AnyMessage::VelocityCommand(c) => format!(
             "tick {} v ({:+.2}, {:+.2}, {:+.2}) m/s, ttl {} ms",
             c.tick, c.velocity.x_mps, c.velocity.y_mps, c.velocity.z_mps, c.ttl_ms
@@ -95,43 +83,13 @@ pub fn summarise(message: &AnyMessage) -> String {
             t.velocity.y_mps,
             t.velocity.z_mps
         ),
-        AnyMessage::SimGroundTruth(g) => format!(
-            "drone ({:+.2}, {:.2}, {:.2}) m, payload {}, cable {} {:.2} m",
-            g.drone_position_m[0],
-            g.drone_position_m[1],
-            g.drone_position_m[2],
-            if g.projection.in_view {
-                format!("at ({:.1}, {:.1}) px", g.projection.u_px, g.projection.v_px)
-            } else {
-                "out of view".to_owned()
-            },
-            if g.cable_taut { "taut" } else { "slack" },
-            g.cable_length_m
-        ),
+        AnyMessage::SimGroundTruth(g) => ground_truth_summary(g),
         AnyMessage::Clock(c) => format!(
             "t {:.2} s, tick {}",
             c.header.stamp.sim_time_ns as f64 * 1e-9,
             c.tick
         ),
-        AnyMessage::PlanPreview(p) => {
-            let goal = p.goals[0];
-            let last = p
-                .predicted
-                .last()
-                .map(|s| {
-                    format!(
-                        ", predicted to ({:.3}, {:.3}) in {} steps",
-                        s.u_frac,
-                        s.v_frac,
-                        p.predicted.len()
-                    )
-                })
-                .unwrap_or_default();
-            format!(
-                "tick {} from ({:.3}, {:.3}) toward ({:.3}, {:.3}){last}",
-                p.tick, p.state.u_frac, p.state.v_frac, goal.u_frac, goal.v_frac
-            )
-        }
+        AnyMessage::PlanPreview(p) => plan_preview_summary(p),
         AnyMessage::SimCamera(c) => format!(
             "{}x{} px, f ({:.0}, {:.0}) px, at ({:+.2}, {:.2}, {:.2}) m",
             c.width_px,
@@ -143,6 +101,63 @@ pub fn summarise(message: &AnyMessage) -> String {
             c.position_m[2]
         ),
     }
+}
+
+/// A posterior's mean and variance, each rounded to three decimals, and what it rests on.
+fn posterior_summary(p: &LatentPosterior) -> String {
+    format!(
+        "mean {:?} var {:?} from {} transitions, {} steps",
+        p.mean
+            .iter()
+            .map(|m| (m * 1000.0).round() / 1000.0)
+            .collect::<Vec<_>>(),
+        p.variance
+            .iter()
+            .map(|v| (v * 1000.0).round() / 1000.0)
+            .collect::<Vec<_>>(),
+        p.transitions_used,
+        p.steps
+    )
+}
+
+/// Where the simulator has the drone, where the payload projects in the image, and the
+/// cable's state.
+fn ground_truth_summary(g: &SimGroundTruth) -> String {
+    format!(
+        "drone ({:+.2}, {:.2}, {:.2}) m, payload {}, cable {} {:.2} m",
+        g.drone_position_m[0],
+        g.drone_position_m[1],
+        g.drone_position_m[2],
+        if g.projection.in_view {
+            format!("at ({:.1}, {:.1}) px", g.projection.u_px, g.projection.v_px)
+        } else {
+            "out of view".to_owned()
+        },
+        if g.cable_taut { "taut" } else { "slack" },
+        g.cable_length_m
+    )
+}
+
+/// A plan's start, its first goal and, where it has a prediction, where the plan is
+/// predicted to end and in how many steps.
+fn plan_preview_summary(p: &PlanPreview) -> String {
+    let goal = p.goals[0];
+    let last = p
+        .predicted
+        .last()
+        .map(|s| {
+            format!(
+                ", predicted to ({:.3}, {:.3}) in {} steps",
+                s.u_frac,
+                s.v_frac,
+                p.predicted.len()
+            )
+        })
+        .unwrap_or_default();
+    format!(
+        "tick {} from ({:.3}, {:.3}) toward ({:.3}, {:.3}){last}",
+        p.tick, p.state.u_frac, p.state.v_frac, goal.u_frac, goal.v_frac
+    )
 }
 
 /// Subscribes to `key_expr` and prints a table of keys, rates and last messages every second

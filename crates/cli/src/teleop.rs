@@ -125,6 +125,9 @@ pub async fn run(
     Ok(())
 }
 
+/// Per axis, the velocity (m/s) the last key press holds and the instant the hold ends.
+type HeldAxes = [Option<(f64, Instant)>; 3];
+
 async fn fly(
     bus: &Bus,
     speed_mps: f64,
@@ -134,20 +137,7 @@ async fn fly(
 ) -> anyhow::Result<()> {
     let velocity = bus.publisher(CMD_VEL).await?;
     let (pad_tx, mut pad_events) = tokio::sync::mpsc::unbounded_channel();
-    let pad_name = match gamepad::find(gamepad) {
-        Some(path) => match gamepad::spawn_reader(path.clone(), pad_tx) {
-            Ok(()) => Some(path.display().to_string()),
-            // A named pad that cannot be opened is an error; the default one is optional.
-            Err(e) if gamepad.is_some() => {
-                return Err(e).with_context(|| format!("opening the gamepad {}", path.display()))
-            }
-            Err(e) => {
-                tracing::info!("no gamepad at {}: {e}", path.display());
-                None
-            }
-        },
-        None => None,
-    };
+    let pad_name = open_gamepad(gamepad, pad_tx)?;
     let mut pad = PadState::default();
     let flight = bus.publisher(CMD_FLIGHT).await?;
     let sender = bus.sender();
@@ -163,22 +153,14 @@ async fn fly(
         .await?;
     let (keys_tx, mut keys) = tokio::sync::mpsc::unbounded_channel();
     let raw = RawMode::enter()?;
-    std::thread::spawn(move || {
-        while let Ok(event) = crossterm::event::read() {
-            if let Event::Key(key) = event {
-                if keys_tx.send(key).is_err() {
-                    break;
-                }
-            }
-        }
-    });
+    spawn_key_reader(keys_tx);
     print!("skyhook teleop on {}: a/d w/s ↑/↓ move, space stop, t takeoff, l land, e EMERGENCY, n noise, q quit (control goes back to the planner)\r\n", bus.drone());
     if let Some(name) = &pad_name {
         print!("gamepad {name}: left stick move, right stick up/down, A takeoff, B land, Y stop, Back EMERGENCY\r\n");
     }
     let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
     let mut noise = StepNoise::authors();
-    let mut held: [Option<(f64, Instant)>; 3] = [None; 3];
+    let mut held: HeldAxes = [None; 3];
     let mut ticker = tokio::time::interval(CONTROL_PERIOD);
     let mut tick = 0u64;
     loop {
@@ -208,56 +190,111 @@ async fn fly(
                 }
             }
             _ = ticker.tick() => {
-                let now = Instant::now();
-                let mut pilot = [0.0; 3];
-                let mut idle = [true; 3];
-                for (i, h) in held.iter_mut().enumerate() {
-                    match *h {
-                        Some((v, until)) if until > now => {
-                            pilot[i] = v;
-                            idle[i] = false;
-                        }
-                        _ => *h = None,
-                    }
-                    // A deflected stick overrides the key on its axis.
-                    if let Some(d) = pad.deflection(i) {
-                        pilot[i] = d * speed_mps;
-                        idle[i] = false;
-                    }
-                }
-                let pilot = Velocity3::from_array(pilot);
+                let (pilot, idle) = pilot_velocity(&mut held, &pad, speed_mps, Instant::now());
                 let command = if noise_on { noise.apply(pilot, idle, &mut rng) } else { pilot };
                 velocity
-                    .publish(VelocityCommand { header: Header::default(), tick, velocity: command, yaw_rate_radps: 0.0, ttl_ms: COMMAND_TTL_MS, sender: sender.clone() })
+                    .publish(velocity_command(tick, command, &sender))
                     .await?;
                 tick += 1;
-                print!(
-                    "\r  v = ({:+.2}, {:+.2}, {:+.2}) m/s   noise {}   ",
-                    command.x_mps,
-                    command.y_mps,
-                    command.z_mps,
-                    if noise_on { "on " } else { "off" }
-                );
-                let _ = std::io::stdout().flush();
+                print_status_line(command, noise_on);
             }
         }
     }
     // Leave the drone hovering: the bridge keeps it there until its own silence rule.
     velocity
-        .publish(VelocityCommand {
-            header: Header::default(),
-            tick,
-            velocity: Velocity3::ZERO,
-            yaw_rate_radps: 0.0,
-            ttl_ms: COMMAND_TTL_MS,
-            sender: sender.clone(),
-        })
+        .publish(velocity_command(tick, Velocity3::ZERO, &sender))
         .await?;
     flight
         .publish(flight_command(FlightAction::ReleaseControl))
         .await?;
     drop(raw);
     Ok(())
+}
+
+/// Starts reading the gamepad at `requested` (or the default one) into `events`, and gives
+/// its name. A named pad that cannot be opened is an error; the default one is optional.
+fn open_gamepad(
+    requested: Option<&Path>,
+    events: tokio::sync::mpsc::UnboundedSender<gamepad::JsEvent>,
+) -> anyhow::Result<Option<String>> {
+    Ok(match gamepad::find(requested) {
+        Some(path) => match gamepad::spawn_reader(path.clone(), events) {
+            Ok(()) => Some(path.display().to_string()),
+            Err(e) if requested.is_some() => {
+                return Err(e).with_context(|| format!("opening the gamepad {}", path.display()))
+            }
+            Err(e) => {
+                tracing::info!("no gamepad at {}: {e}", path.display());
+                None
+            }
+        },
+        None => None,
+    })
+}
+
+/// Sends the terminal's key events to `keys` from a thread, until the receiver is dropped.
+fn spawn_key_reader(keys: tokio::sync::mpsc::UnboundedSender<KeyEvent>) {
+    std::thread::spawn(move || {
+        while let Ok(event) = crossterm::event::read() {
+            if let Event::Key(key) = event {
+                if keys.send(key).is_err() {
+                    break;
+                }
+            }
+        }
+    });
+}
+
+/// The pilot's velocity at `now` and which axes are idle: each axis moves at its held key's
+/// velocity until the hold ends (ended holds are cleared), and a deflected stick overrides the
+/// key on its axis.
+fn pilot_velocity(
+    held: &mut HeldAxes,
+    pad: &PadState,
+    speed_mps: f64,
+    now: Instant,
+) -> (Velocity3, [bool; 3]) {
+    let mut pilot = [0.0; 3];
+    let mut idle = [true; 3];
+    for (i, h) in held.iter_mut().enumerate() {
+        match *h {
+            Some((v, until)) if until > now => {
+                pilot[i] = v;
+                idle[i] = false;
+            }
+            _ => *h = None,
+        }
+        if let Some(d) = pad.deflection(i) {
+            pilot[i] = d * speed_mps;
+            idle[i] = false;
+        }
+    }
+    (Velocity3::from_array(pilot), idle)
+}
+
+/// The command to fly at `velocity` with no yaw, sent by `sender` at `tick`, which the bridge
+/// obeys for [`COMMAND_TTL_MS`].
+fn velocity_command(tick: u64, velocity: Velocity3, sender: &str) -> VelocityCommand {
+    VelocityCommand {
+        header: Header::default(),
+        tick,
+        velocity,
+        yaw_rate_radps: 0.0,
+        ttl_ms: COMMAND_TTL_MS,
+        sender: sender.to_owned(),
+    }
+}
+
+/// Rewrites the status line with the velocity sent and whether the noise is on.
+fn print_status_line(command: Velocity3, noise_on: bool) {
+    print!(
+        "\r  v = ({:+.2}, {:+.2}, {:+.2}) m/s   noise {}   ",
+        command.x_mps,
+        command.y_mps,
+        command.z_mps,
+        if noise_on { "on " } else { "off" }
+    );
+    let _ = std::io::stdout().flush();
 }
 
 #[cfg(test)]
