@@ -14,10 +14,10 @@ use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
 use anyhow::Context;
-use skyhook_bus::{Bus, BusArgs, ClockMode, ClockRole, Delivery};
+use skyhook_bus::{Bus, BusArgs, ClockMode, ClockRole, Delivery, Received, TypedSubscriber};
 use skyhook_model::{Recording, RecordingWriter, TaskLabel};
 use skyhook_msgs::keys::{CLOCK, TRANSITION};
-use skyhook_msgs::DroneId;
+use skyhook_msgs::{Clock, DroneId, Transition};
 
 use skyhook_launch::{self as launcher, Deployment, LogSink, NodeSpec, Restart};
 
@@ -234,22 +234,7 @@ impl CollectOutcome {
 /// or the flight's longest time is flown. Returns what was recorded and how the flight ended;
 /// `source` is the recording's provenance.
 pub async fn fly(flight: &CollectFlight, source: &str) -> anyhow::Result<CollectOutcome> {
-    anyhow::ensure!(
-        flight.cable_length_m.is_finite() && (0.02..=2.0).contains(&flight.cable_length_m),
-        "--cable must be within 0.02..=2 m"
-    );
-    anyhow::ensure!(
-        flight.minutes.is_finite() && flight.minutes > 0.0,
-        "--minutes must be positive"
-    );
-    let max_minutes = flight
-        .max_minutes
-        .unwrap_or(flight.minutes * (1.0 + DEFAULT_OVERTIME_FRACTION));
-    anyhow::ensure!(
-        max_minutes.is_finite() && max_minutes >= flight.minutes,
-        "--max-minutes ({max_minutes}) must be at least --minutes ({})",
-        flight.minutes
-    );
+    let max_minutes = checked_max_minutes(flight)?;
     let drone = DroneId::new(flight.drone.clone()).context("--drone")?;
     let task = TaskLabel::for_cable(flight.cable_length_m);
     // The scenario sets the control rate; read it (and refuse a bad file) before any node starts.
@@ -266,46 +251,7 @@ pub async fn fly(flight: &CollectFlight, source: &str) -> anyhow::Result<Collect
                 .port()
         ),
     };
-    let mut sim_args = vec![
-        "--ticks".to_string(),
-        ticks.to_string(),
-        "--cable-length-m".into(),
-        flight.cable_length_m.to_string(),
-        "--seed".into(),
-        flight.seed.to_string(),
-    ];
-    if let Some(s) = &flight.scenario {
-        sim_args.extend(["--scenario".into(), s.display().to_string()]);
-    }
-    let node = |name: &str, program: &str, args: Vec<String>, restart| NodeSpec {
-        name: name.into(),
-        program: program.into(),
-        args,
-        // One thread per node: flights side by side share the cores, and one-thread
-        // arithmetic is reproducible.
-        env: [("RAYON_NUM_THREADS".to_string(), "1".to_string())].into(),
-        restart,
-    };
-    let mut pilot_args = vec![
-        "--controller".into(),
-        "random".into(),
-        "--seed".into(),
-        flight.seed.to_string(),
-    ];
-    if let Some(p) = &flight.pilot {
-        pilot_args.extend(["--pilot".into(), p.display().to_string()]);
-    }
-    let deployment = Deployment {
-        drone: flight.drone.clone(),
-        clock: ClockMode::Sim,
-        hub: hub.clone(),
-        hub_config: None,
-        nodes: vec![
-            node("sim", "skyhook-sim", sim_args, Restart::Never),
-            node("vision", "skyhook-vision", vec![], Restart::OnFailure),
-            node("planner", "skyhook-planner", pilot_args, Restart::OnFailure),
-        ],
-    };
+    let deployment = deployment(flight, &hub, ticks);
 
     // The hub first, then this process on it, then the nodes: no transition is missed.
     let hub_session = launcher::open_hub(&hub, std::path::Path::new("")).await?;
@@ -318,29 +264,11 @@ pub async fn fly(flight: &CollectFlight, source: &str) -> anyhow::Result<Collect
     .context("joining the bus")?;
     let mut transitions = bus.subscriber(TRANSITION, Delivery::FIFO).await?;
     let mut clock = bus.subscriber(CLOCK, Delivery::FIFO).await?;
-    let mut writer = RecordingWriter::create(
+    let writer = RecordingWriter::create(
         &flight.out,
         Recording::new(task, control_period_s, source.to_owned()),
     )?;
-    let progress = if flight.progress_bar {
-        println!(
-            "collecting {requested} transitions ({:.1} simulated minutes, at most {max_minutes:.1}) with a {} m cable into {}",
-            flight.minutes,
-            flight.cable_length_m,
-            flight.out.display()
-        );
-        let bar = indicatif::ProgressBar::new(requested as u64);
-        bar.set_style(
-            indicatif::ProgressStyle::with_template(
-                "{elapsed_precise} [{bar:30}] {pos}/{len} transitions {msg}",
-            )
-            .expect("valid template")
-            .progress_chars("=> "),
-        );
-        bar
-    } else {
-        indicatif::ProgressBar::hidden()
-    };
+    let progress = progress_bar(flight, requested, max_minutes);
 
     let (done_tx, done_rx) = tokio::sync::oneshot::channel::<()>();
     let nodes = tokio::spawn(launcher::run_logged(
@@ -351,67 +279,14 @@ pub async fn fly(flight: &CollectFlight, source: &str) -> anyhow::Result<Collect
         },
         flight.logs.clone(),
     ));
-    let started = Instant::now();
-    let mut last = Instant::now();
-    let mut last_tick: Option<u64> = None;
-    let mut now_tick = 0u64;
-    let mut next_report = 1;
-    let outcome: anyhow::Result<FlightEnd> = async {
-        loop {
-            tokio::select! {
-                _ = skyhook_bus::shutdown_signal() => {
-                    progress.println("interrupted: keeping what was recorded");
-                    return Ok(FlightEnd::Interrupted);
-                }
-                Some(c) = clock.recv() => {
-                    now_tick = now_tick.max(c.message.tick);
-                    let since_tick = last_tick.unwrap_or(0);
-                    if now_tick > since_tick + LOST_TICKS {
-                        progress.println(format!(
-                            "the payload has been out of view since tick {since_tick}: ending the flight at tick {now_tick} with what was recorded"
-                        ));
-                        return Ok(FlightEnd::PayloadLost { since_tick, at_tick: now_tick });
-                    }
-                    if now_tick + 1 >= ticks {
-                        return Ok(FlightEnd::OutOfTime { ticks });
-                    }
-                }
-                received = transitions.recv_timeout(Duration::from_millis(500)) => match received {
-                    // The same transition again is a planner asking its adapter to answer
-                    // (simulation time, a message lost): the data already has it.
-                    Some(r) if last_tick == Some(r.message.tick) => last = Instant::now(),
-                    Some(r) => {
-                        let t = r.message;
-                        last_tick = Some(t.tick);
-                        writer.push_transition(t.tick, t.state.to_array(), t.action.to_array(), t.next_state.to_array())?;
-                        last = Instant::now();
-                        let got = writer.len();
-                        progress.set_position(got as u64);
-                        progress.set_message(format!("tick {}", t.tick + 1));
-                        if !flight.progress_bar && got * 10 >= next_report * requested {
-                            // No terminal (a log, CI, an experiment): a line every 10 %.
-                            println!(
-                                "collect {} cm seed {}: {got}/{requested} transitions at tick {} ({:.0} s)",
-                                (flight.cable_length_m * 100.0).round(),
-                                flight.seed,
-                                t.tick + 1,
-                                started.elapsed().as_secs_f64()
-                            );
-                            next_report += 1;
-                        }
-                        if got >= requested {
-                            return Ok(FlightEnd::Complete);
-                        }
-                    }
-                    None if last.elapsed() > SILENCE_LIMIT => anyhow::bail!(
-                        "no transition for {SILENCE_LIMIT:?}; the nodes' logs say why"
-                    ),
-                    None => {}
-                },
-            }
-        }
-    }
-    .await;
+    let mut recorder = TransitionRecorder::new(flight, requested, ticks, writer, progress);
+    let outcome = recorder.record(&mut transitions, &mut clock).await;
+    let TransitionRecorder {
+        writer,
+        progress,
+        now_tick,
+        ..
+    } = recorder;
     progress.finish_and_clear();
     let _ = done_tx.send(());
     let recorded = writer.finish()?;
@@ -424,4 +299,251 @@ pub async fn fly(flight: &CollectFlight, source: &str) -> anyhow::Result<Collect
         requested,
         end,
     })
+}
+
+/// The longest `flight` may go on, simulated minutes, once its cable, its request and that
+/// limit are checked: a flight that cannot fly is refused before anything starts.
+fn checked_max_minutes(flight: &CollectFlight) -> anyhow::Result<f64> {
+    anyhow::ensure!(
+        flight.cable_length_m.is_finite() && (0.02..=2.0).contains(&flight.cable_length_m),
+        "--cable must be within 0.02..=2 m"
+    );
+    anyhow::ensure!(
+        flight.minutes.is_finite() && flight.minutes > 0.0,
+        "--minutes must be positive"
+    );
+    let max_minutes = flight
+        .max_minutes
+        .unwrap_or(flight.minutes * (1.0 + DEFAULT_OVERTIME_FRACTION));
+    anyhow::ensure!(
+        max_minutes.is_finite() && max_minutes >= flight.minutes,
+        "--max-minutes ({max_minutes}) must be at least --minutes ({})",
+        flight.minutes
+    );
+    Ok(max_minutes)
+}
+
+/// One node of a collection flight.
+fn node(name: &str, program: &str, args: Vec<String>, restart: Restart) -> NodeSpec {
+    NodeSpec {
+        name: name.into(),
+        program: program.into(),
+        args,
+        // One thread per node: flights side by side share the cores, and one-thread
+        // arithmetic is reproducible.
+        env: [("RAYON_NUM_THREADS".to_string(), "1".to_string())].into(),
+        restart,
+    }
+}
+
+/// The flight's nodes on `hub`: the sim in simulation time for `ticks` control ticks, vision,
+/// and the planner flying the random pilot, both seeded with the flight's seed.
+fn deployment(flight: &CollectFlight, hub: &str, ticks: u64) -> Deployment {
+    let mut sim_args = vec![
+        "--ticks".to_string(),
+        ticks.to_string(),
+        "--cable-length-m".into(),
+        flight.cable_length_m.to_string(),
+        "--seed".into(),
+        flight.seed.to_string(),
+    ];
+    if let Some(s) = &flight.scenario {
+        sim_args.extend(["--scenario".into(), s.display().to_string()]);
+    }
+    let mut pilot_args = vec![
+        "--controller".into(),
+        "random".into(),
+        "--seed".into(),
+        flight.seed.to_string(),
+    ];
+    if let Some(p) = &flight.pilot {
+        pilot_args.extend(["--pilot".into(), p.display().to_string()]);
+    }
+    Deployment {
+        drone: flight.drone.clone(),
+        clock: ClockMode::Sim,
+        hub: hub.to_owned(),
+        hub_config: None,
+        nodes: vec![
+            node("sim", "skyhook-sim", sim_args, Restart::Never),
+            node("vision", "skyhook-vision", vec![], Restart::OnFailure),
+            node("planner", "skyhook-planner", pilot_args, Restart::OnFailure),
+        ],
+    }
+}
+
+/// The flight's progress: on a terminal, a bar of the `requested` transitions, announced by a
+/// line saying what the flight collects; otherwise hidden (the recorder prints a line every
+/// 10 % instead).
+fn progress_bar(
+    flight: &CollectFlight,
+    requested: usize,
+    max_minutes: f64,
+) -> indicatif::ProgressBar {
+    if !flight.progress_bar {
+        return indicatif::ProgressBar::hidden();
+    }
+    println!(
+        "collecting {requested} transitions ({:.1} simulated minutes, at most {max_minutes:.1}) with a {} m cable into {}",
+        flight.minutes,
+        flight.cable_length_m,
+        flight.out.display()
+    );
+    let bar = indicatif::ProgressBar::new(requested as u64);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template(
+            "{elapsed_precise} [{bar:30}] {pos}/{len} transitions {msg}",
+        )
+        .expect("valid template")
+        .progress_chars("=> "),
+    );
+    bar
+}
+
+/// A collection flight's recording as it goes: writes each new transition the planner
+/// publishes, follows the simulation clock, and says when the flight ends.
+struct TransitionRecorder<'a> {
+    flight: &'a CollectFlight,
+    /// Transitions the flight was asked for.
+    requested: usize,
+    /// The sim's tick budget: the longest flight allowed.
+    ticks: u64,
+    writer: RecordingWriter,
+    progress: indicatif::ProgressBar,
+    /// When the recording started (wall clock).
+    started: Instant,
+    /// When the last transition arrived, a repeat included (wall clock).
+    last_transition_at: Instant,
+    /// The tick of the last transition recorded.
+    last_tick: Option<u64>,
+    /// The latest tick the clock announced.
+    now_tick: u64,
+    /// Which tenth of the request the next progress line waits for (no terminal).
+    next_report: usize,
+}
+
+impl<'a> TransitionRecorder<'a> {
+    fn new(
+        flight: &'a CollectFlight,
+        requested: usize,
+        ticks: u64,
+        writer: RecordingWriter,
+        progress: indicatif::ProgressBar,
+    ) -> Self {
+        Self {
+            flight,
+            requested,
+            ticks,
+            writer,
+            progress,
+            started: Instant::now(),
+            last_transition_at: Instant::now(),
+            last_tick: None,
+            now_tick: 0,
+            next_report: 1,
+        }
+    }
+
+    /// Records from `transitions`, following `clock`, until the flight ends: the request is
+    /// in, the longest flight is flown, the payload is lost for good, or Ctrl-C. Fails when
+    /// no transition arrives for [`SILENCE_LIMIT`] or the recording cannot be written.
+    async fn record(
+        &mut self,
+        transitions: &mut TypedSubscriber<Transition>,
+        clock: &mut TypedSubscriber<Clock>,
+    ) -> anyhow::Result<FlightEnd> {
+        loop {
+            tokio::select! {
+                _ = skyhook_bus::shutdown_signal() => {
+                    self.progress.println("interrupted: keeping what was recorded");
+                    return Ok(FlightEnd::Interrupted);
+                }
+                Some(c) = clock.recv() => {
+                    if let Some(end) = self.take_clock_tick(c.message.tick) {
+                        return Ok(end);
+                    }
+                }
+                received = transitions.recv_timeout(Duration::from_millis(500)) => {
+                    if let Some(end) = self.take_transition(received)? {
+                        return Ok(end);
+                    }
+                }
+            }
+        }
+    }
+
+    /// Follows the clock to `tick`; the flight's end when the payload has been out of view
+    /// for [`LOST_TICKS`] or the longest flight allowed is flown.
+    fn take_clock_tick(&mut self, tick: u64) -> Option<FlightEnd> {
+        self.now_tick = self.now_tick.max(tick);
+        let now_tick = self.now_tick;
+        let since_tick = self.last_tick.unwrap_or(0);
+        if now_tick > since_tick + LOST_TICKS {
+            self.progress.println(format!(
+                "the payload has been out of view since tick {since_tick}: ending the flight at tick {now_tick} with what was recorded"
+            ));
+            return Some(FlightEnd::PayloadLost {
+                since_tick,
+                at_tick: now_tick,
+            });
+        }
+        if now_tick + 1 >= self.ticks {
+            return Some(FlightEnd::OutOfTime { ticks: self.ticks });
+        }
+        None
+    }
+
+    /// Takes what the transition feed gave in half a second (`None`: nothing); the flight's
+    /// end when the request is in.
+    fn take_transition(
+        &mut self,
+        received: Option<Received<Transition>>,
+    ) -> anyhow::Result<Option<FlightEnd>> {
+        match received {
+            // The same transition again is a planner asking its adapter to answer
+            // (simulation time, a message lost): the data already has it.
+            Some(r) if self.last_tick == Some(r.message.tick) => {
+                self.last_transition_at = Instant::now();
+            }
+            Some(r) => {
+                let t = r.message;
+                self.last_tick = Some(t.tick);
+                self.writer.push_transition(
+                    t.tick,
+                    t.state.to_array(),
+                    t.action.to_array(),
+                    t.next_state.to_array(),
+                )?;
+                self.last_transition_at = Instant::now();
+                let got = self.writer.len();
+                self.progress.set_position(got as u64);
+                self.progress.set_message(format!("tick {}", t.tick + 1));
+                self.report_progress(got, t.tick);
+                if got >= self.requested {
+                    return Ok(Some(FlightEnd::Complete));
+                }
+            }
+            None if self.last_transition_at.elapsed() > SILENCE_LIMIT => {
+                anyhow::bail!("no transition for {SILENCE_LIMIT:?}; the nodes' logs say why")
+            }
+            None => {}
+        }
+        Ok(None)
+    }
+
+    /// Without a terminal (a log, CI, an experiment), prints a line each time another 10 % of
+    /// the request is in: `got` transitions, the last at `tick`.
+    fn report_progress(&mut self, got: usize, tick: u64) {
+        if !self.flight.progress_bar && got * 10 >= self.next_report * self.requested {
+            println!(
+                "collect {} cm seed {}: {got}/{} transitions at tick {} ({:.0} s)",
+                (self.flight.cable_length_m * 100.0).round(),
+                self.flight.seed,
+                self.requested,
+                tick + 1,
+                self.started.elapsed().as_secs_f64()
+            );
+            self.next_report += 1;
+        }
+    }
 }

@@ -2,14 +2,14 @@
 //! back, flown as a user flies it (the real sim, vision and planner processes, the realistic
 //! lab, one battery-length flight per process seed) over many seeds per cable.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::Context;
 use serde::Serialize;
 use skyhook_launch::LogSink;
 
-use crate::collect::{CollectFlight, FlightEnd};
+use crate::collect::{CollectFlight, CollectOutcome, FlightEnd};
 
 #[derive(clap::Args, Debug)]
 pub struct CollectionArgs {
@@ -54,6 +54,26 @@ impl CollectionRow {
     pub fn fraction(&self) -> f64 {
         self.delivered as f64 / self.requested.max(1) as f64
     }
+
+    /// The row of `flight`, flown with `outcome`.
+    fn of(flight: &CollectFlight, outcome: &CollectOutcome) -> Self {
+        Self {
+            cable_length_m: flight.cable_length_m,
+            seed: flight.seed,
+            requested: outcome.requested,
+            delivered: outcome.recorded.steps.len(),
+            segments: outcome.recorded.steps.last().map_or(0, |s| s.segment + 1),
+            ticks_flown: outcome.ticks_flown,
+            end: match outcome.end {
+                FlightEnd::Complete => "complete".into(),
+                FlightEnd::OutOfTime { .. } => "out of time".into(),
+                FlightEnd::PayloadLost { since_tick, .. } => {
+                    format!("payload lost from tick {since_tick}")
+                }
+                FlightEnd::Interrupted => "interrupted".into(),
+            },
+        }
+    }
 }
 
 pub async fn run(args: CollectionArgs) -> anyhow::Result<()> {
@@ -65,30 +85,7 @@ pub async fn run(args: CollectionArgs) -> anyhow::Result<()> {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     }
     let started = Instant::now();
-    let mut flights = Vec::new();
-    for (c, &cable) in args.cables.iter().enumerate() {
-        for seed in args.first_seed..args.first_seed + args.seeds {
-            let task = skyhook_model::TaskLabel::for_cable(cable);
-            let name = format!("{}-seed{seed}", task.name);
-            let out = data.join(format!("{name}.npz"));
-            // An earlier run's recording of the same flight is flown again: the table is
-            // about this code's collection, not the file's.
-            let _ = std::fs::remove_file(&out);
-            flights.push(CollectFlight {
-                cable_length_m: cable,
-                minutes: args.minutes,
-                max_minutes: None,
-                seed,
-                scenario: args.scenario.clone(),
-                drone: format!("collection-{}-{c}-{seed}", std::process::id()),
-                hub: None,
-                pilot: None,
-                out,
-                logs: LogSink::file(&logs.join(format!("{name}.log")))?,
-                progress_bar: false,
-            });
-        }
-    }
+    let flights = flights(&args, &data, &logs)?;
     println!(
         "{} collection flights of {} minutes' transitions, {} at once (logs: {})",
         flights.len(),
@@ -116,22 +113,7 @@ pub async fn run(args: CollectionArgs) -> anyhow::Result<()> {
                 flight.cable_length_m, flight.seed
             )
         })?;
-        let row = CollectionRow {
-            cable_length_m: flight.cable_length_m,
-            seed: flight.seed,
-            requested: outcome.requested,
-            delivered: outcome.recorded.steps.len(),
-            segments: outcome.recorded.steps.last().map_or(0, |s| s.segment + 1),
-            ticks_flown: outcome.ticks_flown,
-            end: match outcome.end {
-                FlightEnd::Complete => "complete".into(),
-                FlightEnd::OutOfTime { .. } => "out of time".into(),
-                FlightEnd::PayloadLost { since_tick, .. } => {
-                    format!("payload lost from tick {since_tick}")
-                }
-                FlightEnd::Interrupted => "interrupted".into(),
-            },
-        };
+        let row = CollectionRow::of(&flight, &outcome);
         println!(
             "{} m seed {}: {} of {} ({:.1} %), {} segments, {} ticks, {}",
             row.cable_length_m,
@@ -158,6 +140,36 @@ pub async fn run(args: CollectionArgs) -> anyhow::Result<()> {
         serde_json::to_string_pretty(&rows)?,
     )?;
     Ok(())
+}
+
+/// The flights of `args`, cable by cable and seed by seed, each recording into `data` and
+/// logging into `logs`.
+fn flights(args: &CollectionArgs, data: &Path, logs: &Path) -> anyhow::Result<Vec<CollectFlight>> {
+    let mut flights = Vec::new();
+    for (c, &cable) in args.cables.iter().enumerate() {
+        for seed in args.first_seed..args.first_seed + args.seeds {
+            let task = skyhook_model::TaskLabel::for_cable(cable);
+            let name = format!("{}-seed{seed}", task.name);
+            let out = data.join(format!("{name}.npz"));
+            // An earlier run's recording of the same flight is flown again: the table is
+            // about this code's collection, not the file's.
+            let _ = std::fs::remove_file(&out);
+            flights.push(CollectFlight {
+                cable_length_m: cable,
+                minutes: args.minutes,
+                max_minutes: None,
+                seed,
+                scenario: args.scenario.clone(),
+                drone: format!("collection-{}-{c}-{seed}", std::process::id()),
+                hub: None,
+                pilot: None,
+                out,
+                logs: LogSink::file(&logs.join(format!("{name}.log")))?,
+                progress_bar: false,
+            });
+        }
+    }
+    Ok(flights)
 }
 
 /// The table: per cable, the worst and mean fraction delivered and how the flights ended;

@@ -3,7 +3,7 @@
 //! dynamics variable, the `adapter`. This process joins the bus, keeps what the nodes publish
 //! and stops the flight once the path is flown or the payload leaves the camera's view.
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 use anyhow::Context;
@@ -66,10 +66,10 @@ fn node(name: &str, program: &str, args: Vec<String>) -> NodeSpec {
     }
 }
 
-/// The nodes of `spec`'s flight; the sim stops after `ticks` control ticks.
 /// The cargo tracker and phase detector every flight's vision runs, as this binary was built.
 pub const CARGO_CONFIG_TEXT: &str = include_str!("../../../deploy/vision/cargo-green.toml");
 
+/// The nodes of `spec`'s flight; the sim stops after `ticks` control ticks.
 fn deployment(
     spec: &FlightSpec,
     drone: &str,
@@ -78,15 +78,52 @@ fn deployment(
     ticks: u64,
 ) -> anyhow::Result<Deployment> {
     let seed = spec.seed.to_string();
-    let cable = spec.cable_length_m.to_string();
-    let model = || -> anyhow::Result<String> {
-        Ok(spec
-            .model
-            .as_ref()
-            .with_context(|| format!("{} needs a model", spec.method.name()))?
-            .display()
-            .to_string())
-    };
+    let planner = planner_args(spec, waypoint_file)?;
+    let cargo_file = write_cargo_config(spec)?;
+    let mut nodes = vec![
+        node("sim", "skyhook-sim", sim_args(spec, ticks)),
+        node(
+            "vision",
+            "skyhook-vision",
+            vec!["--cargo".into(), cargo_file.display().to_string()],
+        ),
+        node("planner", "skyhook-planner", planner),
+    ];
+    if spec.method.adapts() && spec.sabotage != Some(Sabotage::AdapterDead) {
+        nodes.push(node(
+            "adapter",
+            "skyhook-adapter",
+            [
+                vec!["--model".into(), model_arg(spec)?, "--seed".into(), seed],
+                spec.adapter_args.clone(),
+            ]
+            .concat(),
+        ));
+    }
+    Ok(Deployment {
+        drone: drone.into(),
+        clock: ClockMode::Sim,
+        hub: hub.into(),
+        hub_config: None,
+        nodes,
+    })
+}
+
+/// The model `spec`'s method flies, as a node's argument; an error for a method without one.
+fn model_arg(spec: &FlightSpec) -> anyhow::Result<String> {
+    Ok(spec
+        .model
+        .as_ref()
+        .with_context(|| format!("{} needs a model", spec.method.name()))?
+        .display()
+        .to_string())
+}
+
+/// The planner's arguments for `spec`: its controller and seed, the course (a waypoint course
+/// written to `waypoint_file`), the method's model, the oracles' copy of the sim's episode,
+/// the plan audit, the sabotage and the CEM settings.
+fn planner_args(spec: &FlightSpec, waypoint_file: &Path) -> anyhow::Result<Vec<String>> {
+    let seed = spec.seed.to_string();
     let mut planner: Vec<String> = vec![
         "--controller".into(),
         spec.method.controller().into(),
@@ -94,12 +131,42 @@ fn deployment(
         "--seed".into(),
         seed.clone(),
     ];
-    match &spec.course {
-        Course::Path(p) => planner.extend(["--path".into(), p.name().into()]),
-        // The caller wrote the mission file there.
-        Course::Mission(_) => {
-            planner.extend(["--mission".into(), waypoint_file.display().to_string()])
+    planner.extend(course_args(spec, waypoint_file)?);
+    planner.extend(method_args(spec)?);
+    // The oracle, and the plan audit's oracles, copy the sim's episode.
+    if spec.method == Method::Oracle || spec.audited() {
+        planner.extend([
+            "--oracle-seed".into(),
+            seed,
+            "--oracle-cable-length-m".into(),
+            spec.cable_length_m.to_string(),
+        ]);
+        if let Some(scenario) = &spec.scenario {
+            planner.extend(["--oracle-scenario".into(), scenario.display().to_string()]);
         }
+    }
+    if spec.audited() {
+        planner.extend([
+            "--audit-out".into(),
+            spec.audit_file().display().to_string(),
+        ]);
+    }
+    if spec.method.adapts() && spec.sabotage == Some(Sabotage::PosteriorAtPrior) {
+        planner.extend(["--posterior".into(), "prior".into()]);
+    }
+    if let (Some(cem), true) = (&spec.cem, spec.method != Method::Pid) {
+        planner.extend(["--cem".into(), cem.display().to_string()]);
+    }
+    Ok(planner)
+}
+
+/// The planner's arguments for `spec`'s course: a named path, the mission file the caller
+/// wrote to `waypoint_file`, or waypoints (a moving target's first position) written there.
+fn course_args(spec: &FlightSpec, waypoint_file: &Path) -> anyhow::Result<Vec<String>> {
+    Ok(match &spec.course {
+        Course::Path(p) => vec!["--path".into(), p.name().into()],
+        // The caller wrote the mission file there.
+        Course::Mission(_) => vec!["--mission".into(), waypoint_file.display().to_string()],
         Course::Waypoints { name, waypoints }
         | Course::MovingTarget {
             name,
@@ -123,97 +190,58 @@ fn deployment(
                 ),
             )
             .with_context(|| format!("writing {}", waypoint_file.display()))?;
-            planner.extend(["--waypoints".into(), waypoint_file.display().to_string()]);
+            vec!["--waypoints".into(), waypoint_file.display().to_string()]
         }
-    }
-    match spec.method {
+    })
+}
+
+/// The planner's arguments for `spec`'s method: its model (at the prior for the latent
+/// method's ablation), or the PID's gains when they are not the built-in ones.
+fn method_args(spec: &FlightSpec) -> anyhow::Result<Vec<String>> {
+    Ok(match spec.method {
         Method::Latent | Method::Known | Method::Mbrl | Method::History => {
-            planner.extend(["--model".into(), model()?]);
+            vec!["--model".into(), model_arg(spec)?]
         }
-        Method::LatentPrior => {
-            planner.extend([
-                "--model".into(),
-                model()?,
-                "--posterior".into(),
-                "prior".into(),
-            ]);
-        }
-        Method::Oracle => {}
-        Method::Pid => {
-            if let Some(pid) = &spec.pid {
-                planner.extend(["--pid".into(), pid.display().to_string()]);
-            }
-        }
-    }
-    // The oracle, and the plan audit's oracles, copy the sim's episode.
-    if spec.method == Method::Oracle || spec.audited() {
-        planner.extend([
-            "--oracle-seed".into(),
-            seed.clone(),
-            "--oracle-cable-length-m".into(),
-            cable.clone(),
-        ]);
-        if let Some(scenario) = &spec.scenario {
-            planner.extend(["--oracle-scenario".into(), scenario.display().to_string()]);
-        }
-    }
-    if spec.audited() {
-        planner.extend([
-            "--audit-out".into(),
-            spec.audit_file().display().to_string(),
-        ]);
-    }
-    if spec.method.adapts() && spec.sabotage == Some(Sabotage::PosteriorAtPrior) {
-        planner.extend(["--posterior".into(), "prior".into()]);
-    }
-    if let (Some(cem), true) = (&spec.cem, spec.method != Method::Pid) {
-        planner.extend(["--cem".into(), cem.display().to_string()]);
-    }
-    // Every flight watches for a cargo as the pick-up deployment does: on the paths, where
-    // no pick-up happens, any phase event is a false detection.
+        Method::LatentPrior => vec![
+            "--model".into(),
+            model_arg(spec)?,
+            "--posterior".into(),
+            "prior".into(),
+        ],
+        Method::Oracle => vec![],
+        Method::Pid => match &spec.pid {
+            Some(pid) => vec!["--pid".into(), pid.display().to_string()],
+            None => vec![],
+        },
+    })
+}
+
+/// Writes [`CARGO_CONFIG_TEXT`] beside `spec`'s log and returns its path. Every flight watches
+/// for a cargo as the pick-up deployment does: on the paths, where no pick-up happens, any
+/// phase event is a false detection.
+fn write_cargo_config(spec: &FlightSpec) -> anyhow::Result<PathBuf> {
     let cargo_file = spec.log.with_extension("cargo.toml");
     std::fs::write(&cargo_file, CARGO_CONFIG_TEXT)
         .with_context(|| format!("writing {}", cargo_file.display()))?;
+    Ok(cargo_file)
+}
+
+/// The sim's arguments for `spec`'s episode, stopping after `ticks` control ticks.
+fn sim_args(spec: &FlightSpec, ticks: u64) -> Vec<String> {
     let mut sim = vec![
         "--seed".into(),
-        seed.clone(),
+        spec.seed.to_string(),
         "--ticks".into(),
         ticks.to_string(),
         "--cable-length-m".into(),
-        cable,
+        spec.cable_length_m.to_string(),
         "--command-timeout-s".into(),
         "60".into(),
     ];
     if let Some(scenario) = &spec.scenario {
         sim.extend(["--scenario".into(), scenario.display().to_string()]);
     }
-    let mut nodes = vec![
-        node("sim", "skyhook-sim", sim),
-        node(
-            "vision",
-            "skyhook-vision",
-            vec!["--cargo".into(), cargo_file.display().to_string()],
-        ),
-        node("planner", "skyhook-planner", planner),
-    ];
-    if spec.method.adapts() && spec.sabotage != Some(Sabotage::AdapterDead) {
-        nodes.push(node(
-            "adapter",
-            "skyhook-adapter",
-            [
-                vec!["--model".into(), model()?, "--seed".into(), seed],
-                spec.adapter_args.clone(),
-            ]
-            .concat(),
-        ));
-    }
-    Ok(Deployment {
-        drone: drone.into(),
-        clock: ClockMode::Sim,
-        hub: hub.into(),
-        hub_config: None,
-        nodes,
-    })
+    sim
 }
 
 /// One flight's nodes running, with this process on their bus. Subscribe on `bus` before

@@ -19,7 +19,7 @@ use skyhook_msgs::{
     PayloadState, Phase, PhaseEvent, PixelEncoding, Reference, SimGroundTruth, Stamp,
 };
 
-use crate::flight_record::{FlightRecord, PhaseMark};
+use crate::flight_record::{FlightRecord, PhaseMark, TruthSample};
 use crate::report::{IMAGE_HEIGHT_PX, IMAGE_WIDTH_PX};
 
 const TICK_NS: u64 = 250_000_000;
@@ -48,10 +48,22 @@ fn phase_of(mark: &PhaseMark) -> Option<Phase> {
     }
 }
 
+/// A message at its time: (nanoseconds from the UNIX epoch, key suffix, message).
+type TimedMessage = (u64, &'static str, AnyMessage);
+
 /// Every message the record stands for, in time order, as (time, key suffix, message).
-pub fn messages_of(record: &FlightRecord) -> Vec<(u64, &'static str, AnyMessage)> {
-    let (w, h) = (IMAGE_WIDTH_PX, IMAGE_HEIGHT_PX);
-    let mut out: Vec<(u64, &'static str, AnyMessage)> = Vec::new();
+pub fn messages_of(record: &FlightRecord) -> Vec<TimedMessage> {
+    let mut out = reference_messages(record);
+    out.extend(tick_messages(record));
+    out.extend(posterior_messages(record));
+    out.extend(phase_messages(record));
+    out.sort_by_key(|(t, _, _)| *t);
+    out
+}
+
+/// The reference path of each leg (the record's one path when it has no legs), at the leg's
+/// start.
+fn reference_messages(record: &FlightRecord) -> Vec<TimedMessage> {
     let legs: Vec<(u64, String, Vec<PayloadState>)> = if record.legs.is_empty() {
         vec![(0, record.path.clone(), record.waypoints.clone())]
     } else {
@@ -61,6 +73,7 @@ pub fn messages_of(record: &FlightRecord) -> Vec<(u64, &'static str, AnyMessage)
             .map(|l| (l.start_tick, l.name.clone(), l.waypoints.clone()))
             .collect()
     };
+    let mut out = Vec::new();
     for (i, (tick, name, waypoints)) in legs.into_iter().enumerate() {
         if waypoints.is_empty() {
             continue;
@@ -76,24 +89,45 @@ pub fn messages_of(record: &FlightRecord) -> Vec<(u64, &'static str, AnyMessage)
             }),
         ));
     }
-    // Attached between the simulator's own events; always without any.
-    let mut attach_changes: Vec<(u64, bool)> = record
-        .true_phases
-        .iter()
-        .filter_map(|m| match phase_of(m)? {
-            Phase::PayloadAttached => Some((m.tick, true)),
-            Phase::PayloadDetached => Some((m.tick, false)),
-            Phase::Flush => None,
-        })
-        .collect();
-    attach_changes.sort();
-    let attached_at = |tick: u64| {
-        match attach_changes.iter().rev().find(|(t, _)| *t <= tick) {
+    out
+}
+
+/// Whether the payload is attached at a tick: between the simulator's own attach and detach
+/// events, always in a flight without them.
+struct Attachment {
+    /// (tick, attached from then on), in tick order.
+    changes: Vec<(u64, bool)>,
+}
+
+impl Attachment {
+    fn of(record: &FlightRecord) -> Self {
+        let mut changes: Vec<(u64, bool)> = record
+            .true_phases
+            .iter()
+            .filter_map(|m| match phase_of(m)? {
+                Phase::PayloadAttached => Some((m.tick, true)),
+                Phase::PayloadDetached => Some((m.tick, false)),
+                Phase::Flush => None,
+            })
+            .collect();
+        changes.sort();
+        Self { changes }
+    }
+
+    fn attached_at(&self, tick: u64) -> bool {
+        match self.changes.iter().rev().find(|(t, _)| *t <= tick) {
             Some((_, attached)) => *attached,
             // Before the first event: the opposite of it (a pick-up starts detached).
-            None => attach_changes.first().is_none_or(|(_, first)| !first),
+            None => self.changes.first().is_none_or(|(_, first)| !first),
         }
-    };
+    }
+}
+
+/// For every tick with a state or a truth sample: a blank camera frame, the simulator's
+/// truth and the planner's observation, those the record has.
+fn tick_messages(record: &FlightRecord) -> Vec<TimedMessage> {
+    let (w, h) = (IMAGE_WIDTH_PX, IMAGE_HEIGHT_PX);
+    let attachment = Attachment::of(record);
     let blank = CameraFrame {
         header: Header::default(),
         tick: 0,
@@ -109,6 +143,7 @@ pub fn messages_of(record: &FlightRecord) -> Vec<(u64, &'static str, AnyMessage)
         .chain(record.truth.keys())
         .copied()
         .collect();
+    let mut out = Vec::new();
     for tick in ticks {
         let t = tick * TICK_NS;
         let mut frame = blank.clone();
@@ -116,73 +151,97 @@ pub fn messages_of(record: &FlightRecord) -> Vec<(u64, &'static str, AnyMessage)
         frame.tick = tick;
         out.push((t, "camera/frame", AnyMessage::CameraFrame(Box::new(frame))));
         if let Some(s) = record.truth.get(&tick) {
-            let gap_m = (0..3)
-                .map(|k| (s.drone_position_m[k] - s.body_position_m[k]).powi(2))
-                .sum::<f64>()
-                .sqrt();
-            out.push((
-                t,
-                "sim/truth",
-                AnyMessage::SimGroundTruth(SimGroundTruth {
-                    header: header(t, tick),
-                    tick,
-                    frame_seq: tick,
-                    drone_position_m: s.drone_position_m,
-                    drone_velocity_mps: [0.0; 3],
-                    payload_position_m: s.body_position_m,
-                    payload_velocity_mps: [0.0; 3],
-                    cable_length_m: record.cable_length_m,
-                    cable_taut: attached_at(tick) && gap_m >= 0.98 * record.cable_length_m,
-                    payload_attached: attached_at(tick),
-                    projection: PayloadProjection {
-                        in_view: s.in_view,
-                        u_px: s.u_px,
-                        v_px: s.v_px,
-                        area_px2: s.area_px2,
-                        state: PayloadState {
-                            u_frac: s.u_px / w,
-                            v_frac: s.v_px / h,
-                            area_frac: s.area_px2 / (w * h),
-                        },
-                    },
-                }),
-            ));
+            let attached = attachment.attached_at(tick);
+            out.push((t, "sim/truth", truth_message(record, tick, s, attached)));
         }
         if let Some(state) = record.states.get(&tick) {
-            out.push((
-                t,
-                "state",
-                AnyMessage::PayloadObservation(PayloadObservation {
-                    header: header(t, tick),
-                    tick,
-                    frame_seq: tick,
-                    frame_stamp: stamp(t),
-                    valid: true,
-                    state: *state,
-                    u_px: state.u_frac * w,
-                    v_px: state.v_frac * h,
-                    area_px2: state.area_frac * w * h,
-                    image_width: w as u32,
-                    image_height: h as u32,
-                }),
-            ));
+            out.push((t, "state", observation_message(tick, state)));
         }
     }
-    for (seq, (tick, mean, variance)) in record.posteriors.iter().enumerate() {
-        out.push((
-            tick * TICK_NS,
-            "posterior",
-            AnyMessage::LatentPosterior(LatentPosterior {
-                header: header(tick * TICK_NS, seq as u64),
-                tick: *tick,
-                mean: mean.clone(),
-                variance: variance.clone(),
-                transitions_used: 0,
-                elbo: 0.0,
-                steps: 0,
-            }),
-        ));
-    }
+    out
+}
+
+/// The simulator's truth at `tick` from the record's sample `s`, the payload `attached` or
+/// not: velocities 0, the cable taut when attached and within 2 % of its length from the drone.
+fn truth_message(record: &FlightRecord, tick: u64, s: &TruthSample, attached: bool) -> AnyMessage {
+    let (w, h) = (IMAGE_WIDTH_PX, IMAGE_HEIGHT_PX);
+    let t = tick * TICK_NS;
+    let gap_m = (0..3)
+        .map(|k| (s.drone_position_m[k] - s.body_position_m[k]).powi(2))
+        .sum::<f64>()
+        .sqrt();
+    AnyMessage::SimGroundTruth(SimGroundTruth {
+        header: header(t, tick),
+        tick,
+        frame_seq: tick,
+        drone_position_m: s.drone_position_m,
+        drone_velocity_mps: [0.0; 3],
+        payload_position_m: s.body_position_m,
+        payload_velocity_mps: [0.0; 3],
+        cable_length_m: record.cable_length_m,
+        cable_taut: attached && gap_m >= 0.98 * record.cable_length_m,
+        payload_attached: attached,
+        projection: PayloadProjection {
+            in_view: s.in_view,
+            u_px: s.u_px,
+            v_px: s.v_px,
+            area_px2: s.area_px2,
+            state: PayloadState {
+                u_frac: s.u_px / w,
+                v_frac: s.v_px / h,
+                area_frac: s.area_px2 / (w * h),
+            },
+        },
+    })
+}
+
+/// The planner's observation of the payload at `tick`, `state` in pixels of the blank image.
+fn observation_message(tick: u64, state: &PayloadState) -> AnyMessage {
+    let (w, h) = (IMAGE_WIDTH_PX, IMAGE_HEIGHT_PX);
+    let t = tick * TICK_NS;
+    AnyMessage::PayloadObservation(PayloadObservation {
+        header: header(t, tick),
+        tick,
+        frame_seq: tick,
+        frame_stamp: stamp(t),
+        valid: true,
+        state: *state,
+        u_px: state.u_frac * w,
+        v_px: state.v_frac * h,
+        area_px2: state.area_frac * w * h,
+        image_width: w as u32,
+        image_height: h as u32,
+    })
+}
+
+/// The posteriors, at their ticks; what a record does not keep of them (the transitions and
+/// steps used, the ELBO) is 0.
+fn posterior_messages(record: &FlightRecord) -> Vec<TimedMessage> {
+    record
+        .posteriors
+        .iter()
+        .enumerate()
+        .map(|(seq, (tick, mean, variance))| {
+            (
+                tick * TICK_NS,
+                "posterior",
+                AnyMessage::LatentPosterior(LatentPosterior {
+                    header: header(tick * TICK_NS, seq as u64),
+                    tick: *tick,
+                    mean: mean.clone(),
+                    variance: variance.clone(),
+                    transitions_used: 0,
+                    elbo: 0.0,
+                    steps: 0,
+                }),
+            )
+        })
+        .collect()
+}
+
+/// The detected phase events (`phase`), then the simulator's (`sim/phase`), each at its tick.
+fn phase_messages(record: &FlightRecord) -> Vec<TimedMessage> {
+    let mut out = Vec::new();
     for (suffix, marks) in [
         ("phase", &record.detected_phases),
         ("sim/phase", &record.true_phases),
@@ -204,7 +263,6 @@ pub fn messages_of(record: &FlightRecord) -> Vec<(u64, &'static str, AnyMessage)
             ));
         }
     }
-    out.sort_by_key(|(t, _, _)| *t);
     out
 }
 

@@ -155,18 +155,72 @@ pub async fn collect(
     jobs: usize,
 ) -> anyhow::Result<Dataset> {
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    let lab_id = lab_id(lab)?;
+    let flights = training_flights(plan, lab, dir);
+    // Tracked flights look for what an earlier run left as they go (a flight and its make-up
+    // flights, [`fly_with_make_ups`]).
+    let mut recordings: Vec<Option<(PathBuf, Recording)>> = flights
+        .iter()
+        .map(|f| match plan.source {
+            TrainingData::Exact => Recording::load(&f.path)
+                .ok()
+                .filter(|r| r.source == training_source(plan.source, &lab_id, &f.flight))
+                .map(|r| (f.path.clone(), r)),
+            TrainingData::Tracked => None,
+        })
+        .collect();
+    let mut make_ups: Vec<Vec<(PathBuf, Recording)>> = vec![Vec::new(); flights.len()];
+    let reused = recordings.iter().filter(|r| r.is_some()).count();
+    if reused > 0 {
+        println!(
+            "reusing {reused} training recordings from {}",
+            dir.display()
+        );
+    }
+    match plan.source {
+        TrainingData::Exact => fly_exact(&flights, &mut recordings, lab, &lab_id)?,
+        TrainingData::Tracked => {
+            for (i, flown) in fly_tracked(&flights, &recordings, lab, &lab_id, dir, jobs).await? {
+                let mut flown = flown.into_iter();
+                recordings[i] = flown.next();
+                make_ups[i] = flown.collect();
+            }
+        }
+    }
+    let recordings: Vec<(PathBuf, Recording)> = recordings
+        .into_iter()
+        .zip(make_ups)
+        .flat_map(|(r, more)| std::iter::once(r.expect("every flight collected")).chain(more))
+        .collect();
+    Ok(Dataset::from_recordings(recordings)?)
+}
+
+/// What identifies `lab` in a recording's provenance: its name and fingerprints of its
+/// scenario's text and its pilot. The scenario's own text identifies it: an edited file is a
+/// different lab.
+fn lab_id(lab: &Lab) -> anyhow::Result<String> {
     let scenario_text = std::fs::read_to_string(&lab.file)
         .with_context(|| format!("reading {}", lab.file.display()))?;
-    // The scenario's own text identifies it: an edited file is a different lab.
     let pilot_text = toml::to_string(&lab.pilot_bounds)?;
-    let lab_id = format!(
+    Ok(format!(
         "lab {} {:016x}, pilot {:016x}",
         lab.name,
         fnv1a(scenario_text.as_bytes()),
         fnv1a(pilot_text.as_bytes())
-    );
-    let flights: Vec<(u64, f64, f64, PathBuf, CollectFlight)> = plan
-        .battery_flights()
+    ))
+}
+
+/// One of a plan's training flights and where its recording goes.
+struct TrainingFlight {
+    /// The recording's path (`.npz`); the flight writes beside it until it is done.
+    path: PathBuf,
+    flight: CollectFlight,
+}
+
+/// The plan's battery flights in `lab`, recorded into `dir`: the `i`-th flies seed
+/// `plan.seed × 100 + i + 1`.
+fn training_flights(plan: &DataPlan, lab: &Lab, dir: &Path) -> Vec<TrainingFlight> {
+    plan.battery_flights()
         .into_iter()
         .enumerate()
         .map(|(i, (cable, minutes))| {
@@ -186,110 +240,107 @@ pub async fn collect(
                 logs: LogSink::Stdout,
                 progress_bar: false,
             };
-            (seed, cable, minutes, path, flight)
+            TrainingFlight { path, flight }
         })
-        .collect();
-    let source = |f: &CollectFlight| match plan.source {
-        TrainingData::Tracked => f.provenance(&lab_id),
+        .collect()
+}
+
+/// What a training recording of `flight` says produced it, flown from `data` in the lab
+/// `lab_id` identifies: a later run reuses a recording that says the same.
+fn training_source(data: TrainingData, lab_id: &str, flight: &CollectFlight) -> String {
+    match data {
+        TrainingData::Tracked => flight.provenance(lab_id),
         TrainingData::Exact => format!(
             "offline sim flight, exact projection, cable {} m, {} min, seed {}, {lab_id}",
-            f.cable_length_m, f.minutes, f.seed
+            flight.cable_length_m, flight.minutes, flight.seed
         ),
-    };
-    let kept = |path: &Path, f: &CollectFlight| {
-        Recording::load(path).ok().filter(|r| r.source == source(f))
-    };
+    }
+}
 
-    // Tracked flights look for what an earlier run left as they go (a flight and its make-up
-    // flights, [`fly_with_make_ups`]).
-    let mut recordings: Vec<Option<(PathBuf, Recording)>> = flights
-        .iter()
-        .map(|(_, _, _, path, f)| match plan.source {
-            TrainingData::Exact => kept(path, f).map(|r| (path.clone(), r)),
-            TrainingData::Tracked => None,
-        })
-        .collect();
-    let mut make_ups: Vec<Vec<(PathBuf, Recording)>> = vec![Vec::new(); flights.len()];
-    let reused = recordings.iter().filter(|r| r.is_some()).count();
-    if reused > 0 {
-        println!(
-            "reusing {reused} training recordings from {}",
-            dir.display()
+/// Flies in process, with the camera's exact projection, every flight without a recording
+/// in `recordings`, writes each to its path and puts it there.
+fn fly_exact(
+    flights: &[TrainingFlight],
+    recordings: &mut [Option<(PathBuf, Recording)>],
+    lab: &Lab,
+    lab_id: &str,
+) -> anyhow::Result<()> {
+    for (i, TrainingFlight { path, flight: f }) in flights.iter().enumerate() {
+        if recordings[i].is_some() {
+            continue;
+        }
+        let mut recording = skyhook_planner::simulated::random_pilot_recording(
+            &lab.scenario,
+            f.cable_length_m,
+            f.minutes,
+            f.seed,
+            lab.pilot_bounds,
         );
+        recording.source = training_source(TrainingData::Exact, lab_id, f);
+        recording
+            .save(path)
+            .with_context(|| format!("writing {}", path.display()))?;
+        recordings[i] = Some((path.clone(), recording));
     }
-    match plan.source {
-        TrainingData::Exact => {
-            for (i, (seed, cable, minutes, path, f)) in flights.iter().enumerate() {
-                if recordings[i].is_some() {
-                    continue;
-                }
-                let mut recording = skyhook_planner::simulated::random_pilot_recording(
-                    &lab.scenario,
-                    *cable,
-                    *minutes,
-                    *seed,
-                    lab.pilot_bounds,
-                );
-                recording.source = source(f);
-                recording
-                    .save(path)
-                    .with_context(|| format!("writing {}", path.display()))?;
-                recordings[i] = Some((path.clone(), recording));
-            }
+    Ok(())
+}
+
+/// Flies every flight without a recording in `recordings` through the processes, `jobs` at a
+/// time, their logs in `dir/logs`, each with the make-up flights it needs; returns each
+/// flight's index and its recordings in the order flown, saying what each brought back as it
+/// comes. On the first failure the flights still running are stopped and waited for.
+async fn fly_tracked(
+    flights: &[TrainingFlight],
+    recordings: &[Option<(PathBuf, Recording)>],
+    lab: &Lab,
+    lab_id: &str,
+    dir: &Path,
+    jobs: usize,
+) -> anyhow::Result<Vec<(usize, Vec<(PathBuf, Recording)>)>> {
+    let logs_dir = dir.join("logs");
+    std::fs::create_dir_all(&logs_dir)?;
+    let period_s = 1.0 / lab.scenario.physics.control_rate_hz;
+    let semaphore = std::sync::Arc::new(tokio::sync::Semaphore::new(jobs.max(1)));
+    let mut tasks = tokio::task::JoinSet::new();
+    for (i, TrainingFlight { path, flight: f }) in flights.iter().enumerate() {
+        if recordings[i].is_some() {
+            continue;
         }
-        TrainingData::Tracked => {
-            let logs_dir = dir.join("logs");
-            std::fs::create_dir_all(&logs_dir)?;
-            let period_s = 1.0 / lab.scenario.physics.control_rate_hz;
-            let semaphore = std::sync::Arc::new(tokio::sync::Semaphore::new(jobs.max(1)));
-            let mut tasks = tokio::task::JoinSet::new();
-            for (i, (_, _, _, path, f)) in flights.iter().enumerate() {
-                if recordings[i].is_some() {
-                    continue;
-                }
-                let (f, path, logs_dir, semaphore) =
-                    (f.clone(), path.clone(), logs_dir.clone(), semaphore.clone());
-                let lab_id = lab_id.clone();
-                tasks.spawn(async move {
-                    let _permit = semaphore.acquire_owned().await.expect("never closed");
-                    let flown = fly_with_make_ups(f, path, &logs_dir, period_s, &lab_id).await;
-                    (i, flown)
-                });
-            }
-            while let Some(done) = tasks.join_next().await {
-                let flown = done
-                    .context("a collection task panicked")
-                    .and_then(|(i, flown)| flown.map(|f| (i, f)));
-                let (i, flown) = match flown {
-                    Ok(flown) => flown,
-                    Err(e) => {
-                        // Said now, then the flights still running are stopped and waited
-                        // for: their buses close while the runtime still runs them.
-                        eprintln!("error: {e:#}");
-                        tasks.shutdown().await;
-                        return Err(e);
-                    }
-                };
-                for (path, recorded) in &flown {
-                    let segments = recorded.steps.last().map_or(0, |s| s.segment + 1);
-                    println!(
-                        "collected {}: {} transitions in {segments} unbroken segments",
-                        path.display(),
-                        recorded.steps.len()
-                    );
-                }
-                let mut flown = flown.into_iter();
-                recordings[i] = flown.next();
-                make_ups[i] = flown.collect();
-            }
-        }
+        let (f, path, logs_dir, semaphore) =
+            (f.clone(), path.clone(), logs_dir.clone(), semaphore.clone());
+        let lab_id = lab_id.to_owned();
+        tasks.spawn(async move {
+            let _permit = semaphore.acquire_owned().await.expect("never closed");
+            let flown = fly_with_make_ups(f, path, &logs_dir, period_s, &lab_id).await;
+            (i, flown)
+        });
     }
-    let recordings: Vec<(PathBuf, Recording)> = recordings
-        .into_iter()
-        .zip(make_ups)
-        .flat_map(|(r, more)| std::iter::once(r.expect("every flight collected")).chain(more))
-        .collect();
-    Ok(Dataset::from_recordings(recordings)?)
+    let mut collected = Vec::new();
+    while let Some(done) = tasks.join_next().await {
+        let flown = done
+            .context("a collection task panicked")
+            .and_then(|(i, flown)| flown.map(|f| (i, f)));
+        let (i, flown) = match flown {
+            Ok(flown) => flown,
+            Err(e) => {
+                // Said now, then the flights still running are stopped and waited
+                // for: their buses close while the runtime still runs them.
+                eprintln!("error: {e:#}");
+                tasks.shutdown().await;
+                return Err(e);
+            }
+        };
+        for (path, recorded) in &flown {
+            let segments = recorded.steps.last().map_or(0, |s| s.segment + 1);
+            println!(
+                "collected {}: {} transitions in {segments} unbroken segments",
+                path.display(),
+                recorded.steps.len()
+            );
+        }
+        collected.push((i, flown));
+    }
+    Ok(collected)
 }
 
 /// Make-up flights a training flight may take when it comes back short.

@@ -12,9 +12,11 @@ use std::time::{Duration, Instant};
 
 use anyhow::Context;
 use serde::Serialize;
-use skyhook_bus::{Bus, BusArgs, ClockMode, ClockRole, Delivery};
+use skyhook_bus::{Bus, BusArgs, ClockMode, ClockRole, Delivery, TypedSubscriber};
 use skyhook_msgs::keys::{CMD_VEL, POSTERIOR, SIM_TRUTH, TRANSITION};
-use skyhook_msgs::{DroneId, PayloadState};
+use skyhook_msgs::{
+    DroneId, LatentPosterior, PayloadState, SimGroundTruth, Transition, VelocityCommand,
+};
 use skyhook_planner::reference::{tracking_errors, PathShape};
 
 use crate::report::nearest_rank_percentile as percentile;
@@ -94,9 +96,13 @@ fn deployment(
     Ok(deployment)
 }
 
+/// The control period of the deployment's planner, seconds: the realistic lab's 4 Hz.
+const CONTROL_PERIOD_S: f64 = 0.25;
+
+/// Flies the deployment for `args.minutes` in `clock` mode, its nodes' logs to `log`, and
+/// says what the flight showed.
 async fn fly(args: &WallClockArgs, clock: ClockMode, log: &Path) -> anyhow::Result<ClockRun> {
-    let period_s = 0.25;
-    let ticks = (args.minutes * 60.0 / period_s).round() as u64;
+    let ticks = (args.minutes * 60.0 / CONTROL_PERIOD_S).round() as u64;
     let hub = format!(
         "tcp/127.0.0.1:{}",
         std::net::TcpListener::bind("127.0.0.1:0")?
@@ -112,18 +118,7 @@ async fn fly(args: &WallClockArgs, clock: ClockMode, log: &Path) -> anyhow::Resu
         ClockRole::Follower,
     )
     .await?;
-    let mut transitions = bus
-        .subscriber(TRANSITION, Delivery::Fifo { capacity: 4096 })
-        .await?;
-    let mut posteriors = bus
-        .subscriber(POSTERIOR, Delivery::Fifo { capacity: 8192 })
-        .await?;
-    let mut commands = bus
-        .subscriber(CMD_VEL, Delivery::Fifo { capacity: 4096 })
-        .await?;
-    let mut truths = bus
-        .subscriber(SIM_TRUTH, Delivery::Fifo { capacity: 16384 })
-        .await?;
+    let mut feeds = Feeds::subscribe(&bus).await?;
     let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
     let nodes = tokio::spawn(launcher::run_logged(
         deployment,
@@ -135,109 +130,182 @@ async fn fly(args: &WallClockArgs, clock: ClockMode, log: &Path) -> anyhow::Resu
     ));
     let started = Instant::now();
     let wall_limit = Duration::from_secs_f64(args.minutes * 60.0);
-    let mut states: BTreeMap<u64, PayloadState> = BTreeMap::new();
-    let mut posterior: Vec<(u64, f64, f64, u64)> = Vec::new();
-    let mut delays_ms: Vec<f64> = Vec::new();
-    let (mut frames, mut out_of_view) = (0usize, 0usize);
-    let mut last_tick = 0u64;
-    let mut last_activity = Instant::now();
+    let mut observed = Observed::new(clock);
     loop {
         if clock == ClockMode::Wall && started.elapsed() >= wall_limit {
             break;
         }
-        if clock == ClockMode::Sim && last_tick + 1 >= ticks {
+        if clock == ClockMode::Sim && observed.last_tick + 1 >= ticks {
             break;
         }
         anyhow::ensure!(
-            last_activity.elapsed() < Duration::from_secs(60),
+            observed.last_activity.elapsed() < Duration::from_secs(60),
             "nothing on the bus for 60 s; see {}",
             log.display()
         );
-        tokio::select! {
-            Some(t) = transitions.recv() => {
-                let t = t.message;
-                states.insert(t.tick, t.state);
-                states.insert(t.tick + 1, t.next_state);
-                last_activity = Instant::now();
-            }
-            Some(p) = posteriors.recv() => {
-                let p = p.message;
-                if let (Some(&m), Some(&v)) = (p.mean.first(), p.variance.first()) {
-                    posterior.push((p.tick, m, v.sqrt(), p.steps));
-                }
-            }
-            Some(c) = commands.recv() => {
-                let c = c.message;
-                last_tick = last_tick.max(c.tick);
-                if clock == ClockMode::Wall {
-                    // The planner's tick k is due at k periods of its own clock; the command's
-                    // stamp is that clock when it went out.
-                    let due_ns = c.tick as f64 * period_s * 1e9;
-                    delays_ms.push((c.header.stamp.sim_time_ns as f64 - due_ns) / 1e6);
-                }
-            }
-            Some(g) = truths.recv() => {
-                frames += 1;
-                out_of_view += usize::from(!g.message.projection.in_view);
-                last_tick = last_tick.max(g.message.tick);
-                last_activity = Instant::now();
-            }
-            _ = tokio::time::sleep(Duration::from_millis(200)) => {}
-        }
+        observed.take_next(&mut feeds).await;
     }
     let wall_s = started.elapsed().as_secs_f64();
     let _ = stop_tx.send(());
     let _ = nodes.await;
     bus.close().await;
+    Ok(observed.into_clock_run(wall_s))
+}
 
-    let errors = tracking_errors(PathShape::Circle.waypoints(), true, &states, |a, b| {
-        crate::report::pixel_distance(a, b)
-    });
-    let left_prior_after_s = posterior
-        .iter()
-        .find(|(_, m, s, _)| *s < crate::report::MAX_ADAPTED_POSTERIOR_STD && m.abs() > 2.0 * s)
-        .map(|(tick, ..)| *tick as f64 * period_s);
-    let mut every_30_s = Vec::new();
-    let mut next_s = 30.0;
-    for &(tick, m, s, _) in &posterior {
-        let t = tick as f64 * period_s;
-        if t >= next_s {
-            every_30_s.push((t, m, s));
-            next_s += 30.0;
+/// What the flight is watched by, subscribed before its nodes start: the planner's
+/// transitions and commands, the adapter's posteriors and the simulator's truth.
+struct Feeds {
+    transitions: TypedSubscriber<Transition>,
+    posteriors: TypedSubscriber<LatentPosterior>,
+    commands: TypedSubscriber<VelocityCommand>,
+    truths: TypedSubscriber<SimGroundTruth>,
+}
+
+impl Feeds {
+    async fn subscribe(bus: &Bus) -> anyhow::Result<Self> {
+        Ok(Self {
+            transitions: bus
+                .subscriber(TRANSITION, Delivery::Fifo { capacity: 4096 })
+                .await?,
+            posteriors: bus
+                .subscriber(POSTERIOR, Delivery::Fifo { capacity: 8192 })
+                .await?,
+            commands: bus
+                .subscriber(CMD_VEL, Delivery::Fifo { capacity: 4096 })
+                .await?,
+            truths: bus
+                .subscriber(SIM_TRUTH, Delivery::Fifo { capacity: 16384 })
+                .await?,
+        })
+    }
+}
+
+/// What one flight's feeds brought, as they bring it.
+struct Observed {
+    clock: ClockMode,
+    /// The observed state at each tick, from the planner's transitions.
+    states: BTreeMap<u64, PayloadState>,
+    /// (tick, μ, σ, gradient steps) of each posterior.
+    posterior: Vec<(u64, f64, f64, u64)>,
+    /// How long after its tick each command went out, ms (wall clock only).
+    delays_ms: Vec<f64>,
+    frames: usize,
+    frames_out_of_view: usize,
+    /// The latest tick a command or a frame was for.
+    last_tick: u64,
+    /// When a transition or a frame last arrived (wall clock).
+    last_activity: Instant,
+}
+
+impl Observed {
+    fn new(clock: ClockMode) -> Self {
+        Self {
+            clock,
+            states: BTreeMap::new(),
+            posterior: Vec::new(),
+            delays_ms: Vec::new(),
+            frames: 0,
+            frames_out_of_view: 0,
+            last_tick: 0,
+            last_activity: Instant::now(),
         }
     }
-    let mut rounds: Vec<u64> = posterior
-        .windows(2)
-        .filter(|w| w[1].3 >= w[0].3 && w[1].0 > w[0].0)
-        .map(|w| w[1].3 - w[0].3)
-        .collect();
-    rounds.sort_unstable();
-    delays_ms.sort_by(f64::total_cmp);
-    Ok(ClockRun {
-        clock: format!("{clock:?}").to_lowercase(),
-        ticks_planned: last_tick + 1,
-        ticks_observed: states.len(),
-        frames,
-        frames_out_of_view: out_of_view,
-        tracking_error_px: (!errors.is_empty())
-            .then(|| errors.iter().map(|e| e.1).sum::<f64>() / errors.len() as f64),
-        left_prior_after_s,
-        posterior_every_30_s: every_30_s,
-        adapter_steps_per_round: percentile(&rounds, 50.0)
-            .zip(percentile(&rounds, 10.0))
-            .zip(percentile(&rounds, 90.0))
-            .map(|((a, b), c)| (a, b, c)),
-        command_delay_ms: (!delays_ms.is_empty()).then(|| {
-            let at = |p| percentile(&delays_ms, p).expect("not empty");
-            DelayPercentiles {
-                p5: at(5.0),
-                p50: at(50.0),
-                p95: at(95.0),
-                p99: at(99.0),
+
+    /// Takes the next message of any feed, or returns after 200 ms without one.
+    async fn take_next(&mut self, feeds: &mut Feeds) {
+        tokio::select! {
+            Some(t) = feeds.transitions.recv() => {
+                let t = t.message;
+                self.states.insert(t.tick, t.state);
+                self.states.insert(t.tick + 1, t.next_state);
+                self.last_activity = Instant::now();
             }
-        }),
-        wall_s,
-    })
+            Some(p) = feeds.posteriors.recv() => {
+                let p = p.message;
+                if let (Some(&m), Some(&v)) = (p.mean.first(), p.variance.first()) {
+                    self.posterior.push((p.tick, m, v.sqrt(), p.steps));
+                }
+            }
+            Some(c) = feeds.commands.recv() => {
+                let c = c.message;
+                self.last_tick = self.last_tick.max(c.tick);
+                if self.clock == ClockMode::Wall {
+                    // The planner's tick k is due at k periods of its own clock; the command's
+                    // stamp is that clock when it went out.
+                    let due_ns = c.tick as f64 * CONTROL_PERIOD_S * 1e9;
+                    self.delays_ms
+                        .push((c.header.stamp.sim_time_ns as f64 - due_ns) / 1e6);
+                }
+            }
+            Some(g) = feeds.truths.recv() => {
+                self.frames += 1;
+                self.frames_out_of_view += usize::from(!g.message.projection.in_view);
+                self.last_tick = self.last_tick.max(g.message.tick);
+                self.last_activity = Instant::now();
+            }
+            _ = tokio::time::sleep(Duration::from_millis(200)) => {}
+        }
+    }
+
+    /// What the flight showed, flown in `wall_s` seconds.
+    fn into_clock_run(mut self, wall_s: f64) -> ClockRun {
+        let errors = tracking_errors(PathShape::Circle.waypoints(), true, &self.states, |a, b| {
+            crate::report::pixel_distance(a, b)
+        });
+        let left_prior_after_s = self
+            .posterior
+            .iter()
+            .find(|(_, m, s, _)| *s < crate::report::MAX_ADAPTED_POSTERIOR_STD && m.abs() > 2.0 * s)
+            .map(|(tick, ..)| *tick as f64 * CONTROL_PERIOD_S);
+        let mut rounds: Vec<u64> = self
+            .posterior
+            .windows(2)
+            .filter(|w| w[1].3 >= w[0].3 && w[1].0 > w[0].0)
+            .map(|w| w[1].3 - w[0].3)
+            .collect();
+        rounds.sort_unstable();
+        self.delays_ms.sort_by(f64::total_cmp);
+        let delays_ms = &self.delays_ms;
+        ClockRun {
+            clock: format!("{:?}", self.clock).to_lowercase(),
+            ticks_planned: self.last_tick + 1,
+            ticks_observed: self.states.len(),
+            frames: self.frames,
+            frames_out_of_view: self.frames_out_of_view,
+            tracking_error_px: (!errors.is_empty())
+                .then(|| errors.iter().map(|e| e.1).sum::<f64>() / errors.len() as f64),
+            left_prior_after_s,
+            posterior_every_30_s: self.posterior_every_30_s(),
+            adapter_steps_per_round: percentile(&rounds, 50.0)
+                .zip(percentile(&rounds, 10.0))
+                .zip(percentile(&rounds, 90.0))
+                .map(|((a, b), c)| (a, b, c)),
+            command_delay_ms: (!delays_ms.is_empty()).then(|| {
+                let at = |p| percentile(delays_ms, p).expect("not empty");
+                DelayPercentiles {
+                    p5: at(5.0),
+                    p50: at(50.0),
+                    p95: at(95.0),
+                    p99: at(99.0),
+                }
+            }),
+            wall_s,
+        }
+    }
+
+    /// (seconds, μ, σ) of the first posterior at or after each 30 s of flight.
+    fn posterior_every_30_s(&self) -> Vec<(f64, f64, f64)> {
+        let mut every_30_s = Vec::new();
+        let mut next_s = 30.0;
+        for &(tick, m, s, _) in &self.posterior {
+            let t = tick as f64 * CONTROL_PERIOD_S;
+            if t >= next_s {
+                every_30_s.push((t, m, s));
+                next_s += 30.0;
+            }
+        }
+        every_30_s
+    }
 }
 
 fn markdown(args: &WallClockArgs, runs: &[ClockRun]) -> String {
