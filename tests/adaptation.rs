@@ -133,6 +133,10 @@ enum Pilot {
     Oracle,
 }
 
+#[allow(
+    clippy::too_many_lines,
+    reason = "one flight's processes, faults and checks, read top to bottom"
+)]
 async fn fly(seed: u64, pilot: Pilot, fate: AdapterFate) -> Flight {
     let _one_at_a_time = FLIGHTS.lock().await;
     let model = model();

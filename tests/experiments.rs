@@ -90,6 +90,10 @@ fn failed_claims(summary: &serde_json::Value) -> Vec<String> {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+#[allow(
+    clippy::too_many_lines,
+    reason = "one scenario (shipped, reproduced, sabotaged twice) read top to bottom"
+)]
 async fn quick_table1_passes_as_shipped_reproduces_and_fails_when_adaptation_is_broken() {
     let first = fresh_temp_dir("table1-a");
     let (ok, log) = quick_table1(&first, &[], FROM_SCRATCH).await;

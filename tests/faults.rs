@@ -126,6 +126,10 @@ struct Figures {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+#[allow(
+    clippy::too_many_lines,
+    reason = "one scenario (each node killed in turn) read top to bottom"
+)]
 async fn every_node_killed_mid_flight_is_restarted_and_the_drone_hovers_until_it_is_back() {
     let drone = unique_drone("faults");
     let hub_endpoint = format!("tcp/127.0.0.1:{}", free_port());

@@ -191,6 +191,10 @@ async fn the_pid_planner_picks_up_carries_and_releases_on_the_phases_vision_dete
 /// varies from run to run (seed 100 reached it and released in the run measured last), so the
 /// test holds the legs' order and the detection, and accepts either end of the carry leg.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+#[allow(
+    clippy::too_many_lines,
+    reason = "one scenario (a mission's legs on detected phases) read top to bottom"
+)]
 async fn the_bridge_deployment_flies_the_first_two_legs_on_the_phases_vision_detects() {
     let _serial = SERIAL.lock().await;
     let root = workspace_root();

@@ -19,6 +19,10 @@ const TICKS: u64 = 24;
 const FRAMES_CHECKED: usize = 3;
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+#[allow(
+    clippy::too_many_lines,
+    reason = "one scenario (a live deployment decoded twice) read top to bottom"
+)]
 async fn the_python_client_reads_a_live_deployment_as_the_rust_decoder_does() {
     let hub = Hub::start().await;
     let drone = unique_drone("py");

@@ -13,6 +13,10 @@ use tokio::process::Command;
 const TICKS: u64 = 40;
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+#[allow(
+    clippy::too_many_lines,
+    reason = "one scenario (record, replay, rebuild) read top to bottom"
+)]
 async fn a_recorded_flight_replays_and_builds_into_the_planners_transitions() {
     let dir = std::env::temp_dir().join(format!("skyhook-record-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
@@ -202,6 +206,10 @@ async fn skyhook(args: &[&str]) {
 /// published protobuf schemas (a `FileDescriptorSet` naming the message) and decode with them;
 /// its JSON channels carry JSON schemas and parse; the images are the recorded frames' size;
 /// each drawn detection is where the recorded `state` saw it.
+#[allow(
+    clippy::too_many_lines,
+    reason = "each of the export's channels checked in turn"
+)]
 fn check_foxglove_export(path: &std::path::Path, recording: &skyhook_record::Recording) {
     use foxglove::messages::{CompressedImage, ImageAnnotations, Log, SceneUpdate};
     use opencv::core::MatTraitConst;

@@ -188,6 +188,10 @@ async fn tracked_flight(drone_prefix: &str, extra_planner_args: &[&str]) -> Trac
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+#[allow(
+    clippy::too_many_lines,
+    reason = "one scenario (a rogue process, then a lost payload) read top to bottom"
+)]
 async fn wrong_commands_from_a_second_process_never_leave_the_envelope_and_a_lost_payload_lands() {
     let _serial = SERIAL.lock().await;
     let TrackedFlight {

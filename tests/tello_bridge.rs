@@ -678,6 +678,10 @@ fn mean_abs_difference(a: &opencv::core::Mat, b: &opencv::core::Mat) -> f64 {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+#[allow(
+    clippy::too_many_lines,
+    reason = "one scenario (video in, frames out, latency checked) read top to bottom"
+)]
 async fn tello_video_is_decoded_onto_the_bus_with_each_frames_latency() {
     use skyhook_msgs::keys::{CAMERA_FRAME, CAMERA_LATENCY};
     let _serial = SERIAL.lock().await;

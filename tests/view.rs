@@ -23,6 +23,10 @@ use tokio_tungstenite::tungstenite::Message;
 const TICKS: u64 = 60;
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+#[allow(
+    clippy::too_many_lines,
+    reason = "one scenario (each channel, then each bad client) read top to bottom"
+)]
 async fn foxglove_sees_the_camera_the_detection_and_the_posterior_and_bad_clients_change_nothing() {
     let hub = Hub::start().await;
     let drone = unique_drone("view");

@@ -175,6 +175,10 @@ impl Flown {
 
 /// The circle flown by the paper's method (the shipped latent model with its adapter) through
 /// a hop impaired by `up` (bridge → drone) and `down` (drone → bridge).
+#[allow(
+    clippy::too_many_lines,
+    reason = "one flight's processes, relay and checks, read top to bottom"
+)]
 async fn fly(up: Impairment, down: Impairment) -> Flown {
     let root = workspace_root();
     let hub = Hub::start().await;

@@ -274,6 +274,10 @@ fn landing<'a>(
 
 impl ModuleGraph {
     /// The graph of the target whose root file is `root`.
+    #[allow(
+        clippy::too_many_lines,
+        reason = "one pass over the tokens of a target's modules, read top to bottom"
+    )]
     pub fn read(root: &Path) -> Self {
         let mut graph = ModuleGraph::default();
         let mut code: BTreeMap<ModulePath, Vec<Token>> = BTreeMap::new();
@@ -436,54 +440,6 @@ impl ModuleGraph {
         }
         circles
     }
-}
-
-/// The functions of `file` (outside its tests) longer than `limit` lines, from the line of
-/// `fn` to the closing brace: (name, first line, lines).
-pub fn functions_longer_than(file: &Path, limit: usize) -> Vec<(String, usize, usize)> {
-    let text = std::fs::read_to_string(file).unwrap_or_else(|e| panic!("{}: {e}", file.display()));
-    let code = code_of(&text);
-    let lines: Vec<&str> = code.lines().collect();
-    let mut long = Vec::new();
-    for (i, line) in lines.iter().enumerate() {
-        let words: Vec<&str> = line
-            .split(|c: char| !(c.is_alphanumeric() || c == '_'))
-            .filter(|w| !w.is_empty())
-            .collect();
-        let Some(name) = words
-            .iter()
-            .position(|w| *w == "fn")
-            .and_then(|at| words.get(at + 1))
-        else {
-            continue;
-        };
-        let (mut depth, mut opened, mut end) = (0i32, false, None);
-        'body: for (j, l) in lines[i..].iter().enumerate() {
-            for c in l.chars() {
-                match c {
-                    '{' => {
-                        depth += 1;
-                        opened = true;
-                    }
-                    '}' => {
-                        depth -= 1;
-                        if opened && depth == 0 {
-                            end = Some(i + j);
-                            break 'body;
-                        }
-                    }
-                    ';' if !opened => break 'body, // a declaration without a body
-                    _ => {}
-                }
-            }
-        }
-        if let Some(end) = end {
-            if end - i + 1 > limit {
-                long.push((name.to_string(), i + 1, end - i + 1));
-            }
-        }
-    }
-    long
 }
 
 /// A module's name as a person writes it (`crate` for the root).

@@ -295,6 +295,10 @@ const ACTION: Velocity3 = Velocity3 {
 };
 
 /// One canonical example of every message; the golden files are these, encoded.
+#[allow(
+    clippy::too_many_lines,
+    reason = "the list of every message's example, one entry each"
+)]
 fn samples() -> Vec<(&'static str, AnyMessage)> {
     vec![
         (
@@ -564,6 +568,10 @@ fn text_of(bytes: usize) -> String {
 /// integers the constraints allow in every width, `false` bools, bytes ≥ 128, empty and full
 /// sequences, non-ASCII text, the last enum variants, every value of a type distinct. Their
 /// golden files are `<Message>.edge.hex`.
+#[allow(
+    clippy::too_many_lines,
+    reason = "the list of every message's edge example, one entry each"
+)]
 fn edge_samples() -> Vec<(&'static str, AnyMessage)> {
     let e = Edges::new();
     let sender = text_of(MAX_SENDER_BYTES);

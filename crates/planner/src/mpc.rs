@@ -477,6 +477,66 @@ impl WarmStart {
     }
 }
 
+/// Draws every candidate step from the per-step Gaussian `N(mean[t], std[t])`, clamped to
+/// `±bound` (candidate-major: step `t` of each sequence of `mean.len()` steps).
+fn sample(
+    candidates: &mut [[f64; 3]],
+    mean: &[[f64; 3]],
+    std: &[[f64; 3]],
+    bound: f64,
+    rng: &mut impl Rng,
+) {
+    let h = mean.len();
+    for (i, a) in candidates.iter_mut().enumerate() {
+        let t = i % h;
+        for k in 0..ACTION {
+            let e: f64 = rng.sample(StandardNormal);
+            a[k] = (mean[t][k] + std[t][k] * e).clamp(-bound, bound);
+        }
+    }
+}
+
+/// Overwrites the last candidates with the kept elites and, when `with_mean`, the last one
+/// with the (clamped) mean: fresh samples first, then the kept elites, then the mean.
+fn keep_elites_among(
+    candidates: &mut [[f64; 3]],
+    kept: &[[f64; 3]],
+    mean: &[[f64; 3]],
+    bound: f64,
+    with_mean: bool,
+) {
+    let h = mean.len();
+    let mut at = candidates.len();
+    if with_mean {
+        at -= h;
+        for (slot, m) in candidates[at..at + h].iter_mut().zip(mean) {
+            *slot = m.map(|v| v.clamp(-bound, bound));
+        }
+    }
+    let room = at.min(kept.len());
+    candidates[at - room..at].copy_from_slice(&kept[kept.len() - room..]);
+}
+
+/// Refits the per-step Gaussian to the elite candidates: each step's mean and sample standard
+/// deviation (zero for a single elite).
+fn refit(mean: &mut [[f64; 3]], std: &mut [[f64; 3]], candidates: &[[f64; 3]], elites: &[usize]) {
+    let h = mean.len();
+    let count = elites.len();
+    for t in 0..h {
+        for k in 0..ACTION {
+            let values = elites.iter().map(|e| candidates[e * h + t][k]);
+            let mu = values.clone().sum::<f64>() / count as f64;
+            let var = if count > 1 {
+                values.map(|v| (v - mu) * (v - mu)).sum::<f64>() / (count - 1) as f64
+            } else {
+                0.0
+            };
+            mean[t][k] = mu;
+            std[t][k] = var.sqrt();
+        }
+    }
+}
+
 /// The cross-entropy method over action sequences, whatever scores them: `score` gets the
 /// candidates (`samples × horizon` steps, candidate-major) and adds each candidate's cost
 /// into its slot (zeroed before each call). `warm_start` holds the previous tick's solution
@@ -507,24 +567,9 @@ pub fn optimise<E>(
     let mut best_sequence: Vec<[f64; 3]> = Vec::new();
     for iteration in 0..c.iterations {
         let last = iteration + 1 == c.iterations;
-        for (i, a) in candidates.iter_mut().enumerate() {
-            let t = i % h;
-            for k in 0..ACTION {
-                let e: f64 = rng.sample(StandardNormal);
-                a[k] = (mean[t][k] + std[t][k] * e).clamp(-bound, bound);
-            }
-        }
+        sample(&mut candidates, &mean, &std, bound, rng);
         if c.keep_elites {
-            // Fresh samples first, then the kept elites, then (last iteration) the mean.
-            let mut at = n * h;
-            if last && n > 1 {
-                at -= h;
-                for (slot, m) in candidates[at..at + h].iter_mut().zip(&mean) {
-                    *slot = m.map(|v| v.clamp(-bound, bound));
-                }
-            }
-            let room = at.min(kept.len());
-            candidates[at - room..at].copy_from_slice(&kept[kept.len() - room..]);
+            keep_elites_among(&mut candidates, &kept, &mean, bound, last && n > 1);
         }
         cost.iter_mut().for_each(|v| *v = 0.0);
         score(&candidates, &mut cost)?;
@@ -541,19 +586,7 @@ pub fn optimise<E>(
                 kept.extend_from_slice(&candidates[e * h..(e + 1) * h]);
             }
         }
-        for t in 0..h {
-            for k in 0..ACTION {
-                let values = elites.iter().map(|e| candidates[e * h + t][k]);
-                let mu = values.clone().sum::<f64>() / c.elites as f64;
-                let var = if c.elites > 1 {
-                    values.map(|v| (v - mu) * (v - mu)).sum::<f64>() / (c.elites - 1) as f64
-                } else {
-                    0.0
-                };
-                mean[t][k] = mu;
-                std[t][k] = var.sqrt();
-            }
-        }
+        refit(&mut mean, &mut std, &candidates, elites);
     }
     let solution = match c.solution {
         CemSolution::EliteMean => mean,
