@@ -280,3 +280,95 @@ async fn quick_table1_passes_as_shipped_reproduces_and_fails_when_adaptation_is_
     let _ = std::fs::remove_dir_all(&first);
     let _ = std::fs::remove_dir_all(&second);
 }
+
+/// Runs `skyhook experiment table1` (not the quick check) with `args`, allowing it `limit`;
+/// its exit status and output.
+async fn table1(args: &[std::ffi::OsString], limit: Duration) -> (bool, String) {
+    let output = tokio::time::timeout(
+        limit,
+        tokio::process::Command::new(bin_path("skyhook"))
+            .args(["experiment", "table1"])
+            .args(args)
+            .current_dir(workspace_root())
+            .env("RUST_LOG", "warn")
+            .stdin(Stdio::null())
+            .kill_on_drop(true)
+            .output(),
+    )
+    .await
+    .unwrap_or_else(|_| panic!("the Table I run did not finish within {limit:?}"))
+    .unwrap();
+    let text = format!(
+        "{}{}",
+        String::from_utf8_lossy(&output.stdout),
+        String::from_utf8_lossy(&output.stderr)
+    );
+    (output.status.success(), text)
+}
+
+/// `--models DIR` flies the checkpoints it is given and collects and trains nothing (the
+/// shipped latent model and the PID, one trial of the 30 cm circle each); a directory without
+/// the model a method flies, or with another variant under its name, is refused by name
+/// before anything flies.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_table_flies_the_models_it_is_given_and_collects_nothing() {
+    let models = workspace_root().join("deploy/models");
+    let out = fresh_temp_dir("experiment-models");
+    let one_trial = [
+        "--paths",
+        "circle",
+        "--test-cables-cm",
+        "30",
+        "--trials",
+        "1",
+    ];
+    let args = |methods: &str, models: &Path, out: &Path| -> Vec<std::ffi::OsString> {
+        let mut a: Vec<std::ffi::OsString> = vec!["--methods".into(), methods.into()];
+        a.extend(one_trial.iter().map(Into::into));
+        a.extend(["--models".into(), models.into(), "--out".into(), out.into()]);
+        a
+    };
+
+    let given = args("latent,pid", &models, &out);
+    let (ok, log) = table1(&given, RERUN).await;
+    assert!(ok, "{log}");
+    assert!(log.contains("nothing is collected or trained"), "{log}");
+    for absent in ["data", "models"] {
+        assert!(
+            !out.join(absent).exists(),
+            "the run made {absent}/ although it was given its models\n{log}"
+        );
+    }
+    for method in ["latent", "pid"] {
+        let record = out.join(format!("flights/{method}-circle-30cm-seed100.json"));
+        assert!(record.exists(), "{} is missing\n{log}", record.display());
+    }
+    let summary = read_summary(&out, &log);
+    assert_eq!(summary["models_from"], models.display().to_string());
+
+    // No history.skm in deploy/models: refused, naming the file, before a flight.
+    let refused = fresh_temp_dir("experiment-models-missing");
+    let (ok, log) = table1(&args("history", &models, &refused), RERUN).await;
+    assert!(!ok, "a missing checkpoint was flown\n{log}");
+    let wanted = models.join("history.skm").display().to_string();
+    assert!(
+        log.contains(&wanted),
+        "the error does not name {wanted}\n{log}"
+    );
+    assert!(!refused
+        .join("flights/history-circle-30cm-seed100.json")
+        .exists());
+
+    // A latent checkpoint under history's name: refused, naming both variants.
+    let mislabelled = fresh_temp_dir("experiment-models-mislabelled");
+    std::fs::copy(models.join("latent.skm"), mislabelled.join("history.skm")).unwrap();
+    let (ok, log) = table1(&args("history", &mislabelled, &refused), RERUN).await;
+    assert!(!ok, "a latent model was flown as history's\n{log}");
+    assert!(
+        log.contains("is a latent model; history flies a history one"),
+        "{log}"
+    );
+    for dir in [out, refused, mislabelled] {
+        std::fs::remove_dir_all(dir).ok();
+    }
+}

@@ -231,6 +231,17 @@ pub async fn run(bus: Bus, key_expr: String, duration: Option<Duration>) -> anyh
     Ok(())
 }
 
+/// `line` cut to `columns` characters, its last one an ellipsis, when it is longer; as it is
+/// otherwise. Characters, not bytes: the summaries hold μ, σ and ².
+fn fit_to_width(line: &str, columns: usize) -> String {
+    if line.chars().count() <= columns {
+        return line.to_owned();
+    }
+    let mut fitted: String = line.chars().take(columns.saturating_sub(1)).collect();
+    fitted.push('…');
+    fitted
+}
+
 fn print_table(
     stats: &mut BTreeMap<String, KeyStats>,
     alive: &BTreeSet<String>,
@@ -239,9 +250,6 @@ fn print_table(
 ) {
     let now = Instant::now();
     let mut out = String::new();
-    if tty {
-        out.push_str("\x1b[2J\x1b[H");
-    }
     out.push_str(&format!("skyhook monitor: {key_expr}\n"));
     out.push_str(&format!(
         "nodes alive: {}\n",
@@ -265,10 +273,39 @@ fn print_table(
             out.push_str(&format!("{:<32} last rejection: {e}\n", ""));
         }
     }
-    if !tty {
+    if tty {
+        // A terminal gets lines that fit it (a wrapped line would scroll the table); a pipe
+        // gets them whole.
+        let columns = crossterm::terminal::size().map_or(80, |(columns, _)| usize::from(columns));
+        // Cleared and drawn from the top left each time.
+        let fitted: Vec<String> = out
+            .lines()
+            .map(|line| fit_to_width(line, columns))
+            .collect();
+        out = format!("\x1b[2J\x1b[H{}\n", fitted.join("\n"));
+    } else {
         out.push('\n');
     }
     // A closed stdout (`skyhook monitor | head`) ends nothing but the output.
     use std::io::Write;
     let _ = std::io::stdout().lock().write_all(out.as_bytes());
+}
+
+#[cfg(test)]
+mod tests {
+    use super::fit_to_width;
+
+    #[test]
+    fn a_line_longer_than_the_terminal_is_cut_to_its_width_with_an_ellipsis() {
+        let line = "skyhook/drone0/adapter/posterior     4.0       812        0  μ +2.41 σ 0.13";
+        assert_eq!(fit_to_width(line, 200), line);
+        let fitted = fit_to_width(line, 40);
+        assert_eq!(fitted.chars().count(), 40);
+        assert!(fitted.ends_with('…'));
+        assert!(line.starts_with(fitted.trim_end_matches('…')));
+        // Counted in characters: μ and σ are two bytes each.
+        let greek = "μσμσμσ";
+        assert_eq!(fit_to_width(greek, 6), greek);
+        assert_eq!(fit_to_width(greek, 4), "μσμ…");
+    }
 }

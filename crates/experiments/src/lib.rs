@@ -246,6 +246,10 @@ async fn run_magnetic(args: &RunArgs) -> anyhow::Result<()> {
         lab: &'a str,
         methods: &'a [pickup_report::MethodRow],
         data: &'a DataPlan,
+        /// The checkpoints' directory when `--models` gave them: nothing was collected or
+        /// trained, and `data` says what the run's own training would have been.
+        #[serde(skip_serializing_if = "Option::is_none")]
+        models_from: Option<&'a Path>,
         small_models: bool,
         seed: u64,
         timings: Timings,
@@ -260,6 +264,7 @@ async fn run_magnetic(args: &RunArgs) -> anyhow::Result<()> {
         lab: &lab,
         methods: &report.rows,
         data: &data,
+        models_from: args.models.as_deref(),
         small_models,
         seed: args.seed,
         timings: timings.clone(),
@@ -298,6 +303,10 @@ async fn run_table(which: TableKind, args: &RunArgs) -> anyhow::Result<()> {
         sabotage: Option<Sabotage>,
         lab: &'a str,
         data: &'a DataPlan,
+        /// The checkpoints' directory when `--models` gave them: nothing was collected or
+        /// trained, and `data` says what the run's own training would have been.
+        #[serde(skip_serializing_if = "Option::is_none")]
+        models_from: Option<&'a Path>,
         small_models: bool,
         latent_dim: usize,
         seed: u64,
@@ -314,6 +323,7 @@ async fn run_table(which: TableKind, args: &RunArgs) -> anyhow::Result<()> {
             sabotage: args.sabotage,
             lab: &lab,
             data: &data,
+            models_from: args.models.as_deref(),
             small_models,
             latent_dim,
             seed: args.seed,

@@ -246,7 +246,7 @@ fn detection_markdown(methods: &[(Method, &[TaskScore])]) -> String {
     }
     text += &format!(
         "\nEvery attach and release: {} detected, {total_missed} missed, latency p95 {} ms \
-         (issue 20 asks for all within 500 ms); {total_false} false detections.\n",
+         (the detector's target: every event within 500 ms); {total_false} false detections.\n",
         all.len(),
         ms(detection::quantile(&all, 0.95)),
     );

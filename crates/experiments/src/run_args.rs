@@ -34,6 +34,25 @@ pub struct RunArgs {
     /// Keep checkpoints an earlier run left in the output directory, when their settings match.
     #[arg(long)]
     pub reuse_models: bool,
+    /// Fly the checkpoints in this directory instead of collecting training flights and
+    /// training: `<model>.skm` for each learned method flown (`latent.skm` for latent and
+    /// latent-prior, `history.skm`, `known.skm`, `mbrl.skm`), as `skyhook train --out` writes
+    /// them. The run collects and trains nothing; the options that change a training are
+    /// refused beside it.
+    #[arg(
+        long,
+        value_name = "DIR",
+        conflicts_with_all = [
+            "reuse_models",
+            "rescore",
+            "on_policy_trials",
+            "rollout_loss_steps",
+            "latent_kl_weight",
+            "latent_posterior_std_floor",
+            "dynamics_variable_history",
+        ]
+    )]
+    pub models: Option<PathBuf>,
     /// Score the flights an earlier run left in the output directory (flights/*.json) instead
     /// of flying them: the table, the paired statistics and the figures again after a change
     /// to the scoring or the report. Neither collects nor trains; every flight must be there.

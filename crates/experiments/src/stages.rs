@@ -7,6 +7,7 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::Context;
+use skyhook_model::DynamicsModel;
 
 use crate::flight_record::FlightRecord;
 use crate::flights::{fly_all, write_json};
@@ -57,11 +58,13 @@ impl<'a> Run<'a> {
         })
     }
 
-    /// Each method's checkpoint: trained ([`prepare_models`]), or under `--rescore` the paths
-    /// the earlier run left.
+    /// Each method's checkpoint: trained ([`prepare_models`]), the ones `--models` names, or
+    /// under `--rescore` the paths the earlier run left.
     pub(crate) async fn models(&mut self) -> anyhow::Result<BTreeMap<Method, PathBuf>> {
         if self.args.rescore {
             Ok(earlier_models(&self.plan, &self.out))
+        } else if let Some(dir) = &self.args.models {
+            given_models(&self.plan, dir)
         } else {
             prepare_models(
                 &self.plan,
@@ -253,6 +256,47 @@ fn earlier_models(plan: &Plan, out: &Path) -> BTreeMap<Method, PathBuf> {
             (m, out.join("models").join(format!("{}.skm", owner.name())))
         })
         .collect()
+}
+
+/// The checkpoints `--models DIR` holds for the plan's learned methods (`DIR/<model>.skm`),
+/// each loaded to check that it is there and is the variant its method flies.
+fn given_models(plan: &Plan, dir: &Path) -> anyhow::Result<BTreeMap<Method, PathBuf>> {
+    let mut model_of = BTreeMap::new();
+    for &method in &plan.methods {
+        let owner = method.model_owner();
+        let Some(variant) = owner.variant() else {
+            continue;
+        };
+        let path = dir.join(format!("{}.skm", owner.name()));
+        let model = DynamicsModel::load(&path).with_context(|| {
+            format!(
+                "--models: {} flies {} (train it with `skyhook train --variant {variant} \
+                 --out {}`)",
+                method.name(),
+                path.display(),
+                path.display()
+            )
+        })?;
+        anyhow::ensure!(
+            model.config.variant == variant,
+            "--models: {} is a {} model; {} flies a {variant} one",
+            path.display(),
+            model.config.variant,
+            method.name()
+        );
+        model_of.insert(method, path);
+    }
+    println!(
+        "{}: flying the models in {} ({} methods, {} paths x {} cables x {} trials); nothing \
+         is collected or trained",
+        plan.name,
+        dir.display(),
+        plan.methods.len(),
+        plan.courses.len(),
+        plan.test_cables_m.len(),
+        plan.trials
+    );
+    Ok(model_of)
 }
 
 /// The flight records an earlier run wrote for `specs` (`--rescore`), in their order.
