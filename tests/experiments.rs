@@ -34,28 +34,10 @@ const RERUN: Duration = Duration::from_secs(10 * 60);
 /// Runs the quick Table I into `out` with `extra` arguments, allowing it `limit`; its exit
 /// status and output.
 async fn quick_table1(out: &Path, extra: &[&str], limit: Duration) -> (bool, String) {
-    let output = tokio::time::timeout(
-        limit,
-        tokio::process::Command::new(bin_path("skyhook"))
-            .args(["experiment", "table1", "--quick"])
-            .args(extra)
-            .arg("--out")
-            .arg(out)
-            .current_dir(workspace_root())
-            .env("RUST_LOG", "warn")
-            .stdin(Stdio::null())
-            .kill_on_drop(true)
-            .output(),
-    )
-    .await
-    .unwrap_or_else(|_| panic!("the quick Table I did not finish within {limit:?}"))
-    .unwrap();
-    let text = format!(
-        "{}{}",
-        String::from_utf8_lossy(&output.stdout),
-        String::from_utf8_lossy(&output.stderr)
-    );
-    (output.status.success(), text)
+    let mut args: Vec<std::ffi::OsString> = vec!["--quick".into()];
+    args.extend(extra.iter().map(Into::into));
+    args.extend(["--out".into(), out.into()]);
+    table1(&args, limit).await
 }
 
 fn read_summary(dir: &Path, log: &str) -> serde_json::Value {
