@@ -227,13 +227,7 @@ async fn run_magnetic(args: &RunArgs) -> anyhow::Result<()> {
         report::cm(task::PICKUP_CABLE_M)
     );
     let model_of = run.models().await?;
-    let specs = run.plan.flight_specs(
-        args,
-        &model_of,
-        &scenario_file,
-        run.lab.pid_gains.as_ref(),
-        &run.flights_dir,
-    );
+    let specs = run.specs(&model_of, &scenario_file);
     let records = run.fly(&specs).await?;
 
     let scores = pickup_report::scores(&records, &task);
@@ -279,13 +273,7 @@ async fn run_table(which: TableKind, args: &RunArgs) -> anyhow::Result<()> {
     let mut run = Run::start(args, plan, started)?;
     let model_of = run.models().await?;
     // 3. Flights, the same seeds for every method.
-    let specs = run.plan.flight_specs(
-        args,
-        &model_of,
-        &run.lab.file,
-        run.lab.pid_gains.as_ref(),
-        &run.flights_dir,
-    );
+    let specs = run.specs(&model_of, &run.lab.file);
     let records = run.fly(&specs).await?;
 
     // 4. The table, the figures.

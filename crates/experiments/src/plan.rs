@@ -30,7 +30,7 @@ pub(crate) struct Plan {
     /// (better, worse) orderings the paper claims; a quick run fails unless they hold.
     pub(crate) claims: Vec<(Method, Method)>,
     /// Orderings shown column by column but not part of the verdict (the quick check's
-    /// latent against history, which its small models cannot tell apart: docs/RESULTS.md).
+    /// latent against history, within the trials' noise of each other: docs/RESULTS.md).
     pub(crate) shown: Vec<(Method, Method)>,
     /// The quick check's further conditions on the latent method: its posteriors for the two
     /// cables separate and leave the prior, and at most this many trials of a cell fail.
@@ -105,8 +105,8 @@ fn obstacle() -> Course {
 /// Table I's training flights: 18 and 30 cm, 8,000 transitions each (quick runs too).
 fn table1_data(args: &RunArgs) -> DataPlan {
     // The quick run keeps the paper's amount: the data decide latent against history (with
-    // 60% of it, in the first wave's lab, latent beat history on the circle for 1 of 3 data
-    // seeds: docs/RESULTS.md).
+    // 60% of it, in the simple lab, latent beat history on the circle for 1 of 3 data seeds:
+    // docs/RESULTS.md).
     let minutes = PAPER_MINUTES_PER_CABLE;
     DataPlan {
         flights: vec![(0.18, minutes), (0.30, minutes)],

@@ -77,6 +77,22 @@ impl<'a> Run<'a> {
         }
     }
 
+    /// The plan's flights in `scenario`, with the lab's PID gains, logged under the run's
+    /// `flights/` ([`Plan::flight_specs`]).
+    pub(crate) fn specs(
+        &self,
+        model_of: &BTreeMap<Method, PathBuf>,
+        scenario: &Path,
+    ) -> Vec<FlightSpec> {
+        self.plan.flight_specs(
+            self.args,
+            model_of,
+            scenario,
+            self.lab.pid_gains.as_ref(),
+            &self.flights_dir,
+        )
+    }
+
     /// Flies `specs`, `--jobs` at a time, and writes each flight's record beside its log; under
     /// `--rescore` reads the earlier run's records instead.
     pub(crate) async fn fly(&mut self, specs: &[FlightSpec]) -> anyhow::Result<Vec<FlightRecord>> {
