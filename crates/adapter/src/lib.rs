@@ -18,6 +18,8 @@
 //! out the transitions of the change's settling (`settle_transitions`). Without a model the
 //! node publishes the prior.
 
+pub mod command_line;
+
 use std::collections::VecDeque;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
@@ -75,6 +77,16 @@ pub enum StartFrom {
     BestTask,
 }
 
+impl std::fmt::Display for StartFrom {
+    /// The name [`FromStr`](std::str::FromStr) reads.
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Self::Prior => "prior",
+            Self::BestTask => "best-task",
+        })
+    }
+}
+
 impl std::str::FromStr for StartFrom {
     type Err = String;
     fn from_str(s: &str) -> Result<Self, Self::Err> {
@@ -110,6 +122,16 @@ pub enum AfterFlush {
     Prior,
     /// The last posterior: the new phase starts from what the old one had learnt.
     KeepPosterior,
+}
+
+impl std::fmt::Display for AfterFlush {
+    /// The name [`FromStr`](std::str::FromStr) reads.
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Self::Prior => "prior",
+            Self::KeepPosterior => "keep",
+        })
+    }
 }
 
 impl std::str::FromStr for AfterFlush {

@@ -1,12 +1,12 @@
 //! `skyhook-adapter`: online adaptation node.
 
-use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::Duration;
 
 use anyhow::Context;
 use clap::Parser;
-use skyhook_adapter::{AdapterOptions, AfterFlush, StartFrom};
+use skyhook_adapter::command_line::AdapterArgs;
+use skyhook_adapter::AdapterOptions;
 use skyhook_bus::{init_tracing, shutdown_signal, Bus, BusArgs, ClockRole};
 use skyhook_model::inference::InferenceOptions;
 use skyhook_model::DynamicsModel;
@@ -18,57 +18,17 @@ use skyhook_model::DynamicsModel;
 /// per transition. Without --model it publishes the prior N(0, I).
 #[derive(Parser, Debug)]
 #[command(version)]
-struct Args {
+struct Cli {
     #[command(flatten)]
     bus: BusArgs,
-    /// Checkpoint of a latent- or known-variable model (`skyhook train --out`).
-    #[arg(long)]
-    model: Option<PathBuf>,
-    /// Dimension of the prior published without a model.
-    #[arg(long, default_value_t = 1)]
-    latent_dim: usize,
-    /// Keep only the newest N transitions.
-    #[arg(long)]
-    window: Option<usize>,
-    /// Posterior publishing rate in wall-clock mode (one inference round per publication).
-    #[arg(long, default_value_t = 4.0)]
-    rate_hz: f64,
-    /// Transitions per gradient step (a random minibatch); 0 uses all of them.
-    #[arg(long, default_value_t = 16)]
-    batch: usize,
-    /// Adam's learning rate on (μ, log σ).
-    #[arg(long, default_value_t = 1e-2)]
-    learning_rate: f64,
-    /// Weight of KL(q || N(0, I)) against the data's log-likelihood.
-    #[arg(long, default_value_t = 1.0)]
-    kl_weight: f64,
-    /// Simulation time: gradient steps after each transition.
-    #[arg(long, default_value_t = 20)]
-    steps_per_transition: usize,
-    /// Discard a round that lowers the ELBO by more than this many nats per transition.
-    #[arg(long, default_value_t = 1.0)]
-    divergence_nats: f64,
-    /// Where inference starts again after a phase event: prior (N(0, I)) or keep (the last
-    /// posterior).
-    #[arg(long, default_value = "prior")]
-    after_flush: AfterFlush,
-    /// Transitions after a phase event left out of D_test: the change's own transient (the
-    /// drone settling under a new load), which no training flight has.
-    #[arg(long, default_value_t = skyhook_adapter::DEFAULT_SETTLE_TRANSITIONS)]
-    settle_transitions: u64,
-    /// Where inference starts on a flight or after a phase event: prior (N(0, I), the
-    /// paper's) or best-task (an ablation: after 4 transitions, the prior or a training task's
-    /// posterior, σ at least 0.3, whichever explains them best).
-    #[arg(long, default_value = "prior")]
-    start: StartFrom,
-    #[arg(long, default_value_t = 0)]
-    seed: u64,
+    #[command(flatten)]
+    node: AdapterArgs,
 }
 
 #[tokio::main]
 async fn main() -> anyhow::Result<()> {
     init_tracing();
-    let args = Args::parse();
+    let Cli { bus, node: args } = Cli::parse();
     anyhow::ensure!(
         (1..=skyhook_msgs::MAX_LATENT_DIM).contains(&args.latent_dim),
         "--latent-dim must be within 1..={}",
@@ -112,7 +72,7 @@ async fn main() -> anyhow::Result<()> {
         settle_transitions: args.settle_transitions,
         start: args.start,
     };
-    let bus = Bus::open(&args.bus, "adapter", ClockRole::Follower)
+    let bus = Bus::open(&bus, "adapter", ClockRole::Follower)
         .await
         .context("joining the bus")?;
     skyhook_adapter::run(bus, model, options, shutdown_signal()).await

@@ -35,6 +35,23 @@ pub struct Geofence {
     pub y_max_m: f64,
 }
 
+impl std::fmt::Display for Geofence {
+    /// `x_min,x_max,y_min,y_max`, as [`FromStr`](std::str::FromStr) reads it.
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "{},{},{},{}",
+            self.x_min_m, self.x_max_m, self.y_min_m, self.y_max_m
+        )
+    }
+}
+
+impl serde::Serialize for Geofence {
+    fn serialize<S: serde::Serializer>(&self, serializer: S) -> Result<S::Ok, S::Error> {
+        crate::command_line::as_text(self, serializer)
+    }
+}
+
 impl std::str::FromStr for Geofence {
     type Err = String;
 
@@ -372,7 +389,7 @@ impl EnvelopeGuard {
 }
 
 /// The envelope as a deployment sets it: the same flags on the simulated drone and the bridge.
-#[derive(clap::Args, Debug, Clone)]
+#[derive(clap::Args, serde::Serialize, Debug, Clone, PartialEq)]
 pub struct EnvelopeArgs {
     /// Largest commanded speed per axis, m/s (the bus's convention, rc = 100 × m/s).
     #[arg(long, default_value_t = 0.8)]

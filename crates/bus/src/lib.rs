@@ -7,6 +7,7 @@
 //! subscriber never panics or stops on bad input.
 
 pub mod clock;
+pub mod command_line;
 pub mod envelope;
 pub mod error;
 pub mod fault;

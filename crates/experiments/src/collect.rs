@@ -19,7 +19,12 @@ use skyhook_model::{Recording, RecordingWriter, TaskLabel};
 use skyhook_msgs::keys::{CLOCK, TRANSITION};
 use skyhook_msgs::{Clock, DroneId, Transition};
 
-use skyhook_launch::{self as launcher, Deployment, LogSink, NodeSpec, Restart};
+use skyhook_launch::{self as launcher, Deployment, LogSink, Restart};
+use skyhook_planner::command_line::{ControllerKind, PlannerArgs};
+use skyhook_sim::command_line::SimArgs;
+use skyhook_vision::command_line::VisionArgs;
+
+use crate::flight::node;
 
 #[derive(clap::Args, Debug)]
 pub struct CollectArgs {
@@ -323,51 +328,31 @@ fn checked_max_minutes(flight: &CollectFlight) -> anyhow::Result<f64> {
     Ok(max_minutes)
 }
 
-/// One node of a collection flight.
-fn node(name: &str, program: &str, args: Vec<String>, restart: Restart) -> NodeSpec {
-    NodeSpec {
-        name: name.into(),
-        program: program.into(),
-        args,
-        // One thread per node: flights side by side share the cores, and one-thread
-        // arithmetic is reproducible.
-        env: [("RAYON_NUM_THREADS".to_string(), "1".to_string())].into(),
-        restart,
-    }
-}
-
 /// The flight's nodes on `hub`: the sim in simulation time for `ticks` control ticks, vision,
 /// and the planner flying the random pilot, both seeded with the flight's seed.
 fn deployment(flight: &CollectFlight, hub: &str, ticks: u64) -> Deployment {
-    let mut sim_args = vec![
-        "--ticks".to_string(),
-        ticks.to_string(),
-        "--cable-length-m".into(),
-        flight.cable_length_m.to_string(),
-        "--seed".into(),
-        flight.seed.to_string(),
-    ];
-    if let Some(s) = &flight.scenario {
-        sim_args.extend(["--scenario".into(), s.display().to_string()]);
-    }
-    let mut pilot_args = vec![
-        "--controller".into(),
-        "random".into(),
-        "--seed".into(),
-        flight.seed.to_string(),
-    ];
-    if let Some(p) = &flight.pilot {
-        pilot_args.extend(["--pilot".into(), p.display().to_string()]);
-    }
+    let sim = SimArgs {
+        ticks: Some(ticks),
+        cable_length_m: Some(flight.cable_length_m),
+        seed: Some(flight.seed),
+        scenario: flight.scenario.clone(),
+        ..SimArgs::default()
+    };
+    let pilot = PlannerArgs {
+        controller: ControllerKind::Random,
+        seed: flight.seed,
+        pilot: flight.pilot.clone(),
+        ..PlannerArgs::default()
+    };
     Deployment {
         drone: flight.drone.clone(),
         clock: ClockMode::Sim,
         hub: hub.to_owned(),
         hub_config: None,
         nodes: vec![
-            node("sim", "skyhook-sim", sim_args, Restart::Never),
-            node("vision", "skyhook-vision", vec![], Restart::OnFailure),
-            node("planner", "skyhook-planner", pilot_args, Restart::OnFailure),
+            node("sim", &sim, Restart::Never),
+            node("vision", &VisionArgs::default(), Restart::OnFailure),
+            node("planner", &pilot, Restart::OnFailure),
         ],
     }
 }

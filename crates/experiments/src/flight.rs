@@ -7,13 +7,18 @@ use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 use anyhow::Context;
+use skyhook_adapter::command_line::AdapterArgs;
+use skyhook_bus::command_line::NodeArgs;
 use skyhook_bus::{Bus, BusArgs, ClockMode, ClockRole, Delivery, TypedSubscriber};
 use skyhook_launch::{self as launcher, Deployment, LogSink, NodeSpec, Restart};
 use skyhook_msgs::keys::{
     CLOCK, PHASE, POSTERIOR, REFERENCE_SET, SIM_PHASE, SIM_TRUTH, TRANSITION,
 };
 use skyhook_msgs::{DroneId, LatentPosterior, PhaseEvent, Reference, SimGroundTruth, Transition};
+use skyhook_planner::command_line::{PlannerArgs, PosteriorSource};
 use skyhook_planner::reference::ReferenceFollower;
+use skyhook_sim::command_line::SimArgs;
+use skyhook_vision::command_line::VisionArgs;
 
 use crate::flight_record::FlightRecord;
 use crate::trial::{Course, FlightSpec, Method, Sabotage};
@@ -54,15 +59,16 @@ impl Feeds {
 /// No transition for this long (wall clock) means a node is stuck: the flight is abandoned.
 pub const SILENCE_LIMIT: Duration = Duration::from_secs(60);
 
-fn node(name: &str, program: &str, args: Vec<String>) -> NodeSpec {
+/// A node of an experiment's flight: `options`' program with their command line.
+pub(crate) fn node<A: NodeArgs>(name: &str, options: &A, restart: Restart) -> NodeSpec {
     NodeSpec {
         name: name.into(),
-        program: program.into(),
-        args,
-        // One thread per node: two flights share the machine's cores, and one-thread
-        // arithmetic is reproducible.
+        program: A::PROGRAM.into(),
+        args: options.to_args(),
+        // One thread per node: flights side by side share the machine's cores, and
+        // one-thread arithmetic is reproducible.
         env: [("RAYON_NUM_THREADS".to_string(), "1".to_string())].into(),
-        restart: Restart::Never,
+        restart,
     }
 }
 
@@ -77,28 +83,28 @@ fn deployment(
     waypoint_file: &Path,
     ticks: u64,
 ) -> anyhow::Result<Deployment> {
-    let seed = spec.seed.to_string();
-    let planner = planner_args(spec, waypoint_file)?;
-    let cargo_file = write_cargo_config(spec)?;
+    let vision = VisionArgs {
+        cargo: Some(write_cargo_config(spec)?),
+        ..VisionArgs::default()
+    };
     let mut nodes = vec![
-        node("sim", "skyhook-sim", sim_args(spec, ticks)),
+        node("sim", &sim_args(spec, ticks), Restart::Never),
+        node("vision", &vision, Restart::Never),
         node(
-            "vision",
-            "skyhook-vision",
-            vec!["--cargo".into(), cargo_file.display().to_string()],
+            "planner",
+            &planner_args(spec, waypoint_file)?,
+            Restart::Never,
         ),
-        node("planner", "skyhook-planner", planner),
     ];
     if spec.method.adapts() && spec.sabotage != Some(Sabotage::AdapterDead) {
-        nodes.push(node(
-            "adapter",
-            "skyhook-adapter",
-            [
-                vec!["--model".into(), model_arg(spec)?, "--seed".into(), seed],
-                spec.adapter_args.clone(),
-            ]
-            .concat(),
-        ));
+        let adapter = AdapterArgs {
+            model: Some(model_path(spec)?),
+            seed: spec.seed,
+            ..AdapterArgs::default()
+        };
+        let mut adapter_node = node("adapter", &adapter, Restart::Never);
+        adapter_node.args = adapter_command_line(&adapter, &spec.adapter_args)?;
+        nodes.push(adapter_node);
     }
     Ok(Deployment {
         drone: drone.into(),
@@ -109,64 +115,66 @@ fn deployment(
     })
 }
 
-/// The model `spec`'s method flies, as a node's argument; an error for a method without one.
-fn model_arg(spec: &FlightSpec) -> anyhow::Result<String> {
-    Ok(spec
-        .model
-        .as_ref()
-        .with_context(|| format!("{} needs a model", spec.method.name()))?
-        .display()
-        .to_string())
+/// `adapter`'s command line with an ablation's `extra` arguments after it, checked by the
+/// adapter's own parser: an unknown or repeated option is refused here, before any flight.
+pub fn adapter_command_line(
+    adapter: &AdapterArgs,
+    extra: &[String],
+) -> anyhow::Result<Vec<String>> {
+    let line = [adapter.to_args(), extra.to_vec()].concat();
+    AdapterArgs::from_args(&line)
+        .with_context(|| format!("the adapter's arguments {}", extra.join(" ")))?;
+    Ok(line)
 }
 
-/// The planner's arguments for `spec`: its controller and seed, the course (a waypoint course
+/// The model `spec`'s method flies; an error for a method without one.
+fn model_path(spec: &FlightSpec) -> anyhow::Result<PathBuf> {
+    spec.model
+        .clone()
+        .with_context(|| format!("{} needs a model", spec.method.name()))
+}
+
+/// The planner's options for `spec`: its controller and seed, the course (a waypoint course
 /// written to `waypoint_file`), the method's model, the oracles' copy of the sim's episode,
 /// the plan audit, the sabotage and the CEM settings.
-fn planner_args(spec: &FlightSpec, waypoint_file: &Path) -> anyhow::Result<Vec<String>> {
-    let seed = spec.seed.to_string();
-    let mut planner: Vec<String> = vec![
-        "--controller".into(),
-        spec.method.controller().into(),
-        "--once".into(),
-        "--seed".into(),
-        seed.clone(),
-    ];
-    planner.extend(course_args(spec, waypoint_file)?);
-    planner.extend(method_args(spec)?);
+fn planner_args(spec: &FlightSpec, waypoint_file: &Path) -> anyhow::Result<PlannerArgs> {
+    let mut planner = PlannerArgs {
+        controller: spec.method.controller(),
+        once: true,
+        seed: spec.seed,
+        ..PlannerArgs::default()
+    };
+    set_course(&mut planner, spec, waypoint_file)?;
+    set_method(&mut planner, spec)?;
     // The oracle, and the plan audit's oracles, copy the sim's episode.
     if spec.method == Method::Oracle || spec.audited() {
-        planner.extend([
-            "--oracle-seed".into(),
-            seed,
-            "--oracle-cable-length-m".into(),
-            spec.cable_length_m.to_string(),
-        ]);
-        if let Some(scenario) = &spec.scenario {
-            planner.extend(["--oracle-scenario".into(), scenario.display().to_string()]);
-        }
+        planner.oracle_seed = Some(spec.seed);
+        planner.oracle_cable_length_m = Some(spec.cable_length_m);
+        planner.oracle_scenario.clone_from(&spec.scenario);
     }
     if spec.audited() {
-        planner.extend([
-            "--audit-out".into(),
-            spec.audit_file().display().to_string(),
-        ]);
+        planner.audit_out = Some(spec.audit_file());
     }
     if spec.method.adapts() && spec.sabotage == Some(Sabotage::PosteriorAtPrior) {
-        planner.extend(["--posterior".into(), "prior".into()]);
+        planner.posterior = PosteriorSource::Prior;
     }
-    if let (Some(cem), true) = (&spec.cem, spec.method != Method::Pid) {
-        planner.extend(["--cem".into(), cem.display().to_string()]);
+    if spec.method != Method::Pid {
+        planner.cem.clone_from(&spec.cem);
     }
     Ok(planner)
 }
 
-/// The planner's arguments for `spec`'s course: a named path, the mission file the caller
-/// wrote to `waypoint_file`, or waypoints (a moving target's first position) written there.
-fn course_args(spec: &FlightSpec, waypoint_file: &Path) -> anyhow::Result<Vec<String>> {
-    Ok(match &spec.course {
-        Course::Path(p) => vec!["--path".into(), p.name().into()],
+/// Sets the planner's course for `spec`: a named path, the mission file the caller wrote to
+/// `waypoint_file`, or waypoints (a moving target's first position) written there.
+fn set_course(
+    planner: &mut PlannerArgs,
+    spec: &FlightSpec,
+    waypoint_file: &Path,
+) -> anyhow::Result<()> {
+    match &spec.course {
+        Course::Path(p) => planner.path = *p,
         // The caller wrote the mission file there.
-        Course::Mission(_) => vec!["--mission".into(), waypoint_file.display().to_string()],
+        Course::Mission(_) => planner.mission = Some(waypoint_file.to_path_buf()),
         Course::Waypoints { name, waypoints }
         | Course::MovingTarget {
             name,
@@ -190,30 +198,27 @@ fn course_args(spec: &FlightSpec, waypoint_file: &Path) -> anyhow::Result<Vec<St
                 ),
             )
             .with_context(|| format!("writing {}", waypoint_file.display()))?;
-            vec!["--waypoints".into(), waypoint_file.display().to_string()]
+            planner.waypoints = Some(waypoint_file.to_path_buf());
         }
-    })
+    }
+    Ok(())
 }
 
-/// The planner's arguments for `spec`'s method: its model (at the prior for the latent
+/// Sets the planner's options for `spec`'s method: its model (at the prior for the latent
 /// method's ablation), or the PID's gains when they are not the built-in ones.
-fn method_args(spec: &FlightSpec) -> anyhow::Result<Vec<String>> {
-    Ok(match spec.method {
+fn set_method(planner: &mut PlannerArgs, spec: &FlightSpec) -> anyhow::Result<()> {
+    match spec.method {
         Method::Latent | Method::Known | Method::Mbrl | Method::History => {
-            vec!["--model".into(), model_arg(spec)?]
+            planner.model = Some(model_path(spec)?);
         }
-        Method::LatentPrior => vec![
-            "--model".into(),
-            model_arg(spec)?,
-            "--posterior".into(),
-            "prior".into(),
-        ],
-        Method::Oracle => vec![],
-        Method::Pid => match &spec.pid {
-            Some(pid) => vec!["--pid".into(), pid.display().to_string()],
-            None => vec![],
-        },
-    })
+        Method::LatentPrior => {
+            planner.model = Some(model_path(spec)?);
+            planner.posterior = PosteriorSource::Prior;
+        }
+        Method::Oracle => {}
+        Method::Pid => planner.pid.clone_from(&spec.pid),
+    }
+    Ok(())
 }
 
 /// Writes [`CARGO_CONFIG_TEXT`] beside `spec`'s log and returns its path. Every flight watches
@@ -226,22 +231,16 @@ fn write_cargo_config(spec: &FlightSpec) -> anyhow::Result<PathBuf> {
     Ok(cargo_file)
 }
 
-/// The sim's arguments for `spec`'s episode, stopping after `ticks` control ticks.
-fn sim_args(spec: &FlightSpec, ticks: u64) -> Vec<String> {
-    let mut sim = vec![
-        "--seed".into(),
-        spec.seed.to_string(),
-        "--ticks".into(),
-        ticks.to_string(),
-        "--cable-length-m".into(),
-        spec.cable_length_m.to_string(),
-        "--command-timeout-s".into(),
-        "60".into(),
-    ];
-    if let Some(scenario) = &spec.scenario {
-        sim.extend(["--scenario".into(), scenario.display().to_string()]);
+/// The sim's options for `spec`'s episode, stopping after `ticks` control ticks.
+fn sim_args(spec: &FlightSpec, ticks: u64) -> SimArgs {
+    SimArgs {
+        seed: Some(spec.seed),
+        ticks: Some(ticks),
+        cable_length_m: Some(spec.cable_length_m),
+        command_timeout_s: 60.0,
+        scenario: spec.scenario.clone(),
+        ..SimArgs::default()
     }
-    sim
 }
 
 /// One flight's nodes running, with this process on their bus. Subscribe on `bus` before

@@ -89,8 +89,16 @@ impl Method {
     }
 
     /// The planner's `--controller` for this method.
-    pub fn controller(self) -> &'static str {
-        self.model_owner().name()
+    pub fn controller(self) -> skyhook_planner::command_line::ControllerKind {
+        use skyhook_planner::command_line::ControllerKind;
+        match self {
+            Method::Latent | Method::LatentPrior => ControllerKind::Latent,
+            Method::Known => ControllerKind::Known,
+            Method::Mbrl => ControllerKind::Mbrl,
+            Method::History => ControllerKind::History,
+            Method::Pid => ControllerKind::Pid,
+            Method::Oracle => ControllerKind::Oracle,
+        }
     }
 }
 

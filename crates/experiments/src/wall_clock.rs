@@ -20,7 +20,11 @@ use skyhook_msgs::{
 use skyhook_planner::reference::{tracking_errors, PathShape};
 
 use crate::report::nearest_rank_percentile as percentile;
-use skyhook_launch::{self as launcher, Deployment, LogSink, Restart};
+use skyhook_adapter::command_line::AdapterArgs;
+use skyhook_bus::command_line::NodeArgs;
+use skyhook_launch::{self as launcher, Deployment, LogSink, NodeSpec, Restart};
+use skyhook_planner::command_line::PlannerArgs;
+use skyhook_sim::command_line::SimArgs;
 
 #[derive(clap::Args, Debug, Clone)]
 pub struct WallClockArgs {
@@ -86,14 +90,36 @@ fn deployment(
     deployment.drone = format!("wall-clock-{}", std::process::id());
     for node in &mut deployment.nodes {
         node.restart = Restart::Never;
-        if matches!(node.name.as_str(), "sim" | "adapter" | "planner") {
-            node.args.extend(["--seed".into(), args.seed.to_string()]);
-        }
-        if node.name == "sim" && clock == ClockMode::Sim {
-            node.args.extend(["--ticks".into(), ticks.to_string()]);
-        }
+        let sim_ticks = (clock == ClockMode::Sim).then_some(ticks);
+        node.args = seeded(node, args.seed, sim_ticks)
+            .with_context(|| format!("{}'s node {}", args.deployment.display(), node.name))?;
     }
     Ok(deployment)
+}
+
+/// `node`'s arguments, read by its program's own options, with `seed` given to the sim, the
+/// adapter and the planner, and the sim's tick budget `ticks` (simulation time). Another
+/// program's arguments are kept as they are.
+fn seeded(node: &NodeSpec, seed: u64, ticks: Option<u64>) -> anyhow::Result<Vec<String>> {
+    Ok(match node.program.as_str() {
+        SimArgs::PROGRAM => {
+            let mut sim = SimArgs::from_args(&node.args)?;
+            sim.seed = Some(seed);
+            sim.ticks = ticks.or(sim.ticks);
+            sim.to_args()
+        }
+        AdapterArgs::PROGRAM => {
+            let mut adapter = AdapterArgs::from_args(&node.args)?;
+            adapter.seed = seed;
+            adapter.to_args()
+        }
+        PlannerArgs::PROGRAM => {
+            let mut planner = PlannerArgs::from_args(&node.args)?;
+            planner.seed = seed;
+            planner.to_args()
+        }
+        _ => node.args.clone(),
+    })
 }
 
 /// The control period of the deployment's planner, seconds: the realistic lab's 4 Hz.

@@ -24,6 +24,19 @@ pub enum SourceSpec {
     Url(String),
 }
 
+impl std::fmt::Display for SourceSpec {
+    /// The form [`FromStr`] reads: `bus`, `bus:DRONE`, `device:N`, `file:PATH`, `url:URL`.
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            SourceSpec::Bus => f.write_str("bus"),
+            SourceSpec::BusOf(drone) => write!(f, "bus:{drone}"),
+            SourceSpec::Device(index) => write!(f, "device:{index}"),
+            SourceSpec::File(path) => write!(f, "file:{path}"),
+            SourceSpec::Url(url) => write!(f, "url:{url}"),
+        }
+    }
+}
+
 impl FromStr for SourceSpec {
     type Err = String;
     fn from_str(s: &str) -> Result<Self, Self::Err> {

@@ -13,8 +13,14 @@ use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context};
 use serde::Deserialize;
+use skyhook_adapter::command_line::AdapterArgs;
+use skyhook_bus::command_line::NodeArgs;
 use skyhook_bus::ClockMode;
 use skyhook_msgs::DroneId;
+use skyhook_planner::command_line::PlannerArgs;
+use skyhook_sim::command_line::SimArgs;
+use skyhook_tello_bridge::command_line::BridgeArgs;
+use skyhook_vision::command_line::VisionArgs;
 use tokio::io::{AsyncBufReadExt, BufReader};
 use tokio::process::{Child, Command};
 
@@ -78,7 +84,41 @@ impl Deployment {
                 w[0]
             );
         }
+        for node in &deployment.nodes {
+            check_node_arguments(node).with_context(|| {
+                format!(
+                    "deployment {}: node `{}` ({})",
+                    path.display(),
+                    node.name,
+                    node.program
+                )
+            })?;
+        }
         Ok(deployment)
+    }
+}
+
+/// Reads a Skyhook node's arguments with that node's own options, as the node will, so that a
+/// misspelt or renamed option stops the deployment before any process starts instead of one
+/// node while the others fly. Other programs' arguments are theirs to check. The bus options
+/// are the deployment's (drone, hub, clock), set through the environment, not arguments.
+pub fn check_node_arguments(node: &NodeSpec) -> anyhow::Result<()> {
+    fn read<A: NodeArgs>(args: &[String]) -> anyhow::Result<()> {
+        A::from_args(args)
+            .map(drop)
+            .map_err(|e| anyhow::anyhow!("{}", e.render().to_string().trim_end()))
+    }
+    let program = Path::new(&node.program)
+        .file_name()
+        .and_then(|name| name.to_str())
+        .unwrap_or_default();
+    match program {
+        SimArgs::PROGRAM => read::<SimArgs>(&node.args),
+        VisionArgs::PROGRAM => read::<VisionArgs>(&node.args),
+        AdapterArgs::PROGRAM => read::<AdapterArgs>(&node.args),
+        PlannerArgs::PROGRAM => read::<PlannerArgs>(&node.args),
+        BridgeArgs::PROGRAM => read::<BridgeArgs>(&node.args),
+        _ => Ok(()),
     }
 }
 
@@ -538,5 +578,40 @@ mod tests {
             checked += 1;
         }
         assert!(checked >= 5, "only {checked} deployments found");
+    }
+
+    /// A misspelt option stops the deployment at load, naming the file, the node and the
+    /// option; another program's arguments are its own.
+    #[test]
+    fn a_node_option_its_node_does_not_have_stops_the_deployment_at_load() {
+        let dir = std::env::temp_dir().join(format!("skyhook-launch-args-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let file = dir.join("typo.toml");
+        let deployment = |planner_args: &str| {
+            format!(
+                "drone = \"sim0\"\nclock = \"wall\"\nhub = \"tcp/127.0.0.1:7447\"\n\
+                 [[nodes]]\nname = \"planner\"\nprogram = \"skyhook-planner\"\nargs = [{planner_args}]\n\
+                 [[nodes]]\nname = \"view\"\nprogram = \"skyhook\"\nargs = [\"view\", \"--port\", \"8765\"]\n"
+            )
+        };
+        std::fs::write(
+            &file,
+            deployment("\"--controller\", \"pid\", \"--paht\", \"circle\""),
+        )
+        .unwrap();
+        let error = format!("{:#}", Deployment::load(&file).unwrap_err());
+        assert!(error.contains("typo.toml"), "{error}");
+        assert!(
+            error.contains("node `planner` (skyhook-planner)"),
+            "{error}"
+        );
+        assert!(error.contains("--paht"), "{error}");
+        std::fs::write(
+            &file,
+            deployment("\"--controller\", \"pid\", \"--path\", \"circle\""),
+        )
+        .unwrap();
+        Deployment::load(&file).unwrap();
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 }

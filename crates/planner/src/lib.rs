@@ -21,6 +21,7 @@
 //! - [`simulated`]: that pilot flying the simulator in process, for quick training data.
 
 pub mod audit;
+pub mod command_line;
 pub mod controller;
 pub mod mission;
 pub mod mpc;

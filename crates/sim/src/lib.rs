@@ -4,5 +4,6 @@
 //! - [`node`]: the `sim` node on the bus, in wall-clock or lockstep simulation time.
 //! - [`tello_peer`]: the drone as a Tello SDK 2.0 peer on UDP, for testing the bridge.
 
+pub mod command_line;
 pub mod node;
 pub mod tello_peer;

@@ -9,6 +9,7 @@
 //! - [`bridge`]: the loop and its safety rules.
 
 pub mod bridge;
+pub mod command_line;
 pub mod sdk;
 pub mod state;
 pub mod sticks;

@@ -1,11 +1,11 @@
 //! `skyhook-tello-bridge`: the real drone on the bus.
 
-use std::net::SocketAddr;
 use std::time::Duration;
 
 use anyhow::Context;
 use clap::Parser;
-use skyhook_bus::{init_tracing, shutdown_signal, Bus, BusArgs, ClockRole, EnvelopeArgs};
+use skyhook_bus::{init_tracing, shutdown_signal, Bus, BusArgs, ClockRole};
+use skyhook_tello_bridge::command_line::BridgeArgs;
 use skyhook_tello_bridge::sdk::Retry;
 use skyhook_tello_bridge::BridgeOptions;
 
@@ -14,50 +14,11 @@ use skyhook_tello_bridge::BridgeOptions;
 /// and the drone's state string becomes skyhook/<drone>/telemetry. Lands the drone on Ctrl-C.
 #[derive(Parser, Debug)]
 #[command(version)]
-struct Args {
+struct Cli {
     #[command(flatten)]
     bus: BusArgs,
-    /// The Tello's command address.
-    #[arg(long, default_value = "192.168.10.1:8889")]
-    tello: SocketAddr,
-    /// Local address of the command socket.
-    #[arg(long, default_value = "0.0.0.0:0")]
-    command_bind: SocketAddr,
-    /// Local address the state string arrives on.
-    #[arg(long, default_value = "0.0.0.0:8890")]
-    state_bind: SocketAddr,
-    /// Seconds to wait for each reply while entering SDK mode.
-    #[arg(long, default_value_t = 1.0)]
-    handshake_timeout_s: f64,
-    /// Attempts at entering SDK mode before giving up.
-    #[arg(long, default_value_t = 5)]
-    handshake_attempts: u32,
-    /// rc stream rate.
-    #[arg(long, default_value_t = 10.0)]
-    rc_rate_hz: f64,
-    /// rc units per m/s.
-    #[arg(long, default_value_t = 100.0)]
-    rc_per_mps: f64,
-    /// The flight envelope every rc passes (the same flags as the simulated drone's).
     #[command(flatten)]
-    envelope: EnvelopeArgs,
-    /// World-frame x,y of the take-off point (m): where the velocity odometry that the
-    /// geofence is judged on starts.
-    #[arg(long, value_delimiter = ',', allow_hyphen_values = true, default_values_t = [0.0, 0.0])]
-    takeoff_position_m: Vec<f64>,
-    /// Land when the battery falls below this, %.
-    #[arg(long, default_value_t = 15)]
-    low_battery_pct: u8,
-    /// Leave a flying drone in the air on exit (it will land by itself after 15 s).
-    #[arg(long)]
-    no_land_on_exit: bool,
-    /// Turn the Tello's camera on and publish its frames on skyhook/<drone>/camera/frame, and
-    /// each frame's latency on skyhook/<drone>/camera/latency.
-    #[arg(long)]
-    video: bool,
-    /// Where the Tello's H.264 stream arrives (the bridge relays it to the decoder).
-    #[arg(long, default_value = "0.0.0.0:11111")]
-    video_bind: SocketAddr,
+    node: BridgeArgs,
 }
 
 /// OpenCV's variable for options of the FFmpeg input it opens (demuxer and protocol).
@@ -78,7 +39,7 @@ fn takeoff(xy: &[f64]) -> anyhow::Result<[f64; 2]> {
 #[tokio::main]
 async fn main() -> anyhow::Result<()> {
     init_tracing();
-    let args = Args::parse();
+    let Cli { bus, node: args } = Cli::parse();
     if args.video && std::env::var_os(FFMPEG_OPTIONS).is_none() {
         // Open the stream after 0.5 s of probing instead of 5 s (FFmpeg's default), so frames
         // flow soon after `streamon`. (`fflags;nobuffer`, which Tello users often set, drops
@@ -106,7 +67,7 @@ async fn main() -> anyhow::Result<()> {
         video: args.video.then_some(args.video_bind),
         ..BridgeOptions::default()
     };
-    let bus = Bus::open(&args.bus, "tello-bridge", ClockRole::Follower)
+    let bus = Bus::open(&bus, "tello-bridge", ClockRole::Follower)
         .await
         .context("joining the bus")?;
     skyhook_tello_bridge::run(bus, options, shutdown_signal()).await

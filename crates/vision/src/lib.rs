@@ -10,6 +10,7 @@
 
 pub mod annotate;
 pub mod calibrate;
+pub mod command_line;
 pub mod gating;
 pub mod node;
 pub mod phase;

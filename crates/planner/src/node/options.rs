@@ -61,7 +61,8 @@ pub struct Failsafe {
     pub action: FailsafeAction,
 }
 
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, serde::Serialize)]
+#[serde(rename_all = "kebab-case")]
 pub enum FailsafeAction {
     /// Land where it is (a Tello's default: its own landing is the safest manoeuvre it has).
     Land,
