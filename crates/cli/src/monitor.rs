@@ -64,7 +64,12 @@ pub fn summarise(message: &AnyMessage) -> String {
             c.tick, c.velocity.x_mps, c.velocity.y_mps, c.velocity.z_mps, c.ttl_ms
         ),
         AnyMessage::FlightCommand(c) => format!("{:?}", c.action),
-        AnyMessage::Reference(r) => format!("{} ({} waypoints)", r.path_name, r.waypoints.len()),
+        AnyMessage::Reference(r) => format!(
+            "{} ({} waypoints){}",
+            r.path_name,
+            r.waypoints.len(),
+            mission_end_text(r.status)
+        ),
         AnyMessage::PhaseEvent(p) => format!(
             "{:?} at tick {} (confidence {:.2}: {})",
             p.phase, p.tick, p.confidence, p.evidence
@@ -289,6 +294,16 @@ fn print_table(
     // A closed stdout (`skyhook monitor | head`) ends nothing but the output.
     use std::io::Write;
     let _ = std::io::stdout().lock().write_all(out.as_bytes());
+}
+
+
+/// What a reference's status adds to its line: nothing while it is followed.
+fn mission_end_text(status: skyhook_msgs::ReferenceStatus) -> &'static str {
+    match status {
+        skyhook_msgs::ReferenceStatus::Following => "",
+        skyhook_msgs::ReferenceStatus::MissionComplete => ": mission complete, holding",
+        skyhook_msgs::ReferenceStatus::MissionAborted => ": mission aborted, holding",
+    }
 }
 
 #[cfg(test)]

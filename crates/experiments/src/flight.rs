@@ -14,7 +14,9 @@ use skyhook_launch::{self as launcher, Deployment, LogSink, NodeSpec, Restart};
 use skyhook_msgs::keys::{
     CLOCK, PHASE, POSTERIOR, REFERENCE_SET, SIM_PHASE, SIM_TRUTH, TRANSITION,
 };
-use skyhook_msgs::{DroneId, LatentPosterior, PhaseEvent, Reference, SimGroundTruth, Transition};
+use skyhook_msgs::{
+    DroneId, LatentPosterior, PhaseEvent, Reference, ReferenceStatus, SimGroundTruth, Transition,
+};
 use skyhook_planner::command_line::{PlannerArgs, PosteriorSource};
 use skyhook_planner::reference::ReferenceFollower;
 use skyhook_sim::command_line::SimArgs;
@@ -393,6 +395,7 @@ pub async fn fly(spec: &FlightSpec, drone: &str) -> anyhow::Result<FlightRecord>
                             path_name: "live".into(),
                             start_tick: tick.max(1),
                             waypoints: vec![here],
+                            status: ReferenceStatus::Following,
                         })
                         .await?;
                 }

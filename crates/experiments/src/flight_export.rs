@@ -16,10 +16,11 @@ use std::path::Path;
 use anyhow::Context as _;
 use skyhook_msgs::{
     AnyMessage, CameraFrame, Header, LatentPosterior, PayloadObservation, PayloadProjection,
-    PayloadState, Phase, PhaseEvent, PixelEncoding, Reference, SimGroundTruth, Stamp,
+    PayloadState, Phase, PhaseEvent, PixelEncoding, Reference, ReferenceStatus, SimGroundTruth,
+    Stamp,
 };
 
-use crate::flight_record::{FlightRecord, PhaseMark, TruthSample};
+use crate::flight_record::{FlightRecord, LegFlown, PhaseMark, TruthSample};
 use crate::report::{IMAGE_HEIGHT_PX, IMAGE_WIDTH_PX};
 
 const TICK_NS: u64 = 250_000_000;
@@ -64,17 +65,19 @@ pub fn messages_of(record: &FlightRecord) -> Vec<TimedMessage> {
 /// The reference path of each leg (the record's one path when it has no legs), at the leg's
 /// start.
 fn reference_messages(record: &FlightRecord) -> Vec<TimedMessage> {
-    let legs: Vec<(u64, String, Vec<PayloadState>)> = if record.legs.is_empty() {
-        vec![(0, record.path.clone(), record.waypoints.clone())]
+    let legs: Vec<LegFlown> = if record.legs.is_empty() {
+        vec![LegFlown {
+            name: record.path.clone(),
+            start_tick: 0,
+            waypoints: record.waypoints.clone(),
+            status: ReferenceStatus::Following,
+        }]
     } else {
-        record
-            .legs
-            .iter()
-            .map(|l| (l.start_tick, l.name.clone(), l.waypoints.clone()))
-            .collect()
+        record.legs.clone()
     };
     let mut out = Vec::new();
-    for (i, (tick, name, waypoints)) in legs.into_iter().enumerate() {
+    for (i, leg) in legs.into_iter().enumerate() {
+        let (tick, waypoints) = (leg.start_tick, leg.waypoints);
         if waypoints.is_empty() {
             continue;
         }
@@ -83,9 +86,10 @@ fn reference_messages(record: &FlightRecord) -> Vec<TimedMessage> {
             "reference",
             AnyMessage::Reference(Reference {
                 header: header(tick * TICK_NS, i as u64),
-                path_name: name,
+                path_name: leg.name,
                 start_tick: tick,
                 waypoints,
+                status: leg.status,
             }),
         ));
     }

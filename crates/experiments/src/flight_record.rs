@@ -7,7 +7,7 @@ use std::collections::BTreeMap;
 
 use serde::{Deserialize, Serialize};
 use skyhook_model::{Recording, TaskLabel};
-use skyhook_msgs::PayloadState;
+use skyhook_msgs::{PayloadState, ReferenceStatus};
 
 use crate::trial::{Course, FlightSpec, Method};
 
@@ -60,6 +60,16 @@ pub struct LegFlown {
     pub name: String,
     pub start_tick: u64,
     pub waypoints: Vec<PayloadState>,
+    /// A leg followed, or the mission's end (the point held after it).
+    #[serde(default)]
+    pub status: ReferenceStatus,
+}
+
+impl LegFlown {
+    /// Whether this is a leg the planner followed (not the point a finished mission holds).
+    pub fn followed(&self) -> bool {
+        !self.status.mission_over()
+    }
 }
 
 /// Everything kept from a flight.

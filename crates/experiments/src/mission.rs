@@ -12,7 +12,7 @@ use anyhow::Context;
 use serde::Serialize;
 use skyhook_bus::Delivery;
 use skyhook_msgs::keys::REFERENCE;
-use skyhook_msgs::PayloadState;
+use skyhook_msgs::{PayloadState, ReferenceStatus};
 use skyhook_planner::reference::ReferenceFollower;
 
 use crate::detection::DetectionScore;
@@ -67,17 +67,17 @@ fn true_tick(record: &FlightRecord, what: &str) -> Option<u64> {
 }
 
 pub fn outcome(record: &FlightRecord, legs: &[LegFlown]) -> TaskOutcome {
-    let last = legs.last().map(|l| l.name.as_str()).unwrap_or("");
+    let end = legs.last().map(|l| l.status);
     let aborted_in = legs
         .iter()
         .rev()
-        .map(|l| l.name.as_str())
-        .find(|n| !n.ends_with("/aborted") && !n.ends_with("/complete"));
+        .find(|l| l.followed())
+        .map(|l| l.name.as_str());
     if record.left_view_at.is_some() {
         TaskOutcome::LeftView
-    } else if last == "pickup/complete" {
+    } else if end == Some(ReferenceStatus::MissionComplete) {
         TaskOutcome::Delivered
-    } else if last == "pickup/aborted" {
+    } else if end == Some(ReferenceStatus::MissionAborted) {
         match (aborted_in, true_tick(record, "attached")) {
             (Some("pickup/approach"), Some(_)) => TaskOutcome::PickupUndetected,
             (_, None) => TaskOutcome::MissedPickup,
@@ -172,12 +172,13 @@ pub async fn fly(
                 },
                 Some(r) = references.recv() => {
                     let r = r.message;
-                    let done = r.path_name == "pickup/complete" || r.path_name == "pickup/aborted";
-                    if legs.last().is_none_or(|l| l.name != r.path_name) {
+                    let done = r.status.mission_over();
+                    if legs.last().is_none_or(|l| (&l.name, l.status) != (&r.path_name, r.status)) {
                         legs.push(LegFlown {
                             name: r.path_name,
                             start_tick: r.start_tick,
                             waypoints: r.waypoints,
+                            status: r.status,
                         });
                     }
                     if done {
@@ -200,12 +201,8 @@ pub async fn fly(
     session.close().await;
     outcome?;
     // The legs' references are what was followed: the goals come from them, and the
-    // completion marker is not a leg.
-    let followed: Vec<LegFlown> = legs
-        .iter()
-        .filter(|l| !l.name.ends_with("/complete") && !l.name.ends_with("/aborted"))
-        .cloned()
-        .collect();
+    // mission's end is not a leg.
+    let followed: Vec<LegFlown> = legs.iter().filter(|l| l.followed()).cloned().collect();
     record.goals = goals_by_tick(&followed, &record.states);
     record.legs = legs;
     record.wall_s = started.elapsed().as_secs_f64();
@@ -267,20 +264,15 @@ pub fn score(record: &FlightRecord, task: &PickupTask) -> TaskScore {
         && record
             .legs
             .last()
-            .is_some_and(|l| l.name == "pickup/complete");
+            .is_some_and(|l| l.status == ReferenceStatus::MissionComplete);
     let mut leg_errors_px = Vec::new();
-    let starts: Vec<(String, u64)> = record
+    let starts: Vec<(&LegFlown, u64)> = record
         .legs
         .iter()
-        .map(|l| {
-            (
-                l.name.clone(),
-                l.start_tick.max(record.started_at.unwrap_or(0)),
-            )
-        })
+        .map(|l| (l, l.start_tick.max(record.started_at.unwrap_or(0))))
         .collect();
-    for (i, (name, from)) in starts.iter().enumerate() {
-        if name.ends_with("/complete") || name.ends_with("/aborted") {
+    for (i, (leg, from)) in starts.iter().enumerate() {
+        if !leg.followed() {
             continue;
         }
         let to = starts.get(i + 1).map_or(u64::MAX, |s| s.1);
@@ -291,7 +283,7 @@ pub fn score(record: &FlightRecord, task: &PickupTask) -> TaskScore {
             .collect();
         if !errors.is_empty() {
             leg_errors_px.push((
-                name.trim_start_matches("pickup/").to_owned(),
+                leg.name.trim_start_matches("pickup/").to_owned(),
                 errors.iter().sum::<f64>() / errors.len() as f64,
             ));
         }

@@ -20,7 +20,7 @@ pub use validate::{InvalidField, Validate};
 
 /// Version of the message layouts in this crate. Every [`Header`] carries it; a receiver
 /// refuses messages of any other version instead of misreading them.
-pub const SCHEMA_VERSION: u16 = 3;
+pub const SCHEMA_VERSION: u16 = 4;
 
 /// A message that may be published on the bus.
 pub trait Message:

@@ -401,11 +401,33 @@ pub const MAX_REFERENCE_WAYPOINTS: usize = 4096;
 #[derive(Serialize, Deserialize, Debug, Clone, PartialEq)]
 pub struct Reference {
     pub header: Header,
-    /// Human-readable name of the path (`circle`, `square`, `figure8`, `waypoints`, `live`).
+    /// Human-readable name of the path (`circle`, `square`, `figure8`, `waypoints`, `live`), of
+    /// a mission's leg (`<mission>/<leg>`), or of the mission once it is over (`<mission>`).
     pub path_name: String,
     /// Tick at which `waypoints[0]` applies; 0 = "once the first waypoint is reached".
     pub start_tick: u64,
     pub waypoints: Vec<PayloadState>,
+    /// Whether this is a reference being followed or the end of a mission.
+    pub status: ReferenceStatus,
+}
+
+/// What a [`Reference`] is: one being followed, or the point a finished mission holds.
+#[derive(Serialize, Deserialize, Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum ReferenceStatus {
+    /// A path, waypoints, or a mission's leg, being followed.
+    #[default]
+    Following,
+    /// The mission's last leg ended as it should; the planner holds its last waypoint.
+    MissionComplete,
+    /// A leg's end did not come within its timeout; the planner holds its last waypoint.
+    MissionAborted,
+}
+
+impl ReferenceStatus {
+    /// Whether the mission is over (complete or aborted).
+    pub fn mission_over(self) -> bool {
+        self != Self::Following
+    }
 }
 
 impl Validate for Reference {

@@ -133,6 +133,7 @@ fn traced_registry() -> serde_reflection::Registry {
     tracer.trace_simple_type::<FlightAction>().unwrap();
     tracer.trace_simple_type::<Phase>().unwrap();
     tracer.trace_simple_type::<LinkState>().unwrap();
+    tracer.trace_simple_type::<ReferenceStatus>().unwrap();
     let samples = Samples::new();
     tracer.trace_type::<CameraFrame>(&samples).unwrap();
     tracer.trace_type::<PayloadObservation>(&samples).unwrap();
@@ -381,6 +382,7 @@ fn samples() -> Vec<(&'static str, AnyMessage)> {
                 path_name: "circle".into(),
                 start_tick: 0,
                 waypoints: vec![STATE_A, STATE_B],
+                status: ReferenceStatus::Following,
             }),
         ),
         (
@@ -663,6 +665,7 @@ fn edge_samples() -> Vec<(&'static str, AnyMessage)> {
                 path_name: text_of(64),
                 start_tick: e.u64(),
                 waypoints: (0..MAX_REFERENCE_WAYPOINTS).map(|_| e.state()).collect(),
+                status: ReferenceStatus::MissionAborted,
             }),
         ),
         (

@@ -9,12 +9,13 @@
 //! until that is reached, as a path is; every later leg is time-indexed from the tick it
 //! begins. A leg whose end has not come `timeout_s` after its waypoints ran out aborts the
 //! mission: the planner then holds the last waypoint and says so on the log and on
-//! `reference` (`<mission>/aborted`).
+//! `reference` (status `MissionAborted`; `MissionComplete` when the last leg ends as it
+//! should).
 
 use std::path::{Path, PathBuf};
 
 use serde::Deserialize;
-use skyhook_msgs::{Header, PayloadState, Phase, Reference};
+use skyhook_msgs::{Header, PayloadState, Phase, Reference, ReferenceStatus};
 
 use crate::reference::{checked_waypoints, reached, ReferenceFollower};
 
@@ -299,22 +300,29 @@ impl MissionProgress {
     /// it began (the first leg with start tick 0: held until its first waypoint is reached);
     /// once the mission is over, the point held from the tick it ended.
     pub fn reference_message(&self) -> Reference {
-        let (path_name, start_tick) = match self.status {
-            MissionStatus::Flying { leg, since_tick } => {
-                (self.mission.reference_name(leg), since_tick)
-            }
-            MissionStatus::Complete { since_tick } => {
-                (format!("{}/complete", self.mission.name), since_tick)
-            }
-            MissionStatus::Aborted { since_tick, .. } => {
-                (format!("{}/aborted", self.mission.name), since_tick)
-            }
+        let (path_name, start_tick, status) = match self.status {
+            MissionStatus::Flying { leg, since_tick } => (
+                self.mission.reference_name(leg),
+                since_tick,
+                ReferenceStatus::Following,
+            ),
+            MissionStatus::Complete { since_tick } => (
+                self.mission.name.clone(),
+                since_tick,
+                ReferenceStatus::MissionComplete,
+            ),
+            MissionStatus::Aborted { since_tick, .. } => (
+                self.mission.name.clone(),
+                since_tick,
+                ReferenceStatus::MissionAborted,
+            ),
         };
         Reference {
             header: Header::default(),
             path_name,
             start_tick,
             waypoints: self.follower.waypoints().to_vec(),
+            status,
         }
     }
 }
@@ -403,7 +411,8 @@ mod tests {
         assert!(step.reference_changed);
         assert_eq!(m.status(), &MissionStatus::Complete { since_tick: 9 });
         let done = m.reference_message();
-        assert_eq!(done.path_name, "pickup/complete");
+        assert_eq!(done.path_name, "pickup");
+        assert_eq!(done.status, ReferenceStatus::MissionComplete);
         assert_eq!((done.start_tick, done.waypoints), (9, vec![at(0.5, 0.4)]));
     }
 
@@ -426,7 +435,10 @@ mod tests {
             }
         );
         assert_eq!(g, at(0.55, 0.5));
-        assert_eq!(m.reference_message().path_name, "pickup/aborted");
+        assert_eq!(
+            m.reference_message().status,
+            ReferenceStatus::MissionAborted
+        );
         // Nothing more happens, whatever comes.
         m.on_phase(Phase::PayloadAttached);
         let (step, _) = tick(&mut m, 6, at(0.55, 0.5));

@@ -379,6 +379,7 @@ mod tests {
             path_name: "live".into(),
             start_tick: 10,
             waypoints: PathShape::Circle.waypoints()[..5].to_vec(),
+            status: skyhook_msgs::ReferenceStatus::Following,
         };
         let f = ReferenceFollower::from_message(&reference, 12);
         assert!(f.started());

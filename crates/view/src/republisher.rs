@@ -6,7 +6,8 @@ use std::sync::Arc;
 use foxglove::messages::{CompressedImage, ImageAnnotations, Log, SceneUpdate};
 use foxglove::{Channel, Context};
 use skyhook_msgs::{
-    decode_any, keys, AnyMessage, DecodeError, Phase, PlanPreview, Reference, SimCamera,
+    decode_any, keys, AnyMessage, DecodeError, Phase, PlanPreview, Reference, ReferenceStatus,
+    SimCamera,
 };
 
 use crate::scene::{self, ImageError, Severity};
@@ -197,17 +198,32 @@ impl Republisher {
                 self.last_plan = Some(p.clone());
             }
             AnyMessage::Reference(r) if suffix == keys::REFERENCE.suffix => {
-                self.event(
-                    t,
-                    Severity::Info,
-                    suffix,
-                    format!(
-                        "reference {} ({} waypoints from tick {})",
-                        r.path_name,
-                        r.waypoints.len(),
-                        r.start_tick
+                let (severity, text) = match r.status {
+                    ReferenceStatus::Following => (
+                        Severity::Info,
+                        format!(
+                            "reference {} ({} waypoints from tick {})",
+                            r.path_name,
+                            r.waypoints.len(),
+                            r.start_tick
+                        ),
                     ),
-                );
+                    ReferenceStatus::MissionComplete => (
+                        Severity::Info,
+                        format!(
+                            "mission {} complete at tick {}: holding its last waypoint",
+                            r.path_name, r.start_tick
+                        ),
+                    ),
+                    ReferenceStatus::MissionAborted => (
+                        Severity::Warning,
+                        format!(
+                            "mission {} aborted at tick {}: holding its last waypoint",
+                            r.path_name, r.start_tick
+                        ),
+                    ),
+                };
+                self.event(t, severity, suffix, text);
                 self.reference = Some(r.clone());
             }
             // A request to change it (`reference/set`): the planner's answer comes on `reference`.

@@ -429,7 +429,7 @@ pub fn decode_jpeg(jpeg: &[u8]) -> Result<opencv::core::Mat, opencv::Error> {
 mod tests {
     use super::*;
     use opencv::core::MatTraitConst;
-    use skyhook_msgs::{Header, PayloadState, PixelEncoding};
+    use skyhook_msgs::{Header, PayloadState, PixelEncoding, ReferenceStatus};
 
     fn frame(width: u32, height: u32) -> CameraFrame {
         CameraFrame {
@@ -493,6 +493,7 @@ mod tests {
                 v_frac: 0.25,
                 area_frac: 0.0,
             }],
+            status: ReferenceStatus::Following,
         };
         let a = annotations(&observation, Some(&reference));
         let circle = &a.circles[0];

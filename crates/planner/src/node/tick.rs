@@ -497,6 +497,7 @@ impl Planner {
                 path_name: name.clone(),
                 start_tick: 0,
                 waypoints: follower.waypoints().to_vec(),
+                status: ReferenceStatus::Following,
             },
             Guide::Mission(m) => m.reference_message(),
         }
@@ -523,6 +524,7 @@ mod tests {
                 };
                 waypoints
             ],
+            status: ReferenceStatus::Following,
         }
     }
 
