@@ -16,6 +16,7 @@ pub mod node;
 pub mod staleness;
 mod typed;
 pub mod warning;
+pub mod zenoh_noise;
 
 pub use clock::{unix_time_ns, Clock, ClockMode};
 pub use envelope::{DroneFix, Envelope, EnvelopeArgs, EnvelopeGuard, Geofence, Limit};

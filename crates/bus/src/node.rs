@@ -273,6 +273,7 @@ impl Bus {
 
     /// Leaves the bus: the liveliness token goes, then the session closes.
     pub async fn close(self) {
+        crate::zenoh_noise::teardown_began();
         if let Some(task) = &self.clock_task {
             task.abort();
         }
@@ -299,6 +300,7 @@ pub async fn shutdown_signal() {
             Err(e) => {
                 tracing::warn!("cannot watch SIGTERM: {e}");
                 let _ = tokio::signal::ctrl_c().await;
+                crate::zenoh_noise::teardown_began();
                 return;
             }
         };
@@ -322,6 +324,7 @@ pub async fn shutdown_signal() {
     {
         let _ = tokio::signal::ctrl_c().await;
     }
+    crate::zenoh_noise::teardown_began();
 }
 
 /// Set by the launcher on the nodes it starts, to the launcher's own process id: a node whose
@@ -353,15 +356,20 @@ async fn parent_gone() {
     }
 }
 
-/// Logs to stderr, filtered by `RUST_LOG` (default: info for Skyhook, warnings for Zenoh).
+/// Logs to stderr, filtered by `RUST_LOG` (default: info for Skyhook, warnings for Zenoh),
+/// without Zenoh's known lines that no fault stands behind ([`crate::zenoh_noise`]).
 pub fn init_tracing() {
+    use tracing_subscriber::layer::SubscriberExt;
+    use tracing_subscriber::util::SubscriberInitExt;
+    use tracing_subscriber::Layer;
     let filter = tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| {
         tracing_subscriber::EnvFilter::new("info,zenoh=warn,zenoh_transport=warn")
     });
-    let _ = tracing_subscriber::fmt()
-        .with_env_filter(filter)
+    let layer = tracing_subscriber::fmt::layer()
         .with_writer(std::io::stderr)
         .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
         .with_target(false)
-        .try_init();
+        .with_filter(filter)
+        .with_filter(crate::zenoh_noise::ZenohNoise::default());
+    let _ = tracing_subscriber::registry().with(layer).try_init();
 }
