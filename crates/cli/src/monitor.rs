@@ -296,7 +296,6 @@ fn print_table(
     let _ = std::io::stdout().lock().write_all(out.as_bytes());
 }
 
-
 /// What a reference's status adds to its line: nothing while it is followed.
 fn mission_end_text(status: skyhook_msgs::ReferenceStatus) -> &'static str {
     match status {
