@@ -7,10 +7,12 @@
 use std::path::Path;
 use std::time::Duration;
 
+use skyhook_bus::command_line::NodeArgs;
 use skyhook_bus::{Bus, BusArgs, ClockMode, ClockRole, Delivery};
 use skyhook_integration_tests::*;
 use skyhook_msgs::keys::{CMD_VEL, SIM_TRUTH, TELEMETRY};
 use skyhook_msgs::*;
+use skyhook_sim::command_line::SimArgs;
 
 /// The secure profile's session config of `identity` (node, planner or bridge).
 fn secure_config(identity: &str) -> std::path::PathBuf {
@@ -100,7 +102,7 @@ async fn truth_flowing(observer: &Bus) -> skyhook_bus::TypedSubscriber<SimGround
 async fn only_the_planner_commands_and_only_the_bridge_reports_telemetry() {
     let hub = Hub::start_with_config("deploy/zenoh/secure/hub.json5").await;
     let drone = unique_drone("acl");
-    let mut sim = tokio::process::Command::new(bin_path("skyhook-sim"))
+    let mut sim = tokio::process::Command::new(bin_path(SimArgs::PROGRAM))
         .current_dir(workspace_root())
         .env("SKYHOOK_CONNECT", &hub.endpoint)
         .env("SKYHOOK_DRONE", drone.as_str())

@@ -20,10 +20,15 @@ use std::path::PathBuf;
 use std::sync::OnceLock;
 use std::time::Duration;
 
+use skyhook_adapter::command_line::AdapterArgs;
 use skyhook_bus::ClockMode;
 use skyhook_integration_tests::*;
 use skyhook_msgs::keys::{CMD_VEL, POSTERIOR, SIM_TRUTH, STATE, TRANSITION};
-use skyhook_msgs::{LatentPosterior, PayloadState};
+use skyhook_msgs::{DroneId, LatentPosterior, PayloadState};
+use skyhook_planner::command_line::{ControllerKind, PlannerArgs, PosteriorSource};
+use skyhook_planner::reference::PathShape;
+use skyhook_sim::command_line::SimArgs;
+use skyhook_vision::command_line::VisionArgs;
 
 const TICKS: u64 = 200;
 const CABLE_M: f64 = 0.30;
@@ -33,12 +38,17 @@ const LAB: &str = "deploy/scenarios/realistic.toml";
 static FLIGHTS: tokio::sync::Mutex<()> = tokio::sync::Mutex::const_new(());
 
 /// The lab's scenario file, for `skyhook-sim --scenario`.
-fn lab() -> String {
-    workspace_root()
-        .join(LAB)
-        .to_str()
-        .expect("a UTF-8 path")
-        .to_owned()
+fn lab() -> PathBuf {
+    workspace_root().join(LAB)
+}
+
+/// The adapter on the shipped model, seed 3.
+fn adapter_options() -> AdapterArgs {
+    AdapterArgs {
+        model: Some(model().path.clone()),
+        seed: 3,
+        ..AdapterArgs::default()
+    }
 }
 
 struct ShippedModel {
@@ -139,68 +149,57 @@ enum Pilot {
 )]
 async fn fly(seed: u64, pilot: Pilot, fate: AdapterFate) -> Flight {
     let _one_at_a_time = FLIGHTS.lock().await;
-    let model = model();
-    let model_path = model.path.to_str().unwrap();
+    let model_path = &model().path;
     let hub = Hub::start().await;
     let drone = unique_drone("adapt");
     let bus = hub.join(&drone, ClockMode::Sim).await;
     let mut transitions = record(&bus, TRANSITION).await;
     let mut posteriors = record(&bus, POSTERIOR).await;
     let mut commands = record(&bus, CMD_VEL).await;
-    let adapter_args = ["--model", model_path, "--seed", "3"];
-    let vision = NodeProcess::start("skyhook-vision", &[], &hub, &drone, ClockMode::Sim);
-    let mut adapter = Some(NodeProcess::start(
-        "skyhook-adapter",
-        &adapter_args,
+    let adapter_options = adapter_options();
+    let vision = NodeProcess::of(&VisionArgs::default(), &hub, &drone, ClockMode::Sim);
+    let mut adapter = Some(NodeProcess::of(
+        &adapter_options,
         &hub,
         &drone,
         ClockMode::Sim,
     ));
-    let seed_arg = seed.to_string();
-    let cable_arg = CABLE_M.to_string();
-    let lab = lab();
-    let mut planner_args = vec!["--seed", &seed_arg];
-    match pilot {
-        Pilot::Adapted | Pilot::Prior => planner_args.extend([
-            "--controller",
-            "latent",
-            "--model",
-            model_path,
-            "--posterior",
-            if pilot == Pilot::Adapted {
-                "adapter"
+    let planner_options = match pilot {
+        Pilot::Adapted | Pilot::Prior => PlannerArgs {
+            seed,
+            controller: ControllerKind::Latent,
+            model: Some(model_path.clone()),
+            posterior: if pilot == Pilot::Adapted {
+                PosteriorSource::Adapter
             } else {
-                "prior"
+                PosteriorSource::Prior
             },
-        ]),
-        Pilot::Oracle => planner_args.extend([
-            "--controller",
-            "oracle",
-            "--oracle-seed",
-            &seed_arg,
-            "--oracle-cable-length-m",
-            &cable_arg,
-            "--oracle-scenario",
-            &lab,
-        ]),
-    }
-    let planner = NodeProcess::start_logged(
-        "skyhook-planner",
-        &planner_args,
-        &hub,
-        &drone,
-        ClockMode::Sim,
-    );
+            ..PlannerArgs::default()
+        },
+        Pilot::Oracle => PlannerArgs {
+            seed,
+            controller: ControllerKind::Oracle,
+            oracle_seed: Some(seed),
+            oracle_cable_length_m: Some(CABLE_M),
+            oracle_scenario: Some(lab()),
+            ..PlannerArgs::default()
+        },
+    };
+    let planner = NodeProcess::of_logged(&planner_options, &hub, &drone, ClockMode::Sim);
     for node in ["vision", "adapter", "planner"] {
         wait_alive(&bus, &drone, node, Duration::from_secs(20)).await;
     }
     let mut sim = start_sim_episode(
         &hub,
         &drone,
-        seed,
-        TICKS,
-        30,
-        &["--cable-length-m", &cable_arg, "--scenario", &lab],
+        SimArgs {
+            seed: Some(seed),
+            ticks: Some(TICKS),
+            command_timeout_s: 30.0,
+            cable_length_m: Some(CABLE_M),
+            scenario: Some(lab()),
+            ..SimArgs::default()
+        },
     );
 
     let mut flight = Flight {
@@ -246,9 +245,8 @@ async fn fly(seed: u64, pilot: Pilot, fate: AdapterFate) -> Flight {
                 }
                 if restart_at.is_some_and(|at| t.tick >= at) && adapter.is_none() {
                     restart_at = Some(u64::MAX);
-                    adapter = Some(NodeProcess::start(
-                        "skyhook-adapter",
-                        &adapter_args,
+                    adapter = Some(NodeProcess::of(
+                        &adapter_options,
                         &hub,
                         &drone,
                         ClockMode::Sim,
@@ -480,22 +478,37 @@ fn assert_in_view_most_ticks(flight: &Flight) {
     );
 }
 
-/// Vision, the adapter and the latent planner (with `planner_args`) started by `start`, once
-/// all three are on the bus.
+/// How the nodes of a lossy flight start: on one hub, drone and clock, with the same
+/// environment (fault injection).
+struct Nodes<'a> {
+    hub: &'a Hub,
+    drone: &'a DroneId,
+    clock: ClockMode,
+    env: &'a [(&'a str, &'a str)],
+}
+
+impl Nodes<'_> {
+    fn start<A: skyhook_bus::command_line::NodeArgs>(&self, options: &A) -> NodeProcess {
+        NodeProcess::of_with_env(options, self.env, self.hub, self.drone, self.clock)
+    }
+}
+
+/// Vision, the adapter and the latent planner (`planner`'s options, its controller and model
+/// those of the shipped latent model) started by `nodes`, once all three are on the bus.
 async fn start_latent_nodes(
     bus: &skyhook_bus::Bus,
-    drone: &skyhook_msgs::DroneId,
-    start: impl Fn(&str, &[&str]) -> NodeProcess,
-    planner_args: &[&str],
+    nodes: &Nodes<'_>,
+    planner: PlannerArgs,
 ) -> [NodeProcess; 3] {
-    let model_path = model().path.to_str().unwrap();
-    let vision = start("skyhook-vision", &[]);
-    let adapter = start("skyhook-adapter", &["--model", model_path, "--seed", "3"]);
-    let mut args = vec!["--controller", "latent", "--model", model_path];
-    args.extend_from_slice(planner_args);
-    let planner = start("skyhook-planner", &args);
+    let vision = nodes.start(&VisionArgs::default());
+    let adapter = nodes.start(&adapter_options());
+    let planner = nodes.start(&PlannerArgs {
+        controller: ControllerKind::Latent,
+        model: Some(model().path.clone()),
+        ..planner
+    });
     for node in ["vision", "adapter", "planner"] {
-        wait_alive(bus, drone, node, Duration::from_secs(20)).await;
+        wait_alive(bus, nodes.drone, node, Duration::from_secs(20)).await;
     }
     [vision, adapter, planner]
 }
@@ -521,24 +534,23 @@ async fn fly_lossy(env: &[(&str, &str)]) -> LossyFlight {
     let mut states = record(&bus, STATE).await;
     let mut commands = record(&bus, CMD_VEL).await;
     let mut transitions = record(&bus, TRANSITION).await;
-    let cable = CABLE_M.to_string();
-    let start = |program: &str, args: &[&str]| {
-        NodeProcess::start_with_env(program, args, env, &hub, &drone, ClockMode::Wall)
+    let nodes = Nodes {
+        hub: &hub,
+        drone: &drone,
+        clock: ClockMode::Wall,
+        env,
     };
-    let [vision, adapter, planner] =
-        start_latent_nodes(&bus, &drone, start, &["--path", "circle"]).await;
-    let lab = lab();
-    let sim = start(
-        "skyhook-sim",
-        &[
-            "--cable-length-m",
-            &cable,
-            "--seed",
-            "21",
-            "--scenario",
-            &lab,
-        ],
-    );
+    let circle = PlannerArgs {
+        path: PathShape::Circle,
+        ..PlannerArgs::default()
+    };
+    let [vision, adapter, planner] = start_latent_nodes(&bus, &nodes, circle).await;
+    let sim = nodes.start(&SimArgs {
+        cable_length_m: Some(CABLE_M),
+        seed: Some(21),
+        scenario: Some(lab()),
+        ..SimArgs::default()
+    });
     let mut flight = LossyFlight {
         frames: 0,
         out_of_view: 0,
@@ -668,28 +680,25 @@ async fn fly_lossy_in_sim_time(env: &[(&str, &str)], ticks: u64) -> SimTimeFligh
     let bus = hub.join(&drone, ClockMode::Sim).await;
     let mut truths = record(&bus, SIM_TRUTH).await;
     let mut transitions = record(&bus, TRANSITION).await;
-    let start = |program: &str, args: &[&str]| {
-        NodeProcess::start_with_env(program, args, env, &hub, &drone, ClockMode::Sim)
+    let nodes = Nodes {
+        hub: &hub,
+        drone: &drone,
+        clock: ClockMode::Sim,
+        env,
     };
-    let [vision, adapter, planner] =
-        start_latent_nodes(&bus, &drone, start, &["--seed", "21"]).await;
-    let (cable, ticks) = (CABLE_M.to_string(), ticks.to_string());
-    let lab = lab();
-    let mut sim = start(
-        "skyhook-sim",
-        &[
-            "--scenario",
-            &lab,
-            "--seed",
-            "21",
-            "--ticks",
-            &ticks,
-            "--command-timeout-s",
-            "30",
-            "--cable-length-m",
-            &cable,
-        ],
-    );
+    let seeded = PlannerArgs {
+        seed: 21,
+        ..PlannerArgs::default()
+    };
+    let [vision, adapter, planner] = start_latent_nodes(&bus, &nodes, seeded).await;
+    let mut sim = nodes.start(&SimArgs {
+        scenario: Some(lab()),
+        seed: Some(21),
+        ticks: Some(ticks),
+        command_timeout_s: 30.0,
+        cable_length_m: Some(CABLE_M),
+        ..SimArgs::default()
+    });
     let (mut frames, mut out) = (0, 0);
     let mut flown = BTreeMap::new();
     let deadline = tokio::time::Instant::now() + Duration::from_secs(400);

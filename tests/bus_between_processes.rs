@@ -6,6 +6,8 @@ use skyhook_bus::{ClockMode, Delivery};
 use skyhook_integration_tests::*;
 use skyhook_msgs::keys::{CAMERA_FRAME, SIM_TRUTH, STATE, TELEMETRY};
 use skyhook_msgs::{LinkState, PixelEncoding};
+use skyhook_sim::command_line::SimArgs;
+use skyhook_vision::command_line::VisionArgs;
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn sim_and_vision_processes_exchange_frames_and_observations() {
@@ -17,8 +19,8 @@ async fn sim_and_vision_processes_exchange_frames_and_observations() {
     let mut states = bus.subscriber(STATE, Delivery::FIFO).await.unwrap();
     let mut telemetry = bus.subscriber(TELEMETRY, Delivery::FIFO).await.unwrap();
 
-    let sim = NodeProcess::start("skyhook-sim", &[], &hub, &drone, ClockMode::Wall);
-    let vision = NodeProcess::start("skyhook-vision", &[], &hub, &drone, ClockMode::Wall);
+    let sim = NodeProcess::of(&SimArgs::default(), &hub, &drone, ClockMode::Wall);
+    let vision = NodeProcess::of(&VisionArgs::default(), &hub, &drone, ClockMode::Wall);
     wait_alive(&bus, &drone, "sim", Duration::from_secs(10)).await;
     wait_alive(&bus, &drone, "vision", Duration::from_secs(10)).await;
 

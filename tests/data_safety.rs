@@ -8,6 +8,7 @@ use std::time::{Duration, Instant};
 use skyhook_bus::{ClockMode, Delivery};
 use skyhook_integration_tests::*;
 use skyhook_msgs::keys::{SIM_TRUTH, TRANSITION};
+use skyhook_sim::command_line::SimArgs;
 
 /// The flush period plus the time a write takes on a loaded machine.
 const LOSS_BOUND: Duration = Duration::from_millis(1000 + 300);
@@ -49,7 +50,7 @@ async fn a_recorder_killed_mid_flight_leaves_a_recording_missing_at_most_the_las
         ClockMode::Wall,
     );
     tokio::time::sleep(Duration::from_secs(1)).await;
-    let sim = NodeProcess::start("skyhook-sim", &[], &hub, &drone, ClockMode::Wall);
+    let sim = NodeProcess::of(&SimArgs::default(), &hub, &drone, ClockMode::Wall);
 
     // Every sim/truth frame seen here, by its sequence number, with when it came.
     let mut seen: BTreeMap<u64, Instant> = BTreeMap::new();

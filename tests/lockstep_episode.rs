@@ -7,6 +7,9 @@ use std::time::Duration;
 use skyhook_bus::{ClockMode, Delivery};
 use skyhook_integration_tests::*;
 use skyhook_msgs::keys::{CMD_VEL, SIM_TRUTH};
+use skyhook_planner::command_line::PlannerArgs;
+use skyhook_sim::command_line::SimArgs;
+use skyhook_vision::command_line::VisionArgs;
 
 const TICKS: u64 = 30;
 
@@ -27,11 +30,20 @@ async fn fly(seed: u64) -> Episode {
         .subscriber(SIM_TRUTH, Delivery::Fifo { capacity: 4096 })
         .await
         .unwrap();
-    let vision = NodeProcess::start("skyhook-vision", &[], &hub, &drone, ClockMode::Sim);
-    let planner = NodeProcess::start("skyhook-planner", &[], &hub, &drone, ClockMode::Sim);
+    let vision = NodeProcess::of(&VisionArgs::default(), &hub, &drone, ClockMode::Sim);
+    let planner = NodeProcess::of(&PlannerArgs::default(), &hub, &drone, ClockMode::Sim);
     wait_alive(&bus, &drone, "vision", Duration::from_secs(10)).await;
     wait_alive(&bus, &drone, "planner", Duration::from_secs(10)).await;
-    let mut sim = start_sim_episode(&hub, &drone, seed, TICKS, 20, &[]);
+    let mut sim = start_sim_episode(
+        &hub,
+        &drone,
+        SimArgs {
+            seed: Some(seed),
+            ticks: Some(TICKS),
+            command_timeout_s: 20.0,
+            ..SimArgs::default()
+        },
+    );
     let status = tokio::time::timeout(Duration::from_secs(60), sim.child.wait())
         .await
         .expect("the episode finishes")
@@ -119,8 +131,17 @@ async fn first_motion_after_the_command_s(latency_s: f64) -> f64 {
         .await
         .unwrap();
     let commands = bus.publisher(CMD_VEL).await.unwrap();
-    let scenario_arg = scenario.display().to_string();
-    let mut sim = start_sim_episode(&hub, &drone, 3, 6, 20, &["--scenario", &scenario_arg]);
+    let mut sim = start_sim_episode(
+        &hub,
+        &drone,
+        SimArgs {
+            seed: Some(3),
+            ticks: Some(6),
+            command_timeout_s: 20.0,
+            scenario: Some(scenario),
+            ..SimArgs::default()
+        },
+    );
     // Every clock message is answered with its tick's command (a resent one again, which the
     // sim takes as the same command), until the last tick's.
     while let Some(c) = clock.recv_timeout(Duration::from_secs(10)).await {

@@ -6,6 +6,7 @@ use skyhook_bus::{ClockMode, Delivery};
 use skyhook_integration_tests::*;
 use skyhook_msgs::keys::{CAMERA_FRAME, CMD_VEL, STATE};
 use skyhook_msgs::*;
+use skyhook_vision::command_line::VisionArgs;
 
 fn command(tick: u64) -> VelocityCommand {
     VelocityCommand {
@@ -103,7 +104,7 @@ async fn vision_process_keeps_tracking_through_a_flood_of_malformed_frames() {
     let bus = hub.join(&drone, ClockMode::Wall).await;
     let mut states = bus.subscriber(STATE, Delivery::FIFO).await.unwrap();
     let frames = bus.publisher(CAMERA_FRAME).await.unwrap();
-    let vision = NodeProcess::start("skyhook-vision", &[], &hub, &drone, ClockMode::Wall);
+    let vision = NodeProcess::of(&VisionArgs::default(), &hub, &drone, ClockMode::Wall);
     wait_alive(&bus, &drone, "vision", Duration::from_secs(10)).await;
     assert!(frames.wait_for_subscribers(Duration::from_secs(10)).await);
 

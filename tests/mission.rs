@@ -7,9 +7,13 @@
 use std::time::Duration;
 
 use skyhook_bus::{ClockMode, Delivery};
+use skyhook_frames::capture::SourceSpec;
 use skyhook_integration_tests::*;
 use skyhook_msgs::keys::{CMD_FLIGHT, PHASE, REFERENCE, SIM_PHASE};
 use skyhook_msgs::{DroneId, FlightAction, Phase, PhaseEvent};
+use skyhook_planner::command_line::{ControllerKind, PlannerArgs};
+use skyhook_sim::command_line::SimArgs;
+use skyhook_vision::command_line::VisionArgs;
 
 /// The wall-clock test's timing must not be skewed by the lockstep flights beside it.
 static SERIAL: tokio::sync::Mutex<()> = tokio::sync::Mutex::const_new(());
@@ -33,19 +37,12 @@ struct Flown {
 
 /// The PID planner flying `deploy/missions/pickup.toml`.
 fn pid_on_the_mission(hub: &Hub, drone: &DroneId, clock: ClockMode) -> NodeProcess {
-    let mission = workspace_root().join("deploy/missions/pickup.toml");
-    NodeProcess::start(
-        "skyhook-planner",
-        &[
-            "--controller",
-            "pid",
-            "--mission",
-            mission.to_str().unwrap(),
-        ],
-        hub,
-        drone,
-        clock,
-    )
+    let options = PlannerArgs {
+        controller: ControllerKind::Pid,
+        mission: Some(workspace_root().join("deploy/missions/pickup.toml")),
+        ..PlannerArgs::default()
+    };
+    NodeProcess::of(&options, hub, drone, clock)
 }
 
 async fn fly_pickup(seed: u64) -> Flown {
@@ -59,9 +56,11 @@ async fn fly_pickup(seed: u64) -> Flown {
     let mut true_phases = bus.subscriber(SIM_PHASE, Delivery::FIFO).await.unwrap();
     let mut references = bus.subscriber(REFERENCE, Delivery::FIFO).await.unwrap();
     let mut flight = bus.subscriber(CMD_FLIGHT, Delivery::FIFO).await.unwrap();
-    let vision = NodeProcess::start(
-        "skyhook-vision",
-        &["--cargo", cargo.to_str().unwrap()],
+    let vision = NodeProcess::of(
+        &VisionArgs {
+            cargo: Some(cargo),
+            ..VisionArgs::default()
+        },
         &hub,
         &drone,
         ClockMode::Sim,
@@ -72,10 +71,13 @@ async fn fly_pickup(seed: u64) -> Flown {
     let sim = start_sim_episode(
         &hub,
         &drone,
-        seed,
-        400,
-        20,
-        &["--scenario", scenario.to_str().unwrap()],
+        SimArgs {
+            seed: Some(seed),
+            ticks: Some(400),
+            command_timeout_s: 20.0,
+            scenario: Some(scenario),
+            ..SimArgs::default()
+        },
     );
 
     // The legs as the planner announces them, until the mission is over.
@@ -208,7 +210,15 @@ async fn the_bridge_deployment_flies_the_first_two_legs_on_the_phases_vision_det
     let drone = unique_drone("tello-pickup");
     let camera = DroneId::new(format!("{}-lab", drone.as_str())).unwrap();
     let scenario = root.join("deploy/scenarios/pickup.toml");
-    let tello = SimulatedTello::start(&hub, &camera, &scenario, &["--seed", "100"]);
+    let tello = SimulatedTello::start(
+        &hub,
+        &camera,
+        &scenario,
+        SimArgs {
+            seed: Some(100),
+            ..SimArgs::default()
+        },
+    );
     let bus = hub.join(&drone, ClockMode::Wall).await;
     let camera_bus = hub.join(&camera, ClockMode::Wall).await;
     let mut true_phases = camera_bus
@@ -223,18 +233,13 @@ async fn the_bridge_deployment_flies_the_first_two_legs_on_the_phases_vision_det
         .await
         .unwrap();
     wait_alive(&camera_bus, &camera, "sim", Duration::from_secs(10)).await;
-    let bridge = NodeProcess::start(
-        "skyhook-tello-bridge",
-        &tello.bridge_args(),
-        &hub,
-        &drone,
-        ClockMode::Wall,
-    );
-    let source = format!("bus:{camera}");
-    let cargo = root.join(cargo_arg);
-    let vision = NodeProcess::start(
-        "skyhook-vision",
-        &["--source", &source, "--cargo", cargo.to_str().unwrap()],
+    let bridge = NodeProcess::of(&tello.bridge_args(), &hub, &drone, ClockMode::Wall);
+    let vision = NodeProcess::of(
+        &VisionArgs {
+            source: SourceSpec::BusOf(camera.clone()),
+            cargo: Some(root.join(cargo_arg)),
+            ..VisionArgs::default()
+        },
         &hub,
         &drone,
         ClockMode::Wall,

@@ -13,6 +13,7 @@ use std::time::Duration;
 use skyhook_bus::ClockMode;
 use skyhook_integration_tests::*;
 use skyhook_msgs::{decode_any, keys};
+use skyhook_sim::command_line::SimArgs;
 
 const TICKS: u64 = 24;
 /// Camera frames are 900 kB each; a few are enough to show they decode.
@@ -94,7 +95,16 @@ async fn the_python_client_reads_a_live_deployment_as_the_rust_decoder_does() {
         early.push(sample);
     }
     let early_count = early.len();
-    let mut sim = start_sim_episode(&hub, &drone, 5, TICKS, 20, &[]);
+    let mut sim = start_sim_episode(
+        &hub,
+        &drone,
+        SimArgs {
+            seed: Some(5),
+            ticks: Some(TICKS),
+            command_timeout_s: 20.0,
+            ..SimArgs::default()
+        },
+    );
     let status = tokio::time::timeout(Duration::from_secs(120), async {
         loop {
             if let Some(s) = sim.child.try_wait().unwrap() {

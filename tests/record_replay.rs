@@ -8,6 +8,9 @@ use skyhook_bus::{ClockMode, Delivery};
 use skyhook_integration_tests::*;
 use skyhook_model::Dataset;
 use skyhook_msgs::keys::TRANSITION;
+use skyhook_planner::command_line::{ControllerKind, PlannerArgs};
+use skyhook_sim::command_line::SimArgs;
+use skyhook_vision::command_line::VisionArgs;
 use tokio::process::Command;
 
 const TICKS: u64 = 40;
@@ -35,20 +38,25 @@ async fn a_recorded_flight_replays_and_builds_into_the_planners_transitions() {
         ClockMode::Sim,
     );
     wait_alive(&bus, &drone, "recorder", Duration::from_secs(10)).await;
-    let vision = NodeProcess::start("skyhook-vision", &[], &hub, &drone, ClockMode::Sim);
-    let planner = NodeProcess::start(
-        "skyhook-planner",
-        &["--controller", "random", "--seed", "5"],
+    let vision = NodeProcess::of(&VisionArgs::default(), &hub, &drone, ClockMode::Sim);
+    let planner = NodeProcess::of(
+        &PlannerArgs {
+            controller: ControllerKind::Random,
+            seed: 5,
+            ..PlannerArgs::default()
+        },
         &hub,
         &drone,
         ClockMode::Sim,
     );
     wait_alive(&bus, &drone, "vision", Duration::from_secs(10)).await;
     wait_alive(&bus, &drone, "planner", Duration::from_secs(10)).await;
-    let ticks = TICKS.to_string();
-    let mut sim = NodeProcess::start(
-        "skyhook-sim",
-        &["--ticks", &ticks, "--seed", "5"],
+    let mut sim = NodeProcess::of(
+        &SimArgs {
+            ticks: Some(TICKS),
+            seed: Some(5),
+            ..SimArgs::default()
+        },
         &hub,
         &drone,
         ClockMode::Sim,

@@ -17,12 +17,17 @@ use skyhook_bus::{ClockMode, Delivery};
 use skyhook_integration_tests::*;
 use skyhook_msgs::keys::{CMD_FLIGHT, CMD_VEL, SIM_TRUTH, STATE};
 use skyhook_msgs::*;
+use skyhook_planner::command_line::{ControllerKind, PlannerArgs};
+use skyhook_planner::node::FailsafeAction;
+use skyhook_planner::reference::PathShape;
+use skyhook_sim::command_line::SimArgs;
+use skyhook_vision::command_line::VisionArgs;
 
 const ROGUE: &str = "rogue/7e57";
 /// The deployment's geofence for this flight: x within ±3 m, y within -1..4 m. At the
 /// envelope's cap a Tello needs about 2 m to stop (1.47 m/s flown, up to 1.4 s of dead time
 /// and lag): the fence leaves the push room to take the payload out of view (x ≈ 0.5 m).
-const GEOFENCE: &str = "--geofence-m=-3,3,-1,4";
+const GEOFENCE: &str = "-3,3,-1,4";
 const X_MAX_M: f64 = 3.0;
 const CEILING_M: f64 = 1.8;
 /// The envelope's cap (0.8 m/s on the bus) times the fastest Tello the realistic lab draws:
@@ -140,7 +145,7 @@ async fn until_tracking(
     }
 }
 
-/// Sim, vision and the PID planner on the circle (`extra_planner_args` after those) on the
+/// Sim, vision and the PID planner on the circle (`planner`'s other options) on the
 /// wall clock, with this test's ends on the bus, once the planner is tracking the payload
 /// (its observations and commands watched until then).
 struct TrackedFlight {
@@ -154,20 +159,19 @@ struct TrackedFlight {
     flight: skyhook_bus::Publisher<FlightCommand>,
 }
 
-async fn tracked_flight(drone_prefix: &str, extra_planner_args: &[&str]) -> TrackedFlight {
+async fn tracked_flight(drone_prefix: &str, planner: PlannerArgs) -> TrackedFlight {
     let hub = Hub::start().await;
     let drone = unique_drone(drone_prefix);
-    let sim = NodeProcess::start_logged("skyhook-sim", &[GEOFENCE], &hub, &drone, ClockMode::Wall);
-    let vision = NodeProcess::start("skyhook-vision", &[], &hub, &drone, ClockMode::Wall);
-    let mut planner_args = vec!["--controller", "pid", "--path", "circle"];
-    planner_args.extend_from_slice(extra_planner_args);
-    let planner = NodeProcess::start_logged(
-        "skyhook-planner",
-        &planner_args,
-        &hub,
-        &drone,
-        ClockMode::Wall,
-    );
+    let mut fenced = SimArgs::default();
+    fenced.envelope.geofence_m = Some(GEOFENCE.parse().unwrap());
+    let sim = NodeProcess::of_logged(&fenced, &hub, &drone, ClockMode::Wall);
+    let vision = NodeProcess::of(&VisionArgs::default(), &hub, &drone, ClockMode::Wall);
+    let planner = PlannerArgs {
+        controller: ControllerKind::Pid,
+        path: PathShape::Circle,
+        ..planner
+    };
+    let planner = NodeProcess::of_logged(&planner, &hub, &drone, ClockMode::Wall);
     let bus = hub.join(&drone, ClockMode::Wall).await;
     let truths = bus.subscriber(SIM_TRUTH, Delivery::FIFO).await.unwrap();
     let states = bus.subscriber(STATE, Delivery::Latest).await.unwrap();
@@ -203,7 +207,7 @@ async fn wrong_commands_from_a_second_process_never_leave_the_envelope_and_a_los
         mut truths,
         velocity,
         flight,
-    } = tracked_flight("safety", &[]).await;
+    } = tracked_flight("safety", PlannerArgs::default()).await;
 
     // 1. Stale: 1,000 commands a second for 10 s, each stamped 10 s ago.
     let mut before = Seen::default();
@@ -395,7 +399,14 @@ async fn the_return_failsafe_brings_a_pushed_payload_back_into_view() {
         mut truths,
         velocity,
         flight,
-    } = tracked_flight("safety-return", &["--failsafe", "return"]).await;
+    } = tracked_flight(
+        "safety-return",
+        PlannerArgs {
+            failsafe: FailsafeAction::Return,
+            ..PlannerArgs::default()
+        },
+    )
+    .await;
 
     // Pushed right at the cap for 3 s, then control handed back.
     take_control(&flight, FlightAction::TakeControl).await;

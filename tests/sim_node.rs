@@ -2,16 +2,21 @@
 
 use std::process::Stdio;
 
+use skyhook_bus::command_line::NodeArgs;
 use skyhook_integration_tests::*;
+use skyhook_sim::command_line::SimArgs;
 
 fn run_sim_with(scenario: &str) -> (bool, String) {
     let dir = std::env::temp_dir().join(format!("skyhook-scenario-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let path = dir.join(format!("bad-{}.toml", scenario.len()));
     std::fs::write(&path, scenario).unwrap();
-    let output = std::process::Command::new(bin_path("skyhook-sim"))
-        .arg("--scenario")
-        .arg(&path)
+    let options = SimArgs {
+        scenario: Some(path),
+        ..SimArgs::default()
+    };
+    let output = std::process::Command::new(bin_path(SimArgs::PROGRAM))
+        .args(options.to_args())
         // An unreachable hub: the sim must fail on the scenario before trying to connect.
         .env("SKYHOOK_CONNECT", "tcp/127.0.0.1:1")
         .stdin(Stdio::null())

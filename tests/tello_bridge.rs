@@ -9,6 +9,8 @@ use skyhook_bus::{Bus, ClockMode, Delivery, Publisher};
 use skyhook_integration_tests::*;
 use skyhook_msgs::keys::{CMD_FLIGHT, CMD_VEL, SIM_TRUTH, TELEMETRY};
 use skyhook_msgs::*;
+use skyhook_sim::command_line::SimArgs;
+use skyhook_tello_bridge::command_line::BridgeArgs;
 use tokio::net::UdpSocket;
 
 /// These tests check timing (rates, time to hover); they run one at a time so that
@@ -94,25 +96,21 @@ struct Rig {
     flight: Publisher<FlightCommand>,
 }
 
-async fn rig(replies: Replies, extra: &[&str]) -> Rig {
+/// A bridge with `options`, pointed at a fresh scripted Tello (its address, state port and
+/// command port replace `options`').
+async fn rig(replies: Replies, options: BridgeArgs) -> Rig {
     let hub = Hub::start().await;
     let drone = unique_drone("bridge");
     let bus = hub.join(&drone, ClockMode::Wall).await;
     let tello = FakeTello::start(replies).await;
     let state_port = free_udp_port();
-    let tello_arg = tello.addr.to_string();
-    let state_arg = format!("127.0.0.1:{state_port}");
-    let mut args = vec![
-        "--tello",
-        &tello_arg,
-        "--state-bind",
-        &state_arg,
-        "--command-bind",
-        "127.0.0.1:0",
-    ];
-    args.extend_from_slice(extra);
-    let bridge =
-        NodeProcess::start_logged("skyhook-tello-bridge", &args, &hub, &drone, ClockMode::Wall);
+    let options = BridgeArgs {
+        tello: tello.addr,
+        state_bind: SocketAddr::from(([127, 0, 0, 1], state_port)),
+        command_bind: SocketAddr::from(([127, 0, 0, 1], 0)),
+        ..options
+    };
+    let bridge = NodeProcess::of_logged(&options, &hub, &drone, ClockMode::Wall);
     let velocity = bus.publisher(CMD_VEL).await.unwrap();
     let flight = bus.publisher(CMD_FLIGHT).await.unwrap();
     Rig {
@@ -185,7 +183,7 @@ async fn wait_connected(rig: &Rig) {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn velocity_becomes_rc_at_the_control_rate_and_stale_or_silent_commands_hover() {
     let _serial = SERIAL.lock().await;
-    let rig = rig(Replies::All, &[]).await;
+    let rig = rig(Replies::All, BridgeArgs::default()).await;
     let _state = pump_state(rig.state_port, vec![STATE.to_owned()]);
     wait_connected(&rig).await;
     assert_eq!(rig.tello.received()[0].1, "command", "SDK mode first");
@@ -278,7 +276,14 @@ async fn velocity_becomes_rc_at_the_control_rate_and_stale_or_silent_commands_ho
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn connects_through_20_percent_reply_loss() {
     let _serial = SERIAL.lock().await;
-    let rig = rig(Replies::DropFifth, &["--handshake-timeout-s", "0.3"]).await;
+    let rig = rig(
+        Replies::DropFifth,
+        BridgeArgs {
+            handshake_timeout_s: 0.3,
+            ..BridgeArgs::default()
+        },
+    )
+    .await;
     let _state = pump_state(rig.state_port, vec![STATE.to_owned()]);
     wait_connected(&rig).await;
     let commands = rig
@@ -300,7 +305,11 @@ async fn no_reply_at_all_is_a_clear_error_not_a_hang() {
     let _serial = SERIAL.lock().await;
     let rig = rig(
         Replies::None,
-        &["--handshake-timeout-s", "0.3", "--handshake-attempts", "3"],
+        BridgeArgs {
+            handshake_timeout_s: 0.3,
+            handshake_attempts: 3,
+            ..BridgeArgs::default()
+        },
     )
     .await;
     let started = Instant::now();
@@ -321,7 +330,7 @@ async fn no_reply_at_all_is_a_clear_error_not_a_hang() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn malformed_state_strings_are_skipped_and_counted() {
     let _serial = SERIAL.lock().await;
-    let rig = rig(Replies::All, &[]).await;
+    let rig = rig(Replies::All, BridgeArgs::default()).await;
     let mut telemetry = rig.bus.subscriber(TELEMETRY, Delivery::FIFO).await.unwrap();
     wait_connected(&rig).await;
     let socket = UdpSocket::bind("127.0.0.1:0").await.unwrap();
@@ -359,7 +368,7 @@ async fn malformed_state_strings_are_skipped_and_counted() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn ctrl_c_lands_a_flying_drone_before_exiting() {
     let _serial = SERIAL.lock().await;
-    let rig = rig(Replies::All, &[]).await;
+    let rig = rig(Replies::All, BridgeArgs::default()).await;
     let _state = pump_state(rig.state_port, vec![STATE.to_owned()]);
     wait_connected(&rig).await;
     rig.take_off().await;
@@ -384,16 +393,10 @@ async fn bridge_flies_the_simulated_tello_end_to_end() {
     // The sim is the drone, not a bus node of this drone: its own keys stay apart.
     let sim_drone = DroneId::new(format!("{}-sim", drone.as_str())).unwrap();
     let scenario = workspace_root().join("tests/scenarios/landed.toml");
-    let tello = SimulatedTello::start(&hub, &sim_drone, &scenario, &[]);
+    let tello = SimulatedTello::start(&hub, &sim_drone, &scenario, SimArgs::default());
     let bus = hub.join(&drone, ClockMode::Wall).await;
     wait_alive(&bus, &sim_drone, "sim", Duration::from_secs(10)).await;
-    let bridge = NodeProcess::start_logged(
-        "skyhook-tello-bridge",
-        &tello.bridge_args(),
-        &hub,
-        &drone,
-        ClockMode::Wall,
-    );
+    let bridge = NodeProcess::of_logged(&tello.bridge_args(), &hub, &drone, ClockMode::Wall);
     let sim_bus = hub.join(&sim_drone, ClockMode::Wall).await;
     let truth = sim_bus
         .subscriber(SIM_TRUTH, Delivery::Latest)
@@ -456,7 +459,7 @@ async fn bridge_flies_the_simulated_tello_end_to_end() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn link_loss_is_reported_and_recovery_starts_with_hover() {
     let _serial = SERIAL.lock().await;
-    let rig = rig(Replies::All, &[]).await;
+    let rig = rig(Replies::All, BridgeArgs::default()).await;
     let mut telemetry = rig.bus.subscriber(TELEMETRY, Delivery::FIFO).await.unwrap();
     let pump = pump_state(rig.state_port, vec![STATE.to_owned()]);
     wait_connected(&rig).await;
@@ -522,7 +525,14 @@ async fn link_loss_is_reported_and_recovery_starts_with_hover() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn low_battery_lands_the_drone() {
     let _serial = SERIAL.lock().await;
-    let rig = rig(Replies::All, &["--low-battery-pct", "20"]).await;
+    let rig = rig(
+        Replies::All,
+        BridgeArgs {
+            low_battery_pct: 20,
+            ..BridgeArgs::default()
+        },
+    )
+    .await;
     let pump = pump_state(rig.state_port, vec![STATE.to_owned()]);
     wait_connected(&rig).await;
     rig.take_off().await;
@@ -692,9 +702,16 @@ async fn tello_video_is_decoded_onto_the_bus_with_each_frames_latency() {
     let units = access_units(&stream);
     assert_eq!(units.len(), PICTURES, "one access unit per picture");
 
-    let video_port = free_udp_port();
-    let video_bind = format!("127.0.0.1:{video_port}");
-    let rig = rig(Replies::All, &["--video", "--video-bind", &video_bind]).await;
+    let video_bind = SocketAddr::from(([127, 0, 0, 1], free_udp_port()));
+    let rig = rig(
+        Replies::All,
+        BridgeArgs {
+            video: true,
+            video_bind,
+            ..BridgeArgs::default()
+        },
+    )
+    .await;
     let mut frames = rig
         .bus
         .subscriber(CAMERA_FRAME, Delivery::Fifo { capacity: 1024 })
@@ -730,7 +747,7 @@ async fn tello_video_is_decoded_onto_the_bus_with_each_frames_latency() {
             ticker.tick().await;
             sent_at.push(Instant::now());
             for chunk in unit.chunks(1460) {
-                sender.send_to(chunk, &video_bind).await.unwrap();
+                sender.send_to(chunk, video_bind).await.unwrap();
             }
         }
     }

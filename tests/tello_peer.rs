@@ -5,6 +5,7 @@ use std::time::Duration;
 
 use skyhook_bus::ClockMode;
 use skyhook_integration_tests::*;
+use skyhook_sim::command_line::SimArgs;
 use tokio::net::UdpSocket;
 
 /// These tests check timing; they run one at a time so that parallel tests on a small
@@ -65,17 +66,18 @@ impl Client {
     }
 }
 
-/// Starts a sim with the SDK peer; with `handshake`, waits until it answers `command`.
-async fn start(extra: &[&str], handshake: bool) -> (Hub, NodeProcess, Client) {
+/// Starts a sim with the SDK peer and `sim`'s other options; with `handshake`, waits until it
+/// answers `command`.
+async fn start(sim: SimArgs, handshake: bool) -> (Hub, NodeProcess, Client) {
     let hub = Hub::start().await;
     let drone = unique_drone("peer");
     let state = UdpSocket::bind("127.0.0.1:0").await.unwrap();
     let state_port = state.local_addr().unwrap().port();
     let scenario = workspace_root().join("tests/scenarios/landed.toml");
-    let tello = SimulatedTello::sending_state_to(&hub, &drone, &scenario, state_port, extra);
+    let tello = SimulatedTello::sending_state_to(&hub, &drone, &scenario, state_port, sim);
     let client = Client {
         socket: UdpSocket::bind("127.0.0.1:0").await.unwrap(),
-        drone: tello.command_addr().parse().unwrap(),
+        drone: tello.command_addr(),
         state,
     };
     let sim = tello.sim;
@@ -102,7 +104,14 @@ async fn start(extra: &[&str], handshake: bool) -> (Hub, NodeProcess, Client) {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn peer_speaks_the_sdk_flies_rc_and_lands_on_its_watchdog() {
     let _serial = SERIAL.lock().await;
-    let (hub, sim, c) = start(&["--tello-watchdog-s", "2"], true).await;
+    let (hub, sim, c) = start(
+        SimArgs {
+            tello_watchdog_s: 2.0,
+            ..SimArgs::default()
+        },
+        true,
+    )
+    .await;
     assert_eq!(
         c.ask("command", Duration::from_secs(1)).await.as_deref(),
         Some("ok")
@@ -163,7 +172,7 @@ async fn peer_speaks_the_sdk_flies_rc_and_lands_on_its_watchdog() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn peer_ignores_commands_before_sdk_mode() {
     let _serial = SERIAL.lock().await;
-    let (hub, sim, c) = start(&[], false).await;
+    let (hub, sim, c) = start(SimArgs::default(), false).await;
     assert_eq!(
         c.ask("takeoff", Duration::from_millis(500)).await,
         None,
@@ -185,7 +194,14 @@ async fn peer_ignores_commands_before_sdk_mode() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn peer_can_drop_every_reply() {
     let _serial = SERIAL.lock().await;
-    let (hub, sim, c) = start(&["--tello-reply-loss", "1.0"], false).await;
+    let (hub, sim, c) = start(
+        SimArgs {
+            tello_reply_loss: 1.0,
+            ..SimArgs::default()
+        },
+        false,
+    )
+    .await;
     for _ in 0..5 {
         assert_eq!(
             c.ask("command", Duration::from_millis(300)).await,

@@ -14,6 +14,7 @@ use skyhook_bus::{ClockMode, Delivery};
 use skyhook_integration_tests::*;
 use skyhook_msgs::keys::{PLAN, POSTERIOR, SIM_CAMERA, STATE};
 use skyhook_msgs::PlanPreview;
+use skyhook_sim::command_line::SimArgs;
 use skyhook_view::client::FoxgloveClient;
 use skyhook_view::topics;
 use skyhook_view::views::{PlanView, PosteriorView};
@@ -121,7 +122,16 @@ async fn foxglove_sees_the_camera_the_detection_and_the_posterior_and_bad_client
     // The view subscribes to camera frames once someone watches the image (polled at 5 Hz).
     tokio::time::sleep(Duration::from_millis(600)).await;
 
-    let sim = start_sim_episode(&hub, &drone, 11, TICKS, 20, &[]);
+    let sim = start_sim_episode(
+        &hub,
+        &drone,
+        SimArgs {
+            seed: Some(11),
+            ticks: Some(TICKS),
+            command_timeout_s: 20.0,
+            ..SimArgs::default()
+        },
+    );
 
     // Bad clients while the drone flies: garbage text and binary, an unknown op, a
     // subscription to a channel that does not exist, then gone mid-frame.

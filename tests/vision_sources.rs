@@ -6,10 +6,12 @@ use opencv::prelude::*;
 use opencv::{core, videoio};
 use rand::SeedableRng;
 use skyhook_bus::{ClockMode, Delivery};
+use skyhook_frames::capture::SourceSpec;
 use skyhook_integration_tests::*;
 use skyhook_msgs::keys::{CAMERA_DEBUG, STATE};
 use skyhook_physics::scenario::Scenario;
 use skyhook_physics::world::World;
+use skyhook_vision::command_line::VisionArgs;
 
 const FRAMES: usize = 45;
 
@@ -52,12 +54,14 @@ async fn vision_tracks_a_video_file_and_publishes_debug_frames() {
         .subscriber(CAMERA_DEBUG, Delivery::Fifo { capacity: 256 })
         .await
         .unwrap();
-    let source = format!("file:{}", path.display());
     // Wait for the test's subscriptions to reach the hub before the file is read.
     tokio::time::sleep(Duration::from_millis(300)).await;
-    let mut vision = NodeProcess::start(
-        "skyhook-vision",
-        &["--source", &source, "--debug-frames"],
+    let mut vision = NodeProcess::of(
+        &VisionArgs {
+            source: SourceSpec::File(path.display().to_string()),
+            debug_frames: true,
+            ..VisionArgs::default()
+        },
         &hub,
         &drone,
         ClockMode::Wall,

@@ -17,13 +17,20 @@ use std::collections::BTreeMap;
 use std::net::SocketAddr;
 use std::time::Duration;
 
+use skyhook_adapter::command_line::AdapterArgs;
 use skyhook_bus::ClockMode;
+use skyhook_frames::capture::SourceSpec;
 use skyhook_integration_tests::wifi::{Counts, Impairment, SentRc, WifiRelay};
 use skyhook_integration_tests::*;
 use skyhook_msgs::keys::{CMD_FLIGHT, CMD_VEL, SIM_TRUTH, STATE, TRANSITION};
 use skyhook_msgs::{
     DroneId, FlightAction, FlightCommand, Header, SimGroundTruth, Velocity3, VelocityCommand,
 };
+use skyhook_planner::command_line::{ControllerKind, PlannerArgs};
+use skyhook_planner::reference::PathShape;
+use skyhook_sim::command_line::SimArgs;
+use skyhook_tello_bridge::command_line::BridgeArgs;
+use skyhook_vision::command_line::VisionArgs;
 
 /// Seconds of flight after the planner's first command.
 const FLIGHT_S: u64 = 25;
@@ -200,7 +207,10 @@ async fn fly(up: Impairment, down: Impairment) -> Flown {
         &scenario,
         peer_port,
         relay.peer_state_port,
-        &["--seed", "11"],
+        SimArgs {
+            seed: Some(11),
+            ..SimArgs::default()
+        },
     );
     let camera_bus = hub.join(&camera, ClockMode::Wall).await;
     let mut truths = record(&camera_bus, SIM_TRUTH).await;
@@ -213,51 +223,44 @@ async fn fly(up: Impairment, down: Impairment) -> Flown {
     let flight = bus.publisher(CMD_FLIGHT).await.unwrap();
     let velocity = bus.publisher(CMD_VEL).await.unwrap();
     let mut states = record(&bus, STATE).await;
-    let (relay_addr, state_bind) = (
-        relay.command_addr.to_string(),
-        format!("127.0.0.1:{bridge_state_port}"),
-    );
-    let bridge = NodeProcess::start_logged(
-        "skyhook-tello-bridge",
-        &[
-            "--tello",
-            &relay_addr,
-            "--state-bind",
-            &state_bind,
-            "--command-bind",
-            "127.0.0.1:0",
-        ],
+    // The bridge talks to the peer through the relay.
+    let bridge = NodeProcess::of_logged(
+        &BridgeArgs {
+            tello: relay.command_addr,
+            state_bind: SocketAddr::from(([127, 0, 0, 1], bridge_state_port)),
+            command_bind: SocketAddr::from(([127, 0, 0, 1], 0)),
+            ..BridgeArgs::default()
+        },
         &hub,
         &drone,
         ClockMode::Wall,
     );
-    let source = format!("bus:{camera}");
-    let vision = NodeProcess::start(
-        "skyhook-vision",
-        &["--source", &source],
+    let vision = NodeProcess::of(
+        &VisionArgs {
+            source: SourceSpec::BusOf(camera.clone()),
+            ..VisionArgs::default()
+        },
         &hub,
         &drone,
         ClockMode::Wall,
     );
     let model = root.join("deploy/models/latent.skm");
-    let model = model.to_str().unwrap();
-    let adapter = NodeProcess::start(
-        "skyhook-adapter",
-        &["--model", model],
+    let adapter = NodeProcess::of(
+        &AdapterArgs {
+            model: Some(model.clone()),
+            ..AdapterArgs::default()
+        },
         &hub,
         &drone,
         ClockMode::Wall,
     );
-    let planner = NodeProcess::start(
-        "skyhook-planner",
-        &[
-            "--controller",
-            "latent",
-            "--model",
-            model,
-            "--path",
-            "circle",
-        ],
+    let planner = NodeProcess::of(
+        &PlannerArgs {
+            controller: ControllerKind::Latent,
+            model: Some(model),
+            path: PathShape::Circle,
+            ..PlannerArgs::default()
+        },
         &hub,
         &drone,
         ClockMode::Wall,

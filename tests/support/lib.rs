@@ -3,13 +3,21 @@
 //! Each test gets its own hub (a Zenoh router on a free port) and its own drone id, so tests
 //! running in parallel never hear each other.
 
+use std::net::SocketAddr;
 use std::path::PathBuf;
 use std::process::Stdio;
 use std::sync::atomic::{AtomicU32, Ordering};
 use std::time::Duration;
 
+use skyhook_adapter::command_line::AdapterArgs;
+use skyhook_bus::command_line::NodeArgs;
 use skyhook_bus::{Bus, BusArgs, ClockMode, ClockRole};
 use skyhook_msgs::DroneId;
+use skyhook_planner::command_line::{ControllerKind, PlannerArgs};
+use skyhook_planner::reference::PathShape;
+use skyhook_sim::command_line::SimArgs;
+use skyhook_tello_bridge::command_line::BridgeArgs;
+use skyhook_vision::command_line::VisionArgs;
 use tokio::process::{Child, Command};
 
 pub mod wifi;
@@ -152,6 +160,51 @@ pub struct NodeProcess {
 }
 
 impl NodeProcess {
+    /// `A`'s node ([`NodeArgs::PROGRAM`]) with `options` ([`NodeArgs::to_args`]): the way to
+    /// start a Skyhook node, so that a renamed option is a compile error here.
+    pub fn of<A: NodeArgs>(options: &A, hub: &Hub, drone: &DroneId, clock: ClockMode) -> Self {
+        Self::spawn(
+            A::PROGRAM,
+            &options.to_args(),
+            &[],
+            hub,
+            drone,
+            clock,
+            false,
+        )
+    }
+
+    /// Like [`NodeProcess::of`], with extra environment variables (fault injection).
+    pub fn of_with_env<A: NodeArgs>(
+        options: &A,
+        env: &[(&str, &str)],
+        hub: &Hub,
+        drone: &DroneId,
+        clock: ClockMode,
+    ) -> Self {
+        Self::spawn(
+            A::PROGRAM,
+            &options.to_args(),
+            env,
+            hub,
+            drone,
+            clock,
+            false,
+        )
+    }
+
+    /// Like [`NodeProcess::of`], with stderr piped so the test can read the node's log.
+    pub fn of_logged<A: NodeArgs>(
+        options: &A,
+        hub: &Hub,
+        drone: &DroneId,
+        clock: ClockMode,
+    ) -> Self {
+        Self::spawn(A::PROGRAM, &options.to_args(), &[], hub, drone, clock, true)
+    }
+
+    /// `program` with `args` as they are: for the `skyhook` command line itself (whose parsing
+    /// the tests exercise); a node starts with [`NodeProcess::of`].
     pub fn start(
         program: &str,
         args: &[&str],
@@ -159,22 +212,10 @@ impl NodeProcess {
         drone: &DroneId,
         clock: ClockMode,
     ) -> Self {
-        Self::spawn(program, args, hub, drone, clock, false)
+        Self::spawn(program, args, &[], hub, drone, clock, false)
     }
 
-    /// Like [`NodeProcess::start`], with extra environment variables (fault injection).
-    pub fn start_with_env(
-        program: &str,
-        args: &[&str],
-        env: &[(&str, &str)],
-        hub: &Hub,
-        drone: &DroneId,
-        clock: ClockMode,
-    ) -> Self {
-        Self::spawn_env(program, args, env, hub, drone, clock, false)
-    }
-
-    /// Like [`NodeProcess::start`], with stderr piped so the test can read the node's log.
+    /// Like [`NodeProcess::start`], with stderr piped so the test can read the program's log.
     pub fn start_logged(
         program: &str,
         args: &[&str],
@@ -182,23 +223,12 @@ impl NodeProcess {
         drone: &DroneId,
         clock: ClockMode,
     ) -> Self {
-        Self::spawn(program, args, hub, drone, clock, true)
+        Self::spawn(program, args, &[], hub, drone, clock, true)
     }
 
-    fn spawn(
+    fn spawn<S: AsRef<std::ffi::OsStr>>(
         program: &str,
-        args: &[&str],
-        hub: &Hub,
-        drone: &DroneId,
-        clock: ClockMode,
-        logged: bool,
-    ) -> Self {
-        Self::spawn_env(program, args, &[], hub, drone, clock, logged)
-    }
-
-    fn spawn_env(
-        program: &str,
-        args: &[&str],
+        args: &[S],
         env: &[(&str, &str)],
         hub: &Hub,
         drone: &DroneId,
@@ -246,7 +276,11 @@ impl NodeProcess {
     /// Waits for the process to exit and returns its status and everything it logged.
     pub async fn finish(mut self, timeout: Duration) -> (std::process::ExitStatus, String) {
         use tokio::io::AsyncReadExt;
-        let mut stderr = self.child.stderr.take().expect("started with start_logged");
+        let mut stderr = self
+            .child
+            .stderr
+            .take()
+            .expect("started logged (of_logged, start_logged)");
         let mut log = String::new();
         let read = async {
             stderr.read_to_string(&mut log).await.unwrap();
@@ -284,23 +318,18 @@ impl NodeProcess {
 }
 
 /// The simulator as a DJI Tello on loopback UDP (its SDK peer, `--tello-peer`), on a drone id
-/// of its own so its keys stay apart from the bridged drone's, and the arguments that point a
+/// of its own so its keys stay apart from the bridged drone's, and the options that point a
 /// `skyhook-tello-bridge` at it.
 pub struct SimulatedTello {
     pub sim: NodeProcess,
-    command_addr: String,
-    state_bind: String,
+    command_addr: SocketAddr,
+    state_bind: SocketAddr,
 }
 
 impl SimulatedTello {
-    /// Starts it on the wall clock with `scenario` and `extra` sim arguments.
-    pub fn start(
-        hub: &Hub,
-        sim_drone: &DroneId,
-        scenario: &std::path::Path,
-        extra: &[&str],
-    ) -> Self {
-        Self::sending_state_to(hub, sim_drone, scenario, free_udp_port(), extra)
+    /// Starts it on the wall clock with `scenario` and the other options of `sim`.
+    pub fn start(hub: &Hub, sim_drone: &DroneId, scenario: &std::path::Path, sim: SimArgs) -> Self {
+        Self::sending_state_to(hub, sim_drone, scenario, free_udp_port(), sim)
     }
 
     /// As [`SimulatedTello::start`], sending its state string to `state_port` on loopback (a
@@ -310,56 +339,51 @@ impl SimulatedTello {
         sim_drone: &DroneId,
         scenario: &std::path::Path,
         state_port: u16,
-        extra: &[&str],
+        sim: SimArgs,
     ) -> Self {
-        Self::on_ports(hub, sim_drone, scenario, free_udp_port(), state_port, extra)
+        Self::on_ports(hub, sim_drone, scenario, free_udp_port(), state_port, sim)
     }
 
     /// As [`SimulatedTello::start`], listening for commands on `command_port` and sending its
-    /// state string to `state_port` on loopback (a relay's, see [`wifi::WifiRelay`]).
+    /// state string to `state_port` on loopback (a relay's, see [`wifi::WifiRelay`]). The SDK
+    /// peer's address and state port and the scenario replace `sim`'s.
     pub fn on_ports(
         hub: &Hub,
         sim_drone: &DroneId,
         scenario: &std::path::Path,
         command_port: u16,
         state_port: u16,
-        extra: &[&str],
+        sim: SimArgs,
     ) -> Self {
-        let command_addr = format!("127.0.0.1:{command_port}");
-        let state_port = state_port.to_string();
-        let mut args = vec![
-            "--tello-peer",
-            "--tello-command-addr",
-            &command_addr,
-            "--tello-state-port",
-            &state_port,
-            "--scenario",
-            scenario.to_str().expect("a UTF-8 path"),
-        ];
-        args.extend_from_slice(extra);
-        let sim = NodeProcess::start("skyhook-sim", &args, hub, sim_drone, ClockMode::Wall);
+        let command_addr = SocketAddr::from(([127, 0, 0, 1], command_port));
+        let options = SimArgs {
+            tello_peer: true,
+            tello_command_addr: command_addr,
+            tello_state_port: state_port,
+            scenario: Some(scenario.to_owned()),
+            ..sim
+        };
+        let sim = NodeProcess::of(&options, hub, sim_drone, ClockMode::Wall);
         Self {
             sim,
-            state_bind: format!("127.0.0.1:{state_port}"),
+            state_bind: SocketAddr::from(([127, 0, 0, 1], state_port)),
             command_addr,
         }
     }
 
     /// Where the peer listens for SDK commands.
-    pub fn command_addr(&self) -> &str {
-        &self.command_addr
+    pub fn command_addr(&self) -> SocketAddr {
+        self.command_addr
     }
 
-    /// The bridge's arguments: this peer, its state port, any free command port.
-    pub fn bridge_args(&self) -> [&str; 6] {
-        [
-            "--tello",
-            &self.command_addr,
-            "--state-bind",
-            &self.state_bind,
-            "--command-bind",
-            "127.0.0.1:0",
-        ]
+    /// The bridge's options: this peer, its state port, any free command port.
+    pub fn bridge_args(&self) -> BridgeArgs {
+        BridgeArgs {
+            tello: self.command_addr,
+            state_bind: self.state_bind,
+            command_bind: SocketAddr::from(([127, 0, 0, 1], 0)),
+            ..BridgeArgs::default()
+        }
     }
 }
 
@@ -369,26 +393,26 @@ pub const SHIPPED_LATENT_MODEL: &str = "deploy/models/latent.skm";
 /// Vision, the adapter (seed 3) and the latent planner flying the circle, on the shipped
 /// model, in simulation time: a deployment without its drone (start the sim for an episode).
 pub fn start_latent_deployment(hub: &Hub, drone: &DroneId) -> [NodeProcess; 3] {
-    let model = SHIPPED_LATENT_MODEL;
+    let model = PathBuf::from(SHIPPED_LATENT_MODEL);
     [
-        NodeProcess::start("skyhook-vision", &[], hub, drone, ClockMode::Sim),
-        NodeProcess::start(
-            "skyhook-adapter",
-            &["--model", model, "--seed", "3"],
+        NodeProcess::of(&VisionArgs::default(), hub, drone, ClockMode::Sim),
+        NodeProcess::of(
+            &AdapterArgs {
+                model: Some(model.clone()),
+                seed: 3,
+                ..AdapterArgs::default()
+            },
             hub,
             drone,
             ClockMode::Sim,
         ),
-        NodeProcess::start(
-            "skyhook-planner",
-            &[
-                "--controller",
-                "latent",
-                "--model",
-                model,
-                "--path",
-                "circle",
-            ],
+        NodeProcess::of(
+            &PlannerArgs {
+                controller: ControllerKind::Latent,
+                model: Some(model),
+                path: PathShape::Circle,
+                ..PlannerArgs::default()
+            },
             hub,
             drone,
             ClockMode::Sim,
@@ -396,31 +420,11 @@ pub fn start_latent_deployment(hub: &Hub, drone: &DroneId) -> [NodeProcess; 3] {
     ]
 }
 
-/// A simulation-time episode of `ticks` control ticks from `seed`, with `extra` sim options,
-/// failing if a command is missing for `command_timeout_s`.
-pub fn start_sim_episode(
-    hub: &Hub,
-    drone: &DroneId,
-    seed: u64,
-    ticks: u64,
-    command_timeout_s: u32,
-    extra: &[&str],
-) -> NodeProcess {
-    let (seed, ticks, timeout) = (
-        seed.to_string(),
-        ticks.to_string(),
-        command_timeout_s.to_string(),
-    );
-    let mut args = vec![
-        "--seed",
-        &seed,
-        "--ticks",
-        &ticks,
-        "--command-timeout-s",
-        &timeout,
-    ];
-    args.extend_from_slice(extra);
-    NodeProcess::start("skyhook-sim", &args, hub, drone, ClockMode::Sim)
+/// A simulation-time episode: the sim with `sim`'s options (its `ticks` set, so that the
+/// episode ends; `command_timeout_s` fails it when a tick's command is missing that long).
+pub fn start_sim_episode(hub: &Hub, drone: &DroneId, sim: SimArgs) -> NodeProcess {
+    assert!(sim.ticks.is_some(), "an episode of how many ticks?");
+    NodeProcess::of(&sim, hub, drone, ClockMode::Sim)
 }
 
 /// Waits until `node`'s liveliness token for `drone` is visible, or panics after `timeout`.
