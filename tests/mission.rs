@@ -10,10 +10,23 @@ use skyhook_bus::{ClockMode, Delivery};
 use skyhook_frames::capture::SourceSpec;
 use skyhook_integration_tests::*;
 use skyhook_msgs::keys::{CMD_FLIGHT, PHASE, REFERENCE, SIM_PHASE};
-use skyhook_msgs::{DroneId, FlightAction, Phase, PhaseEvent};
+use skyhook_msgs::{DroneId, FlightAction, Phase, PhaseEvent, Reference, ReferenceStatus};
 use skyhook_planner::command_line::{ControllerKind, PlannerArgs};
 use skyhook_sim::command_line::SimArgs;
 use skyhook_vision::command_line::VisionArgs;
+
+/// What the planner's reference names: a leg (`pickup/approach`, …) while it is followed, or
+/// the mission's end.
+fn leg_of(reference: &Reference) -> String {
+    match reference.status {
+        ReferenceStatus::Following => reference.path_name.clone(),
+        ReferenceStatus::MissionComplete => MISSION_COMPLETE.into(),
+        ReferenceStatus::MissionAborted => MISSION_ABORTED.into(),
+    }
+}
+
+const MISSION_COMPLETE: &str = "the mission complete";
+const MISSION_ABORTED: &str = "the mission aborted";
 
 /// The wall-clock test's timing must not be skewed by the lockstep flights beside it.
 static SERIAL: tokio::sync::Mutex<()> = tokio::sync::Mutex::const_new(());
@@ -85,14 +98,15 @@ async fn fly_pickup(seed: u64) -> Flown {
     let deadline = tokio::time::Instant::now() + Duration::from_secs(180);
     while !legs
         .last()
-        .is_some_and(|(n, _)| n == "pickup/complete" || n == "pickup/aborted")
+        .is_some_and(|(n, _)| n == MISSION_COMPLETE || n == MISSION_ABORTED)
     {
         let r = tokio::time::timeout_at(deadline, references.recv())
             .await
             .expect("the mission ends within 3 minutes")
             .expect("the planner publishes its references");
-        if legs.last().is_none_or(|(n, _)| *n != r.message.path_name) {
-            legs.push((r.message.path_name.clone(), r.message.start_tick));
+        let leg = leg_of(&r.message);
+        if legs.last().is_none_or(|(n, _)| *n != leg) {
+            legs.push((leg, r.message.start_tick));
         }
     }
     let mut detected = Vec::new();
@@ -140,7 +154,7 @@ async fn the_pid_planner_picks_up_carries_and_releases_on_the_phases_vision_dete
             "pickup/approach",
             "pickup/carry",
             "pickup/return",
-            "pickup/complete"
+            MISSION_COMPLETE
         ]
     );
     let phases = |events: &[Event]| events.iter().map(|e| e.0).collect::<Vec<_>>();
@@ -256,8 +270,9 @@ async fn the_bridge_deployment_flies_the_first_two_legs_on_the_phases_vision_det
             .await
             .unwrap_or_else(|_| panic!("the first two legs end within 90 s; legs so far {legs:?}"))
             .expect("the planner publishes its references");
-        if legs.last() != Some(&r.message.path_name) {
-            legs.push(r.message.path_name.clone());
+        let leg = leg_of(&r.message);
+        if legs.last() != Some(&leg) {
+            legs.push(leg);
             let at = states
                 .latest()
                 .map(|s| (s.message.u_px, s.message.v_px, s.message.area_px2));
@@ -292,7 +307,7 @@ async fn the_bridge_deployment_flies_the_first_two_legs_on_the_phases_vision_det
     );
     match legs[2].as_str() {
         "pickup/return" => assert_eq!(release, Some(FlightAction::ReleasePayload)),
-        "pickup/aborted" => assert_eq!(release, None, "no release away from the goal"),
+        MISSION_ABORTED => assert_eq!(release, None, "no release away from the goal"),
         other => panic!("the carry leg ended in {other}"),
     }
     let phases_of = |events: &[PhaseEvent]| events.iter().map(|e| e.phase).collect::<Vec<_>>();

@@ -141,33 +141,39 @@ mod tests {
     /// with one another in different cases).
     #[test]
     fn every_option_reads_back_as_written() {
-        let mut adapting = PlannerArgs::default();
-        adapting.controller = ControllerKind::Latent;
-        adapting.model = Some("models/latent.skm".into());
-        adapting.posterior = PosteriorSource::Prior;
-        adapting.oracle_scenario = Some("deploy/scenarios/realistic.toml".into());
-        adapting.oracle_seed = Some(7);
-        adapting.oracle_cable_length_m = Some(0.27);
-        adapting.audit_out = Some("flight.audit.jsonl".into());
-        adapting.cem = Some("cem.toml".into());
-        adapting.seed = 3;
-        adapting.path = PathShape::Figure8;
-        adapting.once = true;
-        adapting.rate_hz = 5.0;
-        adapting.ttl_ms = 400;
-        adapting.stale_after_ms = 450;
-        adapting.silence_after_ms = 250;
-        adapting.failsafe_after_s = 2.5;
-        adapting.failsafe = FailsafeAction::Return;
-        let mut known = PlannerArgs::default();
-        known.controller = ControllerKind::Known;
-        known.model = Some("models/known.skm".into());
-        known.known_cable_m = Some(0.18);
-        known.waypoints = Some("waypoints.toml".into());
-        known.pid = Some("pid.toml".into());
-        known.pilot = Some("pilot.toml".into());
-        let mut mission = PlannerArgs::default();
-        mission.mission = Some("pickup.toml".into());
+        let adapting = PlannerArgs {
+            controller: ControllerKind::Latent,
+            model: Some("models/latent.skm".into()),
+            posterior: PosteriorSource::Prior,
+            oracle_scenario: Some("deploy/scenarios/realistic.toml".into()),
+            oracle_seed: Some(7),
+            oracle_cable_length_m: Some(0.27),
+            audit_out: Some("flight.audit.jsonl".into()),
+            cem: Some("cem.toml".into()),
+            seed: 3,
+            path: PathShape::Figure8,
+            once: true,
+            rate_hz: 5.0,
+            ttl_ms: 400,
+            stale_after_ms: 450,
+            silence_after_ms: 250,
+            failsafe_after_s: 2.5,
+            failsafe: FailsafeAction::Return,
+            ..PlannerArgs::default()
+        };
+        let known = PlannerArgs {
+            controller: ControllerKind::Known,
+            model: Some("models/known.skm".into()),
+            known_cable_m: Some(0.18),
+            waypoints: Some("waypoints.toml".into()),
+            pid: Some("pid.toml".into()),
+            pilot: Some("pilot.toml".into()),
+            ..PlannerArgs::default()
+        };
+        let mission = PlannerArgs {
+            mission: Some("pickup.toml".into()),
+            ..PlannerArgs::default()
+        };
         skyhook_bus::command_line::check_round_trip(&[adapting, known, mission]).unwrap();
     }
 }

@@ -198,31 +198,7 @@ impl Republisher {
                 self.last_plan = Some(p.clone());
             }
             AnyMessage::Reference(r) if suffix == keys::REFERENCE.suffix => {
-                let (severity, text) = match r.status {
-                    ReferenceStatus::Following => (
-                        Severity::Info,
-                        format!(
-                            "reference {} ({} waypoints from tick {})",
-                            r.path_name,
-                            r.waypoints.len(),
-                            r.start_tick
-                        ),
-                    ),
-                    ReferenceStatus::MissionComplete => (
-                        Severity::Info,
-                        format!(
-                            "mission {} complete at tick {}: holding its last waypoint",
-                            r.path_name, r.start_tick
-                        ),
-                    ),
-                    ReferenceStatus::MissionAborted => (
-                        Severity::Warning,
-                        format!(
-                            "mission {} aborted at tick {}: holding its last waypoint",
-                            r.path_name, r.start_tick
-                        ),
-                    ),
-                };
+                let (severity, text) = reference_event(r);
                 self.event(t, severity, suffix, text);
                 self.reference = Some(r.clone());
             }
@@ -324,6 +300,36 @@ impl Republisher {
     fn event(&self, t: u64, severity: Severity, name: &str, message: String) {
         self.events
             .log_with_time(&scene::event(t, severity, name, message), t);
+    }
+}
+
+/// The event line a reference on `reference` makes: a new one followed, or a mission's end
+/// (an abort as a warning).
+fn reference_event(r: &Reference) -> (Severity, String) {
+    match r.status {
+        ReferenceStatus::Following => (
+            Severity::Info,
+            format!(
+                "reference {} ({} waypoints from tick {})",
+                r.path_name,
+                r.waypoints.len(),
+                r.start_tick
+            ),
+        ),
+        ReferenceStatus::MissionComplete => (
+            Severity::Info,
+            format!(
+                "mission {} complete at tick {}: holding its last waypoint",
+                r.path_name, r.start_tick
+            ),
+        ),
+        ReferenceStatus::MissionAborted => (
+            Severity::Warning,
+            format!(
+                "mission {} aborted at tick {}: holding its last waypoint",
+                r.path_name, r.start_tick
+            ),
+        ),
     }
 }
 
