@@ -1,11 +1,13 @@
 //! Online adaptation through the real processes (issue 6), as shipped: the default
-//! deployment's model (`deploy/models/latent.skm`, Table I's latent, trained on tracked flights
-//! of 18 and 30 cm cables), the realistic lab (`deploy/scenarios/realistic.toml`) and the
-//! planner's default CEM (kept elites), with `sim` (30 cm cable), `vision`, `adapter` and
-//! `planner --controller latent` flying the circle over Zenoh in simulation time.
+//! deployment's model (`deploy/models/latent.skm`, trained on tracked flights of 18 and 30 cm
+//! cables), the realistic lab (`deploy/scenarios/realistic.toml`) and the planner's default
+//! CEM (kept elites), with `sim`, `vision`, `adapter` and `planner --controller latent` flying
+//! the circle over Zenoh in simulation time. The sim flies the training cable whose task sits
+//! farther from the prior N(0, 1) (with the shipped model 18 cm, μ +4.7, against 30 cm's
+//! −0.5): there holding z at the prior is wrong, and adapting has a way to go.
 //!
-//! - The posterior's mean leaves the prior toward the 30 cm task and settles, and the same
-//!   controller tracks better with it than with z held at the prior, on the same seeds.
+//! - The posterior's mean leaves the prior toward the flown cable's task and settles, and the
+//!   same controller tracks better with it than with z held at the prior, on the same seeds.
 //! - Killing the adapter mid-flight leaves the planner flying on its last posterior; a new
 //!   adapter starts from the prior and adapts again. Freezing it, the same.
 //! - With every node losing 10% or 30% of what it receives (in simulation time, the lockstep
@@ -31,7 +33,6 @@ use skyhook_sim::command_line::SimArgs;
 use skyhook_vision::command_line::VisionArgs;
 
 const TICKS: u64 = 200;
-const CABLE_M: f64 = 0.30;
 const LAB: &str = "deploy/scenarios/realistic.toml";
 
 /// One flight at a time: they share two cores, and each is lockstep.
@@ -53,13 +54,15 @@ fn adapter_options() -> AdapterArgs {
 
 struct ShippedModel {
     path: PathBuf,
-    /// Meta-training posteriors' means of the 18 cm and 30 cm tasks.
-    mu18: f64,
-    mu30: f64,
+    /// The cable the sim flies: the training cable whose task is farther from the prior.
+    cable_m: f64,
+    /// Meta-training posteriors' means of the flown cable's task and of the other one.
+    mu_flown: f64,
+    mu_other: f64,
 }
 
-/// The model the default deployment flies (`deploy/models/latent.skm`, Table I's latent: 16,000
-/// tracked transitions of the realistic lab), with its 18 cm and 30 cm training posteriors.
+/// The model the default deployment flies (`deploy/models/latent.skm`), with its 18 cm and
+/// 30 cm training posteriors, and the cable the tests fly.
 fn model() -> &'static ShippedModel {
     static MODEL: OnceLock<ShippedModel> = OnceLock::new();
     MODEL.get_or_init(|| {
@@ -73,9 +76,16 @@ fn model() -> &'static ShippedModel {
                 .unwrap_or_else(|| panic!("{} has no task {name}", path.display()));
             task.posterior.as_ref().unwrap().mean[0]
         };
+        let (mu18, mu30) = (mu("cable-0.18m"), mu("cable-0.30m"));
+        let (cable_m, mu_flown, mu_other) = if mu18.abs() > mu30.abs() {
+            (0.18, mu18, mu30)
+        } else {
+            (0.30, mu30, mu18)
+        };
         ShippedModel {
-            mu18: mu("cable-0.18m"),
-            mu30: mu("cable-0.30m"),
+            cable_m,
+            mu_flown,
+            mu_other,
             path,
         }
     })
@@ -180,7 +190,7 @@ async fn fly(seed: u64, pilot: Pilot, fate: AdapterFate) -> Flight {
             seed,
             controller: ControllerKind::Oracle,
             oracle_seed: Some(seed),
-            oracle_cable_length_m: Some(CABLE_M),
+            oracle_cable_length_m: Some(model().cable_m),
             oracle_scenario: Some(lab()),
             ..PlannerArgs::default()
         },
@@ -196,7 +206,7 @@ async fn fly(seed: u64, pilot: Pilot, fate: AdapterFate) -> Flight {
             seed: Some(seed),
             ticks: Some(TICKS),
             command_timeout_s: 30.0,
-            cable_length_m: Some(CABLE_M),
+            cable_length_m: Some(model().cable_m),
             scenario: Some(lab()),
             ..SimArgs::default()
         },
@@ -291,10 +301,10 @@ fn mean_of(posteriors: &[LatentPosterior]) -> Vec<f64> {
 async fn adapting_the_posterior_online_tracks_the_circle_better_than_the_prior() {
     let m = model();
     assert!(
-        (m.mu18 - m.mu30).abs() > 0.5,
-        "the trained tasks must separate for this test to mean anything: μ18 {:.2}, μ30 {:.2}",
-        m.mu18,
-        m.mu30
+        (m.mu_flown - m.mu_other).abs() > 0.5,
+        "the trained tasks must separate for this test to mean anything: μ {:.2} (flown), {:.2}",
+        m.mu_flown,
+        m.mu_other
     );
     let (mut adapted_px, mut prior_px) = (0.0, 0.0);
     for seed in [11u64, 12] {
@@ -310,7 +320,7 @@ async fn adapting_the_posterior_online_tracks_the_circle_better_than_the_prior()
         eprintln!("seed {seed}: tracking error {a:.1} px adapted, {p:.1} px at the prior, {o:.1} px for the oracle");
         // The oracle plans on the simulator itself with the same CEM budget: the limit for a
         // learned model on average, not on every flight. One flight's score spreads by about
-        // 1 px (the oracle's circle at 30 cm in Table I: σ 1.0-1.1 px over ten seeds), so two
+        // 1 px (the oracle's circles in Table I: σ 1.0-1.1 px over ten seeds), so two
         // planners' single flights differ by noise alone with σ ≈ √2 px: the learned model may
         // come out ahead of the oracle by up to 3 of those (4.2 px), not by more.
         assert!(
@@ -318,7 +328,7 @@ async fn adapting_the_posterior_online_tracks_the_circle_better_than_the_prior()
             "seed {seed}: the learned model ({a:.1} px) beat the oracle ({o:.1} px) by more than \
              a single flight's noise allows"
         );
-        // The posterior leaves the prior toward the 30 cm task and settles.
+        // The posterior leaves the prior toward the flown cable's task and settles.
         let mu = mean_of(&adapted.posteriors);
         let last = adapted
             .posteriors
@@ -331,15 +341,16 @@ async fn adapting_the_posterior_online_tracks_the_circle_better_than_the_prior()
             "seed {seed}: the posterior N({final_mu:.2}, {final_sigma:.2}²) still covers the prior's mean"
         );
         assert!(
-            (final_mu - m.mu30).abs() < (final_mu - m.mu18).abs(),
-            "seed {seed}: μ = {final_mu:.2} is nearer the 18 cm task ({:.2}) than the 30 cm one ({:.2})",
-            m.mu18,
-            m.mu30
+            (final_mu - m.mu_flown).abs() < (final_mu - m.mu_other).abs(),
+            "seed {seed}: μ = {final_mu:.2} is nearer the other cable's task ({:.2}) than the \
+             flown one's ({:.2})",
+            m.mu_other,
+            m.mu_flown
         );
         eprintln!(
-            "seed {seed}: tasks μ18 {:.2} μ30 {:.2}; μ every 20th posterior: {:.2?}",
-            m.mu18,
-            m.mu30,
+            "seed {seed}: tasks μ {:.2} (flown) and {:.2}; μ every 20th posterior: {:.2?}",
+            m.mu_flown,
+            m.mu_other,
             mu.iter().step_by(20).collect::<Vec<_>>()
         );
         let tail = &mu[mu.len() * 3 / 4..];
@@ -350,7 +361,7 @@ async fn adapting_the_posterior_online_tracks_the_circle_better_than_the_prior()
         // way from one task to the other (the distance between the two tasks' training
         // posteriors), so it stays identified with its task. (A bound relative to the distance
         // μ travelled from the prior was stricter the nearer μ landed to a task near the prior.)
-        let task_gap = (m.mu30 - m.mu18).abs();
+        let task_gap = (m.mu_flown - m.mu_other).abs();
         assert!(
             hi - lo < 0.25 * task_gap,
             "seed {seed}: μ has not settled over the last quarter of the flight: {lo:.2}..{hi:.2} \
@@ -390,8 +401,9 @@ async fn the_planner_flies_on_when_the_adapter_dies_and_a_new_one_re_adapts() {
     let killed = before.last().unwrap();
     let (mu, sigma) = (killed.mean[0], killed.variance[0].sqrt());
     // Adapted: its posterior carries information the prior does not. KL(q ‖ N(0, 1)) rather
-    // than "μ outside 2σ": the 30 cm task's training posterior sits near the prior's mean
-    // (μ30 in `model()`), so a well-adapted posterior there may still cover 0. A posterior
+    // than "μ outside 2σ": a task's training posterior may sit near the prior's mean (the
+    // other cable's does with the shipped model), so a well-adapted posterior may still cover
+    // 0. A posterior
     // within 0.1 nats of the prior is one the restart's prior could not be told apart from.
     let kl_nats = skyhook_model::Posterior {
         mean: killed.mean.clone(),
@@ -409,8 +421,8 @@ async fn the_planner_flies_on_when_the_adapter_dies_and_a_new_one_re_adapts() {
     let m = model();
     let again = after.last().unwrap();
     assert!(
-        after.len() > 20 && (again.mean[0] - m.mu30).abs() < (again.mean[0] - m.mu18).abs(),
-        "the new adapter re-adapted toward the 30 cm task: {} posteriors, last μ {:.2}",
+        after.len() > 20 && (again.mean[0] - m.mu_flown).abs() < (again.mean[0] - m.mu_other).abs(),
+        "the new adapter re-adapted toward the flown cable's task: {} posteriors, last μ {:.2}",
         after.len(),
         again.mean[0]
     );
@@ -449,8 +461,8 @@ async fn the_planner_flies_on_the_last_posterior_while_the_adapter_is_frozen() {
     );
     let m = model();
     assert!(
-        (last.mean[0] - m.mu30).abs() < (last.mean[0] - m.mu18).abs(),
-        "still adapted to the 30 cm task: μ {:.2}",
+        (last.mean[0] - m.mu_flown).abs() < (last.mean[0] - m.mu_other).abs(),
+        "still adapted to the flown cable's task: μ {:.2}",
         last.mean[0]
     );
     assert_in_view_most_ticks(&flight);
@@ -546,7 +558,7 @@ async fn fly_lossy(env: &[(&str, &str)]) -> LossyFlight {
     };
     let [vision, adapter, planner] = start_latent_nodes(&bus, &nodes, circle).await;
     let sim = nodes.start(&SimArgs {
-        cable_length_m: Some(CABLE_M),
+        cable_length_m: Some(model().cable_m),
         seed: Some(21),
         scenario: Some(lab()),
         ..SimArgs::default()
@@ -696,7 +708,7 @@ async fn fly_lossy_in_sim_time(env: &[(&str, &str)], ticks: u64) -> SimTimeFligh
         seed: Some(21),
         ticks: Some(ticks),
         command_timeout_s: 30.0,
-        cable_length_m: Some(CABLE_M),
+        cable_length_m: Some(model().cable_m),
         ..SimArgs::default()
     });
     let (mut frames, mut out) = (0, 0);
