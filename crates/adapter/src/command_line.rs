@@ -1,9 +1,8 @@
 //! The adapter node's options (`skyhook-adapter --help`): the struct its binary parses and
-//! whoever starts one fills in ([`NodeArgs::to_args`] writes its command line).
+//! whoever starts one fills in ([`NodeArgs::to_args`](skyhook_bus::command_line::NodeArgs::to_args) writes its
+//! command line).
 
 use std::path::PathBuf;
-
-use skyhook_bus::command_line::NodeArgs;
 
 use crate::{AfterFlush, StartFrom};
 
@@ -57,16 +56,7 @@ pub struct AdapterArgs {
     pub seed: u64,
 }
 
-impl NodeArgs for AdapterArgs {
-    const PROGRAM: &'static str = "skyhook-adapter";
-}
-
-/// What the node runs with when given no options ([`NodeArgs::defaults`]).
-impl Default for AdapterArgs {
-    fn default() -> Self {
-        Self::defaults()
-    }
-}
+skyhook_bus::node_args!(AdapterArgs, "skyhook-adapter");
 
 #[cfg(test)]
 mod tests {

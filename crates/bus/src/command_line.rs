@@ -131,6 +131,26 @@ where
     }
 }
 
+/// Implements [`NodeArgs`] for a node's options struct, with `program` its executable, and
+/// `Default` as the options the node runs with when given none.
+#[macro_export]
+macro_rules! node_args {
+    ($options:ty, $program:literal) => {
+        impl $crate::command_line::NodeArgs for $options {
+            const PROGRAM: &'static str = $program;
+        }
+
+        /// What the node runs with when given no options ([`NodeArgs::defaults`]).
+        ///
+        /// [`NodeArgs::defaults`]: $crate::command_line::NodeArgs::defaults
+        impl Default for $options {
+            fn default() -> Self {
+                <Self as $crate::command_line::NodeArgs>::defaults()
+            }
+        }
+    };
+}
+
 /// `command` with no argument reading its value from the environment.
 fn without_environment(command: clap::Command) -> clap::Command {
     command.mut_args(|arg| arg.env(None::<&str>))

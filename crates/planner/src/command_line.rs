@@ -1,9 +1,8 @@
 //! The planner node's options (`skyhook-planner --help`): the struct its binary parses and
-//! whoever starts a planner fills in ([`NodeArgs::to_args`] writes its command line).
+//! whoever starts a planner fills in ([`NodeArgs::to_args`](skyhook_bus::command_line::NodeArgs::to_args) writes its
+//! command line).
 
 use std::path::PathBuf;
-
-use skyhook_bus::command_line::NodeArgs;
 
 use crate::node::FailsafeAction;
 use crate::reference::PathShape;
@@ -122,16 +121,7 @@ pub enum PosteriorSource {
     Prior,
 }
 
-impl NodeArgs for PlannerArgs {
-    const PROGRAM: &'static str = "skyhook-planner";
-}
-
-/// What the node runs with when given no options ([`NodeArgs::defaults`]).
-impl Default for PlannerArgs {
-    fn default() -> Self {
-        Self::defaults()
-    }
-}
+skyhook_bus::node_args!(PlannerArgs, "skyhook-planner");
 
 #[cfg(test)]
 mod tests {

@@ -1,9 +1,9 @@
 //! The simulated drone node's options (`skyhook-sim --help`): the struct its binary parses and
-//! whoever starts one fills in ([`NodeArgs::to_args`] writes its command line).
+//! whoever starts one fills in ([`NodeArgs::to_args`](skyhook_bus::command_line::NodeArgs::to_args) writes its
+//! command line).
 
 use std::path::PathBuf;
 
-use skyhook_bus::command_line::NodeArgs;
 use skyhook_bus::EnvelopeArgs;
 
 /// The simulated drone's own options (the bus's, [`skyhook_bus::node::BusArgs`], come beside them).
@@ -51,16 +51,7 @@ pub struct SimArgs {
     pub tello_reply_delay_ms: u64,
 }
 
-impl NodeArgs for SimArgs {
-    const PROGRAM: &'static str = "skyhook-sim";
-}
-
-/// What the node runs with when given no options ([`NodeArgs::defaults`]).
-impl Default for SimArgs {
-    fn default() -> Self {
-        Self::defaults()
-    }
-}
+skyhook_bus::node_args!(SimArgs, "skyhook-sim");
 
 #[cfg(test)]
 mod tests {

@@ -1,9 +1,9 @@
 //! The Tello bridge node's options (`skyhook-tello-bridge --help`): the struct its binary parses and
-//! whoever starts one fills in ([`NodeArgs::to_args`] writes its command line).
+//! whoever starts one fills in ([`NodeArgs::to_args`](skyhook_bus::command_line::NodeArgs::to_args) writes its
+//! command line).
 
 use std::net::SocketAddr;
 
-use skyhook_bus::command_line::NodeArgs;
 use skyhook_bus::EnvelopeArgs;
 
 /// The Tello bridge's own options (the bus's, [`skyhook_bus::node::BusArgs`], come beside them).
@@ -53,16 +53,7 @@ pub struct BridgeArgs {
     pub video_bind: SocketAddr,
 }
 
-impl NodeArgs for BridgeArgs {
-    const PROGRAM: &'static str = "skyhook-tello-bridge";
-}
-
-/// What the node runs with when given no options ([`NodeArgs::defaults`]).
-impl Default for BridgeArgs {
-    fn default() -> Self {
-        Self::defaults()
-    }
-}
+skyhook_bus::node_args!(BridgeArgs, "skyhook-tello-bridge");
 
 #[cfg(test)]
 mod tests {

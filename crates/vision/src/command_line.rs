@@ -1,7 +1,7 @@
 //! The vision node's options (`skyhook-vision --help`): the struct its binary parses and
-//! whoever starts one fills in ([`NodeArgs::to_args`] writes its command line).
+//! whoever starts one fills in ([`NodeArgs::to_args`](skyhook_bus::command_line::NodeArgs::to_args) writes its
+//! command line).
 
-use skyhook_bus::command_line::NodeArgs;
 use skyhook_frames::capture::SourceSpec;
 
 /// The vision's own options (the bus's, [`skyhook_bus::node::BusArgs`], come beside them).
@@ -38,16 +38,7 @@ pub struct VisionArgs {
     pub publish_frames: bool,
 }
 
-impl NodeArgs for VisionArgs {
-    const PROGRAM: &'static str = "skyhook-vision";
-}
-
-/// What the node runs with when given no options ([`NodeArgs::defaults`]).
-impl Default for VisionArgs {
-    fn default() -> Self {
-        Self::defaults()
-    }
-}
+skyhook_bus::node_args!(VisionArgs, "skyhook-vision");
 
 #[cfg(test)]
 mod tests {
