@@ -17,9 +17,12 @@
 use std::process::Stdio;
 use std::time::{Duration, Instant};
 
+use skyhook_bus::command_line::NodeArgs;
 use skyhook_bus::{ClockMode, Delivery};
 use skyhook_integration_tests::*;
 use skyhook_msgs::keys::{CMD_VEL, STATE};
+use skyhook_planner::command_line::{ControllerKind, PlannerArgs};
+use skyhook_planner::reference::PathShape;
 use tokio::io::{AsyncBufReadExt, BufReader};
 use tokio::process::Command;
 use tokio::sync::mpsc;
@@ -143,7 +146,12 @@ async fn every_node_killed_mid_flight_is_restarted_and_the_drone_hovers_until_it
             bin_path(&format!("skyhook-{node}")).display()
         ));
         if node == "planner" {
-            text.push_str("args = [\"--controller\", \"pid\", \"--path\", \"circle\"]\n");
+            let pid_on_the_circle = PlannerArgs {
+                controller: ControllerKind::Pid,
+                path: PathShape::Circle,
+                ..PlannerArgs::default()
+            };
+            text.push_str(&format!("args = {:?}\n", pid_on_the_circle.to_args()));
         }
     }
     std::fs::write(&deployment, text).unwrap();

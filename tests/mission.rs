@@ -6,6 +6,7 @@
 
 use std::time::Duration;
 
+use skyhook_bus::command_line::NodeArgs;
 use skyhook_bus::{ClockMode, Delivery};
 use skyhook_frames::capture::SourceSpec;
 use skyhook_integration_tests::*;
@@ -214,10 +215,17 @@ async fn the_pid_planner_picks_up_carries_and_releases_on_the_phases_vision_dete
 async fn the_bridge_deployment_flies_the_first_two_legs_on_the_phases_vision_detects() {
     let _serial = SERIAL.lock().await;
     let root = workspace_root();
-    let deployment = std::fs::read_to_string(root.join("deploy/tello-pickup.toml")).unwrap();
+    let deployment =
+        skyhook_launch::Deployment::load(&root.join("deploy/tello-pickup.toml")).unwrap();
     let cargo_arg = "deploy/vision/cargo-green.toml";
-    assert!(
-        deployment.contains(&format!("\"--cargo\", \"{cargo_arg}\"")),
+    let vision = deployment
+        .nodes
+        .iter()
+        .find(|n| n.program == VisionArgs::PROGRAM)
+        .map(|n| VisionArgs::from_args(&n.args).unwrap());
+    assert_eq!(
+        vision.and_then(|v| v.cargo),
+        Some(cargo_arg.into()),
         "the bridge deployment runs the detector this test runs"
     );
     let hub = Hub::start().await;

@@ -561,16 +561,14 @@ mod tests {
                 }
             }
             // A mission's legs end on phase events: something must detect them.
-            let flies_mission = d
-                .nodes
-                .iter()
-                .any(|n| n.program == "skyhook-planner" && n.args.iter().any(|a| a == "--mission"));
+            let flies_mission = d.nodes.iter().any(|n| {
+                n.program == PlannerArgs::PROGRAM
+                    && PlannerArgs::from_args(&n.args).is_ok_and(|p| p.mission.is_some())
+            });
             if flies_mission {
                 assert!(
-                    d.nodes
-                        .iter()
-                        .any(|n| n.program == "skyhook-vision"
-                            && n.args.iter().any(|a| a == "--cargo")),
+                    d.nodes.iter().any(|n| n.program == VisionArgs::PROGRAM
+                        && VisionArgs::from_args(&n.args).is_ok_and(|v| v.cargo.is_some())),
                     "{}: flies a mission, but no vision node detects its phases (--cargo)",
                     path.display()
                 );
