@@ -97,13 +97,10 @@ pub fn check_round_trip<T>(cases: &[T]) -> Result<(), String>
 where
     T: NodeArgs + PartialEq + std::fmt::Debug,
 {
+    let defaults = T::from_args(std::iter::empty::<String>()).ok();
     let mut written = std::collections::BTreeSet::new();
     for case in cases {
-        let line = to_args_beside(
-            case,
-            T::from_args(std::iter::empty::<String>()).ok().as_ref(),
-        )
-        .map_err(|e| e.to_string())?;
+        let line = to_args_beside(case, defaults.as_ref()).map_err(|e| e.to_string())?;
         let read = T::from_args(&line).map_err(|e| format!("{line:?} does not parse: {e}"))?;
         if &read != case {
             return Err(format!("{line:?} reads back as\n{read:?}\nnot\n{case:?}"));

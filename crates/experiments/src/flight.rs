@@ -118,15 +118,22 @@ fn deployment(
 }
 
 /// `adapter`'s command line with an ablation's `extra` arguments after it, checked by the
-/// adapter's own parser: an unknown or repeated option is refused here, before any flight.
-pub fn adapter_command_line(
-    adapter: &AdapterArgs,
-    extra: &[String],
-) -> anyhow::Result<Vec<String>> {
+/// adapter's own parser: an unknown or repeated option is refused here, before the flight's
+/// nodes start (and, through [`check_adapter_extras`], before a run's first flight).
+fn adapter_command_line(adapter: &AdapterArgs, extra: &[String]) -> anyhow::Result<Vec<String>> {
     let line = [adapter.to_args(), extra.to_vec()].concat();
     AdapterArgs::from_args(&line)
         .with_context(|| format!("the adapter's arguments {}", extra.join(" ")))?;
     Ok(line)
+}
+
+/// Checks a run's `--adapter-arg` extras with the adapter's own parser, on the options every
+/// flight's adapter starts from (a model and a seed added later change none of the flags).
+pub(crate) fn check_adapter_extras(extra: &[String]) -> anyhow::Result<()> {
+    if extra.is_empty() {
+        return Ok(());
+    }
+    adapter_command_line(&AdapterArgs::default(), extra).map(drop)
 }
 
 /// The model `spec`'s method flies; an error for a method without one.

@@ -198,9 +198,10 @@ fn machine() -> String {
 }
 
 /// The run's output directory (`--out`, or results/<name>) and its `flights/`, created; checks
-/// the trial count first.
+/// the trial count and the adapter's extra arguments first.
 fn output_dirs(plan: &Plan, args: &RunArgs) -> anyhow::Result<(PathBuf, PathBuf)> {
     anyhow::ensure!(plan.trials >= 1, "--trials must be at least 1");
+    crate::flight::check_adapter_extras(&args.adapter_args).context("--adapter-arg")?;
     let out = args
         .out
         .clone()

@@ -101,7 +101,7 @@ fn deployment(
 /// adapter and the planner, and the sim's tick budget `ticks` (simulation time). Another
 /// program's arguments are kept as they are.
 fn seeded(node: &NodeSpec, seed: u64, ticks: Option<u64>) -> anyhow::Result<Vec<String>> {
-    Ok(match node.program.as_str() {
+    Ok(match node.program_name() {
         SimArgs::PROGRAM => {
             let mut sim = SimArgs::from_args(&node.args)?;
             sim.seed = Some(seed);

@@ -64,6 +64,17 @@ pub struct NodeSpec {
     pub restart: Restart,
 }
 
+impl NodeSpec {
+    /// The executable's file name (`skyhook-planner` for `target/debug/skyhook-planner` as
+    /// for `skyhook-planner`): which node the program is.
+    pub fn program_name(&self) -> &str {
+        Path::new(&self.program)
+            .file_name()
+            .and_then(|name| name.to_str())
+            .unwrap_or_default()
+    }
+}
+
 impl Deployment {
     pub fn load(path: &Path) -> anyhow::Result<Self> {
         let text = std::fs::read_to_string(path)
@@ -108,11 +119,7 @@ pub fn check_node_arguments(node: &NodeSpec) -> anyhow::Result<()> {
             .map(drop)
             .map_err(|e| anyhow::anyhow!("{}", e.render().to_string().trim_end()))
     }
-    let program = Path::new(&node.program)
-        .file_name()
-        .and_then(|name| name.to_str())
-        .unwrap_or_default();
-    match program {
+    match node.program_name() {
         SimArgs::PROGRAM => read::<SimArgs>(&node.args),
         VisionArgs::PROGRAM => read::<VisionArgs>(&node.args),
         AdapterArgs::PROGRAM => read::<AdapterArgs>(&node.args),
