@@ -1,4 +1,4 @@
-//! Online adaptation through the real processes (issue 6), as shipped: the default
+//! Online adaptation through the real processes, as shipped: the default
 //! deployment's model (`deploy/models/latent.skm`, trained on tracked flights of 18 and 30 cm
 //! cables), the realistic lab (`deploy/scenarios/realistic.toml`) and the planner's default
 //! CEM (kept elites), with `sim`, `vision`, `adapter` and `planner --controller latent` flying
